@@ -1,0 +1,1 @@
+"""Agent: the companion computer of one vehicle (networked runner, see DESIGN.md)."""

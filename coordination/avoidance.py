@@ -1,0 +1,115 @@
+"""Collision-avoidance law: mission pace from the obstacle (eq. 22 case 1, section 5.2.2 case 2).
+
+``omega`` measures how hard the obstacle presses on the safety margin; the pace is a C1
+smoothing of ``max{1, omega}`` (case 1, speed up to stay ahead) or ``min{1, omega}`` (case 2,
+slow down to stay behind). ``rho`` is the cubic smoothstep of the paper, written for both
+intervals with the end conditions of the paper (its case-1 typo corrected: ``rho'(1) = 0``).
+The resulting raw pace is then bounded and rate limited by eq. 19-20 (``limit_pace``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .law import Bounds
+
+
+class AvoidanceError(ValueError):
+    """Invalid avoidance parameters."""
+
+
+# Below this |gamma_delta| [s] the case-1 ratio is taken as infinite (the margin is gone).
+_GAMMA_DELTA_FLOOR_S = 1e-9
+
+
+def rho(omega, eta: float, case: int):
+    """C1 blend on ``[1 - eta, 1]`` (case 1) or ``[1, 1 + eta]`` (case 2), 1 at omega = 1, 0 at the far end.
+
+    Case 1: rho(1-eta)=0, rho'(1-eta)=0, rho(1)=1, rho'(1)=0 (paper's example polynomial).
+    Case 2: rho(1)=1, rho'(1)=0, rho(1+eta)=0, rho'(1+eta)=0.
+    """
+    x = (np.asarray(omega, dtype=float) - 1.0) / eta
+    x = np.clip(x, -1.0, 0.0) if case == 1 else np.clip(x, 0.0, 1.0)
+    ax = np.abs(x)
+    return 1.0 - 3.0 * ax**2 + 2.0 * ax**3
+
+
+def rho_derivative(omega, eta: float, case: int):
+    """``d rho / d omega`` (zero outside the blend interval)."""
+    w = np.asarray(omega, dtype=float)
+    x = (w - 1.0) / eta
+    inside = (x >= -1.0) & (x <= 0.0) if case == 1 else (x >= 0.0) & (x <= 1.0)
+    ax = np.abs(x)
+    sign = np.sign(x)
+    return np.where(inside, (-6.0 * ax + 6.0 * ax**2) * sign / eta, 0.0)
+
+
+def omega(gamma_delta_s, pace_o, gamma_safe_s: float, epsilon_s: float, case: int):
+    """``omega(t)`` of eq. 22 (case 1) or of section 5.2.2 (case 2)."""
+    gd = np.asarray(gamma_delta_s, dtype=float)
+    if case == 1:
+        # gamma_delta <= 0 means the margin has already collapsed: press as hard as possible.
+        return (gamma_safe_s + epsilon_s) / np.maximum(gd, _GAMMA_DELTA_FLOOR_S) * pace_o
+    return gd / (gamma_safe_s - epsilon_s) * pace_o
+
+
+def avoidance_pace(gamma_delta_s, pace_o, gamma_safe_s: float, epsilon_s: float, eta: float, case: int):
+    """Raw mission pace ``gamma_dot_d`` before the eq. 19-20 limits."""
+    check_parameters(gamma_safe_s, epsilon_s, eta, case)
+    w = omega(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, case)
+    r = rho(w, eta, case)
+    if case == 1:
+        extra = np.where(w < 1.0 - eta, 0.0, np.where(w <= 1.0, (w - 1.0) * r, w - 1.0))
+    else:
+        extra = np.where(w < 1.0, w - 1.0, np.where(w <= 1.0 + eta, (w - 1.0) * r, 0.0))
+    return 1.0 + extra
+
+
+def check_parameters(gamma_safe_s: float, epsilon_s: float, eta: float, case: int) -> None:
+    if case not in (1, 2):
+        raise AvoidanceError(f"case must be 1 or 2, got {case!r}")
+    if case == 1 and not gamma_safe_s > 0:
+        raise AvoidanceError(f"case 1 needs gamma_safe > 0, got {gamma_safe_s!r}")
+    if case == 2 and not gamma_safe_s < 0:
+        raise AvoidanceError(f"case 2 needs gamma_safe < 0, got {gamma_safe_s!r}")
+    if not (np.isfinite(epsilon_s) and epsilon_s > 0):
+        raise AvoidanceError(f"epsilon must be > 0, got {epsilon_s!r}")
+    if not (np.isfinite(eta) and 0 < eta < 1):
+        raise AvoidanceError(f"eta must lie in (0, 1), got {eta!r}")
+
+
+@dataclass(frozen=True)
+class PaceState:
+    pace: float  # gamma_dot_d [s/s]
+    pace_dot: float  # gamma_ddot_d [s/s^2] applied over the last step
+
+
+def limit_pace(prev: PaceState, raw_pace: float, bounds: Bounds, dt_s: float) -> PaceState:
+    """Eq. 19-20: clip the pace to ``1 +- pace_dot_max`` and move toward it at most ``pace_ddot_max``.
+
+    A rate-limited pace never asks the followers for a jump, so a commanded step (1 -> 0.9) is
+    flown as a ramp of ``0.1 / pace_ddot_max`` seconds.
+    """
+    if not np.isfinite(raw_pace):
+        raw_pace = prev.pace  # hold: a NaN estimate must not move the mission
+    target = float(np.clip(raw_pace, 1.0 - bounds.pace_dot_max, 1.0 + bounds.pace_dot_max))
+    max_change = bounds.pace_ddot_max * dt_s
+    change = float(np.clip(target - prev.pace, -max_change, max_change))
+    return PaceState(pace=prev.pace + change, pace_dot=change / dt_s)
+
+
+def combine_paces(paces: list[float], cases: list[int]) -> float:
+    """One mission pace from several threatened vehicles: the most cautious of each kind.
+
+    Case-2 vehicles ask for a pace at most theirs (min), case-1 vehicles at least theirs (max).
+    If both kinds are active the slow-down wins: stopping short is recoverable, rushing is not.
+    """
+    slow = [p for p, c in zip(paces, cases) if c == 2 and p < 1.0]
+    fast = [p for p, c in zip(paces, cases) if c == 1 and p > 1.0]
+    if slow:
+        return min(slow)
+    if fast:
+        return max(fast)
+    return 1.0

@@ -1,0 +1,169 @@
+"""Leader-follower time-coordination law (paper eq. 18/21) with the feasibility bounds of eq. 5-6.
+
+Pure functions over numpy arrays: no clock, no I/O. The same step drives one agent (arrays of
+length 1) and the whole vectorised simulator (arrays of length N).
+
+Discretisation (zero-order hold on the virtual acceleration, one step of length ``dt``):
+
+    u      = -b (gamma_dot - ref) - a * disagreement            ref = pace (leader) or chi_I
+    u      = clip(u, -gamma_ddot_max, +gamma_ddot_max)                          # eq. 6
+    gd_new = clip(gamma_dot + u dt, 1 - gamma_dot_max, 1 + gamma_dot_max)       # eq. 5
+    u_eff  = (gd_new - gamma_dot) / dt                  # |u_eff| <= gamma_ddot_max still holds
+    gamma  = gamma + gamma_dot dt + u_eff dt^2 / 2      # exact for constant u over the step
+    chi_I  = chi_I - k * disagreement * dt              # followers only, with anti-wind-up
+
+where ``disagreement_i = sum_{j in N_i} (gamma_i - gamma_j)``.
+
+Anti-wind-up (conditional integration plus clamping): while the follower's command is held
+at a bound, the integrator is frozen whenever its update would push ``chi_I`` further in the
+direction of that bound, and ``chi_I`` is always clamped to the feasible pace interval
+``[1 - gamma_dot_max, 1 + gamma_dot_max]``. The integral then never stores a reference the
+vehicle could not fly, so leaving saturation is not followed by an overshoot of the stored
+excess. Outside saturation the law is exactly eq. 18.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class CoordinationError(ValueError):
+    """Invalid gains, bounds or state passed to the coordination law."""
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Coordination gains of eq. 18: ``a`` on gamma disagreement, ``b`` on pace error, ``k`` integral."""
+
+    a: float
+    b: float
+    k: float
+
+    def __post_init__(self) -> None:
+        for name in ("a", "b", "k"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0.0:
+                raise CoordinationError(f"gain {name} must be a finite number > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Feasibility bounds: eq. 5-6 for the vehicles, eq. 19-20 for the mission pace."""
+
+    gamma_dot_max: float  # eq. 5: 1 - max <= gamma_dot <= 1 + max, 0 < max < 1
+    gamma_ddot_max: float  # eq. 6: |gamma_ddot| <= max
+    pace_dot_max: float  # eq. 19: 1 - max <= pace <= 1 + max
+    pace_ddot_max: float  # eq. 20: |pace_dot| <= max
+
+    def __post_init__(self) -> None:
+        for name in ("gamma_dot_max", "pace_dot_max"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and 0.0 < value < 1.0):
+                raise CoordinationError(f"bound {name} must lie in (0, 1), got {value!r}")
+        for name in ("gamma_ddot_max", "pace_ddot_max"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0.0):
+                raise CoordinationError(f"bound {name} must be a finite number > 0, got {value!r}")
+
+    @property
+    def gamma_dot_low(self) -> float:
+        return 1.0 - self.gamma_dot_max
+
+    @property
+    def gamma_dot_high(self) -> float:
+        return 1.0 + self.gamma_dot_max
+
+
+@dataclass
+class CoordState:
+    """Virtual-time state of a set of vehicles (arrays of equal length)."""
+
+    gamma: np.ndarray  # virtual time [s]
+    gamma_dot: np.ndarray  # virtual-time rate [s/s]
+    chi_i: np.ndarray  # followers' integral term [s/s]; leaders carry the pace they track
+    is_leader: np.ndarray  # bool
+
+    @classmethod
+    def initial(
+        cls,
+        is_leader: np.ndarray,
+        gamma0: float | np.ndarray = 0.0,
+        gamma_dot0: float | np.ndarray = 1.0,
+        chi_i0: float | np.ndarray = 1.0,
+    ) -> "CoordState":
+        """Initial conditions of eq. 18: gamma(0)=0, gamma_dot(0)=1, chi_I(0)=1 unless told otherwise."""
+        is_leader = np.asarray(is_leader, dtype=bool)
+        n = is_leader.shape[0]
+        return cls(
+            gamma=np.broadcast_to(np.asarray(gamma0, dtype=float), (n,)).copy(),
+            gamma_dot=np.broadcast_to(np.asarray(gamma_dot0, dtype=float), (n,)).copy(),
+            chi_i=np.broadcast_to(np.asarray(chi_i0, dtype=float), (n,)).copy(),
+            is_leader=is_leader.copy(),
+        )
+
+    def copy(self) -> "CoordState":
+        return CoordState(self.gamma.copy(), self.gamma_dot.copy(), self.chi_i.copy(), self.is_leader.copy())
+
+
+@dataclass
+class StepResult:
+    """State after one step plus what the bounds did to it."""
+
+    state: CoordState
+    gamma_ddot: np.ndarray  # acceleration actually applied over the step [s/s^2]
+    saturated: np.ndarray  # bool: a bound of eq. 5 or 6 was active
+
+
+def disagreement(gamma_i: float, neighbour_gammas) -> float:
+    """``sum_j (gamma_i - gamma_j)`` over the neighbour gammas an agent currently holds."""
+    values = np.fromiter(neighbour_gammas, dtype=float)
+    return float(values.size * gamma_i - values.sum())
+
+
+def step(
+    state: CoordState,
+    disagreement_s: np.ndarray,
+    pace: float | np.ndarray,
+    gains: Gains,
+    bounds: Bounds,
+    dt_s: float,
+) -> StepResult:
+    """Advance eq. 18 by ``dt_s`` for every vehicle in ``state``.
+
+    ``disagreement_s[i] = sum_{j in N_i(t)} (gamma_i - gamma_j)`` over the neighbours whose state
+    is fresh at this tick (a dropped link simply leaves the sum). ``pace`` is the mission pace
+    ``gamma_dot_d`` seen by the leaders; followers ignore it.
+    """
+    if not dt_s > 0.0:
+        raise CoordinationError(f"dt must be > 0, got {dt_s!r}")
+    leader = state.is_leader
+    ref = np.where(leader, pace, state.chi_i)
+    u_cmd = -gains.b * (state.gamma_dot - ref) - gains.a * disagreement_s
+    u = np.clip(u_cmd, -bounds.gamma_ddot_max, bounds.gamma_ddot_max)
+    gd_new = np.clip(state.gamma_dot + u * dt_s, bounds.gamma_dot_low, bounds.gamma_dot_high)
+    u_eff = (gd_new - state.gamma_dot) / dt_s
+    gamma_new = state.gamma + state.gamma_dot * dt_s + 0.5 * u_eff * dt_s * dt_s
+
+    # Saturation direction: +1 while a bound holds the vehicle below what the law asks, -1 above.
+    gd_raw = state.gamma_dot + u * dt_s
+    sat_dir = np.where(u_cmd > u, 1.0, np.where(u_cmd < u, -1.0, 0.0))
+    sat_dir = np.where(gd_raw > bounds.gamma_dot_high, 1.0, np.where(gd_raw < bounds.gamma_dot_low, -1.0, sat_dir))
+    saturated = sat_dir != 0.0
+    chi_rate = -gains.k * disagreement_s
+    # Freeze the integrator when it would drive the reference further into the active bound.
+    wind_up = saturated & (np.sign(chi_rate) == np.sign(sat_dir))
+    chi_new = np.where(wind_up, state.chi_i, state.chi_i + chi_rate * dt_s)
+    chi_new = np.clip(chi_new, bounds.gamma_dot_low, bounds.gamma_dot_high)
+    chi_new = np.where(leader, ref, chi_new)
+    return StepResult(
+        state=CoordState(gamma_new, gd_new, chi_new, leader),
+        gamma_ddot=u_eff,
+        saturated=saturated,
+    )
+
+
+def coordination_error_s(gamma: np.ndarray) -> float:
+    """``max_ij |gamma_i - gamma_j|`` for one instant."""
+    return float(np.max(gamma) - np.min(gamma)) if gamma.size else 0.0

@@ -1,0 +1,537 @@
+"""Mission schema (version 1): validation of a parsed mission mapping into typed, immutable specs.
+
+Pure: takes the mapping (already parsed from YAML by the caller) and a source name for errors.
+Every error names the source, the field path and the reason, e.g.
+``configs/m.yaml: gains.b: must be > 0 (got -1)``. Unknown fields are errors too, so a typo is
+never silently ignored. Defaults are written back into the resolved mapping, so the run
+directory's ``mission.yaml`` says everything the run used.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+from . import trajectories as tr
+from .faults import DelaySpec, DownWindow, FaultSpec, LinkFault, LossSpec, Partition
+from .graph import TOPOLOGIES, GraphError, topology_edges
+from .law import Bounds, Gains
+
+SCHEMA_VERSION = 1
+VEHICLE_MODELS = ("ideal", "first_order", "second_order")
+_MISSING = object()
+
+
+class MissionError(ValueError):
+    """A mission that cannot be run, with the file, field and reason."""
+
+    def __init__(self, source: str, field: str, reason: str):
+        self.source, self.field, self.reason = source, field, reason
+        super().__init__(f"{source}: {field}: {reason}" if field else f"{source}: {reason}")
+
+
+class _Reader:
+    """Reads one mapping of the mission, tracking the field path and filling defaults."""
+
+    def __init__(self, data, path: str, source: str):
+        self.source, self.path = source, path
+        if not isinstance(data, dict):
+            raise MissionError(source, path or "(top level)", f"must be a mapping, got {_tname(data)}")
+        self.data = data
+        self._seen: set[str] = set()
+
+    def _field(self, key) -> str:
+        return f"{self.path}.{key}" if self.path else str(key)
+
+    def fail(self, key, reason: str):
+        raise MissionError(self.source, self._field(key) if key is not None else self.path, reason)
+
+    def raw(self, key, default=_MISSING):
+        self._seen.add(key)
+        if key not in self.data or self.data[key] is None:
+            if default is _MISSING:
+                self.fail(key, "missing required field")
+            self.data[key] = copy.deepcopy(default)
+        return self.data[key]
+
+    def has(self, key) -> bool:
+        return key in self.data and self.data[key] is not None
+
+    def number(self, key, default=_MISSING, *, gt=None, ge=None, lt=None, le=None) -> float:
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(key, f"must be a number, got {_tname(value)} {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            self.fail(key, f"must be finite, got {value!r}")
+        for bound, ok, word in ((gt, lambda v, b: v > b, ">"), (ge, lambda v, b: v >= b, ">="),
+                                (lt, lambda v, b: v < b, "<"), (le, lambda v, b: v <= b, "<=")):
+            if bound is not None and not ok(value, bound):
+                self.fail(key, f"must be {word} {bound:g} (got {value:g})")
+        return value
+
+    def integer(self, key, default=_MISSING, *, ge=None) -> int:
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(key, f"must be an integer, got {_tname(value)} {value!r}")
+        if ge is not None and value < ge:
+            self.fail(key, f"must be >= {ge} (got {value})")
+        return int(value)
+
+    def string(self, key, default=_MISSING, *, choices=None) -> str:
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, (str, int)):
+            self.fail(key, f"must be a string, got {_tname(value)} {value!r}")
+        value = str(value)
+        if choices is not None and value not in choices:
+            self.fail(key, f"must be one of {', '.join(map(str, choices))} (got {value!r})")
+        return value
+
+    def boolean(self, key, default=_MISSING) -> bool:
+        value = self.raw(key, default)
+        if not isinstance(value, bool):
+            self.fail(key, f"must be true or false, got {_tname(value)} {value!r}")
+        return value
+
+    def vector(self, key, default=_MISSING) -> list[float]:
+        value = self.raw(key, default)
+        if not isinstance(value, list) or len(value) not in (2, 3):
+            self.fail(key, f"must be a list of 2 or 3 numbers, got {value!r}")
+        for i, v in enumerate(value):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                self.fail(f"{key}[{i}]", f"must be a finite number, got {v!r}")
+        return [float(v) for v in value] + ([0.0] if len(value) == 2 else [])
+
+    def points(self, key, default=_MISSING) -> list[list[float]]:
+        value = self.raw(key, default)
+        if not isinstance(value, list):
+            self.fail(key, f"must be a list of points, got {_tname(value)}")
+        return [_Reader({"p": p}, self._field(f"{key}[{i}]"), self.source).vector("p") for i, p in enumerate(value)]
+
+    def sub(self, key, default=_MISSING) -> "_Reader":
+        return _Reader(self.raw(key, default), self._field(key), self.source)
+
+    def items(self, key, default=_MISSING) -> list["_Reader"]:
+        value = self.raw(key, default)
+        if not isinstance(value, list):
+            self.fail(key, f"must be a list, got {_tname(value)}")
+        return [_Reader(v, f"{self._field(key)}[{i}]", self.source) for i, v in enumerate(value)]
+
+    def done(self) -> None:
+        unknown = sorted(str(k) for k in self.data if k not in self._seen)
+        if unknown:
+            self.fail(unknown[0], "unknown field (check the spelling; see docs/mission.md)")
+
+
+def _tname(value) -> str:
+    return {dict: "a mapping", list: "a list", str: "a string", bool: "a boolean", type(None): "nothing"}.get(
+        type(value), type(value).__name__
+    )
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    type: str  # ideal | first_order | second_order
+    max_speed_mps: float
+    max_accel_mps2: float
+    kp: float  # position gain [1/s] (first order), [1/s^2] (second order)
+    kd: float  # velocity gain [1/s] (second order)
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    id: str
+    role: str  # leader | follower
+    model: VehicleModel
+    trajectory: tr.Trajectory
+    gamma0_s: float
+    gamma_dot0: float
+    chi_i0: float
+    virtual: bool  # a virtual leader (e.g. the ground station): coordinates, never moves a vehicle
+
+
+@dataclass(frozen=True)
+class PaceSchedule:
+    """Commanded mission pace steps ``(t_s, pace)``; flown rate-limited by eq. 19-20."""
+
+    points: tuple[tuple[float, float], ...]
+
+    def target(self, t_s: float) -> float:
+        value = self.points[0][1]
+        for t, p in self.points:
+            if t <= t_s:
+                value = p
+        return value
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    topology: str
+    edges: tuple[tuple[str, str], ...]  # undirected
+    freshness_s: float
+    delay_compensation: bool
+    faults: FaultSpec
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    id: str
+    trajectory: tr.Trajectory
+    pace: PaceSchedule  # actual pace profile (unknown to the fleet)
+    pace_ddot_max: float  # how fast the obstacle changes pace (eq. 15)
+    pace_dev_max: float  # declared bound of eq. 15 on |pace_o - 1|
+    horizon_s: float  # nominal time span searched for conflicts
+
+
+@dataclass(frozen=True)
+class AvoidanceSpec:
+    enabled: bool
+    switch_off_s: float | None
+    case: int | None  # None: chosen from the geometry
+    gamma_safe_s: float | None  # None: derived from the geometry and d_safe
+    epsilon_s: float
+    eta: float
+    protect: tuple[str, ...]  # vehicles whose conflicts the ground station watches
+    per_vehicle: dict  # id -> (case or None, gamma_safe_s or None), overriding the two above
+
+    def for_vehicle(self, vid: str) -> tuple[int | None, float | None]:
+        return self.per_vehicle.get(vid, (self.case, self.gamma_safe_s))
+
+
+@dataclass(frozen=True)
+class Mission:
+    version: int
+    name: str
+    source: str
+    duration_s: float
+    rate_hz: float
+    record_hz: float
+    seed: int
+    d_safe_m: float
+    gains: Gains
+    bounds: Bounds
+    pace: PaceSchedule
+    vehicles: tuple[VehicleSpec, ...]
+    network: NetworkSpec
+    obstacle: ObstacleSpec | None
+    avoidance: AvoidanceSpec
+    resolved: dict  # the mapping with every default filled in
+
+    @property
+    def ids(self) -> list[str]:
+        return [v.id for v in self.vehicles]
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def n_leaders(self) -> int:
+        return sum(v.role == "leader" for v in self.vehicles)
+
+    def vehicle(self, vid: str) -> VehicleSpec:
+        for v in self.vehicles:
+            if v.id == vid:
+                return v
+        raise KeyError(vid)
+
+    def neighbours(self, vid: str) -> list[str]:
+        out = [b for a, b in self.network.edges if a == vid] + [a for a, b in self.network.edges if b == vid]
+        return sorted(set(out), key=self.ids.index)
+
+
+def _trajectory(r: _Reader) -> tr.Trajectory:
+    kind = r.string("type", choices=("circle", "hover", "line", "polyline", "bezier"))
+    try:
+        if kind == "circle":
+            traj = tr.Circle(r.vector("center_m", [0.0, 0.0, 0.0]), r.number("radius_m", gt=0),
+                             r.number("omega_radps"), r.number("phase_rad", 0.0))
+            if traj.omega_radps == 0:
+                r.fail("omega_radps", "must be non-zero")
+        elif kind == "hover":
+            traj = tr.Hover(r.vector("position_m"))
+        elif kind == "line":
+            if r.has("velocity_mps"):
+                traj = tr.Line(r.vector("start_m"), r.vector("velocity_mps"))
+            else:
+                traj = tr.Line.between(r.vector("start_m"), r.vector("end_m"), r.number("speed_mps", gt=0))
+        elif kind == "polyline":
+            traj = tr.Polyline(r.points("waypoints_m"), r.number("speed_mps", gt=0))
+        else:
+            traj = tr.Bezier(r.points("control_points_m"), r.number("duration_s", gt=0))
+    except tr.TrajectoryError as exc:
+        r.fail(None, str(exc))
+    r.done()
+    return traj
+
+
+def _schedule(r: _Reader, key: str, default, low: float, high: float) -> PaceSchedule:
+    pts = []
+    for item in r.items(key, default):
+        t = item.number("t_s", ge=0)
+        p = item.number("pace", gt=0)
+        item.done()
+        if pts and t <= pts[-1][0]:
+            item.fail("t_s", f"times must increase (got {t:g} after {pts[-1][0]:g})")
+        if not low <= p <= high:
+            item.fail("pace", f"must lie in [{low:g}, {high:g}] (got {p:g})")
+        pts.append((t, p))
+    if not pts:
+        r.fail(key, "needs at least one point")
+    return PaceSchedule(tuple(pts))
+
+
+def _loss(r: _Reader) -> LossSpec:
+    model = r.string("model", "bernoulli", choices=("none", "bernoulli", "gilbert_elliott"))
+    prob = {"ge": 0, "le": 1}
+    if model == "gilbert_elliott":
+        spec = LossSpec(model, 0.0, r.number("p_good_to_bad", **prob), r.number("p_bad_to_good", **prob),
+                        r.number("loss_good", 0.0, **prob), r.number("loss_bad", 1.0, **prob))
+    else:
+        spec = LossSpec(model, r.number("p", 0.0, **prob))
+    r.done()
+    return spec
+
+
+def _link_fault(r: _Reader) -> LinkFault:
+    loss = _loss(r.sub("loss", {"model": "none"}))
+    d = r.sub("delay", {"mean_s": 0.0, "jitter_s": 0.0})
+    delay = DelaySpec(d.number("mean_s", 0.0, ge=0), d.number("jitter_s", 0.0, ge=0))
+    d.done()
+    return LinkFault(loss, delay)
+
+
+def _network(r: _Reader, ids: list[str], seed: int, leaders: list[str]) -> NetworkSpec:
+    known = set(ids)
+
+    def vid(reader: _Reader, key, default=_MISSING):
+        value = reader.string(key, default)
+        if value not in known:
+            reader.fail(key, f"unknown vehicle {value!r} (vehicles: {', '.join(ids)})")
+        return value
+
+    if r.has("edges"):
+        topology = r.string("topology", "explicit", choices=("explicit",))
+        edges = []
+        raw = r.raw("edges")
+        if not isinstance(raw, list):
+            r.fail("edges", "must be a list of [a, b] pairs")
+        for i, pair in enumerate(raw):
+            if not isinstance(pair, list) or len(pair) != 2:
+                r.fail(f"edges[{i}]", f"must be a pair [a, b], got {pair!r}")
+            holder = _Reader({"a": pair[0], "b": pair[1]}, r._field(f"edges[{i}]"), r.source)
+            a, b = vid(holder, "a"), vid(holder, "b")
+            if a == b:
+                r.fail(f"edges[{i}]", f"a vehicle cannot be its own neighbour ({a!r})")
+            edges.append(tuple(sorted((a, b), key=ids.index)))
+        edges = sorted(set(edges), key=lambda e: (ids.index(e[0]), ids.index(e[1])))
+    else:
+        topology = r.string("topology", "all_to_all", choices=TOPOLOGIES)
+        hub = vid(r, "hub", leaders[0]) if topology == "star" else None
+        p = r.number("random_p", 0.3, gt=0, le=1) if topology == "random" else 0.3
+        try:
+            idx = topology_edges(topology, ids, hub=hub, p=p, seed=seed)
+        except GraphError as exc:
+            r.fail("topology", str(exc))
+        edges = [(ids[i], ids[j]) for i, j in idx]
+    freshness = r.number("freshness_s", 0.5, gt=0)
+    compensation = r.boolean("delay_compensation", True)
+    f = r.sub("faults", {})
+    default = _link_fault(f.sub("default", {}))
+    per_link = {}
+    for item in f.items("links", []):
+        a, b = vid(item, "from"), vid(item, "to")
+        per_link[(a, b)] = _link_fault(item)  # reads loss/delay, then checks unknown fields
+    down = []
+    for item in f.items("down", []):
+        start, end = item.number("start_s", ge=0), item.number("end_s", ge=0)
+        if end <= start:
+            item.fail("end_s", f"must be after start_s ({end:g} <= {start:g})")
+        src = vid(item, "from") if item.has("from") else None
+        dst = vid(item, "to") if item.has("to") else None
+        if src is None and dst is None:
+            item.fail("from", "a down window needs from, to or both")
+        down.append(DownWindow(start, end, src, dst, item.boolean("both_ways", True)))
+        item.done()
+    partitions = []
+    for item in f.items("partitions", []):
+        start, end = item.number("start_s", ge=0), item.number("end_s", ge=0)
+        if end <= start:
+            item.fail("end_s", f"must be after start_s ({end:g} <= {start:g})")
+        groups_raw = item.raw("groups")
+        if not isinstance(groups_raw, list) or not groups_raw:
+            item.fail("groups", "must be a non-empty list of lists of vehicle ids")
+        groups, seen = [], set()
+        for gi, grp in enumerate(groups_raw):
+            if not isinstance(grp, list) or not grp:
+                item.fail(f"groups[{gi}]", "must be a non-empty list of vehicle ids")
+            holder = _Reader({str(k): v for k, v in enumerate(grp)}, item._field(f"groups[{gi}]"), r.source)
+            members = tuple(vid(holder, str(k)) for k in range(len(grp)))
+            if seen & set(members):
+                item.fail(f"groups[{gi}]", f"vehicle {sorted(seen & set(members))[0]!r} is in two groups")
+            seen |= set(members)
+            groups.append(members)
+        partitions.append(Partition(start, end, tuple(groups)))
+        item.done()
+    f.done()
+    r.done()
+    spec = FaultSpec(default, per_link, tuple(down), tuple(partitions))
+    return NetworkSpec(topology, tuple(edges), freshness, compensation, spec)
+
+
+def _connected(ids: list[str], edges) -> bool:
+    adj = {v: set() for v in ids}
+    for a, b in edges:
+        adj[a].add(b)
+        adj[b].add(a)
+    seen, stack = {ids[0]}, [ids[0]]
+    while stack:
+        for nb in adj[stack.pop()] - seen:
+            seen.add(nb)
+            stack.append(nb)
+    return len(seen) == len(ids)
+
+
+def _case_and_gamma_safe(a: _Reader) -> tuple[int | None, float | None]:
+    case_raw = a.raw("case", "auto")
+    if case_raw not in ("auto", 1, 2):
+        a.fail("case", f"must be 1, 2 or auto (got {case_raw!r})")
+    case = None if case_raw == "auto" else int(case_raw)
+    gs_raw = a.raw("gamma_safe_s", "auto")
+    if gs_raw == "auto":
+        return case, None
+    gamma_safe = a.number("gamma_safe_s")
+    if gamma_safe == 0:
+        a.fail("gamma_safe_s", "must be non-zero (its sign says the case)")
+    if case == 1 and gamma_safe < 0:
+        a.fail("gamma_safe_s", f"case 1 needs gamma_safe_s > 0 (got {gamma_safe:g})")
+    if case == 2 and gamma_safe > 0:
+        a.fail("gamma_safe_s", f"case 2 needs gamma_safe_s < 0 (got {gamma_safe:g})")
+    return case, gamma_safe
+
+
+def mission_from_dict(data, source: str = "<mission>") -> Mission:
+    """Validate a parsed mission mapping; raise ``MissionError`` naming the field on any mistake."""
+    data = copy.deepcopy(data)
+    r = _Reader(data, "", source)
+    version = r.integer("version")
+    if version != SCHEMA_VERSION:
+        r.fail("version", f"unsupported schema version {version} (this pacekeeper reads version {SCHEMA_VERSION})")
+    name = r.string("name")
+    if not name or any(c in name for c in "/*?$# "):
+        r.fail("name", f"must be a non-empty key-safe name (no '/', '*', '?', '$', '#', space), got {name!r}")
+    r.string("description", "")
+    duration = r.number("duration_s", gt=0)
+    rate = r.number("rate_hz", 50.0, gt=0, le=1000)
+    record = r.number("record_hz", min(rate, 10.0), gt=0)
+    if record > rate:
+        r.fail("record_hz", f"cannot exceed rate_hz ({record:g} > {rate:g})")
+    seed = r.integer("seed", 0, ge=0)
+    d_safe = r.number("d_safe_m", gt=0)
+
+    g = r.sub("gains")
+    gains = Gains(g.number("a", gt=0), g.number("b", gt=0), g.number("k", gt=0))
+    g.done()
+    b = r.sub("bounds")
+    bounds = Bounds(
+        b.number("gamma_dot_max", gt=0, lt=1), b.number("gamma_ddot_max", gt=0),
+        b.number("pace_dot_max", gt=0, lt=1), b.number("pace_ddot_max", gt=0),
+    )
+    b.done()
+    ini = r.sub("initial", {})
+    gamma0 = ini.number("gamma_s", 0.0)
+    gdot0 = ini.number("gamma_dot", 1.0, gt=0)
+    chi0 = ini.number("chi_i", 1.0, gt=0)
+    ini.done()
+    lo, hi = 1 - bounds.pace_dot_max, 1 + bounds.pace_dot_max
+    p = r.sub("pace", {})
+    pace = _schedule(p, "schedule", [{"t_s": 0.0, "pace": 1.0}], lo, hi)
+    p.done()
+
+    vehicles = []
+    for v in r.items("vehicles"):
+        vid = v.string("id")
+        if not vid or any(c in vid for c in "/*?$#, "):
+            v.fail("id", f"must be a non-empty key-safe name (no '/', '*', '?', '$', '#', ',', space), got {vid!r}")
+        if any(x.id == vid for x in vehicles):
+            v.fail("id", f"duplicate vehicle id {vid!r}")
+        role = v.string("role", choices=("leader", "follower"))
+        virtual = v.boolean("virtual", False)
+        m = v.sub("model", {"type": "ideal"})
+        mtype = m.string("type", choices=VEHICLE_MODELS)
+        if mtype == "ideal":
+            model = VehicleModel(mtype, math.inf, math.inf, 0.0, 0.0)
+        elif mtype == "first_order":
+            model = VehicleModel(mtype, m.number("max_speed_mps", gt=0), math.inf, m.number("kp", 1.0, gt=0), 0.0)
+        else:
+            model = VehicleModel(mtype, m.number("max_speed_mps", gt=0), m.number("max_accel_mps2", gt=0),
+                                 m.number("kp", 2.0, gt=0), m.number("kd", 2.5, gt=0))
+        m.done()
+        traj = _trajectory(v.sub("trajectory"))
+        vi = v.sub("initial", {})
+        vehicles.append(VehicleSpec(
+            vid, role, model, traj,
+            vi.number("gamma_s", gamma0), vi.number("gamma_dot", gdot0, gt=0), vi.number("chi_i", chi0, gt=0),
+            virtual,
+        ))
+        vi.done()
+        v.raw("mavlink", {})  # endpoints, read by the MAVLink layer
+        v.done()
+    if not vehicles:
+        r.fail("vehicles", "needs at least one vehicle")
+    ids = [v.id for v in vehicles]
+    leaders = [v.id for v in vehicles if v.role == "leader"]
+    if not leaders:
+        r.fail("vehicles", "needs at least one vehicle with role: leader (only leaders know the pace)")
+
+    network = _network(r.sub("network", {}), ids, seed, leaders)
+    if len(ids) > 1 and not _connected(ids, network.edges):
+        r.fail("network", "the graph is not connected: some vehicles can never coordinate (eq. 10 fails)")
+
+    obstacle = None
+    if r.has("obstacle"):
+        o = r.sub("obstacle")
+        otraj = _trajectory(o.sub("trajectory"))
+        dev = o.number("pace_dev_max", 0.5, gt=0, lt=1)
+        obstacle = ObstacleSpec(
+            o.string("id", "obstacle"), otraj,
+            _schedule(o, "pace_profile", [{"t_s": 0.0, "pace": 1.0}], 1 - dev, 1 + dev),
+            o.number("pace_ddot_max", 0.1, gt=0), dev, o.number("horizon_s", duration, gt=0),
+        )
+        o.done()
+
+    a = r.sub("avoidance", {"enabled": False})
+    enabled = a.boolean("enabled", obstacle is not None)
+    if enabled and obstacle is None:
+        a.fail("enabled", "avoidance needs an obstacle section")
+    switch_off = a.number("switch_off_s", ge=0) if a.has("switch_off_s") else a.raw("switch_off_s", None)
+    case, gamma_safe = _case_and_gamma_safe(a)
+    per_vehicle = {}
+    overrides = a.raw("vehicles", {})
+    if not isinstance(overrides, dict):
+        a.fail("vehicles", "must map vehicle ids to {case, gamma_safe_s}")
+    for vid_key, entry in overrides.items():
+        if vid_key not in ids:
+            a.fail(f"vehicles.{vid_key}", f"unknown vehicle {vid_key!r}")
+        vr = _Reader(entry, a._field(f"vehicles.{vid_key}"), source)
+        per_vehicle[str(vid_key)] = _case_and_gamma_safe(vr)
+        vr.done()
+    epsilon = a.number("epsilon_s", 0.3, gt=0)
+    eta = a.number("eta", 0.1, gt=0, lt=1)
+    default_protect = [v.id for v in vehicles if not v.virtual]
+    protect_raw = a.raw("protect", default_protect)
+    if not isinstance(protect_raw, list):
+        a.fail("protect", "must be a list of vehicle ids")
+    holder = _Reader({str(i): x for i, x in enumerate(protect_raw)}, a._field("protect"), source)
+    protect = []
+    for i in range(len(protect_raw)):
+        value = holder.string(str(i))
+        if value not in ids:
+            a.fail(f"protect[{i}]", f"unknown vehicle {value!r}")
+        protect.append(value)
+    a.done()
+    avoidance = AvoidanceSpec(enabled, switch_off, case, gamma_safe, epsilon, eta, tuple(protect), per_vehicle)
+    r.done()
+    return Mission(version, name, source, duration, rate, record, seed, d_safe, gains, bounds, pace,
+                   tuple(vehicles), network, obstacle, avoidance, data)

@@ -1,0 +1,163 @@
+"""Obstacle virtual time and pace (eq. 13-14), and conflict detection (eq. 12).
+
+The obstacle moves on a known nominal path ``p_hat_o(t)`` at an unknown pace. For a conflict
+``(gamma_*, t_*)`` with vehicle i the obstacle's virtual time is
+``gamma_o = s + gamma_* - t_*`` where ``s`` is the nominal time at which the nominal path is at
+the obstacle's measured position, and its pace is ``|v_measured| / |d p_hat_o / d s|``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from .trajectories import Trajectory
+
+
+class ConflictError(ValueError):
+    """The geometry does not allow a conflict to be characterised."""
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """Where vehicle i and the obstacle's nominal path come within ``d_safe`` (eq. 12)."""
+
+    vehicle: str
+    gamma_star_s: float  # vehicle virtual time at the closest point of the conflict region
+    t_star_s: float  # obstacle nominal time at that point
+    min_distance_m: float
+    gap_min_s: float  # range of (gamma - t) over the conflict region
+    gap_max_s: float
+    case: int  # 1: stay ahead (gamma_delta >= gamma_safe > 0), 2: stay behind (<= gamma_safe < 0)
+    gamma_safe_s: float  # derived boundary of the region, with the grid step as margin
+
+    @property
+    def gamma_o0_s(self) -> float:
+        """``gamma_o(0) = gamma_* - t_*`` (eq. 14)."""
+        return self.gamma_star_s - self.t_star_s
+
+    @property
+    def nominal_gamma_delta_s(self) -> float:
+        """``gamma_delta`` if both move nominally: ``t - (t + gamma_* - t_*)``."""
+        return self.t_star_s - self.gamma_star_s
+
+
+def find_conflicts(
+    vehicle: str,
+    path: Trajectory,
+    obstacle_path: Trajectory,
+    d_safe_m: float,
+    gamma_end_s: float,
+    t_end_s: float,
+    step_s: float = 0.05,
+    max_cells: int = 6_000_000,
+) -> list[Conflict]:
+    """All connected regions of ``{(gamma, t): ||p_i(gamma) - p_hat_o(t)|| <= d_safe}`` on a grid.
+
+    Each region is reduced to its closest point ``(gamma_*, t_*)`` and the span of the time gap
+    ``gamma - t``. A region entirely above zero gap is reached only if the vehicle runs ahead of
+    the obstacle's schedule (obstacle slows): case 2, keep ``gamma_delta <= gamma_safe < 0``.
+    A region below zero is case 1. ``gamma_safe`` is the region's boundary in gamma_delta, pushed
+    out by one grid step so the grid can only make it more conservative.
+    """
+    n_g = int(np.ceil(gamma_end_s / step_s)) + 1
+    n_t = int(np.ceil(t_end_s / step_s)) + 1
+    while n_g * n_t > max_cells:
+        step_s *= 1.5
+        n_g = int(np.ceil(gamma_end_s / step_s)) + 1
+        n_t = int(np.ceil(t_end_s / step_s)) + 1
+    gammas = np.linspace(0.0, gamma_end_s, n_g)
+    times = np.linspace(0.0, t_end_s, n_t)
+    pv = path.position_enu_m(gammas)[:, None, :]
+    po = obstacle_path.position_enu_m(times)[None, :, :]
+    dist = np.linalg.norm(pv - po, axis=2)
+    unsafe = dist <= d_safe_m
+    labels, count = ndimage.label(unsafe)
+    conflicts = []
+    gap = gammas[:, None] - times[None, :]
+    for lab in range(1, count + 1):
+        mask = labels == lab
+        d_masked = np.where(mask, dist, np.inf)
+        ig, it = np.unravel_index(np.argmin(d_masked), dist.shape)
+        g_star, t_star = float(gammas[ig]), float(times[it])
+        gaps = gap[mask]
+        gmin, gmax = float(gaps.min()), float(gaps.max())
+        centre = g_star - t_star
+        if gmin > 0:
+            case, gamma_safe = 2, (gmin - centre) - step_s
+        elif gmax < 0:
+            case, gamma_safe = 1, (gmax - centre) + step_s
+        else:
+            # The nominal schedules already collide here: say so, stay behind by default.
+            case, gamma_safe = 2, (gmin - centre) - step_s
+        conflicts.append(
+            Conflict(vehicle, g_star, t_star, float(dist[ig, it]), gmin, gmax, case, gamma_safe)
+        )
+    return conflicts
+
+
+def select_conflict(conflicts: list[Conflict]) -> Conflict | None:
+    """The region nearest the nominal schedule (smallest |gap| to cross), the one that threatens first."""
+    if not conflicts:
+        return None
+
+    def distance_to_nominal(c: Conflict) -> float:
+        return 0.0 if c.gap_min_s <= 0 <= c.gap_max_s else min(abs(c.gap_min_s), abs(c.gap_max_s))
+
+    return min(conflicts, key=lambda c: (distance_to_nominal(c), c.t_star_s))
+
+
+def obstacle_pace(speed_mps: float, nominal_speed_mps: float) -> float:
+    """Eq. 14: ratio of the measured to the nominal speed at the current nominal time."""
+    if not nominal_speed_mps > 0:
+        raise ConflictError("the obstacle's nominal path must have a non-zero speed (paper section 4)")
+    return float(speed_mps / nominal_speed_mps)
+
+
+def project_on_path(
+    obstacle_path: Trajectory, pos_enu_m, s_guess_s: float, window_s: float = 5.0, step_s: float = 0.01
+) -> float:
+    """Nominal time ``s`` near ``s_guess`` at which ``p_hat_o(s)`` is closest to ``pos_enu_m``.
+
+    A local search keeps the estimate on the right branch of a path that crosses itself.
+    """
+    pos = np.asarray(pos_enu_m, dtype=float)
+    lo = max(0.0, s_guess_s - window_s)
+    s = np.arange(lo, s_guess_s + window_s + step_s, step_s)
+    d = np.linalg.norm(obstacle_path.position_enu_m(s) - pos, axis=1)
+    i = int(np.argmin(d))
+    # Refine between the grid neighbours with a parabola through three samples.
+    if 0 < i < s.size - 1:
+        d0, d1, d2 = d[i - 1], d[i], d[i + 1]
+        denom = d0 - 2 * d1 + d2
+        if denom > 0:
+            return float(s[i] + 0.5 * step_s * (d0 - d2) / denom)
+    return float(s[i])
+
+
+@dataclass(frozen=True)
+class ObstacleEstimate:
+    s_s: float  # nominal time matched to the measured position
+    pace_o: float  # eq. 14
+
+
+def estimate_obstacle(
+    obstacle_path: Trajectory, pos_enu_m, vel_enu_mps, prev: ObstacleEstimate
+) -> ObstacleEstimate:
+    """One estimator update from a measured position and velocity (eq. 13-14)."""
+    pos = np.asarray(pos_enu_m, dtype=float)
+    vel = np.asarray(vel_enu_mps, dtype=float)
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+        return prev  # a bad measurement changes nothing
+    s = project_on_path(obstacle_path, pos, prev.s_s)
+    nominal_speed = float(np.linalg.norm(obstacle_path.velocity_enu_mps(s)[0]))
+    if nominal_speed <= 0:
+        return ObstacleEstimate(s, prev.pace_o)
+    return ObstacleEstimate(s, obstacle_pace(float(np.linalg.norm(vel)), nominal_speed))
+
+
+def gamma_delta_s(gamma_s: float, s_obstacle_s: float, conflict: Conflict) -> float:
+    """``gamma_delta = gamma - gamma_o`` with ``gamma_o = s + gamma_* - t_*`` (eq. 13)."""
+    return gamma_s - (s_obstacle_s + conflict.gamma_o0_s)

@@ -1,0 +1,1 @@
+"""Ground station: the virtual leader (networked runner, see DESIGN.md)."""

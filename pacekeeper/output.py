@@ -1,0 +1,97 @@
+"""The run directory every runner writes: mission.yaml, timeseries.csv, summary.json, plots."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from coordination.mission import Mission
+
+from .missionfile import dump_mission
+
+TIMESERIES_COLUMNS = (
+    "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",
+    "x_m", "y_m", "z_m", "target_x_m", "target_y_m", "target_z_m", "obstacle_distance_m", "gamma_delta_s",
+)
+
+
+def _fmt(x: float) -> str:
+    return "" if not math.isfinite(x) else f"{x:.9g}"
+
+
+def write_timeseries(path: Path, ids, roles, record) -> None:
+    """Long format: one row per vehicle per recorded step (frame ENU, metres)."""
+    steps, n = record.gamma.shape
+    with path.open("w", encoding="utf-8", newline="\n") as fh:
+        fh.write(",".join(TIMESERIES_COLUMNS) + "\n")
+        for r in range(steps):
+            t = _fmt(record.t_s[r])
+            pace = _fmt(record.pace[r])
+            for i in range(n):
+                p, q = record.pos_enu_m[r, i], record.target_enu_m[r, i]
+                fh.write(",".join((
+                    t, ids[i], roles[i], _fmt(record.gamma[r, i]), _fmt(record.gamma_dot[r, i]),
+                    _fmt(record.gamma_ddot[r, i]), _fmt(record.chi_i[r, i]), pace,
+                    _fmt(p[0]), _fmt(p[1]), _fmt(p[2]), _fmt(q[0]), _fmt(q[1]), _fmt(q[2]),
+                    _fmt(record.obstacle_distance_m[r, i]), _fmt(record.gamma_delta_s[r, i]),
+                )) + "\n")
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def write_summary(path: Path, summary: dict) -> None:
+    path.write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=False) + "\n", encoding="utf-8")
+
+
+def write_run(out_dir: str | Path, mission: Mission, result, *, plots: bool = True) -> Path:
+    """Write a simulator result in the common run layout; returns the directory."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "mission.yaml").write_text(dump_mission(mission), encoding="utf-8")
+    if result.record is not None:
+        write_timeseries(out / "timeseries.csv", result.ids, result.roles, result.record)
+    write_summary(out / "summary.json", result.summary)
+    if plots and result.record is not None:
+        from .plots import plot_run
+
+        plot_run(out, result)
+    return out
+
+
+def format_summary(summary: dict) -> str:
+    """A few lines a person reads after a run."""
+    lines = [
+        f"mission {summary['mission']} ({summary['runner']}, {summary['vehicles']} vehicles, "
+        f"{summary['duration_s']:g} s, avoidance {'on' if summary['avoidance'] else 'off'})",
+        f"  coordination error: max {summary['max_coordination_error_s']:.4f} s after 1 s, "
+        f"final {summary['final_coordination_error_s']:.2e} s",
+        f"  pace tracking error (last 10 s): {summary['pace_tracking_error']:.2e}; final pace {summary['final_pace']:.3f}",
+    ]
+    ob = summary.get("min_obstacle_distance_m") or {}
+    if ob:
+        worst = min(ob, key=ob.get)
+        lines.append(f"  closest to the obstacle: {worst} at {ob[worst]:.3f} m (d_safe {summary['d_safe_m']:g} m)")
+    wo = summary.get("without_avoidance")
+    if wo:
+        wo_min = min(wo["min_obstacle_distance_m"].values())
+        lines.append(f"  without avoidance it would have been {wo_min:.3f} m")
+    if summary.get("min_separation_m") is not None:
+        lines.append(f"  min separation between vehicles: {summary['min_separation_m']:.3f} m")
+    lines.append(f"  bound violations: {summary['bound_violations']}; "
+                 f"collision free: {'yes' if summary['collision_free'] else 'NO'}")
+    return "\n".join(lines)

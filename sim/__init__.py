@@ -1,0 +1,1 @@
+"""The simulated world: the single-process mission simulator (and, later, MAVLink vehicles)."""

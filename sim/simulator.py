@@ -1,0 +1,464 @@
+"""Fast deterministic single-process simulator of a whole mission, vectorised over vehicles.
+
+Simulated time only; the clock is the tick counter. Each tick (length ``dt = 1 / rate_hz``):
+
+1. every vehicle publishes its state; the seeded fault model decides, per directed link,
+   whether the message is lost and how long it travels (``coordination.faults``);
+2. messages that have arrived replace the receiver's copy of that neighbour if newer; a copy
+   older than ``freshness_s`` leaves the law's sum (optionally extrapolated by its age with
+   the neighbour's gamma_dot: delay compensation);
+3. the ground station (virtual leader) estimates the obstacle's virtual time and pace from its
+   measured position and speed (eq. 13-14) and runs the avoidance law; the mission pace is
+   limited by eq. 19-20;
+4. ``coordination.law.step`` advances every gamma (eq. 18, bounds eq. 5-6; zero-order hold on
+   gamma_ddot, exact double integration over the tick: see the law's docstring);
+5. vehicle models track ``p_i(gamma_i)`` with feed-forward ``p_i'(gamma_i) gamma_dot_i``
+   (ideal, or first/second-order trackers with speed/acceleration limits, explicit Euler).
+
+Per-receiver neighbour sums use a CSR matrix over the directed links (sparse for large N).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+
+from coordination import law
+from coordination.avoidance import PaceState, avoidance_pace, combine_paces, limit_pace
+from coordination.faults import LinkFaultModel
+from coordination.graph import directed_laplacian, pe_mu
+from coordination.mission import Mission
+from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle, find_conflicts, select_conflict
+from coordination.trajectories import TrajectoryBank
+
+# Above this many vehicles pairwise separation is not computed every tick (O(N^2)).
+SEPARATION_MAX_N = 300
+# PE-like condition measured from the links actually up, for fleets up to this size.
+PE_MAX_N = 40
+PE_BIN_S = 0.1
+
+
+class SimulationError(RuntimeError):
+    """A mission the simulator cannot run."""
+
+
+@dataclass
+class Options:
+    avoidance: bool | None = None  # None: as the mission says
+    progress: Callable[[float], None] | None = None  # called with the fraction done
+    record: bool = True
+    baseline: bool = True  # also run without avoidance, for the paper's light-blue line
+
+
+@dataclass
+class Record:
+    """Recorded time series: arrays of shape (steps,) or (steps, n)."""
+
+    t_s: np.ndarray
+    gamma: np.ndarray
+    gamma_dot: np.ndarray
+    gamma_ddot: np.ndarray
+    chi_i: np.ndarray
+    pace: np.ndarray
+    pos_enu_m: np.ndarray  # (steps, n, 3)
+    target_enu_m: np.ndarray  # (steps, n, 3)
+    obstacle_distance_m: np.ndarray
+    gamma_delta_s: np.ndarray  # per protected vehicle with a conflict, NaN otherwise
+    obstacle_enu_m: np.ndarray  # (steps, 3)
+    pace_o: np.ndarray
+
+
+@dataclass
+class SimResult:
+    mission: Mission
+    ids: list[str]
+    roles: list[str]
+    virtual: np.ndarray
+    record: Record | None
+    summary: dict
+    conflicts: dict[str, Conflict] = field(default_factory=dict)
+    baseline: "SimResult | None" = None
+
+
+def conflicts_for(mission: Mission) -> dict[str, Conflict]:
+    """The selected conflict of every protected vehicle whose path meets the obstacle's."""
+    out: dict[str, Conflict] = {}
+    if mission.obstacle is None:
+        return out
+    ob = mission.obstacle
+    for vid in mission.avoidance.protect:
+        v = mission.vehicle(vid)
+        found = find_conflicts(vid, v.trajectory, ob.trajectory, mission.d_safe_m,
+                               gamma_end_s=mission.duration_s * (1 + mission.bounds.gamma_dot_max),
+                               t_end_s=ob.horizon_s)
+        chosen = select_conflict(found)
+        if chosen is None:
+            continue
+        case, gs = mission.avoidance.for_vehicle(vid)
+        if case is not None or gs is not None:
+            case = case or (2 if gs < 0 else 1)
+            if gs is None:
+                if case != chosen.case:
+                    raise SimulationError(
+                        f"vehicle {vid}: the geometry gives case {chosen.case}, the mission asks case {case}; "
+                        "give gamma_safe_s for it explicitly"
+                    )
+                gs = chosen.gamma_safe_s
+            chosen = Conflict(**{**chosen.__dict__, "case": case, "gamma_safe_s": gs})
+        out[vid] = chosen
+    return out
+
+
+class _Links:
+    """Directed links sorted by (receiver, sender) so CSR data order is link order."""
+
+    def __init__(self, mission: Mission, index: dict[str, int]):
+        pairs = [(index[a], index[b]) for a, b in mission.network.edges]
+        directed = [(i, j) for i, j in pairs] + [(j, i) for i, j in pairs]
+        directed.sort(key=lambda e: (e[1], e[0]))
+        n = len(index)
+        self.src = np.array([e[0] for e in directed], dtype=np.int64)
+        self.dst = np.array([e[1] for e in directed], dtype=np.int64)
+        self.n_links = len(directed)
+        self.matrix = sp.csr_matrix(
+            (np.ones(self.n_links), (self.dst, self.src)), shape=(n, n)
+        )
+        self.matrix.sort_indices()
+        self.degree = np.bincount(self.dst, minlength=n).astype(float)
+
+
+def simulate(mission: Mission, options: Options | None = None) -> SimResult:
+    """Run ``mission`` to ``duration_s``; deterministic for a given mission (and seed)."""
+    options = options or Options()
+    result = _simulate(mission, options, avoidance_on=mission.avoidance.enabled if options.avoidance is None else options.avoidance)
+    if options.baseline and result.conflicts and mission.avoidance.enabled and options.avoidance is not False:
+        result.baseline = _simulate(mission, Options(progress=None, record=options.record, baseline=False), avoidance_on=False)
+        result.summary["without_avoidance"] = {
+            "min_obstacle_distance_m": result.baseline.summary["min_obstacle_distance_m"],
+            "collision_free": result.baseline.summary["collision_free"],
+        }
+    return result
+
+
+def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResult:
+    ids = mission.ids
+    n = len(ids)
+    index = {vid: i for i, vid in enumerate(ids)}
+    dt = mission.dt_s
+    steps = int(round(mission.duration_s / dt))
+    rec_every = max(1, int(round(mission.rate_hz / mission.record_hz)))
+    gains, bounds = mission.gains, mission.bounds
+    vehicles = mission.vehicles
+    is_leader = np.array([v.role == "leader" for v in vehicles])
+    virtual = np.array([v.virtual for v in vehicles])
+    real = ~virtual
+    state = law.CoordState(
+        gamma=np.array([v.gamma0_s for v in vehicles], dtype=float),
+        gamma_dot=np.array([v.gamma_dot0 for v in vehicles], dtype=float),
+        chi_i=np.array([v.chi_i0 for v in vehicles], dtype=float),
+        is_leader=is_leader,
+    )
+    leader_idx = int(np.flatnonzero(is_leader)[0])
+
+    # --- links and faults -------------------------------------------------------------------
+    links = _Links(mission, index)
+    rng = np.random.default_rng(mission.seed)
+    faults = LinkFaultModel([ids[i] for i in links.src], [ids[i] for i in links.dst], mission.network.faults, rng)
+    ideal_net = not mission.network.faults.any
+    fresh_ticks = mission.network.freshness_s / dt
+    compensate = mission.network.delay_compensation
+    delay_ticks_max = int(np.ceil(faults.max_delay_s / dt - 1e-9)) if faults.has_delay else 0
+    hist_len = delay_ticks_max + 2
+    hist_gamma = np.zeros((hist_len, n))
+    hist_gdot = np.zeros((hist_len, n))
+    pending = np.full((delay_ticks_max + 1, links.n_links), -1, dtype=np.int64)
+    last_stamp = np.full(links.n_links, -(10**9), dtype=np.int64)
+    last_gamma = np.zeros(links.n_links)
+    last_gdot = np.zeros(links.n_links)
+    counters = {"sent": 0, "delivered": 0, "dropped": 0, "stale_ticks": 0}
+    link_delivered = np.zeros(links.n_links, dtype=np.int64)
+    link_dropped = np.zeros(links.n_links, dtype=np.int64)
+    ones = np.ones(n)
+    pe_bins = [] if (n <= PE_MAX_N and n > 1) else None
+    pe_bin_ticks = max(1, int(round(PE_BIN_S / dt)))
+    pe_acc = np.zeros((n, n)) if pe_bins is not None else None
+
+    # --- paths, vehicles, obstacle -----------------------------------------------------------
+    bank = TrajectoryBank([v.trajectory for v in vehicles])
+    target = np.zeros((n, 3))
+    dpdg = np.zeros((n, 3))
+    bank.evaluate(state.gamma, target, dpdg)
+    pos = target.copy()
+    vel = dpdg * state.gamma_dot[:, None]
+    model_type = np.array([v.model.type for v in vehicles])
+    vmax = np.array([v.model.max_speed_mps for v in vehicles])
+    amax = np.array([v.model.max_accel_mps2 for v in vehicles])
+    kp = np.array([v.model.kp for v in vehicles])
+    kd = np.array([v.model.kd for v in vehicles])
+    m_ideal = model_type == "ideal"
+    m_first = model_type == "first_order"
+    m_second = model_type == "second_order"
+
+    ob = mission.obstacle
+    conflicts = conflicts_for(mission) if (ob is not None and mission.avoidance.protect) else {}
+    conflict_ids = [vid for vid in ids if vid in conflicts]
+    conflict_idx = np.array([index[v] for v in conflict_ids], dtype=int)
+    ob_s, ob_pace = 0.0, (ob.pace.target(0.0) if ob else 1.0)
+    est = ObstacleEstimate(0.0, 1.0)
+    ob_pos = ob.trajectory.position_enu_m(0.0)[0] if ob else np.full(3, np.nan)
+    ob_vel = np.zeros(3)
+
+    pace = PaceState(mission.pace.target(0.0), 0.0)
+    switch_off = mission.avoidance.switch_off_s
+
+    # --- recording and metrics ----------------------------------------------------------------
+    n_rec = steps // rec_every + 1
+    rec = None
+    if options.record:
+        rec = Record(
+            t_s=np.zeros(n_rec), gamma=np.zeros((n_rec, n)), gamma_dot=np.zeros((n_rec, n)),
+            gamma_ddot=np.zeros((n_rec, n)), chi_i=np.zeros((n_rec, n)), pace=np.zeros(n_rec),
+            pos_enu_m=np.zeros((n_rec, n, 3)), target_enu_m=np.zeros((n_rec, n, 3)),
+            obstacle_distance_m=np.full((n_rec, n), np.nan), gamma_delta_s=np.full((n_rec, n), np.nan),
+            obstacle_enu_m=np.full((n_rec, 3), np.nan), pace_o=np.full(n_rec, np.nan),
+        )
+    max_coord_err = 0.0
+    min_ob_dist = np.full(n, np.inf)
+    min_sep = np.inf
+    min_sep_pair = None
+    bound_violations = 0
+    saturated_ticks = 0
+    pace_err_last10 = 0.0
+    gd_worst = {vid: None for vid in conflicts}  # max gamma_delta (case 2) / min (case 1) while active
+    gdd = np.zeros(n)
+    gamma_delta = np.full(n, np.nan)
+    real_idx = np.flatnonzero(real)
+    sep_pairs = None
+    if 1 < real_idx.size <= SEPARATION_MAX_N:
+        iu, ju = np.triu_indices(real_idx.size, 1)
+        sep_pairs = (real_idx[iu], real_idx[ju])
+    tol = 1e-9
+    progress_every = max(1, steps // 50)
+
+    for k in range(steps + 1):
+        t = k * dt
+        # 1-2. exchange of states over the faulty network
+        if ideal_net:
+            nb_sum = links.matrix @ state.gamma
+            deg = links.degree
+            counters["sent"] += links.n_links
+            counters["delivered"] += links.n_links
+            up = None
+        else:
+            slot = k % hist_len
+            hist_gamma[slot] = state.gamma
+            hist_gdot[slot] = state.gamma_dot
+            delivered, delay_s = faults.sample(t)
+            counters["sent"] += links.n_links
+            n_del = int(np.count_nonzero(delivered))
+            counters["delivered"] += n_del
+            counters["dropped"] += links.n_links - n_del
+            link_delivered += delivered
+            link_dropped += ~delivered
+            if faults.has_delay:
+                d_ticks = np.ceil(delay_s / dt - 1e-9).astype(np.int64)
+                arrive_now = delivered & (d_ticks == 0)
+                later = np.flatnonzero(delivered & (d_ticks > 0))
+                if later.size:
+                    slots = (k + d_ticks[later]) % pending.shape[0]
+                    pending[slots, later] = np.maximum(pending[slots, later], k)
+                row = pending[k % pending.shape[0]]
+                arrived_old = row >= 0
+                # messages sent earlier that arrive at this tick
+                upd = arrived_old & (row > last_stamp)
+                if np.any(upd):
+                    stamps = row[upd]
+                    last_gamma[upd] = hist_gamma[stamps % hist_len, links.src[upd]]
+                    last_gdot[upd] = hist_gdot[stamps % hist_len, links.src[upd]]
+                    last_stamp[upd] = stamps
+                row[:] = -1
+            else:
+                arrive_now = delivered
+            last_gamma[arrive_now] = state.gamma[links.src[arrive_now]]
+            last_gdot[arrive_now] = state.gamma_dot[links.src[arrive_now]]
+            last_stamp[arrive_now] = k
+            age = k - last_stamp
+            up = age <= fresh_ticks
+            counters["stale_ticks"] += links.n_links - int(np.count_nonzero(up))
+            value = last_gamma + last_gdot * (age * dt) if compensate else last_gamma
+            w = up.astype(float)
+            links.matrix.data[:] = w * value
+            nb_sum = links.matrix @ ones
+            links.matrix.data[:] = w
+            deg = links.matrix @ ones
+        if pe_bins is not None:
+            pe_acc += (directed_laplacian(n, links.src, links.dst, np.ones(links.n_links) if up is None else up))
+            if k % pe_bin_ticks == pe_bin_ticks - 1:
+                pe_bins.append(pe_acc / pe_bin_ticks)
+                pe_acc = np.zeros((n, n))
+        disagreement = deg * state.gamma - nb_sum
+
+        # 3. obstacle and mission pace (the ground station)
+        raw_pace = mission.pace.target(t)
+        if ob is not None:
+            ob_pos = ob.trajectory.position_enu_m(ob_s)[0]
+            ob_vel = ob.trajectory.velocity_enu_mps(ob_s)[0] * ob_pace
+            if k == 0:
+                est = ObstacleEstimate(ob_s, ob_pace)
+            est = estimate_obstacle(ob.trajectory, ob_pos, ob_vel, est)
+            if conflict_ids:
+                g_lead = state.gamma[leader_idx]
+                paces, cases = [], []
+                for vid, i in zip(conflict_ids, conflict_idx):
+                    c = conflicts[vid]
+                    gamma_delta[i] = g_lead - (est.s_s + c.gamma_o0_s)
+                    if avoidance_on and (switch_off is None or t < switch_off):
+                        paces.append(float(avoidance_pace(gamma_delta[i], est.pace_o, c.gamma_safe_s,
+                                                          mission.avoidance.epsilon_s, mission.avoidance.eta, c.case)))
+                        cases.append(c.case)
+                if paces:
+                    raw_pace = _with_schedule(raw_pace, paces, cases)
+        pace = limit_pace(pace, raw_pace, bounds, dt) if k > 0 else pace
+
+        # metrics on the state at time t
+        if k * dt >= 1.0 - tol:
+            err = float(state.gamma.max() - state.gamma.min()) if n > 1 else 0.0
+            max_coord_err = max(max_coord_err, err)
+        if t >= mission.duration_s - 10.0 - tol:
+            pace_err_last10 = max(pace_err_last10, float(np.max(np.abs(state.gamma_dot - pace.pace))))
+        if ob is not None:
+            ob_dist = np.linalg.norm(pos - ob_pos, axis=1)
+            ob_dist[virtual] = np.nan
+            np.fmin(min_ob_dist, ob_dist, out=min_ob_dist)
+        else:
+            ob_dist = None
+        if sep_pairs is not None:
+            d = np.linalg.norm(pos[sep_pairs[0]] - pos[sep_pairs[1]], axis=1)
+            j = int(np.argmin(d))
+            if d[j] < min_sep:
+                min_sep, min_sep_pair = float(d[j]), (ids[sep_pairs[0][j]], ids[sep_pairs[1][j]])
+        if conflict_ids and avoidance_on and (switch_off is None or t < switch_off):
+            for vid, i in zip(conflict_ids, conflict_idx):
+                worst = max if conflicts[vid].case == 2 else min
+                value = float(gamma_delta[i])
+                gd_worst[vid] = value if gd_worst[vid] is None else worst(gd_worst[vid], value)
+
+        if rec is not None and k % rec_every == 0:
+            r = k // rec_every
+            rec.t_s[r] = t
+            rec.gamma[r] = state.gamma
+            rec.gamma_dot[r] = state.gamma_dot
+            rec.gamma_ddot[r] = gdd
+            rec.chi_i[r] = np.where(is_leader, np.nan, state.chi_i)
+            rec.pace[r] = pace.pace
+            rec.pos_enu_m[r] = pos
+            rec.target_enu_m[r] = target
+            if ob_dist is not None:
+                rec.obstacle_distance_m[r] = ob_dist
+                rec.obstacle_enu_m[r] = ob_pos
+                rec.pace_o[r] = est.pace_o
+            rec.gamma_delta_s[r] = gamma_delta
+        if options.progress is not None and k % progress_every == 0:
+            options.progress(k / steps)
+        if k == steps:
+            break
+
+        # 4. coordination law
+        res = law.step(state, disagreement, pace.pace, gains, bounds, dt)
+        gdd = res.gamma_ddot
+        bound_violations += int(np.count_nonzero(
+            (np.abs(res.state.gamma_dot - 1.0) > bounds.gamma_dot_max + tol) | (np.abs(gdd) > bounds.gamma_ddot_max + tol)
+        ))
+        saturated_ticks += int(np.count_nonzero(res.saturated))
+        state = res.state
+
+        # 5. vehicles track their virtual targets
+        bank.evaluate(state.gamma, target, dpdg)
+        ff = dpdg * state.gamma_dot[:, None]
+        if np.any(m_ideal):
+            pos[m_ideal] = target[m_ideal]
+            vel[m_ideal] = ff[m_ideal]
+        if np.any(m_first):
+            v_cmd = _clip_norm(ff[m_first] + kp[m_first, None] * (target[m_first] - pos[m_first]), vmax[m_first])
+            vel[m_first] = v_cmd
+            pos[m_first] += v_cmd * dt
+        if np.any(m_second):
+            a_cmd = kp[m_second, None] * (target[m_second] - pos[m_second]) + kd[m_second, None] * (ff[m_second] - vel[m_second])
+            a_cmd = _clip_norm(a_cmd, amax[m_second])
+            vel[m_second] = _clip_norm(vel[m_second] + a_cmd * dt, vmax[m_second])
+            pos[m_second] += vel[m_second] * dt
+
+        # obstacle moves at its actual (unknown to the fleet) pace
+        if ob is not None:
+            ob_target = ob.pace.target(t)
+            step_max = ob.pace_ddot_max * dt
+            ob_s += ob_pace * dt
+            ob_pace += float(np.clip(ob_target - ob_pace, -step_max, step_max))
+
+    if options.progress is not None:
+        options.progress(1.0)
+
+    pe = None
+    if pe_bins is not None and len(pe_bins) * PE_BIN_S >= 2.0:
+        try:
+            pe = pe_mu(np.array(pe_bins), PE_BIN_S, 1.0)
+        except ValueError:
+            pe = None
+    final_err = float(state.gamma.max() - state.gamma.min()) if n > 1 else 0.0
+    real_ids = [ids[i] for i in real_idx]
+    summary = {
+        "mission": mission.name,
+        "runner": "sim",
+        "seed": mission.seed,
+        "avoidance": bool(avoidance_on),
+        "duration_s": mission.duration_s,
+        "rate_hz": mission.rate_hz,
+        "vehicles": n,
+        "max_coordination_error_s": max_coord_err,
+        "final_coordination_error_s": final_err,
+        "pace_tracking_error": pace_err_last10,
+        "final_pace": pace.pace,
+        "d_safe_m": mission.d_safe_m,
+        "min_obstacle_distance_m": (
+            {vid: float(min_ob_dist[index[vid]]) for vid in real_ids} if ob is not None else {}
+        ),
+        "min_separation_m": float(min_sep) if np.isfinite(min_sep) else None,
+        "min_separation_pair": list(min_sep_pair) if min_sep_pair else None,
+        "bound_violations": bound_violations,
+        "saturated_steps": saturated_ticks,
+        "conflicts": {
+            vid: {"gamma_star_s": c.gamma_star_s, "t_star_s": c.t_star_s, "case": c.case,
+                  "gamma_safe_s": c.gamma_safe_s, "min_distance_m": c.min_distance_m,
+                  # case 2: the largest gamma_delta while the law was on; case 1: the smallest
+                  "gamma_delta_worst_while_active_s": gd_worst[vid],
+                  "gamma_safe_kept": None if gd_worst[vid] is None else bool(
+                      gd_worst[vid] <= c.gamma_safe_s if c.case == 2 else gd_worst[vid] >= c.gamma_safe_s)}
+            for vid, c in conflicts.items()
+        },
+        "pe_mu_measured": pe,
+        "messages": {**counters, "links": links.n_links},
+    }
+    ob_ok = all(summary["min_obstacle_distance_m"][v] >= mission.d_safe_m for v in real_ids) if ob is not None else True
+    sep_ok = summary["min_separation_m"] is None or summary["min_separation_m"] >= mission.d_safe_m
+    summary["collision_free"] = bool(ob_ok and sep_ok)
+    summary["link_counters"] = {
+        f"{ids[s]}->{ids[d]}": {"sent": int(steps + 1), "delivered": int(link_delivered[e]) if not ideal_net else int(steps + 1),
+                                "dropped": int(link_dropped[e])}
+        for e, (s, d) in enumerate(zip(links.src, links.dst))
+    } if links.n_links <= 400 else None
+    return SimResult(mission, ids, [v.role for v in vehicles], virtual, rec, summary, conflicts)
+
+
+def _with_schedule(schedule_pace: float, paces: list[float], cases: list[int]) -> float:
+    """Avoidance on top of a scheduled pace other than 1: slow-downs cap it, speed-ups floor it."""
+    adjust = combine_paces(paces, cases)
+    return min(schedule_pace, adjust) if adjust < 1.0 else max(schedule_pace, adjust) if adjust > 1.0 else schedule_pace
+
+
+def _clip_norm(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(v, axis=1)
+    scale = np.where(norm > limit, limit / np.maximum(norm, 1e-12), 1.0)
+    return v * scale[:, None]

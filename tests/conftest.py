@@ -1,0 +1,45 @@
+"""Shared test helpers: mission construction without files."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+
+
+def load_yaml(name: str) -> dict:
+    return yaml.safe_load((CONFIGS / name).read_text())
+
+
+@pytest.fixture
+def mission_71_data() -> dict:
+    return copy.deepcopy(load_yaml("paper-7.1-time-coordination.yaml"))
+
+
+@pytest.fixture
+def mission_72_data() -> dict:
+    return copy.deepcopy(load_yaml("paper-7.2-collision-avoidance.yaml"))
+
+
+def minimal_mission(**extra) -> dict:
+    data = {
+        "version": 1,
+        "name": "t",
+        "duration_s": 10,
+        "rate_hz": 50,
+        "d_safe_m": 0.4,
+        "gains": {"a": 1.0, "b": 1.5, "k": 0.5},
+        "bounds": {"gamma_dot_max": 0.2, "gamma_ddot_max": 0.1, "pace_dot_max": 0.2, "pace_ddot_max": 0.1},
+        "vehicles": [
+            {"id": "a", "role": "leader", "trajectory": {"type": "circle", "radius_m": 1.5, "omega_radps": 0.15}},
+            {"id": "b", "role": "follower",
+             "trajectory": {"type": "circle", "radius_m": 1.5, "omega_radps": 0.15, "phase_rad": 3.14159}},
+        ],
+    }
+    data.update(extra)
+    return data
