@@ -1,0 +1,141 @@
+"""The simulator against the paper's section 7, determinism, time-step convergence and the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from coordination.mission import mission_from_dict
+from pacekeeper.output import write_run
+from sim.simulator import Options, simulate
+
+SETTLING_S = 6.0  # stated settling time of the follower's rate after a pace step (7.1)
+
+
+def run(data, **opts):
+    return simulate(mission_from_dict(data), Options(**opts))
+
+
+def test_71_follower_recovers_each_pace_change(mission_71_data):
+    res = run(mission_71_data)
+    rec = res.record
+    follower = res.ids.index("drone2")
+    for t_change, t_next, pace in ((23.0, 44.0, 0.9), (44.0, 60.0 + 1e-9, 0.8)):
+        sel = (rec.t_s >= t_change + SETTLING_S) & (rec.t_s < t_next)
+        assert np.all(np.abs(rec.gamma_dot[sel, follower] - pace) < 0.01), f"not settled after the {pace} step"
+        # ... and not trivially: right after the step it was still off
+        just_after = (rec.t_s >= t_change) & (rec.t_s < t_change + 1.0)
+        assert np.max(np.abs(rec.gamma_dot[just_after, follower] - pace)) > 0.01
+    assert res.summary["final_coordination_error_s"] < 1e-3
+    assert res.summary["bound_violations"] == 0
+    assert res.summary["final_pace"] == pytest.approx(0.8)
+    # the follower's integral term carries the pace it was never told
+    assert rec.chi_i[-1, follower] == pytest.approx(0.8, abs=1e-3)
+
+
+def test_72_avoidance_keeps_every_robot_clear(mission_72_data):
+    res = run(mission_72_data)
+    s = res.summary
+    d_safe = s["d_safe_m"]
+    assert d_safe == 0.4
+    for vid, d in s["min_obstacle_distance_m"].items():
+        assert d >= d_safe, f"{vid} came within {d:.3f} m"
+    # once the law acts, robot 1's gamma_delta stays at or below gamma_safe = -2 s (case 2)
+    c1 = s["conflicts"]["robot1"]
+    assert c1["case"] == 2 and c1["gamma_safe_s"] == -2.0
+    assert c1["gamma_delta_worst_while_active_s"] <= -2.0
+    # without avoidance robot 1 comes closer than d_safe (figure 7's light-blue line)
+    assert s["without_avoidance"]["min_obstacle_distance_m"]["robot1"] < d_safe
+    assert not s["without_avoidance"]["collision_free"]
+    # coordination keeps the robots apart
+    assert s["min_separation_m"] > d_safe
+    assert s["collision_free"] and s["bound_violations"] == 0
+    # the mission slows while the obstacle is in the way and is back to 1 at the end
+    rec = res.record
+    assert rec.pace.min() < 0.95
+    assert s["final_pace"] == pytest.approx(1.0)
+    assert s["max_coordination_error_s"] < 0.1
+
+
+def test_72_no_avoidance_option(mission_72_data):
+    res = run(mission_72_data, avoidance=False)
+    assert res.summary["min_obstacle_distance_m"]["robot1"] < 0.4
+    assert np.allclose(res.record.pace, 1.0)
+
+
+def _faulty(data):
+    data["network"]["faults"] = {
+        "default": {"loss": {"model": "bernoulli", "p": 0.3}, "delay": {"mean_s": 0.1, "jitter_s": 0.02}},
+        "partitions": [{"start_s": 20, "end_s": 25, "groups": [["robot2"]]}],
+    }
+    return data
+
+
+def test_same_seed_gives_identical_timeseries(tmp_path, mission_72_data):
+    data = _faulty(mission_72_data)
+    out_a = write_run(tmp_path / "a", mission_from_dict(data), run(data, baseline=False), plots=False)
+    out_b = write_run(tmp_path / "b", mission_from_dict(data), run(data, baseline=False), plots=False)
+    assert (out_a / "timeseries.csv").read_bytes() == (out_b / "timeseries.csv").read_bytes()
+    data["seed"] = data["seed"] + 1
+    out_c = write_run(tmp_path / "c", mission_from_dict(data), run(data, baseline=False), plots=False)
+    assert (out_a / "timeseries.csv").read_bytes() != (out_c / "timeseries.csv").read_bytes()
+
+
+def test_lossy_delayed_partitioned_network_still_coordinates(mission_72_data):
+    res = run(_faulty(mission_72_data), baseline=False)
+    s = res.summary
+    assert s["messages"]["dropped"] > 0.25 * s["messages"]["sent"]
+    assert s["collision_free"]
+    # during the partition robot 2 drifts; after it heals the error comes back down
+    rec = res.record
+    err = rec.gamma.max(axis=1) - rec.gamma.min(axis=1)
+    during = (rec.t_s >= 20.0) & (rec.t_s < 25.0)
+    assert err[during].max() > 0.05  # the partition is felt ...
+    healed = (rec.t_s >= 35.0) & (rec.t_s < 45.0)
+    assert err[healed].max() < 0.02  # ... and 10 s after it heals the error is back below 0.02 s
+    assert err[rec.t_s > 40.0].max() < 0.1  # later pace changes under 30 % loss stay small
+    assert s["final_coordination_error_s"] < 0.02
+
+
+def test_halving_dt_changes_the_result_little(mission_72_data):
+    """Explicit zero-order-hold integration is first order: 50 Hz vs 100 Hz differ by O(dt)."""
+    coarse = run(dict(mission_72_data, rate_hz=50), baseline=False)
+    fine = run(dict(mission_72_data, rate_hz=100), baseline=False)
+    a, b = coarse.record, fine.record
+    assert np.allclose(a.t_s, b.t_s)
+    assert np.max(np.abs(a.gamma - b.gamma)) < 5e-3  # seconds of virtual time
+    assert np.max(np.abs(a.pace - b.pace)) < 5e-3
+    for vid, d in coarse.summary["min_obstacle_distance_m"].items():
+        assert d == pytest.approx(fine.summary["min_obstacle_distance_m"][vid], abs=0.01)
+
+
+@pytest.mark.slow
+def test_cli_sim_writes_the_run_layout(tmp_path, capsys):
+    from pacekeeper.cli import main
+
+    out = tmp_path / "run"
+    assert main(["sim", "configs/paper-7.2-collision-avoidance.yaml", "--out", str(out), "--quiet"]) == 0
+    for name in ("mission.yaml", "timeseries.csv", "summary.json", "pace.png", "virtual_times.png",
+                 "coordination_error.png", "obstacle_distance.png", "separation.png", "gamma_delta.png"):
+        assert (out / name).stat().st_size > 0, name
+    header = (out / "timeseries.csv").read_text().splitlines()[0].split(",")
+    for col in ("t_s", "vehicle", "role", "gamma", "gamma_dot", "chi_i", "pace", "x_m", "y_m", "z_m",
+                "obstacle_distance_m"):
+        assert col in header
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("max_coordination_error_s", "final_coordination_error_s", "pace_tracking_error",
+                "min_obstacle_distance_m", "min_separation_m", "d_safe_m", "bound_violations", "collision_free"):
+        assert key in summary
+    assert "collision free: yes" in capsys.readouterr().out
+
+
+def test_cli_check_prints_derived_quantities(capsys):
+    from pacekeeper.cli import main
+
+    assert main(["check", "configs/paper-7.2-collision-avoidance.yaml"]) == 0
+    out = capsys.readouterr().out
+    for words in ("eq. 1 deconfliction", "mu =", "Theorem 1: lambda_TC <", "conflict robot1", "gamma_safe = -2.00 s",
+                  "Theorem 2"):
+        assert words in out

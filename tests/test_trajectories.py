@@ -1,0 +1,82 @@
+"""Paths: positions against closed forms, derivatives against finite differences, eq. 1 check."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coordination import trajectories as tr
+
+PATHS = {
+    "circle": tr.Circle([0, 0, 1], 1.5, 0.15, np.pi),
+    "hover": tr.Hover([1, 2, 3]),
+    "line": tr.Line([0, 0, 0], [0.3, -0.1, 0.0]),
+    "line_between": tr.Line.between([0, 0, 0], [3, 4, 0], 0.5),
+    "polyline": tr.Polyline([[0, 0], [2, 0], [2, 2], [0, 2]], 0.4),
+    "bezier": tr.Bezier([[0, 0, 0], [1, 2, 0], [3, 2, 1], [4, 0, 1]], 20.0),
+}
+
+
+def test_circle_is_eq29():
+    g = np.linspace(0, 60, 7)
+    p = PATHS["circle"].position_enu_m(g)
+    np.testing.assert_allclose(p[:, 0], 1.5 * np.cos(0.15 * g + np.pi), atol=1e-12)
+    np.testing.assert_allclose(p[:, 1], 1.5 * np.sin(0.15 * g + np.pi), atol=1e-12)
+    np.testing.assert_allclose(p[:, 2], 1.0)
+
+
+@pytest.mark.parametrize("name", sorted(PATHS))
+def test_velocity_is_the_derivative(name):
+    path = PATHS[name]
+    h = 1e-5
+    end = path.nominal_end_s() or 30.0
+    # sample away from polyline corners and path ends, where the derivative jumps
+    g = np.linspace(0.37, end - 0.41, 23)
+    fd = (path.position_enu_m(g + h) - path.position_enu_m(g - h)) / (2 * h)
+    np.testing.assert_allclose(path.velocity_enu_mps(g), fd, atol=1e-6)
+
+
+def test_paths_hold_at_their_end():
+    line = PATHS["line_between"]
+    np.testing.assert_allclose(line.position_enu_m(100.0)[0], [3, 4, 0])
+    np.testing.assert_allclose(line.velocity_enu_mps(100.0)[0], 0.0)
+    poly = PATHS["polyline"]
+    assert poly.nominal_end_s() == pytest.approx(6.0 / 0.4)
+    np.testing.assert_allclose(poly.position_enu_m(1e3)[0], [0, 2, 0])
+
+
+def test_polyline_speed_is_constant():
+    poly = PATHS["polyline"]
+    g = np.linspace(0.1, 14.9, 50)
+    np.testing.assert_allclose(np.linalg.norm(poly.velocity_enu_mps(g), axis=1), 0.4, atol=1e-12)
+
+
+def test_bank_matches_individual_paths():
+    paths = list(PATHS.values())
+    bank = tr.TrajectoryBank(paths)
+    gamma = np.linspace(1.0, 9.0, len(paths))
+    pos, vel = np.zeros((len(paths), 3)), np.zeros((len(paths), 3))
+    bank.evaluate(gamma, pos, vel)
+    for i, p in enumerate(paths):
+        np.testing.assert_allclose(pos[i], p.position_enu_m(gamma[i])[0], atol=1e-12)
+        np.testing.assert_allclose(vel[i], p.velocity_enu_mps(gamma[i])[0], atol=1e-12)
+
+
+def test_eq1_min_pairwise_distance():
+    a = tr.Circle([0, 0, 0], 1.5, 0.15, 0.0)
+    b = tr.Circle([0, 0, 0], 1.5, 0.15, np.pi)
+    d, pair, _ = tr.min_pairwise_distance_m([a, b], 60.0)
+    assert d == pytest.approx(3.0)
+    assert pair == (0, 1)
+    c = tr.Line.between([-3, 0.2, 0], [3, 0.2, 0], 0.2)
+    d2, _, _ = tr.min_pairwise_distance_m([tr.Hover([0, 0, 0]), c], 30.0)
+    assert d2 == pytest.approx(0.2, abs=1e-9)
+
+
+def test_bad_paths_raise():
+    with pytest.raises(tr.TrajectoryError):
+        tr.Circle([0, 0], -1.0, 0.1)
+    with pytest.raises(tr.TrajectoryError):
+        tr.Polyline([[0, 0]], 1.0)
+    with pytest.raises(tr.TrajectoryError):
+        tr.Line([0, 0, 0], [0, 0, 0])
