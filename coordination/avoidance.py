@@ -33,7 +33,7 @@ def rho(omega, eta: float, case: int):
     x = (np.asarray(omega, dtype=float) - 1.0) / eta
     x = np.clip(x, -1.0, 0.0) if case == 1 else np.clip(x, 0.0, 1.0)
     ax = np.abs(x)
-    return 1.0 - 3.0 * ax**2 + 2.0 * ax**3
+    return np.clip(1.0 - 3.0 * ax**2 + 2.0 * ax**3, 0.0, 1.0)  # clip: rounding at the ends
 
 
 def rho_derivative(omega, eta: float, case: int):
