@@ -149,15 +149,16 @@ class LinkFaultModel:
 
     def sample(self, t_s: float):
         """Fate of one message sent on every link at ``t_s``: (delivered mask, delay in seconds)."""
-        delivered = np.ones(self.n_links, dtype=bool)
         if self.has_loss:
-            u = self.rng.random(self.n_links)
+            u = self.rng.random(self.n_links, dtype=np.float32)  # 2^-24 resolution is plenty
             lost = self._bern & (u < self._p)
             if np.any(self._ge):
-                flip = self.rng.random(self.n_links)
+                flip = self.rng.random(self.n_links, dtype=np.float32)
                 self._bad = np.where(self._bad, flip >= self._b2g, flip < self._g2b) & self._ge
                 lost |= self._ge & (u < np.where(self._bad, self._lb, self._lg))
-            delivered &= ~lost
+            delivered = ~lost
+        else:
+            delivered = np.ones(self.n_links, dtype=bool)
         cut = self.down_at(t_s)
         if cut is not None:
             delivered &= ~cut

@@ -140,23 +140,31 @@ def step(
         raise CoordinationError(f"dt must be > 0, got {dt_s!r}")
     leader = state.is_leader
     ref = np.where(leader, pace, state.chi_i)
-    u_cmd = -gains.b * (state.gamma_dot - ref) - gains.a * disagreement_s
+    u_cmd = ref - state.gamma_dot
+    u_cmd *= gains.b
+    u_cmd -= gains.a * disagreement_s
     u = np.clip(u_cmd, -bounds.gamma_ddot_max, bounds.gamma_ddot_max)
-    gd_new = np.clip(state.gamma_dot + u * dt_s, bounds.gamma_dot_low, bounds.gamma_dot_high)
+    gd_raw = u * dt_s
+    gd_raw += state.gamma_dot
+    gd_new = np.clip(gd_raw, bounds.gamma_dot_low, bounds.gamma_dot_high)
     u_eff = (gd_new - state.gamma_dot) / dt_s
-    gamma_new = state.gamma + state.gamma_dot * dt_s + 0.5 * u_eff * dt_s * dt_s
+    # Exact double integration of the constant acceleration u_eff over the step.
+    gamma_new = state.gamma + (0.5 * dt_s) * (state.gamma_dot + gd_new)
 
-    # Saturation direction: +1 while a bound holds the vehicle below what the law asks, -1 above.
-    gd_raw = state.gamma_dot + u * dt_s
-    sat_dir = np.where(u_cmd > u, 1.0, np.where(u_cmd < u, -1.0, 0.0))
-    sat_dir = np.where(gd_raw > bounds.gamma_dot_high, 1.0, np.where(gd_raw < bounds.gamma_dot_low, -1.0, sat_dir))
+    # Saturation direction: +1 while a bound holds the vehicle below what the law asks, -1 above
+    # (the acceleration bound and the rate bound always push the same way when both act).
+    sat_dir = np.sign(u_cmd - u)
+    sat_dir += np.sign(gd_raw - gd_new)
+    np.sign(sat_dir, out=sat_dir)
     saturated = sat_dir != 0.0
-    chi_rate = -gains.k * disagreement_s
+    chi_rate = disagreement_s * (-gains.k)
     # Freeze the integrator when it would drive the reference further into the active bound.
-    wind_up = saturated & (np.sign(chi_rate) == np.sign(sat_dir))
-    chi_new = np.where(wind_up, state.chi_i, state.chi_i + chi_rate * dt_s)
-    chi_new = np.clip(chi_new, bounds.gamma_dot_low, bounds.gamma_dot_high)
-    chi_new = np.where(leader, ref, chi_new)
+    wind_up = saturated & (np.sign(chi_rate) == sat_dir)
+    chi_new = chi_rate * dt_s
+    chi_new += state.chi_i
+    np.copyto(chi_new, state.chi_i, where=wind_up)
+    np.clip(chi_new, bounds.gamma_dot_low, bounds.gamma_dot_high, out=chi_new)
+    np.copyto(chi_new, ref, where=leader)
     return StepResult(
         state=CoordState(gamma_new, gd_new, chi_new, leader),
         gamma_ddot=u_eff,

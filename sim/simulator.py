@@ -127,7 +127,9 @@ class _Links:
             (np.ones(self.n_links), (self.dst, self.src)), shape=(n, n)
         )
         self.matrix.sort_indices()
-        self.degree = np.bincount(self.dst, minlength=n).astype(float)
+        self.unit = np.ones(self.n_links)
+        self.counts = np.bincount(self.dst, minlength=n)
+        self.degree = self.counts.astype(float)
 
 
 def simulate(mission: Mission, options: Options | None = None) -> SimResult:
@@ -179,9 +181,10 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
     last_gamma = np.zeros(links.n_links)
     last_gdot = np.zeros(links.n_links)
     counters = {"sent": 0, "delivered": 0, "dropped": 0, "stale_ticks": 0}
+    ones = np.ones(n)
+    track_links = links.n_links <= 400  # per-link counters in the summary for small fleets
     link_delivered = np.zeros(links.n_links, dtype=np.int64)
     link_dropped = np.zeros(links.n_links, dtype=np.int64)
-    ones = np.ones(n)
     pe_bins = [] if (n <= PE_MAX_N and n > 1) else None
     pe_bin_ticks = max(1, int(round(PE_BIN_S / dt)))
     pe_acc = np.zeros((n, n)) if pe_bins is not None else None
@@ -201,6 +204,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
     m_ideal = model_type == "ideal"
     m_first = model_type == "first_order"
     m_second = model_type == "second_order"
+    all_ideal = bool(np.all(m_ideal))
 
     ob = mission.obstacle
     conflicts = conflicts_for(mission) if (ob is not None and mission.avoidance.protect) else {}
@@ -240,6 +244,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
     if 1 < real_idx.size <= SEPARATION_MAX_N:
         iu, ju = np.triu_indices(real_idx.size, 1)
         sep_pairs = (real_idx[iu], real_idx[ju])
+    positions_each_tick = (not all_ideal) or ob is not None or sep_pairs is not None
     tol = 1e-9
     progress_every = max(1, steps // 50)
 
@@ -247,23 +252,24 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
         t = k * dt
         # 1-2. exchange of states over the faulty network
         if ideal_net:
-            nb_sum = links.matrix @ state.gamma
-            deg = links.degree
+            links.matrix.data = links.unit
+            disagreement = links.degree * state.gamma - links.matrix @ state.gamma
             counters["sent"] += links.n_links
             counters["delivered"] += links.n_links
             up = None
         else:
-            slot = k % hist_len
-            hist_gamma[slot] = state.gamma
-            hist_gdot[slot] = state.gamma_dot
             delivered, delay_s = faults.sample(t)
             counters["sent"] += links.n_links
             n_del = int(np.count_nonzero(delivered))
             counters["delivered"] += n_del
             counters["dropped"] += links.n_links - n_del
-            link_delivered += delivered
-            link_dropped += ~delivered
+            if track_links:
+                link_delivered += delivered
+                link_dropped += ~delivered
             if faults.has_delay:
+                slot = k % hist_len
+                hist_gamma[slot] = state.gamma
+                hist_gdot[slot] = state.gamma_dot
                 d_ticks = np.ceil(delay_s / dt - 1e-9).astype(np.int64)
                 arrive_now = delivered & (d_ticks == 0)
                 later = np.flatnonzero(delivered & (d_ticks > 0))
@@ -271,35 +277,40 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
                     slots = (k + d_ticks[later]) % pending.shape[0]
                     pending[slots, later] = np.maximum(pending[slots, later], k)
                 row = pending[k % pending.shape[0]]
-                arrived_old = row >= 0
-                # messages sent earlier that arrive at this tick
-                upd = arrived_old & (row > last_stamp)
+                # messages sent on earlier ticks that arrive at this one, if newer than what is held
+                upd = (row >= 0) & (row > last_stamp)
                 if np.any(upd):
                     stamps = row[upd]
-                    last_gamma[upd] = hist_gamma[stamps % hist_len, links.src[upd]]
-                    last_gdot[upd] = hist_gdot[stamps % hist_len, links.src[upd]]
+                    g_sent = hist_gamma[stamps % hist_len, links.src[upd]]
+                    gd_sent = hist_gdot[stamps % hist_len, links.src[upd]]
+                    last_gamma[upd] = g_sent - gd_sent * (stamps * dt) if compensate else g_sent
+                    last_gdot[upd] = gd_sent
                     last_stamp[upd] = stamps
                 row[:] = -1
             else:
                 arrive_now = delivered
-            last_gamma[arrive_now] = state.gamma[links.src[arrive_now]]
-            last_gdot[arrive_now] = state.gamma_dot[links.src[arrive_now]]
-            last_stamp[arrive_now] = k
-            age = k - last_stamp
-            up = age <= fresh_ticks
+            # Held copy per link as a line in time, gamma_j(t) ~ intercept + gamma_dot_j t, so delay
+            # compensation (extrapolating the copy by its age) costs one multiply-add per link.
+            sent = state.gamma[links.src]
+            if compensate:
+                sent_rate = state.gamma_dot[links.src]
+                np.copyto(last_gdot, sent_rate, where=arrive_now)
+                sent -= sent_rate * t
+            np.copyto(last_gamma, sent, where=arrive_now)
+            np.copyto(last_stamp, k, where=arrive_now)
+            up = last_stamp >= k - fresh_ticks
             counters["stale_ticks"] += links.n_links - int(np.count_nonzero(up))
-            value = last_gamma + last_gdot * (age * dt) if compensate else last_gamma
-            w = up.astype(float)
-            links.matrix.data[:] = w * value
-            nb_sum = links.matrix @ ones
-            links.matrix.data[:] = w
-            deg = links.matrix @ ones
+            value = last_gamma + last_gdot * t if compensate else last_gamma
+            # sum over fresh links of (gamma_i - gamma_j), links grouped by receiver (CSR order)
+            contrib = np.repeat(state.gamma, links.counts) - value
+            contrib *= up
+            links.matrix.data = contrib
+            disagreement = links.matrix @ ones  # segment sum per receiver
         if pe_bins is not None:
             pe_acc += (directed_laplacian(n, links.src, links.dst, np.ones(links.n_links) if up is None else up))
             if k % pe_bin_ticks == pe_bin_ticks - 1:
                 pe_bins.append(pe_acc / pe_bin_ticks)
                 pe_acc = np.zeros((n, n))
-        disagreement = deg * state.gamma - nb_sum
 
         # 3. obstacle and mission pace (the ground station)
         raw_pace = mission.pace.target(t)
@@ -369,16 +380,31 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
         # 4. coordination law
         res = law.step(state, disagreement, pace.pace, gains, bounds, dt)
         gdd = res.gamma_ddot
-        bound_violations += int(np.count_nonzero(
-            (np.abs(res.state.gamma_dot - 1.0) > bounds.gamma_dot_max + tol) | (np.abs(gdd) > bounds.gamma_ddot_max + tol)
-        ))
+        gd_new = res.state.gamma_dot
+        if (gd_new.max() > bounds.gamma_dot_high + tol or gd_new.min() < bounds.gamma_dot_low - tol
+                or max(gdd.max(), -gdd.min()) > bounds.gamma_ddot_max + tol):
+            bound_violations += int(np.count_nonzero(
+                (np.abs(gd_new - 1.0) > bounds.gamma_dot_max + tol) | (np.abs(gdd) > bounds.gamma_ddot_max + tol)))
         saturated_ticks += int(np.count_nonzero(res.saturated))
         state = res.state
 
-        # 5. vehicles track their virtual targets
+        # obstacle moves at its actual (unknown to the fleet) pace
+        if ob is not None:
+            ob_target = ob.pace.target(t)
+            step_max = ob.pace_ddot_max * dt
+            ob_s += ob_pace * dt
+            ob_pace += float(np.clip(ob_target - ob_pace, -step_max, step_max))
+
+        # 5. vehicles track their virtual targets (an ideal fleet with nothing to measure each
+        # tick is only placed on its paths when it is recorded)
+        if not positions_each_tick and (k + 1) % rec_every != 0 and k + 1 != steps:
+            continue
         bank.evaluate(state.gamma, target, dpdg)
         ff = dpdg * state.gamma_dot[:, None]
-        if np.any(m_ideal):
+        if all_ideal:
+            pos[:] = target
+            vel[:] = ff
+        elif np.any(m_ideal):
             pos[m_ideal] = target[m_ideal]
             vel[m_ideal] = ff[m_ideal]
         if np.any(m_first):
@@ -390,13 +416,6 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
             a_cmd = _clip_norm(a_cmd, amax[m_second])
             vel[m_second] = _clip_norm(vel[m_second] + a_cmd * dt, vmax[m_second])
             pos[m_second] += vel[m_second] * dt
-
-        # obstacle moves at its actual (unknown to the fleet) pace
-        if ob is not None:
-            ob_target = ob.pace.target(t)
-            step_max = ob.pace_ddot_max * dt
-            ob_s += ob_pace * dt
-            ob_pace += float(np.clip(ob_target - ob_pace, -step_max, step_max))
 
     if options.progress is not None:
         options.progress(1.0)
@@ -448,7 +467,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
         f"{ids[s]}->{ids[d]}": {"sent": int(steps + 1), "delivered": int(link_delivered[e]) if not ideal_net else int(steps + 1),
                                 "dropped": int(link_dropped[e])}
         for e, (s, d) in enumerate(zip(links.src, links.dst))
-    } if links.n_links <= 400 else None
+    } if track_links else None
     return SimResult(mission, ids, [v.role for v in vehicles], virtual, rec, summary, conflicts)
 
 

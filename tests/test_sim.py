@@ -139,3 +139,26 @@ def test_cli_check_prints_derived_quantities(capsys):
     for words in ("eq. 1 deconfliction", "mu =", "Theorem 1: lambda_TC <", "conflict robot1", "gamma_safe = -2.00 s",
                   "Theorem 2"):
         assert words in out
+
+
+@pytest.mark.parametrize("model", [
+    {"type": "first_order", "max_speed_mps": 0.2, "kp": 1.0},
+    {"type": "second_order", "max_speed_mps": 0.3, "max_accel_mps2": 0.05},
+])
+def test_vehicle_models_respect_their_limits(mission_71_data, model):
+    data = mission_71_data
+    for v in data["vehicles"]:
+        v["model"] = dict(model)
+    data["record_hz"] = data["rate_hz"]
+    res = run(data, baseline=False)
+    rec = res.record
+    dt = rec.t_s[1] - rec.t_s[0]
+    vel = np.diff(rec.pos_enu_m, axis=0) / dt
+    speed = np.linalg.norm(vel, axis=2)
+    assert speed.max() <= model["max_speed_mps"] + 1e-9
+    if model["type"] == "second_order":
+        acc = np.linalg.norm(np.diff(vel, axis=0) / dt, axis=2)
+        assert acc.max() <= model["max_accel_mps2"] * (1 + 1e-6) + 1e-9
+    # the path's nominal speed is 0.225 m/s: a 0.2 m/s first-order vehicle falls behind its target
+    err = np.linalg.norm(rec.pos_enu_m - rec.target_enu_m, axis=2)
+    assert err.max() > 0.01
