@@ -27,12 +27,15 @@ import numpy as np
 import scipy.sparse as sp
 
 from coordination import law
-from coordination.avoidance import PaceState, avoidance_pace, combine_paces, limit_pace
+from coordination.avoidance import PaceState, limit_pace
+from coordination.mission_pace import decide_pace
 from coordination.faults import LinkFaultModel
 from coordination.graph import directed_laplacian, pe_mu
 from coordination.mission import Mission
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle, find_conflicts, select_conflict
 from coordination.trajectories import TrajectoryBank
+
+from .models import track
 
 # Above this many vehicles pairwise separation is not computed every tick (O(N^2)).
 SEPARATION_MAX_N = 300
@@ -202,9 +205,9 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
     kp = np.array([v.model.kp for v in vehicles])
     kd = np.array([v.model.kd for v in vehicles])
     m_ideal = model_type == "ideal"
-    m_first = model_type == "first_order"
-    m_second = model_type == "second_order"
     all_ideal = bool(np.all(m_ideal))
+    model_groups = [(kind, np.flatnonzero(model_type == kind)) for kind in ("ideal", "first_order", "second_order")
+                    if np.any(model_type == kind)]
 
     ob = mission.obstacle
     conflicts = conflicts_for(mission) if (ob is not None and mission.avoidance.protect) else {}
@@ -313,25 +316,17 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
                 pe_acc = np.zeros((n, n))
 
         # 3. obstacle and mission pace (the ground station)
-        raw_pace = mission.pace.target(t)
         if ob is not None:
             ob_pos = ob.trajectory.position_enu_m(ob_s)[0]
             ob_vel = ob.trajectory.velocity_enu_mps(ob_s)[0] * ob_pace
             if k == 0:
                 est = ObstacleEstimate(ob_s, ob_pace)
             est = estimate_obstacle(ob.trajectory, ob_pos, ob_vel, est)
-            if conflict_ids:
-                g_lead = state.gamma[leader_idx]
-                paces, cases = [], []
-                for vid, i in zip(conflict_ids, conflict_idx):
-                    c = conflicts[vid]
-                    gamma_delta[i] = g_lead - (est.s_s + c.gamma_o0_s)
-                    if avoidance_on and (switch_off is None or t < switch_off):
-                        paces.append(float(avoidance_pace(gamma_delta[i], est.pace_o, c.gamma_safe_s,
-                                                          mission.avoidance.epsilon_s, mission.avoidance.eta, c.case)))
-                        cases.append(c.case)
-                if paces:
-                    raw_pace = _with_schedule(raw_pace, paces, cases)
+        decision = decide_pace(mission, conflicts, t, float(state.gamma[leader_idx]),
+                               est if ob is not None else None, avoidance_on)
+        for vid, value in decision.gamma_delta_s.items():
+            gamma_delta[index[vid]] = value
+        raw_pace = decision.raw_pace
         pace = limit_pace(pace, raw_pace, bounds, dt) if k > 0 else pace
 
         # metrics on the state at time t
@@ -404,18 +399,10 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
         if all_ideal:
             pos[:] = target
             vel[:] = ff
-        elif np.any(m_ideal):
-            pos[m_ideal] = target[m_ideal]
-            vel[m_ideal] = ff[m_ideal]
-        if np.any(m_first):
-            v_cmd = _clip_norm(ff[m_first] + kp[m_first, None] * (target[m_first] - pos[m_first]), vmax[m_first])
-            vel[m_first] = v_cmd
-            pos[m_first] += v_cmd * dt
-        if np.any(m_second):
-            a_cmd = kp[m_second, None] * (target[m_second] - pos[m_second]) + kd[m_second, None] * (ff[m_second] - vel[m_second])
-            a_cmd = _clip_norm(a_cmd, amax[m_second])
-            vel[m_second] = _clip_norm(vel[m_second] + a_cmd * dt, vmax[m_second])
-            pos[m_second] += vel[m_second] * dt
+        else:
+            for kind, idx in model_groups:
+                pos[idx], vel[idx] = track(kind, pos[idx], vel[idx], target[idx], ff[idx],
+                                           kp[idx], kd[idx], vmax[idx], amax[idx], dt)
 
     if options.progress is not None:
         options.progress(1.0)
@@ -469,15 +456,3 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
         for e, (s, d) in enumerate(zip(links.src, links.dst))
     } if track_links else None
     return SimResult(mission, ids, [v.role for v in vehicles], virtual, rec, summary, conflicts)
-
-
-def _with_schedule(schedule_pace: float, paces: list[float], cases: list[int]) -> float:
-    """Avoidance on top of a scheduled pace other than 1: slow-downs cap it, speed-ups floor it."""
-    adjust = combine_paces(paces, cases)
-    return min(schedule_pace, adjust) if adjust < 1.0 else max(schedule_pace, adjust) if adjust > 1.0 else schedule_pace
-
-
-def _clip_norm(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(v, axis=1)
-    scale = np.where(norm > limit, limit / np.maximum(norm, 1e-12), 1.0)
-    return v * scale[:, None]

@@ -1,0 +1,56 @@
+"""The ground station's pace decision for one tick: schedule, avoidance law, eq. 19-20 limits.
+
+Shared by the single-process simulator and the networked ground station so the two cannot drift.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .avoidance import PaceState, avoidance_pace, combine_paces, limit_pace
+from .mission import Mission
+from .obstacle import Conflict, ObstacleEstimate
+
+
+@dataclass(frozen=True)
+class PaceDecision:
+    raw_pace: float  # before eq. 19-20
+    gamma_delta_s: dict  # vehicle id -> gamma_leader - gamma_o for every guarded conflict
+    avoidance_active: bool
+
+
+def decide_pace(
+    mission: Mission,
+    conflicts: dict[str, Conflict],
+    t_s: float,
+    gamma_leader_s: float,
+    estimate: ObstacleEstimate | None,
+    avoidance_on: bool,
+) -> PaceDecision:
+    """Raw mission pace at ``t_s``: the schedule, capped (case 2) or floored (case 1) by avoidance."""
+    schedule_pace = mission.pace.target(t_s)
+    deltas: dict[str, float] = {}
+    if estimate is None or not conflicts:
+        return PaceDecision(schedule_pace, deltas, False)
+    av = mission.avoidance
+    active = avoidance_on and (av.switch_off_s is None or t_s < av.switch_off_s)
+    paces, cases = [], []
+    for vid, c in conflicts.items():
+        deltas[vid] = gamma_leader_s - (estimate.s_s + c.gamma_o0_s)
+        if active:
+            paces.append(float(avoidance_pace(deltas[vid], estimate.pace_o, c.gamma_safe_s, av.epsilon_s, av.eta, c.case)))
+            cases.append(c.case)
+    if not paces:
+        return PaceDecision(schedule_pace, deltas, False)
+    adjust = combine_paces(paces, cases)
+    if adjust < 1.0:
+        raw = min(schedule_pace, adjust)
+    elif adjust > 1.0:
+        raw = max(schedule_pace, adjust)
+    else:
+        raw = schedule_pace
+    return PaceDecision(raw, deltas, True)
+
+
+def next_pace(mission: Mission, prev: PaceState, decision: PaceDecision) -> PaceState:
+    return limit_pace(prev, decision.raw_pace, mission.bounds, mission.dt_s)

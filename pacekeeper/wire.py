@@ -1,0 +1,191 @@
+"""Fleet wire format: Zenoh key expressions and versioned msgpack payloads, with validation.
+
+Every payload is a msgpack map carrying ``"v": SCHEMA``. ``decode_*`` return a typed message or
+raise ``WireError`` with a short reason; receivers count and log the reason and drop the
+message, so nothing malformed, spoofed, NaN or out of range reaches the law.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import msgpack
+
+SCHEMA = 1
+DEFAULT_PREFIX = "pk"
+
+# Sanity ranges: far outside anything a mission produces, tight enough to stop garbage.
+GAMMA_RANGE_S = (-1e6, 1e6)
+RATE_RANGE = (0.0, 3.0)
+TIME_RANGE_S = (-1e3, 1e7)
+POS_RANGE_M = 1e7
+
+
+class WireError(ValueError):
+    """A payload that must be dropped; ``reason`` is a short counter name."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one mission (DESIGN.md, 'Wire')."""
+
+    prefix: str
+    mission: str
+
+    @property
+    def root(self) -> str:
+        return f"{self.prefix}/{self.mission}"
+
+    def state(self, vid: str) -> str:
+        return f"{self.root}/agent/{vid}/state"
+
+    def telemetry(self, vid: str) -> str:
+        return f"{self.root}/agent/{vid}/telemetry"
+
+    @property
+    def pace(self) -> str:
+        return f"{self.root}/pace"
+
+    def obstacle(self, oid: str) -> str:
+        return f"{self.root}/obstacle/{oid}"
+
+    def sensor(self, oid: str) -> str:
+        """Raw obstacle measurements from the obstacle simulator (until sensing moves to MAVLink)."""
+        return f"{self.root}/sensor/{oid}"
+
+    @property
+    def epoch(self) -> str:
+        return f"{self.root}/epoch"
+
+    def alive(self, name: str) -> str:
+        return f"{self.root}/alive/{name}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.root}/alive/*"
+
+
+@dataclass(frozen=True)
+class StateMsg:
+    id: str
+    seq: int
+    t_s: float  # mission time of the sender's tick
+    gamma: float
+    gamma_dot: float
+    role: str
+
+
+@dataclass(frozen=True)
+class PaceMsg:
+    seq: int
+    t_s: float
+    pace: float
+    pace_dot: float
+
+
+@dataclass(frozen=True)
+class EpochMsg:
+    seq: int
+    epoch_monotonic_s: float  # mission time 0 on the shared monotonic clock
+    speedup: float
+
+
+@dataclass(frozen=True)
+class SensorMsg:
+    seq: int
+    t_s: float
+    pos_enu_m: tuple[float, float, float]
+    vel_enu_mps: tuple[float, float, float]
+
+
+def _pack(kind: str, fields: dict) -> bytes:
+    return msgpack.packb({"v": SCHEMA, "type": kind, **fields}, use_bin_type=True)
+
+
+def encode_state(m: StateMsg) -> bytes:
+    return _pack("state", {"id": m.id, "seq": m.seq, "t": m.t_s, "gamma": m.gamma, "gamma_dot": m.gamma_dot,
+                           "role": m.role})
+
+
+def encode_pace(m: PaceMsg) -> bytes:
+    return _pack("pace", {"seq": m.seq, "t": m.t_s, "pace": m.pace, "pace_dot": m.pace_dot})
+
+
+def encode_epoch(m: EpochMsg) -> bytes:
+    return _pack("epoch", {"seq": m.seq, "epoch": m.epoch_monotonic_s, "speedup": m.speedup})
+
+
+def encode_sensor(m: SensorMsg) -> bytes:
+    return _pack("sensor", {"seq": m.seq, "t": m.t_s, "pos": list(m.pos_enu_m), "vel": list(m.vel_enu_mps)})
+
+
+def encode_map(kind: str, fields: dict) -> bytes:
+    """Free-form messages (telemetry, obstacle estimates): same envelope, not read by the law."""
+    return _pack(kind, fields)
+
+
+def _unpack(payload: bytes, kind: str) -> dict:
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise WireError("malformed", type(exc).__name__) from None
+    if not isinstance(data, dict):
+        raise WireError("malformed", "not a map")
+    if data.get("v") != SCHEMA:
+        raise WireError("schema", f"version {data.get('v')!r}")
+    if data.get("type") != kind:
+        raise WireError("malformed", f"type {data.get('type')!r}, expected {kind}")
+    return data
+
+
+def _num(data: dict, key: str, lo: float, hi: float) -> float:
+    value = data.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise WireError("malformed", f"{key} is not a number")
+    value = float(value)
+    if not math.isfinite(value):
+        raise WireError("non_finite", key)
+    if not lo <= value <= hi:
+        raise WireError("out_of_range", f"{key}={value!r}")
+    return value
+
+
+def _seq(data: dict) -> int:
+    value = data.get("seq")
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise WireError("malformed", "seq")
+    return value
+
+
+def decode_state(payload: bytes) -> StateMsg:
+    d = _unpack(payload, "state")
+    vid, role = d.get("id"), d.get("role")
+    if not isinstance(vid, str) or role not in ("leader", "follower"):
+        raise WireError("malformed", "id/role")
+    return StateMsg(vid, _seq(d), _num(d, "t", *TIME_RANGE_S), _num(d, "gamma", *GAMMA_RANGE_S),
+                    _num(d, "gamma_dot", *RATE_RANGE), role)
+
+
+def decode_pace(payload: bytes) -> PaceMsg:
+    d = _unpack(payload, "pace")
+    return PaceMsg(_seq(d), _num(d, "t", *TIME_RANGE_S), _num(d, "pace", *RATE_RANGE), _num(d, "pace_dot", -10, 10))
+
+
+def decode_epoch(payload: bytes) -> EpochMsg:
+    d = _unpack(payload, "epoch")
+    return EpochMsg(_seq(d), _num(d, "epoch", -1e12, 1e12), _num(d, "speedup", 1e-3, 1e3))
+
+
+def decode_sensor(payload: bytes) -> SensorMsg:
+    d = _unpack(payload, "sensor")
+    pos, vel = d.get("pos"), d.get("vel")
+    if not (isinstance(pos, list) and isinstance(vel, list) and len(pos) == 3 and len(vel) == 3):
+        raise WireError("malformed", "pos/vel")
+    p = tuple(_num({"x": x}, "x", -POS_RANGE_M, POS_RANGE_M) for x in pos)
+    v = tuple(_num({"x": x}, "x", -1e3, 1e3) for x in vel)
+    return SensorMsg(_seq(d), _num(d, "t", *TIME_RANGE_S), p, v)
