@@ -532,6 +532,19 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
         protect.append(value)
     a.done()
     avoidance = AvoidanceSpec(enabled, switch_off, case, gamma_safe, epsilon, eta, tuple(protect), per_vehicle)
+    for item in r.items("process_faults", []):
+        action = item.string("action", choices=("kill", "stop"))
+        target = item.string("target")
+        at = item.number("at_s", ge=0)
+        if item.has("restart_s"):
+            item.number("restart_s", gt=at)
+        else:
+            item.raw("restart_s", None)
+        if action == "kill" and (target not in ids or vehicles[ids.index(target)].virtual):
+            item.fail("target", f"unknown or virtual agent {target!r}")
+        if action == "stop" and target != "ground_station":
+            item.fail("target", "only the ground_station can be stopped")
+        item.done()
     r.done()
     return Mission(version, name, source, duration, rate, record, seed, d_safe, gains, bounds, pace,
                    tuple(vehicles), network, obstacle, avoidance, data)

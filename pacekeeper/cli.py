@@ -9,6 +9,9 @@ import time
 from pathlib import Path
 
 from coordination.mission import MissionError
+from pacekeeper.link import LinkError
+from pacekeeper.runtime import RuntimeFault
+from sim.launcher import LaunchError
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
 
@@ -23,6 +26,13 @@ class Progress:
 
     def __call__(self, fraction: float) -> None:
         now = time.monotonic()
+        if not self.stream.isatty():  # a log file gets a line every 10 %, not a redraw
+            step = int(fraction * 10)
+            if step > getattr(self, "_step", -1):
+                self._step = step
+                self.stream.write(f"{self.label}: {100 * fraction:3.0f}% ({now - self._start:.1f} s)\n")
+                self.stream.flush()
+            return
         if fraction < 1.0 and now - self._last < 0.2:
             return
         self._last = now
@@ -70,6 +80,123 @@ def cmd_demo(args) -> int:
     return cmd_sim(args)
 
 
+def _setup_logging(verbose: bool = False) -> None:
+    import logging
+
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def _keys(args, mission):
+    from pacekeeper.wire import Keys
+
+    return Keys(args.prefix, mission.name)
+
+
+def cmd_router(args) -> int:
+    """An embedded Zenoh router: a zenoh-python session in router mode, until SIGINT/SIGTERM."""
+    import threading
+
+    from pacekeeper.link import ZenohOptions, ZenohTransport
+    from pacekeeper.runtime import install_stop_signals
+
+    install_stop_signals()
+    opts = ZenohOptions(args.zenoh_config, tuple(args.connect), tuple(args.listen or ["tcp/127.0.0.1:7447"]), "router")
+    with ZenohTransport(opts):
+        print(f"zenoh router listening on {', '.join(opts.listen)}", flush=True)
+        try:
+            threading.Event().wait()
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def cmd_agent(args) -> int:
+    from agent.process import run_agents
+    from pacekeeper.link import ZenohTransport, zenoh_options_from_args
+    from pacekeeper.missionfile import load_mission
+    from pacekeeper.runtime import install_stop_signals
+
+    _setup_logging(args.verbose)
+    install_stop_signals()
+    mission = load_mission(args.mission, args.set)
+    ids = [x for x in args.id.split(",") if x]
+    for vid in ids:
+        if vid not in mission.ids:
+            raise MissionError(args.mission, "--id", f"unknown vehicle {vid!r}")
+    with ZenohTransport(zenoh_options_from_args(args)) as transport:
+        try:
+            stats = run_agents(mission, ids, transport, _keys(args, mission), Path(args.run_dir) if args.run_dir else None,
+                               rejoin=args.rejoin, incarnation=args.incarnation)
+        except KeyboardInterrupt:
+            return 130
+    print(f"agents {','.join(ids)} done: {stats}", flush=True)
+    return 0
+
+
+def cmd_ground_station(args) -> int:
+    from ground_station.station import GroundStation
+    from pacekeeper.link import ZenohTransport, zenoh_options_from_args
+    from pacekeeper.missionfile import load_mission
+    from pacekeeper.runtime import MissionClock, install_stop_signals
+
+    _setup_logging(args.verbose)
+    install_stop_signals()
+    mission = load_mission(args.mission, args.set)
+    epoch = args.epoch_monotonic if args.epoch_monotonic is not None else time.monotonic() + args.start_in
+    clock = MissionClock(epoch, args.speedup)
+    with ZenohTransport(zenoh_options_from_args(args)) as transport:
+        gs = GroundStation(mission, transport, _keys(args, mission), clock, Path(args.run_dir) if args.run_dir else None,
+                           avoidance=False if args.no_avoidance else None)
+        try:
+            gs.run(int(round(mission.duration_s / mission.dt_s)), stop_at_s=args.stop_at)
+        except KeyboardInterrupt:
+            return 130
+        finally:
+            gs.close()
+    return 0
+
+
+def cmd_obstacle(args) -> int:
+    from agent.process import wait_for_epoch
+    from pacekeeper.link import ZenohTransport, zenoh_options_from_args
+    from pacekeeper.missionfile import load_mission
+    from pacekeeper.runtime import MissionClock, install_stop_signals
+    from sim.obstacle_process import run_obstacle
+
+    _setup_logging(args.verbose)
+    install_stop_signals()
+    mission = load_mission(args.mission, args.set)
+    if mission.obstacle is None:
+        raise MissionError(args.mission, "obstacle", "this mission has no obstacle")
+    keys = _keys(args, mission)
+    with ZenohTransport(zenoh_options_from_args(args)) as transport:
+        ep = wait_for_epoch(transport, keys)
+        try:
+            run_obstacle(mission, transport, keys, MissionClock(ep.epoch_monotonic_s, ep.speedup),
+                         Path(args.run_dir) if args.run_dir else None)
+        except KeyboardInterrupt:
+            return 130
+    return 0
+
+
+def cmd_run(args) -> int:
+    from pacekeeper.missionfile import load_mission
+    from pacekeeper.output import format_summary
+    from sim.launcher import Launch, ProcessFault
+
+    mission = load_mission(args.mission, args.set, seed=args.seed)
+    faults = [ProcessFault.parse(f, mission) for f in args.fault]
+    faults += [ProcessFault(**f) for f in mission.resolved.get("process_faults") or []]
+    out = Path(args.out or _default_out(mission.name, "run"))
+    progress = None if args.quiet else Progress(f"run {mission.name} x{args.speedup:g}")
+    summary = Launch(mission, out, speedup=args.speedup, faults=faults, agents_per_process=args.agents_per_process,
+                     avoidance=False if args.no_avoidance else None, progress=progress).run()
+    print(format_summary(summary))
+    print(f"run directory: {out}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/)")
+    return 0 if not summary.get("failed_processes") else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pacekeeper", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -94,6 +221,54 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_check)
 
+    def process_args(p):
+        from pacekeeper.link import add_zenoh_arguments
+
+        p.add_argument("--mission", required=True, help="mission file (YAML)")
+        p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+        p.add_argument("--run-dir", help="write records under RUN_DIR/parts")
+        p.add_argument("--prefix", default="pk", help="key prefix (default pk)")
+        p.add_argument("--verbose", action="store_true")
+        add_zenoh_arguments(p)
+
+    p = sub.add_parser("agent", help="run one or more agents (one per vehicle) on the fleet link")
+    process_args(p)
+    p.add_argument("--id", required=True, help="vehicle id, or several separated by commas")
+    p.add_argument("--rejoin", action="store_true", help="take up gamma from the neighbours (after a restart)")
+    p.add_argument("--incarnation", type=int, default=0, help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("ground-station", help="the virtual leader: epoch, obstacle sensing, avoidance, pace")
+    process_args(p)
+    p.add_argument("--speedup", type=float, default=1.0, help="mission seconds per real second")
+    p.add_argument("--start-in", type=float, default=3.0, help="real seconds until mission time 0")
+    p.add_argument("--epoch-monotonic", type=float, help=argparse.SUPPRESS)
+    p.add_argument("--no-avoidance", action="store_true")
+    p.add_argument("--stop-at", type=float, help="stop at this mission time (fault injection)")
+    p.set_defaults(func=cmd_ground_station)
+
+    p = sub.add_parser("obstacle", help="the simulated non-cooperative obstacle")
+    process_args(p)
+    p.set_defaults(func=cmd_obstacle)
+
+    p = sub.add_parser("router", help="an embedded zenoh router (router-mode session)")
+    from pacekeeper.link import add_zenoh_arguments
+
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("run", help="run a mission as separate processes over zenoh on loopback")
+    mission_args(p)
+    p.add_argument("--out", help="run directory (default: runs/<mission>-run-<time>)")
+    p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="process fault: kill:ID@T[:restart@T2] or stop:ground_station@T (mission seconds)")
+    p.add_argument("--agents-per-process", type=int, default=1)
+    p.add_argument("--no-avoidance", action="store_true")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_run)
+
     p = sub.add_parser("demo", help="run the default mission (paper section 7.2) and write plots")
     p.add_argument("--out", help="run directory (default: runs/demo)")
     p.add_argument("--quiet", action="store_true")
@@ -108,6 +283,9 @@ def main(argv: list[str] | None = None) -> int:
     except MissionError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except (LinkError, RuntimeFault, LaunchError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -1,0 +1,124 @@
+"""One vehicle's coordination state and tick, independent of clock and transport.
+
+The agent process (and the ground station, for virtual leaders) calls ``tick`` once per control
+period with the fresh neighbour states the inbox holds and, for a leader, the latest pace.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from coordination import law
+from coordination.avoidance import PaceState, limit_pace
+from coordination.mission import Mission
+from sim.models import track
+
+# A leader holds the last pace it received while the pace is stale (see docs/network.md).
+PACE_POLICY = "hold-last"
+
+
+@dataclass
+class TickRecord:
+    k: int
+    t_s: float
+    gamma: float
+    gamma_dot: float
+    gamma_ddot: float
+    chi_i: float
+    pace: float
+    pos_enu_m: np.ndarray
+    target_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    neighbours_fresh: int
+    pace_stale: bool
+
+
+class AgentCore:
+    def __init__(self, mission: Mission, vid: str, *, rejoin: bool = False):
+        self.mission = mission
+        self.spec = mission.vehicle(vid)
+        self.id = vid
+        self.is_leader = self.spec.role == "leader"
+        self.neighbours = mission.neighbours(vid)
+        self.state = law.CoordState(
+            np.array([self.spec.gamma0_s]), np.array([self.spec.gamma_dot0]), np.array([self.spec.chi_i0]),
+            np.array([self.is_leader]),
+        )
+        self.pace = PaceState(mission.pace.target(0.0), 0.0)
+        self.joined = not rejoin
+        self.rejoined_at_s: float | None = None
+        m = self.spec.model
+        self._model = (m.type, np.array([m.kp]), np.array([m.kd]), np.array([m.max_speed_mps]), np.array([m.max_accel_mps2]))
+        self.target = self.spec.trajectory.position_enu_m(self.spec.gamma0_s)
+        self.pos = self.target.copy()
+        self.vel = self.spec.trajectory.velocity_enu_mps(self.spec.gamma0_s) * self.spec.gamma_dot0
+        self.gdd = 0.0
+
+    def take_up(self, t_s: float, latest: dict) -> bool:
+        """Rejoin rule: start from the neighbours' latest states, extrapolated to now.
+
+        gamma = mean of (gamma_j + gamma_dot_j (t - t_j)), gamma_dot = chi_I = mean gamma_dot_j:
+        the restarted agent lands where the fleet is and at the pace the fleet flies, so it
+        neither drags the fleet back to its own stale start nor jumps its vehicle.
+        """
+        if not latest:
+            return False
+        g = [m.gamma + m.gamma_dot * (t_s - m.t_s) for m in latest.values()]
+        gd = [m.gamma_dot for m in latest.values()]
+        b = self.mission.bounds
+        rate = float(np.clip(np.mean(gd), b.gamma_dot_low, b.gamma_dot_high))
+        self.state = law.CoordState(np.array([float(np.mean(g))]), np.array([rate]), np.array([rate]),
+                                    np.array([self.is_leader]))
+        self.pace = PaceState(rate, 0.0)
+        self.target = self.spec.trajectory.position_enu_m(self.state.gamma[0])
+        self.pos = self.target.copy()
+        self.vel = self.spec.trajectory.velocity_enu_mps(self.state.gamma[0]) * rate
+        self.joined = True
+        self.rejoined_at_s = t_s
+        return True
+
+    def tick(self, k: int, t_s: float, neighbours: dict, pace_target: float | None) -> TickRecord:
+        """Record the state at ``t_s`` and advance it by one period.
+
+        ``neighbours`` maps id -> StateMsg (fresh copies only); ``pace_target`` is the pace from
+        the ground station, or None when it is stale (the leader then holds its last pace).
+        """
+        mission = self.mission
+        dt = mission.dt_s
+        comp = mission.network.delay_compensation
+        gamma = float(self.state.gamma[0])
+        dis = 0.0
+        for m in neighbours.values():
+            dis += gamma - (m.gamma + m.gamma_dot * (t_s - m.t_s) if comp else m.gamma)
+        stale = pace_target is None
+        if self.is_leader and not stale:
+            # the ground station already limits the pace; limiting again costs nothing and means
+            # a corrupted or replayed pace can never ask this leader for a jump
+            self.pace = limit_pace(self.pace, pace_target, mission.bounds, dt)
+        rec = TickRecord(
+            k, t_s, gamma, float(self.state.gamma_dot[0]), self.gdd,
+            float(self.state.chi_i[0]) if not self.is_leader else math.nan, self.pace.pace,
+            self.pos.copy(), self.target.copy(), self.vel.copy(), len(neighbours), stale,
+        )
+        res = law.step(self.state, np.array([dis]), self.pace.pace, mission.gains, mission.bounds, dt)
+        self.state = res.state
+        self.gdd = float(res.gamma_ddot[0])
+        g = self.state.gamma[0]
+        self.target = self.spec.trajectory.position_enu_m(g)
+        ff = self.spec.trajectory.velocity_enu_mps(g) * self.state.gamma_dot[0]
+        kind, kp, kd, vmax, amax = self._model
+        self.pos, self.vel = track(kind, self.pos, self.vel, self.target, ff, kp, kd, vmax, amax, dt)
+        return rec
+
+    def setpoint(self) -> tuple[np.ndarray, np.ndarray]:
+        """Virtual target ``p_i(gamma_i)`` [m, ENU] and its velocity ``p_i'(gamma_i) gamma_dot_i`` [m/s]."""
+        g = self.state.gamma[0]
+        return (self.spec.trajectory.position_enu_m(g)[0],
+                self.spec.trajectory.velocity_enu_mps(g)[0] * self.state.gamma_dot[0])
+
+
+AGENT_COLUMNS = ("k", "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",
+                 "x_m", "y_m", "z_m", "target_x_m", "target_y_m", "target_z_m", "neighbours_fresh", "pace_stale")

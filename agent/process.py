@@ -1,0 +1,133 @@
+"""``pacekeeper agent``: one OS process hosting one or more agents on the fleet link."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+
+from coordination.mission import Mission
+from pacekeeper.inbox import Inbox, LatestValue
+from pacekeeper.link import Transport
+from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, fmt, wait_for
+from pacekeeper.wire import Keys, StateMsg, decode_epoch, encode_map, encode_state
+
+from .core import AGENT_COLUMNS, AgentCore
+
+log = logging.getLogger("pacekeeper.agent")
+
+EPOCH_TIMEOUT_S = 30.0
+TELEMETRY_EVERY = 5
+LATE_START_S = 0.5  # mission seconds: an agent that starts later than this rejoins  # ticks between telemetry messages
+
+
+def pace_stale_s(mission: Mission) -> float:
+    """The pace counts as stale after this much mission time without a fresh message."""
+    return max(4.0 * mission.network.freshness_s, 10.0 * mission.dt_s)
+
+
+class AgentHost:
+    """Agents of one process: their cores, inboxes, tokens and records over one transport."""
+
+    def __init__(self, mission: Mission, ids: list[str], transport: Transport, keys: Keys, clock: MissionClock,
+                 run_dir: Path | None, *, rejoin: bool = False, incarnation: int = 0):
+        self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
+        self.cores = {vid: AgentCore(mission, vid, rejoin=rejoin) for vid in ids}
+        self.inboxes = {
+            vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
+                       mission.seed, clock.now_s, pace=self.cores[vid].is_leader)
+            for vid in ids
+        }
+        self.tokens = [transport.declare_token(keys.alive(vid)) for vid in ids]
+        self.stats = TickStats()
+        self.run_dir = run_dir
+        self.incarnation = incarnation
+        self.recorders = {}
+        if run_dir is not None:
+            for vid in ids:
+                self.recorders[vid] = CsvRecorder(Path(run_dir) / "parts" / f"agent-{vid}-{incarnation}.csv", AGENT_COLUMNS)
+
+    def step(self, k: int, t_s: float) -> None:
+        mission = self.mission
+        for vid, core in self.cores.items():
+            inbox = self.inboxes[vid]
+            if not core.joined:
+                if not core.take_up(t_s, inbox.neighbours(t_s, mission.network.freshness_s)):
+                    continue
+                log.info("%s rejoined at t=%.2f s with gamma=%.3f", vid, t_s, core.state.gamma[0])
+            pace_target = None
+            if core.is_leader:
+                msg = inbox.pace(t_s)
+                if msg is not None and t_s - msg.t_s <= pace_stale_s(mission):
+                    pace_target = msg.pace
+            rec = core.tick(k, t_s, inbox.neighbours(t_s, mission.network.freshness_s), pace_target)
+            # publish the state just computed, stamped with the time it is the state of (t + dt):
+            # a neighbour reading it on its next tick sees no age, as in the simulator
+            self.transport.publish(self.keys.state(vid), encode_state(StateMsg(
+                vid, k, t_s + mission.dt_s, float(core.state.gamma[0]), float(core.state.gamma_dot[0]), core.spec.role)))
+            if k % TELEMETRY_EVERY == 0:
+                self.transport.publish(self.keys.telemetry(vid), encode_map("telemetry", {
+                    "id": vid, "seq": k, "t": t_s, "pos_enu_m": [float(x) for x in rec.pos_enu_m[0]],
+                    "vel_enu_mps": [float(x) for x in rec.vel_enu_mps[0]],
+                    "tracking_error_m": float(math.dist(rec.pos_enu_m[0], rec.target_enu_m[0])),
+                }))
+            if vid in self.recorders:
+                p, q = rec.pos_enu_m[0], rec.target_enu_m[0]
+                self.recorders[vid].add((k, fmt(t_s), vid, core.spec.role, fmt(rec.gamma), fmt(rec.gamma_dot),
+                                         fmt(rec.gamma_ddot), fmt(rec.chi_i), fmt(rec.pace), fmt(p[0]), fmt(p[1]),
+                                         fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh,
+                                         int(rec.pace_stale)))
+
+    def run(self, k_end: int) -> None:
+        dt = self.mission.dt_s
+        k = first_tick(self.clock.now_s(), dt)
+        while k <= k_end:
+            self.stats.note(self.clock.sleep_until(k * dt))
+            self.step(k, k * dt)
+            k += 1
+
+    def close(self) -> None:
+        for inbox in self.inboxes.values():
+            inbox.close()
+        for tok in self.tokens:
+            tok.undeclare()
+        for r in self.recorders.values():
+            r.close()
+        if self.run_dir is not None:
+            counters = {}
+            for inbox in self.inboxes.values():
+                counters.update(inbox.counters())
+            out = {"process": "agent", "ids": list(self.cores), "incarnation": self.incarnation,
+                   "ticks": self.stats.as_dict(), "links": counters,
+                   "rejoined_at_s": {v: c.rejoined_at_s for v, c in self.cores.items()}}
+            ids = "+".join(self.cores)
+            (Path(self.run_dir) / "parts" / f"counters-agent-{ids}-{self.incarnation}.json").write_text(
+                json.dumps(out, indent=1))
+
+
+def first_tick(now_s: float, dt: float) -> int:
+    """Tick 0 for a process ready before mission time 0 (or within half a tick of it), else the next due one."""
+    return 0 if now_s <= 0.5 * dt else math.ceil(now_s / dt - 1e-9)
+
+
+def wait_for_epoch(transport: Transport, keys: Keys, timeout_s: float = EPOCH_TIMEOUT_S):
+    epoch = LatestValue(transport, keys.epoch, decode_epoch, "epoch")
+    try:
+        return wait_for(epoch.get, timeout_s, "the ground station's epoch announcement")
+    finally:
+        epoch.close()
+
+
+def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Keys, run_dir: Path | None,
+               *, rejoin: bool = False, incarnation: int = 0) -> dict:
+    ep = wait_for_epoch(transport, keys)
+    clock = MissionClock(ep.epoch_monotonic_s, ep.speedup)
+    if clock.now_s() > LATE_START_S:
+        rejoin = True  # the fleet is already flying: starting from gamma(0) would drag it back
+    host = AgentHost(mission, ids, transport, keys, clock, run_dir, rejoin=rejoin, incarnation=incarnation)
+    try:
+        host.run(int(round(mission.duration_s / mission.dt_s)))
+    finally:
+        host.close()
+    return host.stats.as_dict()

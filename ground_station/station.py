@@ -1,0 +1,183 @@
+"""``pacekeeper ground-station``: the virtual leader. Announces the epoch, senses the obstacle,
+estimates its virtual time and pace (eq. 13-14), runs the avoidance law and publishes the
+bounded, rate-limited pace to the leaders every tick; hosts the mission's virtual leaders and
+watches the fleet's liveliness."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from pathlib import Path
+
+from agent.core import AGENT_COLUMNS, AgentCore
+from agent.process import first_tick
+from coordination.avoidance import PaceState
+from coordination.faults import FaultSpec
+from coordination.mission import Mission
+from coordination.mission_pace import decide_pace, next_pace
+from coordination.obstacle import ObstacleEstimate, estimate_obstacle
+from pacekeeper.inbox import GROUND_STATION, Inbox, LatestValue
+from pacekeeper.link import Transport
+from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, fmt
+from pacekeeper.wire import EpochMsg, Keys, PaceMsg, StateMsg, decode_sensor, encode_epoch, encode_map, encode_pace, encode_state
+from sim.simulator import conflicts_for
+
+log = logging.getLogger("pacekeeper.ground_station")
+
+EPOCH_PERIOD_S = 0.2  # real seconds between epoch announcements (late joiners learn it quickly)
+SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
+
+
+class GroundStation:
+    def __init__(self, mission: Mission, transport: Transport, keys: Keys, clock: MissionClock,
+                 run_dir: Path | None, *, avoidance: bool | None = None):
+        self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
+        self.run_dir = Path(run_dir) if run_dir else None
+        self.avoidance_on = mission.avoidance.enabled if avoidance is None else avoidance
+        self.conflicts = conflicts_for(mission) if mission.obstacle is not None else {}
+        self.conflict_ids = list(self.conflicts)
+        self.virtual = [v.id for v in mission.vehicles if v.virtual]
+        self.cores = {vid: AgentCore(mission, vid) for vid in self.virtual}
+        self.inboxes = {vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
+                                   mission.seed, clock.now_s) for vid in self.virtual}
+        remote = [v for v in mission.ids if v not in self.cores]
+        # The ground station's own view of every remote agent (no fault injection: it is an
+        # observer, not a link of the law), for the leader's gamma and for staleness reports.
+        self.watch = Inbox(transport, keys, GROUND_STATION, remote, mission.ids, FaultSpec(), mission.seed, clock.now_s)
+        self.leader = next(v.id for v in mission.vehicles if v.role == "leader")
+        self.sensor = (LatestValue(transport, keys.sensor(mission.obstacle.id), decode_sensor, "sensor")
+                       if mission.obstacle is not None else None)
+        self.estimate: ObstacleEstimate | None = None
+        self.pace = PaceState(mission.pace.target(0.0), 0.0)
+        self.stats = TickStats()
+        self.events: list[dict] = []
+        self._events_lock = threading.Lock()
+        self._alive_state: dict[str, bool] = {}
+        self._stale: set[str] = set()
+        self.tokens = [transport.declare_token(keys.alive(GROUND_STATION))]
+        self.tokens += [transport.declare_token(keys.alive(v)) for v in self.virtual]
+        self._alive_sub = transport.watch_alive(keys.alive_all, self._on_alive)
+        self._epoch_seq = 0
+        self._last_epoch_real = -math.inf
+        self.recorders = {}
+        self.gs_rec = None
+        if self.run_dir is not None:
+            parts = self.run_dir / "parts"
+            self.gs_rec = CsvRecorder(parts / "ground_station.csv",
+                                      ("k", "t_s", "pace", "pace_raw", "pace_o", "s_obstacle_s", "gamma_leader",
+                                       "avoidance_active", *[f"gamma_delta_{v}" for v in self.conflict_ids]))
+            for vid in self.virtual:
+                self.recorders[vid] = CsvRecorder(parts / f"agent-{vid}-0.csv", AGENT_COLUMNS)
+
+    def _event(self, kind: str, who: str) -> None:
+        with self._events_lock:
+            self.events.append({"t_s": round(self.clock.now_s(), 3), "event": kind, "who": who})
+        log.info("fleet: %s %s", who, kind)
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        who = key.rsplit("/", 1)[-1]
+        if self._alive_state.get(who) != alive:
+            self._alive_state[who] = alive
+            self._event("joined" if alive else "left", who)
+
+    def announce_epoch(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - self._last_epoch_real >= EPOCH_PERIOD_S:
+            self._epoch_seq += 1
+            self.transport.publish(self.keys.epoch, encode_epoch(EpochMsg(self._epoch_seq, self.clock.epoch_monotonic_s,
+                                                                          self.clock.speedup)))
+            self._last_epoch_real = now
+
+    def step(self, k: int, t_s: float) -> None:
+        mission = self.mission
+        self.announce_epoch()
+        states = self.watch.latest(t_s)
+        for vid, msg in states.items():  # staleness reports
+            stale = t_s - msg.t_s > mission.network.freshness_s
+            if stale and vid not in self._stale:
+                self._stale.add(vid)
+                self._event("stale", vid)
+            elif not stale and vid in self._stale:
+                self._stale.discard(vid)
+                self._event("fresh", vid)
+        if self.leader in self.cores:
+            gamma_leader = float(self.cores[self.leader].state.gamma[0])
+        else:
+            m = states.get(self.leader)
+            gamma_leader = m.gamma + m.gamma_dot * (t_s - m.t_s) if m is not None else math.nan
+        if self.sensor is not None:
+            meas = self.sensor.get()
+            if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
+                if self.estimate is None:
+                    self.estimate = ObstacleEstimate(0.0, 1.0)
+                # the measurement is meas.t_s old: project it to now with its own velocity
+                age = t_s - meas.t_s
+                pos = [p + v * age for p, v in zip(meas.pos_enu_m, meas.vel_enu_mps)]
+                self.estimate = estimate_obstacle(mission.obstacle.trajectory, pos, meas.vel_enu_mps, self.estimate)
+        decision = decide_pace(mission, self.conflicts, t_s, gamma_leader if math.isfinite(gamma_leader) else 0.0,
+                               self.estimate if math.isfinite(gamma_leader) else None, self.avoidance_on)
+        if k > 0:
+            self.pace = next_pace(mission, self.pace, decision)
+        self.transport.publish(self.keys.pace, encode_pace(PaceMsg(k, t_s, self.pace.pace, self.pace.pace_dot)))
+        if self.estimate is not None and k % 5 == 0:
+            self.transport.publish(self.keys.obstacle(mission.obstacle.id), encode_map("obstacle", {
+                "seq": k, "t": t_s, "s": self.estimate.s_s, "pace_o": self.estimate.pace_o,
+                "gamma_delta": {v: float(x) for v, x in decision.gamma_delta_s.items()}}))
+        for vid, core in self.cores.items():
+            nbs = self.inboxes[vid].neighbours(t_s, mission.network.freshness_s)
+            rec = core.tick(k, t_s, nbs, self.pace.pace)
+            self.transport.publish(self.keys.state(vid), encode_state(StateMsg(
+                vid, k, t_s + mission.dt_s, float(core.state.gamma[0]), float(core.state.gamma_dot[0]), core.spec.role)))
+            if vid in self.recorders:
+                p, q = rec.pos_enu_m[0], rec.target_enu_m[0]
+                self.recorders[vid].add((k, fmt(t_s), vid, core.spec.role, fmt(rec.gamma), fmt(rec.gamma_dot),
+                                         fmt(rec.gamma_ddot), fmt(rec.chi_i), fmt(rec.pace), fmt(p[0]), fmt(p[1]),
+                                         fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh, 0))
+        if self.gs_rec is not None:
+            est = self.estimate
+            self.gs_rec.add((k, fmt(t_s), fmt(self.pace.pace), fmt(decision.raw_pace),
+                             fmt(est.pace_o if est else math.nan), fmt(est.s_s if est else math.nan),
+                             fmt(gamma_leader), int(decision.avoidance_active),
+                             *[fmt(decision.gamma_delta_s.get(v, math.nan)) for v in self.conflict_ids]))
+
+    def run(self, k_end: int, stop_at_s: float | None = None) -> None:
+        dt = self.mission.dt_s
+        self.announce_epoch(force=True)
+        # announce until mission time 0 so every process starts on the same tick
+        while self.clock.now_s() < -dt:
+            self.announce_epoch()
+            time.sleep(min(0.05, -self.clock.now_s() / self.clock.speedup))
+        k = first_tick(self.clock.now_s(), dt)
+        while k <= k_end:
+            if stop_at_s is not None and k * dt >= stop_at_s:
+                self._event("stopped", GROUND_STATION)
+                break
+            self.stats.note(self.clock.sleep_until(k * dt))
+            self.step(k, k * dt)
+            k += 1
+
+    def close(self) -> None:
+        self._alive_sub.undeclare()
+        for inbox in [*self.inboxes.values(), self.watch]:
+            inbox.close()
+        if self.sensor is not None:
+            self.sensor.close()
+        for tok in self.tokens:
+            tok.undeclare()
+        for r in [*self.recorders.values(), self.gs_rec]:
+            if r is not None:
+                r.close()
+        if self.run_dir is not None:
+            counters = {}
+            for inbox in self.inboxes.values():
+                counters.update(inbox.counters())
+            observer = self.watch.counters()
+            out = {"process": "ground_station", "ticks": self.stats.as_dict(), "links": counters,
+                   "observer": observer, "events": self.events,
+                   "sensor": {"received": self.sensor.received, "rejected": dict(self.sensor.rejected)}
+                   if self.sensor is not None else None,
+                   "conflicts": {v: c.__dict__ for v, c in self.conflicts.items()}}
+            (self.run_dir / "parts" / "counters-ground_station.json").write_text(json.dumps(out, indent=1, default=float))

@@ -1,0 +1,226 @@
+"""What a receiver holds of the fleet: validated, fault-injected, freshness-checked copies.
+
+Each ``Inbox`` subscribes to exact keys only. A sample is accepted only if it arrives on the key
+expected for that sender, decodes, passes the wire checks, names the sender the key names, and
+carries a newer ``seq`` than the last accepted one. Then the receiving side's seeded fault
+model for that directed link decides whether it is lost and how long it is held back (delay).
+Everything else is dropped, counted by reason and logged (rate-limited), and never touches the
+state the law reads.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import zlib
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from coordination.faults import FaultSpec, LinkFaultModel
+
+from .link import Transport
+from .wire import (PaceMsg, StateMsg, WireError, decode_pace, decode_sensor, decode_state)
+
+GROUND_STATION = "ground_station"
+log = logging.getLogger("pacekeeper.inbox")
+
+
+def link_rng(seed: int, src: str, dst: str) -> np.random.Generator:
+    """The fault stream of one directed link: depends only on the seed and the two names."""
+    return np.random.default_rng([seed, zlib.crc32(src.encode()), zlib.crc32(dst.encode())])
+
+
+@dataclass
+class LinkCounters:
+    received: int = 0  # samples that reached the receiver on its subscription
+    delivered: int = 0  # accepted and handed to the law (after fault injection)
+    dropped: int = 0  # lost by the fault model
+    rejected: dict = field(default_factory=lambda: defaultdict(int))  # invalid, by reason
+    stale: int = 0  # ticks on which the held copy was too old to use
+
+    def as_dict(self) -> dict:
+        return {"received": self.received, "delivered": self.delivered, "dropped": self.dropped,
+                "rejected": dict(self.rejected), "rejected_total": sum(self.rejected.values()), "stale": self.stale}
+
+
+class _Channel:
+    """One directed link sender -> this receiver."""
+
+    def __init__(self, src: str, dst: str, faults: FaultSpec, seed: int):
+        self.src = src
+        self.model = LinkFaultModel([src], [dst], faults, link_rng(seed, src, dst))
+        self.counters = LinkCounters()
+        self.last_seq = -1
+        self.pending: list = []  # (due mission time, msg)
+        self.held = None  # newest delivered message
+
+
+class Inbox:
+    """Copies of the neighbours' states (and, for a leader, the pace) for one receiver."""
+
+    def __init__(
+        self,
+        transport: Transport,
+        keys,
+        receiver: str,
+        neighbours: list[str],
+        known_ids: list[str],
+        faults: FaultSpec,
+        seed: int,
+        now_s: Callable[[], float],
+        *,
+        pace: bool = False,
+    ):
+        self.keys, self.receiver, self.now_s = keys, receiver, now_s
+        self.known = set(known_ids)
+        self._lock = threading.Lock()
+        self.channels = {nb: _Channel(nb, receiver, faults, seed) for nb in neighbours}
+        self.pace_channel = _Channel(GROUND_STATION, receiver, faults, seed) if pace else None
+        self._log_budget = 20  # log the first few rejections in full, then only count them
+        self._subs = [transport.subscribe(keys.state(nb), self._state_handler(nb)) for nb in neighbours]
+        if pace:
+            self._subs.append(transport.subscribe(keys.pace, self._on_pace))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._subs = []
+
+    # --- receive side (transport threads) ---------------------------------------------------------
+
+    def _reject(self, ch: _Channel, reason: str, detail: str = "") -> None:
+        ch.counters.rejected[reason] += 1
+        if self._log_budget > 0:
+            self._log_budget -= 1
+            log.warning("%s: dropped a message from %s: %s %s", self.receiver, ch.src, reason, detail)
+
+    def _state_handler(self, nb: str):
+        expected_key = self.keys.state(nb)
+
+        def handler(key: str, payload: bytes) -> None:
+            with self._lock:
+                ch = self.channels[nb]
+                ch.counters.received += 1
+                if key != expected_key:
+                    return self._reject(ch, "wrong_key", key)
+                try:
+                    msg = decode_state(payload)
+                except WireError as exc:
+                    return self._reject(ch, exc.reason, str(exc))
+                if msg.id != nb:
+                    reason = "not_neighbour" if msg.id in self.known else "unknown_sender"
+                    return self._reject(ch, reason, f"id {msg.id!r} on {nb}'s key")
+                self._accept(ch, msg)
+
+        return handler
+
+    def _on_pace(self, key: str, payload: bytes) -> None:
+        with self._lock:
+            ch = self.pace_channel
+            ch.counters.received += 1
+            if key != self.keys.pace:
+                return self._reject(ch, "wrong_key", key)
+            try:
+                msg = decode_pace(payload)
+            except WireError as exc:
+                return self._reject(ch, exc.reason, str(exc))
+            self._accept(ch, msg)
+
+    def _accept(self, ch: _Channel, msg) -> None:
+        if msg.seq <= ch.last_seq:
+            return self._reject(ch, "old_seq", f"{msg.seq} <= {ch.last_seq}")
+        ch.last_seq = msg.seq
+        delivered, delay = ch.model.sample(msg.t_s)
+        if not delivered[0]:
+            ch.counters.dropped += 1
+            return
+        ch.pending.append((msg.t_s + float(delay[0]), msg))
+
+    # --- read side (the control loop) -------------------------------------------------------------
+
+    def _release(self, ch: _Channel, t_s: float) -> None:
+        if not ch.pending:
+            return
+        keep = []
+        for due, msg in ch.pending:
+            if due <= t_s + 1e-9:
+                if ch.held is None or msg.seq > ch.held.seq:
+                    ch.held = msg
+                ch.counters.delivered += 1
+            else:
+                keep.append((due, msg))
+        ch.pending = keep
+
+    def neighbours(self, t_s: float, freshness_s: float) -> dict[str, StateMsg]:
+        """The neighbour states fresh at mission time ``t_s`` (older copies leave the sum)."""
+        out = {}
+        with self._lock:
+            for nb, ch in self.channels.items():
+                self._release(ch, t_s)
+                if ch.held is not None and t_s - ch.held.t_s <= freshness_s:
+                    out[nb] = ch.held
+                else:
+                    ch.counters.stale += 1
+        return out
+
+    def latest(self, t_s: float) -> dict[str, StateMsg]:
+        """Newest held copy of every neighbour, however old (for rejoining)."""
+        with self._lock:
+            for ch in self.channels.values():
+                self._release(ch, t_s)
+            return {nb: ch.held for nb, ch in self.channels.items() if ch.held is not None}
+
+    def pace(self, t_s: float) -> PaceMsg | None:
+        if self.pace_channel is None:
+            return None
+        with self._lock:
+            self._release(self.pace_channel, t_s)
+            return self.pace_channel.held
+
+    def counters(self) -> dict[str, dict]:
+        with self._lock:
+            out = {f"{nb}->{self.receiver}": ch.counters.as_dict() for nb, ch in self.channels.items()}
+            if self.pace_channel is not None:
+                out[f"{GROUND_STATION}->{self.receiver}"] = self.pace_channel.counters.as_dict()
+            return out
+
+
+class LatestValue:
+    """The newest valid message on one exact key (epoch, obstacle sensor)."""
+
+    def __init__(self, transport: Transport, key: str, decode, name: str):
+        self.key, self.decode, self.name = key, decode, name
+        self._lock = threading.Lock()
+        self.value = None
+        self.rejected: dict = defaultdict(int)
+        self.received = 0
+        self._sub = transport.subscribe(key, self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        with self._lock:
+            self.received += 1
+            if key != self.key:
+                self.rejected["wrong_key"] += 1
+                return
+            try:
+                msg = self.decode(payload)
+            except WireError as exc:
+                self.rejected[exc.reason] += 1
+                return
+            if self.value is not None and msg.seq <= self.value.seq:
+                self.rejected["old_seq"] += 1
+                return
+            self.value = msg
+
+    def get(self):
+        with self._lock:
+            return self.value
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+__all__ = ["Inbox", "LatestValue", "GROUND_STATION", "link_rng", "decode_sensor"]

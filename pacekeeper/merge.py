@@ -1,0 +1,182 @@
+"""Merge the per-process records of a networked run into the common run layout.
+
+Every process ticks on the same mission-time grid ``t = k dt``, so records line up by ``k``.
+The summary is computed from every tick (not only the recorded ones) with the simulator's
+definitions; ``messages.json`` gathers the per-link counters of every receiver.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from coordination.mission import Mission
+from coordination.obstacle import Conflict
+
+from .output import write_summary, write_timeseries
+
+
+def _read_csv(path: Path) -> list[dict]:
+    with path.open(newline="", encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _f(x: str) -> float:
+    return float(x) if x not in ("", None) else math.nan
+
+
+def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network", plots: bool = True,
+              extra: dict | None = None) -> dict:
+    from sim.simulator import Record, SimResult
+
+    out = Path(run_dir)
+    parts = out / "parts"
+    ids = mission.ids
+    index = {v: i for i, v in enumerate(ids)}
+    n = len(ids)
+    dt = mission.dt_s
+    K = int(round(mission.duration_s / dt)) + 1
+    shape = (K, n)
+    gamma, gdot, gddot, chi = (np.full(shape, np.nan) for _ in range(4))
+    pos, target = np.full((K, n, 3), np.nan), np.full((K, n, 3), np.nan)
+    agent_pace = np.full(shape, np.nan)
+    ticks_by_vehicle = {v: 0 for v in ids}
+    for path in sorted(parts.glob("agent-*.csv")):
+        for row in _read_csv(path):
+            k, vid = int(row["k"]), row["vehicle"]
+            if not 0 <= k < K or vid not in index:
+                continue
+            i = index[vid]
+            ticks_by_vehicle[vid] += 1
+            gamma[k, i], gdot[k, i], gddot[k, i] = _f(row["gamma"]), _f(row["gamma_dot"]), _f(row["gamma_ddot"])
+            chi[k, i], agent_pace[k, i] = _f(row["chi_i"]), _f(row["pace"])
+            pos[k, i] = (_f(row["x_m"]), _f(row["y_m"]), _f(row["z_m"]))
+            target[k, i] = (_f(row["target_x_m"]), _f(row["target_y_m"]), _f(row["target_z_m"]))
+
+    pace = np.full(K, np.nan)
+    pace_o = np.full(K, np.nan)
+    active = np.zeros(K, dtype=bool)
+    gamma_delta = np.full(shape, np.nan)
+    gs_csv = parts / "ground_station.csv"
+    gs_counters = {}
+    if (parts / "counters-ground_station.json").exists():
+        gs_counters = json.loads((parts / "counters-ground_station.json").read_text())
+    conflicts = {v: Conflict(**c) for v, c in (gs_counters.get("conflicts") or {}).items()}
+    if gs_csv.exists():
+        for row in _read_csv(gs_csv):
+            k = int(row["k"])
+            if not 0 <= k < K:
+                continue
+            pace[k], pace_o[k] = _f(row["pace"]), _f(row["pace_o"])
+            active[k] = row["avoidance_active"] == "1"
+            for col, value in row.items():
+                if col.startswith("gamma_delta_") and col[len("gamma_delta_"):] in index:
+                    gamma_delta[k, index[col[len("gamma_delta_"):]]] = _f(value)
+    ob_pos = np.full((K, 3), np.nan)
+    if (parts / "obstacle.csv").exists():
+        for row in _read_csv(parts / "obstacle.csv"):
+            k = int(row["k"])
+            if 0 <= k < K:
+                ob_pos[k] = (_f(row["x_m"]), _f(row["y_m"]), _f(row["z_m"]))
+
+    virtual = np.array([v.virtual for v in mission.vehicles])
+    real = np.flatnonzero(~virtual)
+    ob_dist = np.linalg.norm(pos - ob_pos[:, None, :], axis=2)
+    ob_dist[:, virtual] = np.nan
+    t = np.arange(K) * dt
+    b = mission.bounds
+    tol = 1e-9
+    with np.errstate(invalid="ignore"):
+        spread = np.nanmax(gamma, axis=1) - np.nanmin(gamma, axis=1) if n > 1 else np.zeros(K)
+        after1 = t >= 1.0 - tol
+        last10 = t >= mission.duration_s - 10.0 - tol
+        pace_err = np.abs(gdot - pace[:, None])[last10]
+        violations = int(np.nansum((np.abs(gdot - 1.0) > b.gamma_dot_max + tol) | (np.abs(gddot) > b.gamma_ddot_max + tol)))
+    min_ob = {ids[i]: float(np.nanmin(ob_dist[:, i])) if np.any(np.isfinite(ob_dist[:, i])) else None for i in real} \
+        if mission.obstacle is not None else {}
+    min_sep, pair = math.inf, None
+    for a in range(len(real)):
+        for c in range(a + 1, len(real)):
+            d = np.linalg.norm(pos[:, real[a]] - pos[:, real[c]], axis=1)
+            if np.any(np.isfinite(d)) and np.nanmin(d) < min_sep:
+                min_sep, pair = float(np.nanmin(d)), [ids[real[a]], ids[real[c]]]
+    final_row = np.flatnonzero(np.isfinite(spread))
+    conflicts_out = {}
+    for vid, c in conflicts.items():
+        gd = gamma_delta[active, index[vid]]
+        worst = None
+        if np.any(np.isfinite(gd)):
+            worst = float(np.nanmax(gd) if c.case == 2 else np.nanmin(gd))
+        conflicts_out[vid] = {"gamma_star_s": c.gamma_star_s, "t_star_s": c.t_star_s, "case": c.case,
+                              "gamma_safe_s": c.gamma_safe_s, "min_distance_m": c.min_distance_m,
+                              "gamma_delta_worst_while_active_s": worst,
+                              "gamma_safe_kept": None if worst is None else bool(
+                                  worst <= c.gamma_safe_s if c.case == 2 else worst >= c.gamma_safe_s)}
+    summary = {
+        "mission": mission.name, "runner": runner, "seed": mission.seed,
+        "avoidance": bool(mission.avoidance.enabled), "duration_s": mission.duration_s, "rate_hz": mission.rate_hz,
+        "vehicles": n,
+        "max_coordination_error_s": float(np.nanmax(spread[after1])) if np.any(np.isfinite(spread[after1])) else None,
+        "final_coordination_error_s": float(spread[final_row[-1]]) if final_row.size else None,
+        "pace_tracking_error": float(np.nanmax(pace_err)) if np.any(np.isfinite(pace_err)) else None,
+        "final_pace": float(pace[np.flatnonzero(np.isfinite(pace))[-1]]) if np.any(np.isfinite(pace)) else None,
+        "d_safe_m": mission.d_safe_m,
+        "min_obstacle_distance_m": min_ob,
+        "min_separation_m": min_sep if math.isfinite(min_sep) else None,
+        "min_separation_pair": pair,
+        "bound_violations": violations,
+        "conflicts": conflicts_out,
+        "ticks_recorded": ticks_by_vehicle,
+        "fleet_events": gs_counters.get("events", []),
+    }
+    ob_ok = all(d is None or d >= mission.d_safe_m for d in min_ob.values())
+    summary["collision_free"] = bool(ob_ok and (summary["min_separation_m"] is None or min_sep >= mission.d_safe_m))
+    summary.update(extra or {})
+
+    messages = _messages(parts, ids, ticks_by_vehicle)
+    (out / "messages.json").write_text(json.dumps(messages, indent=2) + "\n")
+    summary["messages"] = messages["totals"]
+
+    rec_every = max(1, int(round(mission.rate_hz / mission.record_hz)))
+    sel = np.arange(0, K, rec_every)
+    record = Record(
+        t_s=t[sel], gamma=gamma[sel], gamma_dot=gdot[sel], gamma_ddot=gddot[sel], chi_i=chi[sel], pace=pace[sel],
+        pos_enu_m=pos[sel], target_enu_m=target[sel], obstacle_distance_m=ob_dist[sel], gamma_delta_s=gamma_delta[sel],
+        obstacle_enu_m=ob_pos[sel], pace_o=pace_o[sel],
+    )
+    roles = [v.role for v in mission.vehicles]
+    write_timeseries(out / "timeseries.csv", ids, roles, record)
+    write_summary(out / "summary.json", summary)
+    if plots:
+        from .plots import plot_run
+
+        plot_run(out, SimResult(mission, ids, roles, virtual, record, summary, conflicts))
+    return summary
+
+
+def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:
+    links: dict[str, dict] = {}
+    processes = []
+    for path in sorted(parts.glob("counters-*.json")):
+        data = json.loads(path.read_text())
+        processes.append({k: data.get(k) for k in ("process", "ids", "incarnation", "ticks", "rejoined_at_s")})
+        for name, c in (data.get("links") or {}).items():
+            acc = links.setdefault(name, {"sent": 0, "received": 0, "delivered": 0, "dropped": 0, "rejected": 0,
+                                          "rejected_by_reason": {}, "stale": 0})
+            acc["received"] += c["received"]
+            acc["delivered"] += c["delivered"]
+            acc["dropped"] += c["dropped"]
+            acc["rejected"] += c["rejected_total"]
+            acc["stale"] += c["stale"]
+            for reason, count in c["rejected"].items():
+                acc["rejected_by_reason"][reason] = acc["rejected_by_reason"].get(reason, 0) + count
+    for name, acc in links.items():
+        src = name.split("->")[0]
+        acc["sent"] = ticks.get(src, 0) if src in ticks else acc["received"]
+    totals = {key: sum(acc[key] for acc in links.values()) for key in ("sent", "received", "delivered", "dropped",
+                                                                        "rejected", "stale")}
+    return {"links": links, "totals": totals, "processes": processes}

@@ -1,0 +1,110 @@
+"""Process plumbing shared by the networked runners: the mission clock, tick pacing, records."""
+
+from __future__ import annotations
+
+import csv
+import logging
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+log = logging.getLogger("pacekeeper")
+
+
+class RuntimeFault(RuntimeError):
+    """A networked process cannot go on (no epoch, link lost for good)."""
+
+
+@dataclass
+class MissionClock:
+    """Mission time ``(monotonic - epoch) * speedup`` on the host's shared monotonic clock."""
+
+    epoch_monotonic_s: float
+    speedup: float
+    monotonic: Callable[[], float] = time.monotonic
+    sleep: Callable[[float], None] = time.sleep
+
+    def now_s(self) -> float:
+        return (self.monotonic() - self.epoch_monotonic_s) * self.speedup
+
+    def sleep_until(self, t_s: float) -> float:
+        """Sleep until mission time ``t_s``; returns how late we were [real seconds] (<= 0: on time)."""
+        due = self.epoch_monotonic_s + t_s / self.speedup
+        wait = due - self.monotonic()
+        if wait > 0:
+            self.sleep(wait)
+        return -wait
+
+
+@dataclass
+class TickStats:
+    ticks: int = 0
+    late: int = 0  # ticks started more than LATE_S after their due time
+    worst_late_s: float = 0.0
+    LATE_S: float = 0.002
+
+    def note(self, late_s: float) -> None:
+        self.ticks += 1
+        if late_s > self.LATE_S:
+            self.late += 1
+        self.worst_late_s = max(self.worst_late_s, late_s)
+
+    def as_dict(self) -> dict:
+        return {"ticks": self.ticks, "late_ticks": self.late, "late_threshold_s": self.LATE_S,
+                "worst_late_s": self.worst_late_s}
+
+
+@dataclass
+class CsvRecorder:
+    """Rows appended to a CSV file and flushed every ``flush_every`` rows, so a crash keeps them."""
+
+    path: Path
+    columns: tuple
+    flush_every: int = 200
+    _fh: object = field(default=None, init=False, repr=False)
+    _writer: object = field(default=None, init=False, repr=False)
+    _pending: int = field(default=0, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = self.path.open("w", newline="", encoding="utf-8")
+        self._writer = csv.writer(self._fh, lineterminator="\n")
+        self._writer.writerow(self.columns)
+
+    def add(self, row) -> None:
+        self._writer.writerow(row)
+        self._pending += 1
+        if self._pending >= self.flush_every:
+            self._fh.flush()
+            self._pending = 0
+
+    def close(self) -> None:
+        if self._fh is not None and not self._fh.closed:
+            self._fh.flush()
+            self._fh.close()
+
+
+def install_stop_signals() -> None:
+    """SIGTERM behaves like Ctrl-C, so ``finally`` blocks close sessions and flush records."""
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def wait_for(predicate: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.01):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise RuntimeFault(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+def fmt(x: float) -> str:
+    return "" if x != x else f"{x:.9g}"  # NaN -> empty cell

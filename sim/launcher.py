@@ -1,0 +1,220 @@
+"""``pacekeeper run``: a whole mission as separate OS processes on loopback.
+
+Starts an embedded Zenoh router (a zenoh-python session in router mode), the ground station,
+the obstacle and the agents, each its own process connected to the router on a free loopback
+port with multicast scouting off. Shows progress, injects process faults (kill and restart an
+agent, stop the ground station) at mission times, stops every child by its PID at the end or
+on Ctrl-C (SIGINT first, SIGKILL only if it does not exit), and merges the records.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from coordination.mission import Mission, MissionError
+from pacekeeper.merge import merge_run
+from pacekeeper.missionfile import dump_mission
+
+GROUND_STATION = "ground_station"
+
+
+class LaunchError(RuntimeError):
+    """The mission could not be run as processes."""
+
+
+@dataclass(frozen=True)
+class ProcessFault:
+    action: str  # kill | stop
+    target: str  # agent id or ground_station
+    at_s: float
+    restart_s: float | None = None
+
+    @classmethod
+    def parse(cls, text: str, mission: Mission) -> "ProcessFault":
+        """``kill:ID@T[:restart@T2]`` or ``stop:ground_station@T`` (mission seconds)."""
+        try:
+            head, *rest = text.split(":restart@")
+            action, target_at = head.split(":", 1)
+            target, at = target_at.split("@", 1)
+            fault = cls(action, target, float(at), float(rest[0]) if rest else None)
+        except ValueError:
+            raise MissionError("--fault", text, "expected kill:ID@T[:restart@T2] or stop:ground_station@T") from None
+        fault.check(mission, "--fault", text)
+        return fault
+
+    def check(self, mission: Mission, source: str, field_name: str) -> None:
+        if self.action not in ("kill", "stop"):
+            raise MissionError(source, field_name, f"unknown action {self.action!r} (kill or stop)")
+        if self.action == "kill" and self.target not in mission.ids:
+            raise MissionError(source, field_name, f"unknown agent {self.target!r}")
+        if self.action == "kill" and mission.vehicle(self.target).virtual:
+            raise MissionError(source, field_name, f"{self.target!r} is virtual (hosted by the ground station): stop the ground station instead")
+        if self.action == "stop" and self.target != GROUND_STATION:
+            raise MissionError(source, field_name, "only the ground station can be stopped")
+        if self.restart_s is not None and self.restart_s <= self.at_s:
+            raise MissionError(source, field_name, "restart must come after the kill")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    incarnation: int = 0
+    expected_exit: bool = True
+
+    def start(self, extra: list | None = None) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = self.log_path.open("ab")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(self.argv + (extra or []), stdout=log, stderr=subprocess.STDOUT, env=env,
+                                     stdin=subprocess.DEVNULL)
+        log.close()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def signal(self, sig) -> None:
+        if self.alive():
+            self.proc.send_signal(sig)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """SIGINT, then SIGKILL if it has not exited: always by PID."""
+        if not self.alive():
+            return
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=5.0)
+
+
+@dataclass
+class Launch:
+    mission: Mission
+    out_dir: Path
+    speedup: float = 4.0
+    faults: list = field(default_factory=list)
+    agents_per_process: int = 1
+    avoidance: bool | None = None
+    progress: Callable[[float], None] | None = None
+    startup_s: float | None = None  # real seconds between launch and mission time 0
+
+    def run(self) -> dict:
+        mission, out = self.mission, Path(self.out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "parts").mkdir(exist_ok=True)
+        for old in (out / "parts").glob("*"):
+            old.unlink()
+        mission_path = out / "mission.yaml"
+        mission_path.write_text(dump_mission(mission), encoding="utf-8")
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        py = [sys.executable, "-m", "pacekeeper.cli"]
+        common = ["--mission", str(mission_path), "--connect", endpoint, "--run-dir", str(out)]
+        logs = out / "logs"
+        router = Child("router", py + ["router", "--listen", endpoint], logs / "router.log")
+        agents_ids = [v.id for v in mission.vehicles if not v.virtual]
+        groups = [agents_ids[i:i + self.agents_per_process] for i in range(0, len(agents_ids), self.agents_per_process)]
+        agents = [Child("agent-" + "+".join(g), py + ["agent", "--id", ",".join(g)] + common,
+                        logs / f"agent-{'+'.join(g)}.log") for g in groups]
+        n_proc = 2 + len(agents) + (mission.obstacle is not None)
+        startup = self.startup_s if self.startup_s is not None else 3.0 + 0.4 * n_proc
+        children = [router]
+        try:
+            router.start()
+            deadline = time.monotonic() + 20.0
+            while not _port_open(port):
+                if not router.alive() or time.monotonic() > deadline:
+                    raise LaunchError(f"the zenoh router did not start (see {router.log_path})")
+                time.sleep(0.05)
+            epoch = time.monotonic() + startup
+            gs_argv = py + ["ground-station", "--epoch-monotonic", repr(epoch), "--speedup", repr(self.speedup)] + common
+            if self.avoidance is False:
+                gs_argv.append("--no-avoidance")
+            stop_gs = [f for f in self.faults if f.action == "stop"]
+            if stop_gs:
+                gs_argv += ["--stop-at", repr(stop_gs[0].at_s)]
+            gs = Child(GROUND_STATION, gs_argv, logs / "ground_station.log")
+            gs.start()
+            children.append(gs)
+            if mission.obstacle is not None:
+                obstacle = Child("obstacle", py + ["obstacle"] + common, logs / "obstacle.log")
+                obstacle.start()
+                children.append(obstacle)
+            for a in agents:
+                a.start()
+                children.append(a)
+            self._supervise(children, agents, epoch)
+        except KeyboardInterrupt:
+            for c in children:
+                c.signal(signal.SIGINT)
+            raise
+        finally:
+            for c in reversed(children):
+                c.stop()
+        failed = [c.name for c in children if c is not router and c.expected_exit and c.proc.returncode not in (0, None)]
+        summary = merge_run(out, mission, runner="network", extra={
+            "speedup": self.speedup,
+            "process_faults": [f.__dict__ for f in self.faults],
+            "failed_processes": failed,
+        })
+        return summary
+
+    def _supervise(self, children: list, agents: list, epoch: float) -> None:
+        mission = self.mission
+        by_vehicle = {vid: a for a in agents for vid in a.argv[a.argv.index("--id") + 1].split(",")}
+        pending = sorted((f for f in self.faults if f.action == "kill"), key=lambda f: f.at_s)
+        restarts: list = []
+        end_real = epoch + mission.duration_s / self.speedup
+        deadline = end_real + 30.0 + 0.5 * len(children)
+        while True:
+            now = time.monotonic()
+            t_s = (now - epoch) * self.speedup
+            if self.progress is not None:
+                self.progress(min(1.0, max(0.0, t_s / mission.duration_s)))
+            for f in list(pending):
+                if t_s >= f.at_s:
+                    pending.remove(f)
+                    child = by_vehicle[f.target]
+                    if child.alive():
+                        child.expected_exit = False
+                        child.proc.kill()  # a crash: no chance to say goodbye
+                        child.proc.wait(timeout=5.0)
+                    if f.restart_s is not None:
+                        restarts.append((f.restart_s, child))
+            for item in list(restarts):
+                when, child = item
+                if t_s >= when:
+                    restarts.remove(item)
+                    child.incarnation += 1
+                    child.expected_exit = True
+                    child.start(["--rejoin", "--incarnation", str(child.incarnation)])
+            running = [c for c in children if c.name != "router" and c.alive()]
+            if not running and not pending and not restarts and t_s > 0:
+                break
+            if now > deadline:
+                raise LaunchError("the mission did not finish in time: " + ", ".join(c.name for c in running))
+            time.sleep(0.05)

@@ -1,0 +1,60 @@
+"""``pacekeeper obstacle``: the non-cooperative obstacle, moving on its nominal path at its actual
+(secret) pace profile and reporting what a sensor would measure: position and velocity."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from coordination.mission import Mission
+from pacekeeper.link import Transport
+from pacekeeper.runtime import CsvRecorder, MissionClock, fmt
+from pacekeeper.wire import Keys, SensorMsg, encode_sensor
+
+OBSTACLE_COLUMNS = ("k", "t_s", "s_s", "pace_o", "x_m", "y_m", "z_m")
+
+
+class ObstacleSim:
+    """Same kinematics as the single-process simulator: pace rate-limited toward its profile."""
+
+    def __init__(self, mission: Mission):
+        self.ob = mission.obstacle
+        self.dt = mission.dt_s
+        self.s = 0.0
+        self.pace = self.ob.pace.target(0.0)
+
+    def measure(self):
+        pos = self.ob.trajectory.position_enu_m(self.s)[0]
+        vel = self.ob.trajectory.velocity_enu_mps(self.s)[0] * self.pace
+        return pos, vel
+
+    def advance(self, t_s: float) -> None:
+        step_max = self.ob.pace_ddot_max * self.dt
+        self.s += self.pace * self.dt
+        self.pace += float(np.clip(self.ob.pace.target(t_s) - self.pace, -step_max, step_max))
+
+
+def run_obstacle(mission: Mission, transport: Transport, keys: Keys, clock: MissionClock, run_dir: Path | None) -> None:
+    sim = ObstacleSim(mission)
+    rec = CsvRecorder(Path(run_dir) / "parts" / "obstacle.csv", OBSTACLE_COLUMNS) if run_dir else None
+    dt = mission.dt_s
+    k_end = int(round(mission.duration_s / dt))
+    # catch up silently if started late: the obstacle does not wait for anyone
+    k = 0
+    now_k = max(0, math.ceil(clock.now_s() / dt - 1e-9))
+    try:
+        while k <= k_end:
+            if k >= now_k:
+                clock.sleep_until(k * dt)
+            pos, vel = sim.measure()
+            transport.publish(keys.sensor(mission.obstacle.id), encode_sensor(SensorMsg(
+                k, k * dt, tuple(float(x) for x in pos), tuple(float(x) for x in vel))))
+            if rec is not None:
+                rec.add((k, fmt(k * dt), fmt(sim.s), fmt(sim.pace), fmt(pos[0]), fmt(pos[1]), fmt(pos[2])))
+            sim.advance(k * dt)
+            k += 1
+    finally:
+        if rec is not None:
+            rec.close()
