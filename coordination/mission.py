@@ -238,7 +238,8 @@ class Mission:
 
     def neighbours(self, vid: str) -> list[str]:
         out = [b for a, b in self.network.edges if a == vid] + [a for a, b in self.network.edges if b == vid]
-        return sorted(set(out), key=self.ids.index)
+        order = {v: i for i, v in enumerate(self.ids)}
+        return sorted(set(out), key=order.__getitem__)
 
 
 def _trajectory(r: _Reader) -> tr.Trajectory:
@@ -304,6 +305,7 @@ def _link_fault(r: _Reader) -> LinkFault:
 
 def _network(r: _Reader, ids: list[str], seed: int, leaders: list[str]) -> NetworkSpec:
     known = set(ids)
+    order = {v: i for i, v in enumerate(ids)}
 
     def vid(reader: _Reader, key, default=_MISSING):
         value = reader.string(key, default)
@@ -324,8 +326,8 @@ def _network(r: _Reader, ids: list[str], seed: int, leaders: list[str]) -> Netwo
             a, b = vid(holder, "a"), vid(holder, "b")
             if a == b:
                 r.fail(f"edges[{i}]", f"a vehicle cannot be its own neighbour ({a!r})")
-            edges.append(tuple(sorted((a, b), key=ids.index)))
-        edges = sorted(set(edges), key=lambda e: (ids.index(e[0]), ids.index(e[1])))
+            edges.append(tuple(sorted((a, b), key=order.__getitem__)))
+        edges = sorted(set(edges), key=lambda e: (order[e[0]], order[e[1]]))
     else:
         topology = r.string("topology", "all_to_all", choices=TOPOLOGIES)
         hub = vid(r, "hub", leaders[0]) if topology == "star" else None
@@ -450,12 +452,14 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     p.done()
 
     vehicles = []
+    seen_ids: set[str] = set()
     for v in r.items("vehicles"):
         vid = v.string("id")
         if not vid or any(c in vid for c in "/*?$#, "):
             v.fail("id", f"must be a non-empty key-safe name (no '/', '*', '?', '$', '#', ',', space), got {vid!r}")
-        if any(x.id == vid for x in vehicles):
+        if vid in seen_ids:
             v.fail("id", f"duplicate vehicle id {vid!r}")
+        seen_ids.add(vid)
         role = v.string("role", choices=("leader", "follower"))
         virtual = v.boolean("virtual", False)
         m = v.sub("model", {"type": "ideal"})
@@ -481,6 +485,7 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     if not vehicles:
         r.fail("vehicles", "needs at least one vehicle")
     ids = [v.id for v in vehicles]
+    known_ids = set(ids)
     leaders = [v.id for v in vehicles if v.role == "leader"]
     if not leaders:
         r.fail("vehicles", "needs at least one vehicle with role: leader (only leaders know the pace)")
@@ -512,7 +517,7 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     if not isinstance(overrides, dict):
         a.fail("vehicles", "must map vehicle ids to {case, gamma_safe_s}")
     for vid_key, entry in overrides.items():
-        if vid_key not in ids:
+        if vid_key not in known_ids:
             a.fail(f"vehicles.{vid_key}", f"unknown vehicle {vid_key!r}")
         vr = _Reader(entry, a._field(f"vehicles.{vid_key}"), source)
         per_vehicle[str(vid_key)] = _case_and_gamma_safe(vr)
@@ -527,7 +532,7 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     protect = []
     for i in range(len(protect_raw)):
         value = holder.string(str(i))
-        if value not in ids:
+        if value not in known_ids:
             a.fail(f"protect[{i}]", f"unknown vehicle {value!r}")
         protect.append(value)
     a.done()
@@ -540,7 +545,7 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
             item.number("restart_s", gt=at)
         else:
             item.raw("restart_s", None)
-        if action == "kill" and (target not in ids or vehicles[ids.index(target)].virtual):
+        if action == "kill" and (target not in known_ids or vehicles[ids.index(target)].virtual):
             item.fail("target", f"unknown or virtual agent {target!r}")
         if action == "stop" and target != "ground_station":
             item.fail("target", "only the ground_station can be stopped")

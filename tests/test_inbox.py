@@ -1,0 +1,136 @@
+"""Receivers drop, count and never act on invalid traffic; faults are applied per directed link."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from agent.core import AgentCore
+from coordination.faults import FaultSpec, LinkFault, LossSpec
+from coordination.mission import mission_from_dict
+from pacekeeper import wire
+from pacekeeper.inbox import Inbox
+from pacekeeper.link import MemoryBus, MemoryTransport, ZenohOptions, ZenohTransport, _intersects
+from pacekeeper.runtime import wait_for
+
+from .conftest import minimal_mission
+
+KEYS = wire.Keys("pk", "t")
+
+
+def three_vehicle_mission():
+    data = minimal_mission()
+    data["vehicles"].append({"id": "c", "role": "follower", "trajectory": {"type": "hover", "position_m": [9, 9, 0]}})
+    data["network"] = {"edges": [["a", "b"], ["b", "c"]]}
+    return mission_from_dict(data)
+
+
+def bad_traffic():
+    """(key, payload, expected reason) put by an attacker or a broken node toward b's inbox from a."""
+    good = lambda **o: wire.encode_state(wire.StateMsg(**{"id": "a", "seq": 10, "t_s": 0.0, "gamma": 5.0,
+                                                           "gamma_dot": 1.0, "role": "leader", **o}))
+    nan = msgpack.packb({"v": 1, "type": "state", "id": "a", "seq": 11, "t": 0.0, "gamma": math.nan,
+                         "gamma_dot": 1.0, "role": "leader"})
+    return [
+        (KEYS.state("a"), b"\x00\x01garbage\xff", "malformed"),
+        (KEYS.state("a"), msgpack.packb({"v": 99, "type": "state"}), "schema"),
+        (KEYS.state("a"), nan, "non_finite"),
+        (KEYS.state("a"), good(id="zz", seq=12), "unknown_sender"),
+        (KEYS.state("a"), good(id="c", seq=13), "not_neighbour"),
+        (KEYS.state("a"), good(seq=1, gamma=-7.0), "old_seq"),  # after seq 10 was accepted
+        ("pk/t/agent/*/state", good(seq=14, gamma=99.0), "wrong_key"),
+    ]
+
+
+def _exercise(publisher_transport, inbox, core, flush):
+    """Accept one good message, then throw every kind of bad one; the law must not move."""
+    pub = publisher_transport
+    pub.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 10, 0.0, 0.5, 1.0, "leader")))
+    flush(lambda: inbox.counters()["a->b"]["delivered"] >= 0 and inbox.latest(0.0).get("a"))
+    for key, payload, _ in bad_traffic():
+        (pub.put if hasattr(pub, "put") and "*" in key else pub.publish)(key, payload)
+    expected = {}
+    for _, _, reason in bad_traffic():
+        expected[reason] = expected.get(reason, 0) + 1
+    flush(lambda: inbox.counters()["a->b"]["rejected_total"] >= len(bad_traffic()))
+    counters = inbox.counters()["a->b"]
+    assert counters["rejected"] == expected
+    held = inbox.neighbours(0.0, 1.0)["a"]
+    assert held.gamma == 0.5 and held.seq == 10
+    before = core.state.gamma.copy()
+    rec = core.tick(0, 0.0, inbox.neighbours(0.0, 1.0), None)
+    assert rec.gamma == before[0]
+    assert np.all(np.isfinite(core.state.gamma))
+
+
+def test_memory_inbox_rejects_bad_traffic():
+    mission = three_vehicle_mission()
+    bus = MemoryBus()
+    with MemoryTransport(bus) as tb, MemoryTransport(bus) as ta:
+        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 0.0)
+        core = AgentCore(mission, "b")
+        _exercise(ta, inbox, core, lambda pred: pred())
+        inbox.close()
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(60)
+def test_zenoh_inbox_rejects_bad_traffic(zenoh_endpoint):
+    mission = three_vehicle_mission()
+    opts = ZenohOptions(connect=(zenoh_endpoint,))
+    with ZenohTransport(opts) as tb, ZenohTransport(opts) as ta:
+        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 0.0)
+        core = AgentCore(mission, "b")
+        wait_for(lambda: True, 1.0, "nothing")
+        import time
+
+        time.sleep(0.5)  # let the subscription reach the router before the first put
+        _exercise(ta, inbox, core, lambda pred: wait_for(pred, 10.0, "delivery"))
+        inbox.close()
+
+
+def test_fault_injection_on_receive_is_seeded_per_link():
+    mission = three_vehicle_mission()
+    spec = FaultSpec(LinkFault(LossSpec("bernoulli", 0.5)))
+    results = []
+    for _ in range(2):
+        bus = MemoryBus()
+        with MemoryTransport(bus) as tb:
+            inbox = Inbox(tb, KEYS, "b", ["a", "c"], mission.ids, spec, 7, lambda: 0.0)
+            for seq in range(400):
+                for src in ("a", "c"):
+                    tb.publish(KEYS.state(src), wire.encode_state(wire.StateMsg(src, seq, seq * 0.02, 0.0, 1.0, "follower")))
+            c = inbox.counters()
+            results.append((c["a->b"]["dropped"], c["c->b"]["dropped"]))
+            inbox.close()
+    assert results[0] == results[1]
+    assert 150 < results[0][0] < 250 and 150 < results[0][1] < 250
+    # each directed link has its own stream, fixed by the seed and the two names
+    from pacekeeper.inbox import link_rng
+
+    assert not np.array_equal(link_rng(7, "a", "b").random(50), link_rng(7, "c", "b").random(50))
+    assert not np.array_equal(link_rng(7, "a", "b").random(50), link_rng(7, "b", "a").random(50))
+
+
+def test_delay_holds_messages_back():
+    mission = three_vehicle_mission()
+    from coordination.faults import DelaySpec
+
+    spec = FaultSpec(LinkFault(delay=DelaySpec(0.1, 0.0)))
+    bus = MemoryBus()
+    with MemoryTransport(bus) as tb:
+        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, spec, 0, lambda: 0.0)
+        tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 1, 1.0, 3.0, 1.0, "leader")))
+        assert inbox.neighbours(1.05, 1.0) == {}
+        assert inbox.neighbours(1.1, 1.0)["a"].gamma == 3.0
+        inbox.close()
+
+
+def test_key_expression_intersection():
+    assert _intersects("pk/m/agent/*/state", "pk/m/agent/a/state")
+    assert _intersects("pk/m/agent/a/state", "pk/m/agent/*/state")
+    assert _intersects("pk/m/**", "pk/m/agent/a/state")
+    assert not _intersects("pk/m/agent/b/state", "pk/m/agent/a/state")

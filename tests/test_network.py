@@ -1,0 +1,159 @@
+"""The networked fleet as real processes over Zenoh on loopback, against the simulator."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from agent.process import AgentHost
+from coordination.mission import mission_from_dict
+from pacekeeper import wire
+from pacekeeper.link import MemoryBus, MemoryTransport, ZenohOptions, ZenohTransport
+from pacekeeper.runtime import MissionClock, wait_for
+from sim.launcher import Launch, ProcessFault
+from sim.simulator import Options, simulate
+
+from .conftest import minimal_mission
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+
+SPEEDUP = 4.0
+# Stated tolerances between the networked run and the single-process simulator.
+COORD_TOL_S = 0.02
+DIST_TOL_M = 0.05
+PACE_TOL = 0.01
+
+
+def timeseries(run_dir):
+    import csv
+
+    with (run_dir / "timeseries.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    ids = sorted({r["vehicle"] for r in rows})
+    t = np.array(sorted({float(r["t_s"]) for r in rows}))
+    g = {v: np.full(t.size, np.nan) for v in ids}
+    where = {x: i for i, x in enumerate(t)}
+    for r in rows:
+        if r["gamma"]:
+            g[r["vehicle"]][where[float(r["t_s"])]] = float(r["gamma"])
+    return t, g
+
+
+@pytest.mark.timeout(240)
+def test_networked_72_matches_the_simulator(tmp_path, mission_72_data):
+    mission = mission_from_dict(mission_72_data)
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP).run()
+    sim = simulate(mission, Options(baseline=False)).summary
+    assert net["failed_processes"] == []
+    assert net["collision_free"]
+    assert abs(net["max_coordination_error_s"] - sim["max_coordination_error_s"]) < COORD_TOL_S
+    assert net["final_coordination_error_s"] < sim["final_coordination_error_s"] + COORD_TOL_S
+    for vid, d in sim["min_obstacle_distance_m"].items():
+        assert net["min_obstacle_distance_m"][vid] == pytest.approx(d, abs=DIST_TOL_M)
+    assert net["final_pace"] == pytest.approx(sim["final_pace"], abs=PACE_TOL)
+    assert net["pace_tracking_error"] < sim["pace_tracking_error"] + PACE_TOL
+    out = tmp_path / "net"
+    for name in ("mission.yaml", "timeseries.csv", "summary.json", "messages.json", "pace.png", "obstacle_distance.png"):
+        assert (out / name).exists(), name
+    messages = json.loads((out / "messages.json").read_text())
+    assert messages["links"]["robot1->robot2"]["delivered"] > 0.95 * messages["links"]["robot1->robot2"]["sent"]
+    assert messages["totals"]["rejected"] == 0
+
+
+@pytest.mark.timeout(240)
+def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
+    data = mission_72_data
+    data["network"]["faults"] = {
+        "default": {"loss": {"model": "bernoulli", "p": 0.3}, "delay": {"mean_s": 0.1, "jitter_s": 0.02}},
+        "partitions": [{"start_s": 20, "end_s": 25, "groups": [["robot2"]]}],
+    }
+    mission = mission_from_dict(data)
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP).run()
+    assert net["failed_processes"] == []
+    for vid, d in net["min_obstacle_distance_m"].items():
+        assert d >= mission.d_safe_m, vid
+    assert net["messages"]["dropped"] > 0.25 * net["messages"]["sent"]
+    t, g = timeseries(tmp_path / "net")
+    spread = np.nanmax(np.array(list(g.values())), axis=0) - np.nanmin(np.array(list(g.values())), axis=0)
+    assert spread[(t >= 20) & (t < 25)].max() > 0.05  # the partition is felt
+    # recovery: within 10 s of the partition healing, the coordination error is below 0.02 s
+    assert spread[(t >= 35) & (t < 45)].max() < 0.02
+    assert net["final_coordination_error_s"] < 0.02
+
+
+@pytest.mark.timeout(240)
+def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data):
+    mission = mission_from_dict(mission_72_data)
+    fault = ProcessFault.parse("kill:robot2@20:restart@30", mission)
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=[fault]).run()
+    assert net["failed_processes"] == []
+    assert net["collision_free"]
+    t, g = timeseries(tmp_path / "net")
+    down = (t > 21) & (t < 29)
+    assert np.all(np.isnan(g["robot2"][down]))  # really gone
+    others = np.array([g[v] for v in ("leader", "robot1", "robot3")])
+    # they carry on: no worse than the fault-free run's own transient here (0.048 s) plus margin
+    assert np.nanmax(others[:, down].max(axis=0) - others[:, down].min(axis=0)) < 0.08
+    everyone = np.array(list(g.values()))
+    back = (t >= 37) & (t < 80)
+    assert np.all(np.isfinite(g["robot2"][back]))  # rejoined
+    spread = np.nanmax(everyone[:, back], axis=0) - np.nanmin(everyone[:, back], axis=0)
+    assert spread.max() < 0.1 and spread[-1] < 0.01
+    procs = json.loads((tmp_path / "net" / "messages.json").read_text())["processes"]
+    rejoined = [p for p in procs if p.get("incarnation") == 1]
+    # restart at 30 s; a new Python process needs about a real second to import and connect (x4)
+    assert rejoined and 30.0 <= rejoined[0]["rejoined_at_s"]["robot2"] <= 36.0
+    events = [(e["event"], e["who"]) for e in net["fleet_events"]]
+    assert ("left", "robot2") in events and events.count(("joined", "robot2")) == 2
+
+
+def _lockstep(transport_factory, steps=250):
+    """Three agents in one process, stepped tick by tick, each tick's messages delivered before the next."""
+    data = minimal_mission(duration_s=steps * 0.02)
+    data["vehicles"].append({"id": "c", "role": "follower",
+                             "trajectory": {"type": "circle", "radius_m": 1.5, "omega_radps": 0.15, "phase_rad": 1.0}})
+    data["network"] = {"topology": "line",
+                       "faults": {"default": {"loss": {"model": "bernoulli", "p": 0.3}}}}
+    data["pace"] = {"schedule": [{"t_s": 0, "pace": 1.0}, {"t_s": 1.0, "pace": 0.85}]}
+    mission = mission_from_dict(data)
+    keys = wire.Keys("pk", mission.name)
+    now = {"t": 0.0}
+    clock = MissionClock(0.0, 1.0, monotonic=lambda: now["t"], sleep=lambda s: None)
+    with transport_factory() as tr:
+        host = AgentHost(mission, mission.ids, tr, keys, clock, None)
+        time.sleep(0.3 if isinstance(tr, ZenohTransport) else 0)
+        gammas = []
+        expected = {vid: 0 for vid in mission.ids}
+        for k in range(steps):
+            t = k * mission.dt_s
+            now["t"] = t
+            tr.publish(keys.pace, wire.encode_pace(wire.PaceMsg(k, t, mission.pace.target(t), 0.0)))
+            expected = {vid: expected[vid] + 1 for vid in expected}
+
+            def all_in():
+                for vid, inbox in host.inboxes.items():
+                    for name, c in inbox.counters().items():
+                        src = name.split("->")[0]
+                        want = k + 1 if src == "ground_station" else k
+                        if c["received"] < want:
+                            return False
+                return True
+
+            wait_for(all_in, 10.0, "lockstep delivery")
+            host.step(k, t)
+            gammas.append([float(host.cores[v].state.gamma[0]) for v in mission.ids])
+        host.close()
+    return np.array(gammas)
+
+
+@pytest.mark.timeout(120)
+def test_memory_and_zenoh_links_give_the_same_result(zenoh_endpoint):
+    bus = MemoryBus()
+    mem = _lockstep(lambda: MemoryTransport(bus))
+    zen = _lockstep(lambda: ZenohTransport(ZenohOptions(connect=(zenoh_endpoint,))))
+    assert np.array_equal(mem, zen)
+    # not a trivial run: the leader slowed with the pace and the followers are catching up through chi_I
+    assert mem[-1, 0] < 0.98 * 250 * 0.02 and np.ptp(mem[-1]) > 1e-3
