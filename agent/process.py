@@ -101,9 +101,13 @@ class AgentHost:
             out = {"process": "agent", "ids": list(self.cores), "incarnation": self.incarnation,
                    "ticks": self.stats.as_dict(), "links": counters,
                    "rejoined_at_s": {v: c.rejoined_at_s for v, c in self.cores.items()}}
-            ids = "+".join(self.cores)
-            (Path(self.run_dir) / "parts" / f"counters-agent-{ids}-{self.incarnation}.json").write_text(
+            (Path(self.run_dir) / "parts" / f"counters-agent-{process_name(list(self.cores))}-{self.incarnation}.json").write_text(
                 json.dumps(out, indent=1))
+
+
+def process_name(ids: list[str]) -> str:
+    """A short, file-safe name for the agents of one process."""
+    return ids[0] if len(ids) == 1 else f"{ids[0]}-to-{ids[-1]}-x{len(ids)}"
 
 
 def first_tick(now_s: float, dt: float) -> int:

@@ -44,10 +44,14 @@ class GroundStation:
         self.inboxes = {vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
                                    mission.seed, clock.now_s) for vid in self.virtual}
         remote = [v for v in mission.ids if v not in self.cores]
-        # The ground station's own view of every remote agent (no fault injection: it is an
-        # observer, not a link of the law), for the leader's gamma and for staleness reports.
-        self.watch = Inbox(transport, keys, GROUND_STATION, remote, mission.ids, FaultSpec(), mission.seed, clock.now_s)
         self.leader = next(v.id for v in mission.vehicles if v.role == "leader")
+        # The leader's state, if it is a remote agent (no fault injection: the ground station is
+        # an observer here, not a link of the law) ...
+        self.watch = Inbox(transport, keys, GROUND_STATION, [v for v in remote if v == self.leader], mission.ids,
+                           FaultSpec(), mission.seed, clock.now_s)
+        # ... and every remote agent's telemetry (5x rarer than states), for staleness reports.
+        self._last_heard: dict[str, float] = {}
+        self._telemetry_subs = [transport.subscribe(keys.telemetry(v), self._telemetry_handler(v)) for v in remote]
         self.sensor = (LatestValue(transport, keys.sensor(mission.obstacle.id), decode_sensor, "sensor")
                        if mission.obstacle is not None else None)
         self.estimate: ObstacleEstimate | None = None
@@ -77,6 +81,15 @@ class GroundStation:
             self.events.append({"t_s": round(self.clock.now_s(), 3), "event": kind, "who": who})
         log.info("fleet: %s %s", who, kind)
 
+    def _telemetry_handler(self, vid: str):
+        expected = self.keys.telemetry(vid)
+
+        def handler(key: str, payload: bytes) -> None:
+            if key == expected:  # content is not trusted for anything but "it is alive"
+                self._last_heard[vid] = self.clock.now_s()
+
+        return handler
+
     def _on_alive(self, key: str, alive: bool) -> None:
         who = key.rsplit("/", 1)[-1]
         if self._alive_state.get(who) != alive:
@@ -95,8 +108,9 @@ class GroundStation:
         mission = self.mission
         self.announce_epoch()
         states = self.watch.latest(t_s)
-        for vid, msg in states.items():  # staleness reports
-            stale = t_s - msg.t_s > mission.network.freshness_s
+        horizon = mission.network.freshness_s + 5 * mission.dt_s  # telemetry comes every 5 ticks
+        for vid, heard in list(self._last_heard.items()):  # staleness reports
+            stale = t_s - heard > horizon
             if stale and vid not in self._stale:
                 self._stale.add(vid)
                 self._event("stale", vid)
@@ -161,6 +175,8 @@ class GroundStation:
 
     def close(self) -> None:
         self._alive_sub.undeclare()
+        for sub in self._telemetry_subs:
+            sub.undeclare()
         for inbox in [*self.inboxes.values(), self.watch]:
             inbox.close()
         if self.sensor is not None:

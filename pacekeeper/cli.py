@@ -74,10 +74,13 @@ def cmd_check(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """The default mission (paper 7.2) as a networked fleet: router, ground station, obstacle and
+    one agent process per robot on loopback, at a speed-up of 4."""
     args.mission = str(DEFAULT_MISSION)
-    args.set, args.seed, args.no_avoidance, args.no_plots = [], None, False, False
+    args.set, args.seed, args.no_avoidance, args.fault = [], None, False, []
     args.out = args.out or "runs/demo"
-    return cmd_sim(args)
+    args.agents_per_process = 1
+    return cmd_run(args)
 
 
 def _setup_logging(verbose: bool = False) -> None:
@@ -269,8 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("demo", help="run the default mission (paper section 7.2) and write plots")
+    p = sub.add_parser("demo", help="run the default mission (paper section 7.2) as a networked fleet, write plots")
     p.add_argument("--out", help="run directory (default: runs/demo)")
+    p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
     return parser

@@ -51,7 +51,8 @@ class _Channel:
 
     def __init__(self, src: str, dst: str, faults: FaultSpec, seed: int):
         self.src = src
-        self.model = LinkFaultModel([src], [dst], faults, link_rng(seed, src, dst))
+        # no faults declared: skip the model (it would only say "delivered, no delay")
+        self.model = LinkFaultModel([src], [dst], faults, link_rng(seed, src, dst)) if faults.any else None
         self.counters = LinkCounters()
         self.last_seq = -1
         self.pending: list = []  # (due mission time, msg)
@@ -133,6 +134,9 @@ class Inbox:
         if msg.seq <= ch.last_seq:
             return self._reject(ch, "old_seq", f"{msg.seq} <= {ch.last_seq}")
         ch.last_seq = msg.seq
+        if ch.model is None:
+            ch.pending.append((msg.t_s, msg))
+            return
         delivered, delay = ch.model.sample(msg.t_s)
         if not delivered[0]:
             ch.counters.dropped += 1

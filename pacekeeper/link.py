@@ -59,6 +59,7 @@ class MemoryBus:
     """One shared in-process 'network' for several MemoryTransports."""
 
     subs: list = field(default_factory=list)  # (expr, callback)
+    exact: dict = field(default_factory=dict)  # key -> [(expr, callback)], for fast exact delivery
     tokens: dict = field(default_factory=dict)  # key -> count
     watchers: list = field(default_factory=list)
     lock: threading.RLock = field(default_factory=threading.RLock)
@@ -86,7 +87,11 @@ class MemoryTransport:
         if self.closed:
             raise LinkError("transport closed")
         with self.bus.lock:
-            targets = [cb for expr, cb in self.bus.subs if _intersects(expr, key)]
+            if "*" in key:
+                targets = [cb for expr, cb in self.bus.subs if _intersects(expr, key)]
+            else:  # the common case: exact subscribers by dict, patterns by matching
+                targets = [cb for expr, cb in self.bus.exact.get(key, ())]
+                targets += [cb for expr, cb in self.bus.subs if "*" in expr and _intersects(expr, key)]
         for cb in targets:
             cb(key, bytes(payload))
 
@@ -94,7 +99,13 @@ class MemoryTransport:
         entry = (key, callback)
         with self.bus.lock:
             self.bus.subs.append(entry)
-        h = _MemHandle(lambda: self._remove(self.bus.subs, entry))
+            self.bus.exact.setdefault(key, []).append(entry)
+
+        def undo():
+            self._remove(self.bus.subs, entry)
+            self._remove(self.bus.exact.get(key, []), entry)
+
+        h = _MemHandle(undo)
         self._handles.append(h)
         return h
 

@@ -30,7 +30,9 @@ def _f(x: str) -> float:
 
 
 def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network", plots: bool = True,
-              extra: dict | None = None) -> dict:
+              extra: dict | None = None, baseline=None) -> dict:
+    """``baseline``: a simulator result of the same mission without avoidance, for the paper's
+    light-blue line (the networked fleet itself is only flown once)."""
     from sim.simulator import Record, SimResult
 
     out = Path(run_dir)
@@ -136,6 +138,12 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     ob_ok = all(d is None or d >= mission.d_safe_m for d in min_ob.values())
     summary["collision_free"] = bool(ob_ok and (summary["min_separation_m"] is None or min_sep >= mission.d_safe_m))
     summary.update(extra or {})
+    if baseline is not None:
+        summary["without_avoidance"] = {
+            "source": "single-process simulator, same mission, avoidance off",
+            "min_obstacle_distance_m": baseline.summary["min_obstacle_distance_m"],
+            "collision_free": baseline.summary["collision_free"],
+        }
 
     messages = _messages(parts, ids, ticks_by_vehicle)
     (out / "messages.json").write_text(json.dumps(messages, indent=2) + "\n")
@@ -154,7 +162,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     if plots:
         from .plots import plot_run
 
-        plot_run(out, SimResult(mission, ids, roles, virtual, record, summary, conflicts))
+        plot_run(out, SimResult(mission, ids, roles, virtual, record, summary, conflicts, baseline))
     return summary
 
 

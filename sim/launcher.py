@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from agent.process import process_name
 from coordination.mission import Mission, MissionError
 from pacekeeper.merge import merge_run
 from pacekeeper.missionfile import dump_mission
@@ -83,6 +84,7 @@ class Child:
     proc: subprocess.Popen | None = None
     incarnation: int = 0
     expected_exit: bool = True
+    pids: list = field(default_factory=list)  # every process started for this child, restarts included
 
     def start(self, extra: list | None = None) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -90,6 +92,7 @@ class Child:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(self.argv + (extra or []), stdout=log, stderr=subprocess.STDOUT, env=env,
                                      stdin=subprocess.DEVNULL)
+        self.pids.append(self.proc.pid)
         log.close()
 
     def alive(self) -> bool:
@@ -138,8 +141,8 @@ class Launch:
         router = Child("router", py + ["router", "--listen", endpoint], logs / "router.log")
         agents_ids = [v.id for v in mission.vehicles if not v.virtual]
         groups = [agents_ids[i:i + self.agents_per_process] for i in range(0, len(agents_ids), self.agents_per_process)]
-        agents = [Child("agent-" + "+".join(g), py + ["agent", "--id", ",".join(g)] + common,
-                        logs / f"agent-{'+'.join(g)}.log") for g in groups]
+        agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common,
+                        logs / f"agent-{process_name(g)}.log") for g in groups]
         n_proc = 2 + len(agents) + (mission.obstacle is not None)
         startup = self.startup_s if self.startup_s is not None else 3.0 + 0.4 * n_proc
         children = [router]
@@ -176,7 +179,13 @@ class Launch:
             for c in reversed(children):
                 c.stop()
         failed = [c.name for c in children if c is not router and c.expected_exit and c.proc.returncode not in (0, None)]
-        summary = merge_run(out, mission, runner="network", extra={
+        self.pids = [pid for c in children for pid in c.pids]
+        baseline = None
+        if mission.obstacle is not None and mission.avoidance.enabled and self.avoidance is not False:
+            from sim.simulator import Options, simulate
+
+            baseline = simulate(mission, Options(avoidance=False, baseline=False))
+        summary = merge_run(out, mission, runner="network", baseline=baseline, extra={
             "speedup": self.speedup,
             "process_faults": [f.__dict__ for f in self.faults],
             "failed_processes": failed,

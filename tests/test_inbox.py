@@ -134,3 +134,59 @@ def test_key_expression_intersection():
     assert _intersects("pk/m/agent/a/state", "pk/m/agent/*/state")
     assert _intersects("pk/m/**", "pk/m/agent/a/state")
     assert not _intersects("pk/m/agent/b/state", "pk/m/agent/a/state")
+
+
+def test_stale_neighbours_leave_the_sum():
+    mission = three_vehicle_mission()
+    bus = MemoryBus()
+    with MemoryTransport(bus) as tb:
+        inbox = Inbox(tb, KEYS, "b", ["a", "c"], mission.ids, FaultSpec(), 0, lambda: 0.0)
+        tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 1, 1.0, 1.0, 1.0, "leader")))
+        tb.publish(KEYS.state("c"), wire.encode_state(wire.StateMsg("c", 1, 1.4, 1.4, 1.0, "follower")))
+        assert set(inbox.neighbours(1.5, 0.5)) == {"a", "c"}
+        assert set(inbox.neighbours(1.6, 0.5)) == {"c"}  # a's copy is 0.6 s old
+        assert inbox.counters()["a->b"]["stale"] == 1
+        assert set(inbox.latest(5.0)) == {"a", "c"}  # still there for rejoining
+        inbox.close()
+
+
+def test_memory_liveliness():
+    bus = MemoryBus()
+    events = []
+    with MemoryTransport(bus) as ta, MemoryTransport(bus) as tb:
+        tb.watch_alive("pk/t/alive/*", lambda key, alive: events.append((key, alive)))
+        tok = ta.declare_token("pk/t/alive/a")
+        tok.undeclare()
+    assert events == [("pk/t/alive/a", True), ("pk/t/alive/a", False)]
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(60)
+def test_zenoh_config_file_is_honoured(tmp_path, zenoh_endpoint):
+    """--zenoh-config: a user's own JSON5 file (here: client mode, the router's endpoint)."""
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text('{ mode: "client", connect: { endpoints: ["%s"] }, scouting: { multicast: { enabled: false } } }'
+                    % zenoh_endpoint)
+    got = []
+    with ZenohTransport(ZenohOptions(config_file=str(conf))) as a, ZenohTransport(ZenohOptions(config_file=str(conf))) as b:
+        b.subscribe("pk/t/x", lambda key, data: got.append(data))
+        alive = []
+        b.watch_alive("pk/t/alive/*", lambda key, ok: alive.append(ok))
+        import time
+
+        time.sleep(0.5)
+        tok = a.declare_token("pk/t/alive/a")
+        a.publish("pk/t/x", b"hello")
+        wait_for(lambda: got and alive, 10.0, "delivery through the configured router")
+        tok.undeclare()
+        wait_for(lambda: False in alive, 10.0, "the token to go")
+    assert got == [b"hello"]
+
+
+def test_bad_zenoh_config_file_is_a_clear_error(tmp_path):
+    from pacekeeper.link import LinkError
+
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(LinkError, match="cannot read zenoh config"):
+        ZenohOptions(config_file=str(bad)).to_config()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -88,7 +89,12 @@ def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
 def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data):
     mission = mission_from_dict(mission_72_data)
     fault = ProcessFault.parse("kill:robot2@20:restart@30", mission)
-    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=[fault]).run()
+    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=[fault])
+    net = launch.run()
+    assert len(launch.pids) == 7  # router, ground station, obstacle, 3 agents, 1 restart
+    for pid in launch.pids:  # no orphan: every child was waited for
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
     assert net["failed_processes"] == []
     assert net["collision_free"]
     t, g = timeseries(tmp_path / "net")
@@ -157,3 +163,19 @@ def test_memory_and_zenoh_links_give_the_same_result(zenoh_endpoint):
     assert np.array_equal(mem, zen)
     # not a trivial run: the leader slowed with the pace and the followers are catching up through chi_I
     assert mem[-1, 0] < 0.98 * 250 * 0.02 and np.ptp(mem[-1]) > 1e-3
+
+
+@pytest.mark.timeout(240)
+def test_followers_keep_coordinating_when_the_ground_station_stops(tmp_path, mission_72_data):
+    mission_72_data["process_faults"] = [{"action": "stop", "target": "ground_station", "at_s": 50}]
+    mission = mission_from_dict(mission_72_data)
+    faults = [ProcessFault(**f) for f in mission.resolved["process_faults"]]
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=faults).run()
+    assert net["failed_processes"] == []
+    t, g = timeseries(tmp_path / "net")
+    assert np.all(np.isnan(g["leader"][t > 51]))  # the virtual leader went with its station
+    robots = np.array([g[v] for v in ("robot1", "robot2", "robot3")])
+    after = t > 51
+    assert np.all(np.isfinite(robots[:, after]))  # the robots fly on to the end ...
+    assert (robots[:, after].max(axis=0) - robots[:, after].min(axis=0)).max() < 0.05  # ... coordinated
+    assert ("stopped", "ground_station") in [(e["event"], e["who"]) for e in net["fleet_events"]]

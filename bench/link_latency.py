@@ -1,0 +1,169 @@
+"""One-way gamma latency through the project's link, beside bare zenoh-python and raw UDP.
+
+All three in one process on loopback, so send and receive share one clock:
+- project: ZenohTransport.publish(encode_state) -> router -> ZenohTransport subscriber ->
+  the inbox's handler (key check, decode, validation, seq, fault model);
+- zenoh: a bare zenoh-python publisher and subscriber exchanging the same bytes via the router;
+- udp: a datagram socket pair.
+Prints median and p99 and writes bench/results/link_latency.json.
+
+    python3 bench/link_latency.py [--messages 3000] [--rate-hz 500]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from coordination.faults import FaultSpec  # noqa: E402
+from pacekeeper import wire  # noqa: E402
+from pacekeeper.inbox import Inbox  # noqa: E402
+from pacekeeper.link import ZenohOptions, ZenohTransport  # noqa: E402
+from sim.launcher import free_port  # noqa: E402
+
+KEYS = wire.Keys("pk", "bench")
+
+
+def payload(seq: int) -> bytes:
+    return wire.encode_state(wire.StateMsg("a", seq, seq * 0.02, seq * 0.02, 1.0, "leader"))
+
+
+def drive(send, received: dict, n: int, rate_hz: float, warmup: int) -> np.ndarray:
+    sent = {}
+    period = 1.0 / rate_hz
+    t_next = time.perf_counter()
+    for seq in range(n + warmup):
+        wait = t_next - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)  # sleep, not spin: a spinning sender would starve the receiving threads of the GIL
+        sent[seq] = time.perf_counter()
+        send(seq)
+        t_next += period
+    deadline = time.monotonic() + 5.0
+    while len(received) < n + warmup and time.monotonic() < deadline:
+        time.sleep(0.01)
+    lat = [received[s] - sent[s] for s in range(warmup, n + warmup) if s in received]
+    return np.array(lat) * 1e6
+
+
+def bench_project(endpoint: str, n: int, rate: float, warmup: int) -> np.ndarray:
+    received = {}
+    with ZenohTransport(ZenohOptions(connect=(endpoint,))) as rx, ZenohTransport(ZenohOptions(connect=(endpoint,))) as tx:
+        inbox = Inbox.__new__(Inbox)  # the inbox's receive path, without its own subscription
+        Inbox.__init__(inbox, rx, KEYS, "b", [], ["a", "b"], FaultSpec(), 0, lambda: 0.0)
+        from pacekeeper.inbox import _Channel
+
+        inbox.channels["a"] = _Channel("a", "b", FaultSpec(), 0)
+        handler = inbox._state_handler("a")
+
+        def on(key, data):
+            handler(key, data)
+            received[inbox.channels["a"].last_seq] = time.perf_counter()
+
+        rx.subscribe(KEYS.state("a"), on)
+        time.sleep(0.5)
+        lat = drive(lambda s: tx.publish(KEYS.state("a"), payload(s)), received, n, rate, warmup)
+        inbox.close()
+    return lat
+
+
+def bench_zenoh(endpoint: str, n: int, rate: float, warmup: int) -> np.ndarray:
+    import zenoh
+
+    received = {}
+    conf = ZenohOptions(connect=(endpoint,)).to_config
+    with zenoh.open(conf()) as rx, zenoh.open(conf()) as tx:
+        def on(sample):
+            data = sample.payload.to_bytes()
+            received[int.from_bytes(data[-4:], "big")] = time.perf_counter()
+
+        sub = rx.declare_subscriber("bench/raw", on)
+        pub = tx.declare_publisher("bench/raw")
+        time.sleep(0.5)
+        size = len(payload(0))
+        lat = drive(lambda s: pub.put(bytes(size - 4) + s.to_bytes(4, "big")), received, n, rate, warmup)
+        pub.undeclare()
+        sub.undeclare()
+    return lat
+
+
+def bench_udp(n: int, rate: float, warmup: int) -> np.ndarray:
+    received = {}
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.5)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    addr = rx.getsockname()
+    stop = threading.Event()
+
+    def loop():
+        while not stop.is_set():
+            try:
+                data = rx.recv(2048)
+            except socket.timeout:
+                continue
+            received[int.from_bytes(data[-4:], "big")] = time.perf_counter()
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    size = len(payload(0))
+    try:
+        lat = drive(lambda s: tx.sendto(bytes(size - 4) + s.to_bytes(4, "big"), addr), received, n, rate, warmup)
+    finally:
+        stop.set()
+        th.join(timeout=2)
+        rx.close()
+        tx.close()
+    return lat
+
+
+def stats(lat: np.ndarray) -> dict:
+    return {"count": int(lat.size), "median_us": float(np.median(lat)), "p99_us": float(np.percentile(lat, 99)),
+            "mean_us": float(lat.mean())}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--messages", type=int, default=3000)
+    parser.add_argument("--rate-hz", type=float, default=500.0)
+    parser.add_argument("--rounds", type=int, default=4)
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "link_latency.json"))
+    args = parser.parse_args(argv)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    warmup = 200
+    pooled = {"project_link": [], "bare_zenoh": [], "raw_udp": []}
+    per_round = max(1, args.messages // args.rounds)
+    with ZenohTransport(ZenohOptions(listen=(endpoint,), mode="router")):
+        # rounds in alternating order, pooled: neither path always gets the warm router
+        for r in range(args.rounds):
+            order = ["project_link", "bare_zenoh"] if r % 2 == 0 else ["bare_zenoh", "project_link"]
+            for name in order:
+                fn = bench_project if name == "project_link" else bench_zenoh
+                pooled[name].append(fn(endpoint, per_round, args.rate_hz, warmup))
+    for _ in range(args.rounds):
+        pooled["raw_udp"].append(bench_udp(per_round, args.rate_hz, warmup))
+    results = {name: stats(np.concatenate(parts)) for name, parts in pooled.items()}
+    ratio = results["project_link"]["median_us"] / results["bare_zenoh"]["median_us"]
+    for name, r in results.items():
+        print(f"{name:>13}: median {r['median_us']:8.1f} us   p99 {r['p99_us']:8.1f} us   ({r['count']} messages)")
+    print(f"project link / bare zenoh (median): {ratio:.2f}x (target <= 1.5x)")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"benchmark": "link_latency", "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                               "messages": args.messages, "rounds": args.rounds, "rate_hz": args.rate_hz, "payload_bytes": len(payload(0)),
+                               "results": results, "project_over_zenoh_median": ratio}, indent=2) + "\n")
+    print(f"written {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
