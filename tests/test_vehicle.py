@@ -1,0 +1,265 @@
+"""The MAVLink vehicle over real UDP sockets, driven with pymavlink."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from sim.mavpeer import MavPeer
+from sim.vehicle import Autopilot, Limits, VehicleServer, mavlink
+
+pytestmark = [pytest.mark.mavlink, pytest.mark.timeout(60)]
+
+SYS = 3
+GUIDED_COPTER, GUIDED_ROVER = 4, 15
+CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+POS_ONLY = 0b110111111000
+VEL_ONLY = 0b110111000111
+POS_VEL = 0b110111000000
+
+
+class Running:
+    def __init__(self, model="multirotor", signing_key=None, timeout_s=1.0, speedup=1.0):
+        self.ap = Autopilot(SYS, model, Limits(2.0, 2.0, 2.84), 47.397742, 8.545594, 488.0,
+                            setpoint_timeout_s=timeout_s)
+        self.srv = VehicleServer(self.ap, 0, 0, signing_key=signing_key, speedup=speedup)
+        self.thread = threading.Thread(target=self.srv.serve, daemon=True)
+        self.thread.start()
+
+    def peer(self, gcs=False, **kw) -> MavPeer:
+        p = MavPeer("127.0.0.1", self.srv.gcs_port if gcs else self.srv.port, **kw)
+        p.send(p.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        return p
+
+    def close(self):
+        self.srv.stop()
+        self.thread.join(timeout=5)
+        self.srv.close()
+
+
+@pytest.fixture
+def vehicle():
+    v = Running()
+    yield v
+    v.close()
+
+
+@pytest.fixture
+def rover():
+    v = Running("ground")
+    yield v
+    v.close()
+
+
+def guided_armed(p, take_off=True):
+    assert p.command(SYS, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER).result == mavlink.MAV_RESULT_ACCEPTED
+    assert p.command(SYS, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
+    if take_off:
+        assert p.command(SYS, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0).result == mavlink.MAV_RESULT_ACCEPTED
+
+
+def stream_setpoints(p, seconds, mask, pos=(0, 0, 0), vel=(0, 0, 0), acc=(0, 0, 0), frame=mavlink.MAV_FRAME_LOCAL_NED,
+                     target=SYS, rate_hz=20):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        p.send(p.mav.set_position_target_local_ned_encode(0, target, 1, frame, mask, *pos, *vel, *acc, 0, 0))
+        time.sleep(1 / rate_hz)
+
+
+def test_heartbeat_is_honest(vehicle):
+    with vehicle.peer() as p:
+        hb = p.wait_for("HEARTBEAT")
+        assert hb.get_srcSystem() == SYS and hb.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+        assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        assert hb.base_mode == CUSTOM and hb.custom_mode == 0 and hb.system_status == mavlink.MAV_STATE_STANDBY
+        assert hb.mavlink_version == 3 and hb.get_msgbuf()[0] == mavlink.PROTOCOL_MARKER_V2
+        guided_armed(p, take_off=False)
+        hb = p.latest("HEARTBEAT", 3)
+        assert hb.custom_mode == GUIDED_COPTER and hb.system_status == mavlink.MAV_STATE_ACTIVE
+        assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and hb.base_mode & mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+
+
+def test_rover_heartbeat_and_gcs_endpoint(rover):
+    with rover.peer(gcs=True) as g:
+        hb = g.wait_for("HEARTBEAT")
+        assert hb.type == mavlink.MAV_TYPE_GROUND_ROVER and hb.custom_mode == 0
+        assert g.command(SYS, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0).result == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_arming_and_mode_rules(vehicle):
+    with vehicle.peer() as p:
+        R = mavlink
+        assert p.command(SYS, R.MAV_CMD_DO_SET_MODE, CUSTOM, 9).result == R.MAV_RESULT_ACCEPTED  # LAND
+        assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == R.MAV_RESULT_DENIED  # not in LAND
+        assert p.command(SYS, R.MAV_CMD_DO_SET_MODE, CUSTOM, 99).result == R.MAV_RESULT_DENIED  # no such mode
+        assert p.command(SYS, R.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER).result == R.MAV_RESULT_ACCEPTED
+        assert p.command(SYS, R.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0).result == R.MAV_RESULT_DENIED  # disarmed
+        assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == R.MAV_RESULT_ACCEPTED
+        assert p.command(SYS, R.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0).result == R.MAV_RESULT_ACCEPTED
+        time.sleep(1.0)
+        assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == R.MAV_RESULT_DENIED  # flying
+        assert p.command(SYS, R.MAV_CMD_DO_FLIGHTTERMINATION, 1).result == R.MAV_RESULT_UNSUPPORTED
+        assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196).result == R.MAV_RESULT_ACCEPTED  # forced
+
+
+@pytest.mark.parametrize("mask,kwargs,check", [
+    (POS_ONLY, {"pos": (1.0, -1.0, -1.0)}, lambda lp: math.dist((lp.x, lp.y, lp.z), (1, -1, -1)) < 0.1),
+    (VEL_ONLY, {"vel": (0.5, 0.0, 0.0)}, lambda lp: abs(lp.vx - 0.5) < 0.05 and abs(lp.vy) < 0.05),
+    (POS_VEL, {"pos": (0.5, 0.5, -1.0), "vel": (0.0, 0.0, 0.0)},
+     lambda lp: math.dist((lp.x, lp.y, lp.z), (0.5, 0.5, -1)) < 0.1),
+])
+def test_setpoints_follow_the_type_mask(vehicle, mask, kwargs, check):
+    with vehicle.peer() as p:
+        guided_armed(p)
+        stream_setpoints(p, 5.0, mask, **kwargs)
+        assert check(p.latest("LOCAL_POSITION_NED")), p.latest("LOCAL_POSITION_NED")
+
+
+def test_offset_frame_and_unsupported_frame(vehicle):
+    with vehicle.peer() as p:
+        guided_armed(p)
+        stream_setpoints(p, 3.0, POS_ONLY, pos=(0, 0, -1.0))
+        start = np.array(vehicle.ap.dyn.pos)
+        p.send(p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_LOCAL_OFFSET_NED, POS_ONLY,
+                                                          1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+        time.sleep(0.2)
+        assert vehicle.ap.setpoint.pos_ned_m[0] == pytest.approx(start[0] + 1.0, abs=0.05)
+        before = vehicle.ap.counters.bad_setpoint
+        p.send(p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_BODY_FRD, POS_ONLY,
+                                                          5, 5, 5, 0, 0, 0, 0, 0, 0, 0, 0))
+        time.sleep(0.2)
+        assert vehicle.ap.counters.bad_setpoint == before + 1
+
+
+def test_ground_robot_respects_its_limits(rover):
+    with rover.peer() as p:
+        assert p.command(SYS, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_ROVER).result == mavlink.MAV_RESULT_ACCEPTED
+        assert p.command(SYS, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
+        speeds, yaw_rates = [], []
+        end = time.monotonic() + 4.0
+        while time.monotonic() < end:
+            p.send(p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_ONLY,
+                                                              -5.0, 5.0, -3.0, 0, 0, 0, 0, 0, 0, 0, 0))
+            for m in p.poll(0.05):
+                if m.get_type() == "LOCAL_POSITION_NED":
+                    speeds.append(math.hypot(m.vx, m.vy))
+                    assert m.z == 0.0  # a ground robot ignores altitude
+                if m.get_type() == "ATTITUDE":
+                    yaw_rates.append(abs(m.yawspeed))
+        assert max(speeds) <= 2.0 + 1e-6 and max(speeds) > 0.5
+        assert max(yaw_rates) <= 2.84 + 1e-6 and max(yaw_rates) > 0.5  # it had to turn around
+
+
+def test_stream_rates_and_request_message(vehicle):
+    with vehicle.peer() as p:
+        R = mavlink
+        ack = p.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000)
+        assert ack.result == R.MAV_RESULT_ACCEPTED
+        p.poll(0.2)
+        p.inbox.clear()
+        got = [m for m in p.poll(2.0) if m.get_type() == "LOCAL_POSITION_NED"]
+        assert 80 <= len(got) <= 110  # 50 Hz for 2 s
+        assert p.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1).result == 0
+        p.poll(0.2)
+        p.inbox.clear()
+        assert not [m for m in p.poll(1.0) if m.get_type() == "LOCAL_POSITION_NED"]
+        assert p.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 1e5).result == \
+            R.MAV_RESULT_UNSUPPORTED
+        assert p.command(SYS, R.MAV_CMD_REQUEST_MESSAGE, R.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == R.MAV_RESULT_ACCEPTED
+        av = p.wait_for("AUTOPILOT_VERSION")
+        assert av.capabilities & R.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        gp = p.wait_for("GLOBAL_POSITION_INT")
+        assert gp.lat == pytest.approx(473977420, abs=10) and gp.alt == pytest.approx(488000, abs=10)
+
+
+def test_parameters(vehicle):
+    with vehicle.peer() as p:
+        p.send(p.mav.param_request_list_encode(SYS, 1))
+        values = {}
+        end = time.monotonic() + 3
+        while time.monotonic() < end and len(values) < len(vehicle.ap.params):
+            m = p.wait_for("PARAM_VALUE", 1.0)
+            if m is not None:
+                values[m.param_id] = (m.param_value, m.param_count, m.param_index)
+        assert set(values) == set(vehicle.ap.params)
+        assert all(c == len(vehicle.ap.params) for _, c, _ in values.values())
+        p.send(p.mav.param_request_read_encode(SYS, 1, b"PK_MAX_SPEED", -1))
+        assert p.wait_for("PARAM_VALUE", 2, lambda m: m.param_id == "PK_MAX_SPEED").param_value == pytest.approx(2.0)
+        p.send(p.mav.param_set_encode(SYS, 1, b"PK_MAX_SPEED", 0.5, mavlink.MAV_PARAM_TYPE_REAL32))
+        assert p.wait_for("PARAM_VALUE", 2, lambda m: m.param_id == "PK_MAX_SPEED").param_value == pytest.approx(0.5)
+        p.send(p.mav.param_set_encode(SYS, 1, b"PK_MAX_SPEED", -4.0, mavlink.MAV_PARAM_TYPE_REAL32))  # refused
+        assert p.wait_for("PARAM_VALUE", 2, lambda m: m.param_id == "PK_MAX_SPEED").param_value == pytest.approx(0.5)
+        guided_armed(p)
+        stream_setpoints(p, 2.0, VEL_ONLY, vel=(3.0, 0, 0))
+        assert math.hypot(*vehicle.ap.dyn.vel[:2]) <= 0.5 + 1e-9  # the new limit applies
+
+
+def test_failsafe_on_lost_setpoints_and_resumption(vehicle):
+    with vehicle.peer() as p:
+        guided_armed(p)
+        stream_setpoints(p, 1.5, VEL_ONLY, vel=(0.5, 0, 0))
+        time.sleep(1.6)  # silence for longer than PK_SP_TIMEOUT = 1 s
+        assert p.wait_for("STATUSTEXT", 3, lambda m: "Failsafe" in m.text)  # it says so ...
+        hb = p.latest("HEARTBEAT", 3)
+        assert hb.custom_mode == 17 and hb.system_status == mavlink.MAV_STATE_CRITICAL  # ... and in BRAKE
+        time.sleep(1.0)
+        assert np.linalg.norm(vehicle.ap.dyn.vel) < 0.05  # braked and holding
+        stream_setpoints(p, 0.5, VEL_ONLY, vel=(0.5, 0, 0))
+        assert vehicle.ap.mode == "BRAKE" and np.linalg.norm(vehicle.ap.dyn.vel) < 0.05  # setpoints alone do not resume
+        assert p.command(SYS, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER).result == mavlink.MAV_RESULT_ACCEPTED
+        stream_setpoints(p, 2.0, VEL_ONLY, vel=(0.5, 0, 0))
+        assert vehicle.ap.dyn.vel[0] == pytest.approx(0.5, abs=0.05)
+        assert p.latest("HEARTBEAT", 3).system_status == mavlink.MAV_STATE_ACTIVE
+
+
+def test_signing_accepts_only_correctly_signed_commands():
+    key = bytes(range(32))
+    v = Running(signing_key=key)
+    try:
+        with v.peer() as unsigned, v.peer(signing_key=b"\x01" * 32) as wrong, v.peer(signing_key=key) as good:
+            R = mavlink
+            assert unsigned.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=1.0) is None
+            assert wrong.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=1.0) is None
+            assert not v.ap.armed and v.ap.counters.bad_signature >= 2
+            # a forged packet with a far-future timestamp must not lock out the genuine sender
+            forger = MavPeer("127.0.0.1", v.srv.port, sysid=255, compid=190, signing_key=b"\x02" * 32)
+            forger.mav.signing.timestamp = good.mav.signing.timestamp + 10**12
+            forger.mav.signing.link_id = good.mav.signing.link_id
+            forger.send(forger.mav.command_long_encode(SYS, 1, R.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+            forger.close()
+            time.sleep(0.2)
+            ack = good.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            assert ack is not None and ack.result == R.MAV_RESULT_ACCEPTED and v.ap.armed
+            assert ack.get_signed() if hasattr(ack, "get_signed") else True
+    finally:
+        v.close()
+
+
+def test_bad_input_is_counted_and_never_moves_the_vehicle(vehicle):
+    from pymavlink.dialects.v20 import storm32
+
+    with vehicle.peer() as p:
+        guided_armed(p, take_off=False)
+        stream_setpoints(p, 0.5, POS_ONLY, pos=(0, 0, 0))
+        c = vehicle.ap.counters
+        start = np.array(vehicle.ap.dyn.pos)
+        p.send_raw(b"\xfd\xff\x00garbage" * 3)
+        good = p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_ONLY,
+                                                         5, 5, -5, 0, 0, 0, 0, 0, 0, 0, 0).pack(p.mav)
+        p.send_raw(good[:-2] + bytes([good[-2] ^ 0xFF, good[-1]]))  # bad CRC
+        other = storm32.MAVLink(None, srcSystem=255, srcComponent=190)  # a message id the vehicle does not know
+        p.send_raw(other.storm32_gimbal_manager_status_encode(0, 0, 0, 0, 0).pack(other))
+        for bad in ((math.nan, 0, -1), (1e9, 0, -1)):
+            p.send(p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_ONLY,
+                                                              *bad, 0, 0, 0, 0, 0, 0, 0, 0))
+        p.send(p.mav.set_position_target_local_ned_encode(0, SYS + 1, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_ONLY,
+                                                          5, 5, -5, 0, 0, 0, 0, 0, 0, 0, 0))  # someone else's
+        time.sleep(0.5)
+        assert c.bad_data >= 2 and c.unknown_id == 1 and c.bad_setpoint == 2 and c.wrong_target == 1
+        assert np.linalg.norm(vehicle.ap.dyn.pos - start) < 0.05
+        assert vehicle.thread.is_alive()
+        assert p.command(SYS, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HEARTBEAT).result == 0  # still serving
