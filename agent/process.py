@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import time
 from pathlib import Path
 
 from coordination.mission import Mission
@@ -31,8 +32,9 @@ class AgentHost:
     """Agents of one process: their cores, inboxes, tokens and records over one transport."""
 
     def __init__(self, mission: Mission, ids: list[str], transport: Transport, keys: Keys, clock: MissionClock,
-                 run_dir: Path | None, *, rejoin: bool = False, incarnation: int = 0):
+                 run_dir: Path | None, *, rejoin: bool = False, incarnation: int = 0, vehicles: dict | None = None):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
+        self.vehicles = vehicles or {}  # vid -> VehicleClient: command real vehicles over MAVLink
         self.cores = {vid: AgentCore(mission, vid, rejoin=rejoin) for vid in ids}
         self.inboxes = {
             vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
@@ -62,6 +64,13 @@ class AgentHost:
                 if msg is not None and t_s - msg.t_s <= pace_stale_s(mission):
                     pace_target = msg.pace
             rec = core.tick(k, t_s, inbox.neighbours(t_s, mission.network.freshness_s), pace_target)
+            vc = self.vehicles.get(vid)
+            if vc is not None:
+                vc.poll()
+                if vc.pos_enu_m is not None:  # the record is what the vehicle reports, not the plan
+                    rec.pos_enu_m = vc.pos_enu_m[None, :].copy()
+                    rec.vel_enu_mps = vc.vel_enu_mps[None, :].copy()
+                vc.send_setpoint(*core.setpoint())
             # publish the state just computed, stamped with the time it is the state of (t + dt):
             # a neighbour reading it on its next tick sees no age, as in the simulator
             self.transport.publish(self.keys.state(vid), encode_state(StateMsg(
@@ -79,7 +88,17 @@ class AgentHost:
                                          fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh,
                                          int(rec.pace_stale)))
 
+    def hold_until_start(self) -> None:
+        """Before mission time 0, keep the vehicles' setpoint streams alive (their failsafe would
+        otherwise brake them) at the start of their paths."""
+        while self.vehicles and self.clock.now_s() < -self.mission.dt_s:
+            for vid, vc in self.vehicles.items():
+                vc.poll()
+                vc.send_setpoint(*self.cores[vid].setpoint())
+            time.sleep(0.05)
+
     def run(self, k_end: int) -> None:
+        self.hold_until_start()
         dt = self.mission.dt_s
         k = first_tick(self.clock.now_s(), dt)
         while k <= k_end:
@@ -94,6 +113,8 @@ class AgentHost:
             tok.undeclare()
         for r in self.recorders.values():
             r.close()
+        for vc in self.vehicles.values():
+            vc.close()
         if self.run_dir is not None:
             counters = {}
             for inbox in self.inboxes.values():
@@ -123,13 +144,30 @@ def wait_for_epoch(transport: Transport, keys: Keys, timeout_s: float = EPOCH_TI
         epoch.close()
 
 
+def connect_vehicles(mission: Mission, endpoints: dict) -> dict:
+    """Connect to and prepare each vehicle (mode, arm, take-off) before the mission starts."""
+    from .vehicle_client import VehicleClient
+
+    clients = {}
+    for vid, (host, port) in endpoints.items():
+        vc = VehicleClient(host, port)
+        info = vc.connect()
+        start = mission.vehicle(vid).trajectory.position_enu_m(mission.vehicle(vid).gamma0_s)[0]
+        vc.prepare(start, take_off_alt_m=float(start[2]))
+        log.info("%s: vehicle sysid %d (type %d, autopilot %d) ready", vid, info.sysid, info.mav_type, info.autopilot)
+        clients[vid] = vc
+    return clients
+
+
 def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Keys, run_dir: Path | None,
-               *, rejoin: bool = False, incarnation: int = 0) -> dict:
+               *, rejoin: bool = False, incarnation: int = 0, vehicle_endpoints: dict | None = None) -> dict:
+    vehicles = connect_vehicles(mission, vehicle_endpoints or {})
     ep = wait_for_epoch(transport, keys)
     clock = MissionClock(ep.epoch_monotonic_s, ep.speedup)
     if clock.now_s() > LATE_START_S:
         rejoin = True  # the fleet is already flying: starting from gamma(0) would drag it back
-    host = AgentHost(mission, ids, transport, keys, clock, run_dir, rejoin=rejoin, incarnation=incarnation)
+    host = AgentHost(mission, ids, transport, keys, clock, run_dir, rejoin=rejoin, incarnation=incarnation,
+                     vehicles=vehicles)
     try:
         host.run(int(round(mission.duration_s / mission.dt_s)))
     finally:

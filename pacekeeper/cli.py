@@ -127,10 +127,17 @@ def cmd_agent(args) -> int:
     for vid in ids:
         if vid not in mission.ids:
             raise MissionError(args.mission, "--id", f"unknown vehicle {vid!r}")
+    endpoints = {}
+    for spec in args.vehicle:
+        vid, _, addr = spec.partition("=")
+        host, _, port = addr.rpartition(":")
+        if vid not in ids or not port.isdigit():
+            raise MissionError("--vehicle", spec, "expected ID=HOST:PORT for one of this process's --id")
+        endpoints[vid] = (host or "127.0.0.1", int(port))
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         try:
             stats = run_agents(mission, ids, transport, _keys(args, mission), Path(args.run_dir) if args.run_dir else None,
-                               rejoin=args.rejoin, incarnation=args.incarnation)
+                               rejoin=args.rejoin, incarnation=args.incarnation, vehicle_endpoints=endpoints)
         except KeyboardInterrupt:
             return 130
     print(f"agents {','.join(ids)} done: {stats}", flush=True)
@@ -183,6 +190,30 @@ def cmd_obstacle(args) -> int:
     return 0
 
 
+def cmd_vehicle(args) -> int:
+    from pacekeeper.missionfile import load_mission
+    from pacekeeper.runtime import install_stop_signals
+    from sim.vehicle import port_for, vehicle_from_mission
+
+    install_stop_signals()
+    mission = load_mission(args.mission, args.set)
+    if args.id not in mission.ids:
+        raise MissionError(args.mission, "--id", f"unknown vehicle {args.id!r}")
+    index = mission.ids.index(args.id)
+    server = vehicle_from_mission(mission, args.id, args.port if args.port is not None else port_for(index),
+                                  args.gcs_port if args.gcs_port is not None else port_for(index, gcs=True),
+                                  speedup=args.speedup)
+    print(f"vehicle {args.id}: sysid {server.ap.sysid}, {server.ap.model}, UDP {server.port} (companion), "
+          f"{server.gcs_port} (GCS)", flush=True)
+    try:
+        server.serve()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    return 0
+
+
 def cmd_run(args) -> int:
     from pacekeeper.missionfile import load_mission
     from pacekeeper.output import format_summary
@@ -194,7 +225,8 @@ def cmd_run(args) -> int:
     out = Path(args.out or _default_out(mission.name, "run"))
     progress = None if args.quiet else Progress(f"run {mission.name} x{args.speedup:g}")
     summary = Launch(mission, out, speedup=args.speedup, faults=faults, agents_per_process=args.agents_per_process,
-                     avoidance=False if args.no_avoidance else None, progress=progress).run()
+                     avoidance=False if args.no_avoidance else None, progress=progress,
+                     mavlink=getattr(args, "mavlink", False)).run()
     print(format_summary(summary))
     print(f"run directory: {out}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/)")
     return 0 if not summary.get("failed_processes") else 1
@@ -239,7 +271,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", required=True, help="vehicle id, or several separated by commas")
     p.add_argument("--rejoin", action="store_true", help="take up gamma from the neighbours (after a restart)")
     p.add_argument("--incarnation", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--vehicle", action="append", default=[], metavar="ID=HOST:PORT",
+                   help="command this vehicle over MAVLink 2 (UDP), e.g. robot1=127.0.0.1:14560")
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("vehicle", help="a simulated MAVLink 2 vehicle (SITL-like) for one mission vehicle")
+    p.add_argument("--mission", required=True)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--id", required=True)
+    p.add_argument("--port", type=int, help="companion endpoint (default 14560 + 10 * index)")
+    p.add_argument("--gcs-port", type=int, help="GCS endpoint (default 14561 + 10 * index)")
+    p.add_argument("--speedup", type=float, default=1.0)
+    p.set_defaults(func=cmd_vehicle)
 
     p = sub.add_parser("ground-station", help="the virtual leader: epoch, obstacle sensing, avoidance, pace")
     process_args(p)
@@ -267,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="process fault: kill:ID@T[:restart@T2] or stop:ground_station@T (mission seconds)")
     p.add_argument("--agents-per-process", type=int, default=1)
+    p.add_argument("--mavlink", action="store_true",
+                   help="one simulated MAVLink vehicle per vehicle; the agents command them over MAVLink 2")
     p.add_argument("--no-avoidance", action="store_true")
     p.add_argument("--seed", type=int)
     p.add_argument("--quiet", action="store_true")

@@ -124,6 +124,7 @@ class Launch:
     avoidance: bool | None = None
     progress: Callable[[float], None] | None = None
     startup_s: float | None = None  # real seconds between launch and mission time 0
+    mavlink: bool = False  # simulated MAVLink vehicles, commanded by the agents over MAVLink 2
 
     def run(self) -> dict:
         mission, out = self.mission, Path(self.out_dir)
@@ -141,9 +142,19 @@ class Launch:
         router = Child("router", py + ["router", "--listen", endpoint], logs / "router.log")
         agents_ids = [v.id for v in mission.vehicles if not v.virtual]
         groups = [agents_ids[i:i + self.agents_per_process] for i in range(0, len(agents_ids), self.agents_per_process)]
-        agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common,
+        vehicles, vehicle_args = [], {}
+        if self.mavlink:
+            for vid in agents_ids:
+                v_port, gcs = free_port(), free_port()
+                vehicles.append(Child(f"vehicle-{vid}", py + ["vehicle", "--mission", str(mission_path), "--id", vid,
+                                                              "--port", str(v_port), "--gcs-port", str(gcs),
+                                                              "--speedup", repr(self.speedup)],
+                                      logs / f"vehicle-{vid}.log"))
+                vehicle_args[vid] = ["--vehicle", f"{vid}=127.0.0.1:{v_port}"]
+        agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common
+                        + [a for vid in g for a in vehicle_args.get(vid, [])],
                         logs / f"agent-{process_name(g)}.log") for g in groups]
-        n_proc = 2 + len(agents) + (mission.obstacle is not None)
+        n_proc = 2 + len(agents) + len(vehicles) + (mission.obstacle is not None)
         startup = self.startup_s if self.startup_s is not None else 3.0 + 0.4 * n_proc
         children = [router]
         try:
@@ -167,6 +178,9 @@ class Launch:
                 obstacle = Child("obstacle", py + ["obstacle"] + common, logs / "obstacle.log")
                 obstacle.start()
                 children.append(obstacle)
+            for v in vehicles:
+                v.start()
+                children.append(v)
             for a in agents:
                 a.start()
                 children.append(a)
@@ -221,7 +235,7 @@ class Launch:
                     child.incarnation += 1
                     child.expected_exit = True
                     child.start(["--rejoin", "--incarnation", str(child.incarnation)])
-            running = [c for c in children if c.name != "router" and c.alive()]
+            running = [c for c in children if c.name != "router" and not c.name.startswith("vehicle-") and c.alive()]
             if not running and not pending and not restarts and t_s > 0:
                 break
             if now > deadline:

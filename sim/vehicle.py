@@ -595,3 +595,32 @@ class VehicleServer:
 def _wrap_ned_yaw(yaw_rad: float) -> float:
     """Heading in NED is measured from north; Dynamics keeps it that way already."""
     return _wrap(yaw_rad)
+
+
+DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # the usual SITL home (Zurich), overridable per vehicle
+
+
+def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, speedup: float = 1.0) -> VehicleServer:
+    """A vehicle server for mission vehicle ``vid``: its ``mavlink`` section, model limits, start."""
+    spec = mission.vehicle(vid)
+    cfg = dict(mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {})
+    model = cfg.get("model", "multirotor")
+    home = cfg.get("home", {})
+    m = spec.model
+    limits = Limits(m.max_speed_mps if math.isfinite(m.max_speed_mps) else 2.0,
+                    m.max_accel_mps2 if math.isfinite(m.max_accel_mps2) else 2.0,
+                    float(cfg.get("max_yaw_rate_radps", 2.84)))
+    start = spec.trajectory.position_enu_m(spec.gamma0_s)[0]
+    start_ned = (start[1], start[0], 0.0)  # on the ground at the start of its path
+    key_hex = cfg.get("signing_key_hex")
+    ap = Autopilot(int(cfg.get("sysid", mission.ids.index(vid) + 1)), model, limits,
+                   float(home.get("lat_deg", DEFAULT_HOME[0])), float(home.get("lon_deg", DEFAULT_HOME[1])),
+                   float(home.get("alt_m", DEFAULT_HOME[2])), start_ned,
+                   setpoint_timeout_s=float(cfg.get("setpoint_timeout_s", 1.0)))
+    if model == "ground":
+        # face along the path at the start, as a robot placed on its track would
+        v = spec.trajectory.velocity_enu_mps(spec.gamma0_s)[0]
+        if np.linalg.norm(v[:2]) > 0:
+            ap.dyn.yaw = math.atan2(v[0], v[1])  # NED heading from north: atan2(east, north)
+    return VehicleServer(ap, port, gcs_port, speedup=speedup,
+                         signing_key=bytes.fromhex(key_hex) if key_hex else None)
