@@ -94,13 +94,20 @@ class AgentHost:
         while self.vehicles and self.clock.now_s() < -self.mission.dt_s:
             for vid, vc in self.vehicles.items():
                 vc.poll()
-                vc.send_setpoint(*self.cores[vid].setpoint())
+                pos, _ = self.cores[vid].setpoint()
+                vc.send_setpoint(pos, (0.0, 0.0, 0.0))  # hold still: the path's pace starts at t = 0
             time.sleep(0.05)
 
     def run(self, k_end: int) -> None:
         self.hold_until_start()
         dt = self.mission.dt_s
         k = first_tick(self.clock.now_s(), dt)
+        if k > 0:
+            # A few ticks late (within LATE_START_S, so not rejoining): start where tick 0's state
+            # would have carried us, not at gamma(0) behind the fleet.
+            for core in self.cores.values():
+                if core.joined and core.rejoined_at_s is None:
+                    core.state.gamma = core.state.gamma + k * dt * core.state.gamma_dot
         while k <= k_end:
             self.stats.note(self.clock.sleep_until(k * dt))
             self.step(k, k * dt)
@@ -161,8 +168,9 @@ def connect_vehicles(mission: Mission, endpoints: dict) -> dict:
 
 def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Keys, run_dir: Path | None,
                *, rejoin: bool = False, incarnation: int = 0, vehicle_endpoints: dict | None = None) -> dict:
-    vehicles = connect_vehicles(mission, vehicle_endpoints or {})
     ep = wait_for_epoch(transport, keys)
+    # after the epoch: from arming on, the vehicles need a setpoint stream (hold_until_start)
+    vehicles = connect_vehicles(mission, vehicle_endpoints or {})
     clock = MissionClock(ep.epoch_monotonic_s, ep.speedup)
     if clock.now_s() > LATE_START_S:
         rejoin = True  # the fleet is already flying: starting from gamma(0) would drag it back

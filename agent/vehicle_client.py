@@ -62,6 +62,10 @@ class VehicleClient:
         self.last_heartbeat = -math.inf
         self.link_lost = False
         self.setpoints_sent = 0
+        self.in_control = False  # set once prepare() succeeded: from then on, keep the vehicle in GUIDED
+        self._guided_custom: tuple | None = None
+        self._last_reguide = -math.inf
+        self.reguides = 0
 
     def _heartbeat(self) -> None:
         self.peer.send(self.peer.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
@@ -97,13 +101,23 @@ class VehicleClient:
                 self.send_setpoint(start_enu_m, (0.0, 0.0, 0.0))
                 time.sleep(1.0 / self.stream_hz)
             self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, PX4_MAIN_MODE_OFFBOARD, what="OFFBOARD mode")
+            self._guided_custom = (PX4_MAIN_MODE_OFFBOARD, PX4_MAIN_MODE_OFFBOARD << 16)
             self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
+            if info.flies and take_off_alt_m > 0:  # in OFFBOARD a take-off is just a setpoint above
+                above = np.asarray(start_enu_m, dtype=float).copy()
+                above[2] = take_off_alt_m
+                for _ in range(int(self.stream_hz)):
+                    self.send_setpoint(above, (0.0, 0.0, 0.0))
+                    time.sleep(1.0 / self.stream_hz)
+            self.in_control = True
             return
         guided = ARDUPILOT_GUIDED.get(info.mav_type, 4)
         self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, guided, what="GUIDED mode")
+        self._guided_custom = (guided, guided)
         self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
         if info.flies and take_off_alt_m > 0:
             self._command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, take_off_alt_m, what="take-off")
+        self.in_control = True
 
     def send_setpoint(self, pos_enu_m, vel_enu_mps) -> None:
         p, v = enu_to_ned(pos_enu_m), enu_to_ned(vel_enu_mps)
@@ -125,6 +139,16 @@ class VehicleClient:
                 if self.link_lost:
                     log.warning("vehicle %s: link back", self.peer.addr)
                     self.link_lost = False
+                if self.in_control and self._guided_custom and m.custom_mode != self._guided_custom[1] \
+                        and now - self._last_reguide > 1.0:
+                    # the vehicle left GUIDED/OFFBOARD (its failsafe braked it): setpoints are
+                    # flowing again, so ask for the mode again, as its failsafe requires
+                    self._last_reguide = now
+                    self.reguides += 1
+                    log.warning("vehicle %s: in custom mode %d, asking for guided again", self.peer.addr, m.custom_mode)
+                    self.peer.send(self.peer.mav.command_long_encode(
+                        self.info.sysid, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                        self._guided_custom[0], 0, 0, 0, 0, 0))
         self.peer.inbox.clear()
         if now - self.last_heartbeat > LINK_LOST_S and not self.link_lost:
             log.warning("vehicle %s: no heartbeat for %.1f s, retrying", self.peer.addr, now - self.last_heartbeat)

@@ -30,6 +30,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # the MAVLink 2 cod
 PORT_BASE = 14560
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
 ROVER_MODES = {"MANUAL": 0, "HOLD": 4, "GUIDED": 15, "RTL": 11}
+# PX4 packs custom_mode as main_mode << 16 | sub_mode << 24; OFFBOARD plays the role of GUIDED,
+# AUTO.LOITER that of BRAKE/HOLD, AUTO.LAND that of LAND.
+PX4_MODES = {"MANUAL": 1 << 16, "POSCTL": 3 << 16, "GUIDED": 6 << 16, "BRAKE": (4 << 16) | (3 << 24),
+             "HOLD": (4 << 16) | (3 << 24), "LAND": (4 << 16) | (6 << 24)}
+PX4_OFFBOARD_NEEDS_SETPOINTS_S = 0.5  # PX4 refuses OFFBOARD unless setpoints are already streaming
 EARTH_RADIUS_M = 6_378_137.0
 SETPOINT_POS_LIMIT_M = 1e4
 SETPOINT_VEL_LIMIT_MPS = 50.0
@@ -164,12 +169,19 @@ class Autopilot:
     """The vehicle's autopilot logic: no sockets, time passed in (vehicle seconds)."""
 
     def __init__(self, sysid: int, model: str, limits: Limits, home_lat_deg: float, home_lon_deg: float,
-                 home_alt_m: float, start_pos_ned_m=(0.0, 0.0, 0.0), setpoint_timeout_s: float = 1.0):
+                 home_alt_m: float, start_pos_ned_m=(0.0, 0.0, 0.0), setpoint_timeout_s: float = 1.0,
+                 flavour: str = "ardupilot"):
         if model not in ("multirotor", "ground"):
             raise ValueError(f"unknown vehicle model {model!r}")
-        self.sysid, self.model = sysid, model
-        self.modes = COPTER_MODES if model == "multirotor" else ROVER_MODES
-        self.mode = "STABILIZE" if model == "multirotor" else "MANUAL"
+        if flavour not in ("ardupilot", "px4"):
+            raise ValueError(f"unknown autopilot flavour {flavour!r}")
+        self.sysid, self.model, self.flavour = sysid, model, flavour
+        if flavour == "px4":
+            self.modes = dict(PX4_MODES)
+            self.mode = "MANUAL"
+        else:
+            self.modes = COPTER_MODES if model == "multirotor" else ROVER_MODES
+            self.mode = "STABILIZE" if model == "multirotor" else "MANUAL"
         self.armed = False
         self.failsafe = False
         self.dyn = Dynamics(model, limits, start_pos_ned_m)
@@ -213,9 +225,18 @@ class Autopilot:
 
     # --- commands ---------------------------------------------------------------------------
 
+    @property
+    def autopilot_id(self) -> int:
+        return mavlink.MAV_AUTOPILOT_PX4 if self.flavour == "px4" else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+
     def set_mode(self, custom_mode: int) -> int:
-        names = {v: k for k, v in self.modes.items()}
+        names = {}
+        for k, v in self.modes.items():
+            names.setdefault(v, k)
         if custom_mode not in names:
+            return mavlink.MAV_RESULT_DENIED
+        if (self.flavour == "px4" and names[custom_mode] == "GUIDED"
+                and self.now_s - self.last_setpoint_s > PX4_OFFBOARD_NEEDS_SETPOINTS_S):
             return mavlink.MAV_RESULT_DENIED
         self.mode = names[custom_mode]
         if self.mode == "GUIDED":
@@ -259,6 +280,8 @@ class Autopilot:
         if cmd == mavlink.MAV_CMD_DO_SET_MODE:
             if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return mavlink.MAV_RESULT_DENIED
+            if self.flavour == "px4":  # param2 main mode, param3 sub mode
+                return self.set_mode((int(p[1]) << 16) | (int(p[2]) << 24))
             return self.set_mode(int(p[1]))
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, interval_us = int(p[0]), p[1]
@@ -297,6 +320,8 @@ class Autopilot:
             return
         if self.mode != "GUIDED" or not self.armed:
             self.counters.ignored_setpoint += 1
+            if self.flavour == "px4":
+                self.last_setpoint_s = self.now_s  # PX4 watches the stream before OFFBOARD
             return
         if pos is not None and msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
             pos = self.dyn.pos + pos
@@ -435,7 +460,7 @@ class VehicleServer:
         t_ms = int(ap.now_s * 1000) & 0xFFFFFFFF
         d = ap.dyn
         if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-            msg = m.heartbeat_encode(ap.mav_type, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, ap.base_mode(),
+            msg = m.heartbeat_encode(ap.mav_type, ap.autopilot_id, ap.base_mode(),
                                      ap.modes[ap.mode], ap.system_status())
         elif mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
             sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL

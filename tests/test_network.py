@@ -179,3 +179,23 @@ def test_followers_keep_coordinating_when_the_ground_station_stops(tmp_path, mis
     assert np.all(np.isfinite(robots[:, after]))  # the robots fly on to the end ...
     assert (robots[:, after].max(axis=0) - robots[:, after].min(axis=0)).max() < 0.05  # ... coordinated
     assert ("stopped", "ground_station") in [(e["event"], e["who"]) for e in net["fleet_events"]]
+
+
+@pytest.mark.mavlink
+@pytest.mark.timeout(240)
+def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
+    """Agents command simulated rovers over MAVLink 2; distances come from the vehicles' reports."""
+    mission = mission_from_dict(mission_72_data)
+    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=True)
+    net = launch.run()
+    sim = simulate(mission, Options(baseline=False)).summary
+    assert net["failed_processes"] == []
+    assert net["collision_free"]
+    for vid, d in sim["min_obstacle_distance_m"].items():
+        assert net["min_obstacle_distance_m"][vid] == pytest.approx(d, abs=DIST_TOL_M)
+    assert abs(net["max_coordination_error_s"] - sim["max_coordination_error_s"]) < COORD_TOL_S
+    for pid in launch.pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    log = (tmp_path / "net" / "logs" / "agent-robot1.log").read_text()
+    assert "vehicle sysid 2 (type 10, autopilot 3) ready" in log  # a ground rover, ArduPilot conventions

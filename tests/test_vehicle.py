@@ -263,3 +263,38 @@ def test_bad_input_is_counted_and_never_moves_the_vehicle(vehicle):
         assert np.linalg.norm(vehicle.ap.dyn.pos - start) < 0.05
         assert vehicle.thread.is_alive()
         assert p.command(SYS, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HEARTBEAT).result == 0  # still serving
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(90)
+def test_mavproxy_sees_the_vehicle_its_mode_and_downloads_its_parameters(vehicle, tmp_path):
+    """A real third-party GCS on the vehicle's GCS endpoint, run non-interactively."""
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-u", "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{vehicle.srv.gcs_port}",
+         "--non-interactive", "--default-modules=param,mode", "--cmd=param fetch", f"--state-basedir={tmp_path}"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 40
+        out = ""
+        while time.monotonic() < deadline and "Received 6 parameters" not in out:
+            line = proc.stdout.readline().decode(errors="replace")
+            if not line and proc.poll() is not None:
+                break
+            out += line
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            rest = proc.communicate(timeout=15)[0].decode(errors="replace")
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rest = proc.communicate()[0].decode(errors="replace")
+    out += rest
+    assert "online system 3" in out, out
+    assert "Mode STABILIZE" in out, out
+    assert f"Received {len(vehicle.ap.params)} parameters" in out, out
+    saved = (tmp_path / "mav_3_1.parm").read_text()
+    assert "PK_MAX_SPEED" in saved and "PK_SP_TIMEOUT" in saved

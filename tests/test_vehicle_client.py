@@ -1,0 +1,78 @@
+"""The agent's MAVLink client against the simulated vehicle, in both autopilot conventions."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agent.vehicle_client import VehicleClient, VehicleError, enu_to_ned, ned_to_enu
+from sim.vehicle import Autopilot, Limits, VehicleServer, mavlink
+
+pytestmark = [pytest.mark.mavlink, pytest.mark.timeout(60)]
+
+
+def test_frames_cross_explicitly():
+    p_enu = np.array([1.0, 2.0, 3.0])  # east, north, up
+    np.testing.assert_array_equal(enu_to_ned(p_enu), [2.0, 1.0, -3.0])
+    np.testing.assert_array_equal(ned_to_enu(enu_to_ned(p_enu)), p_enu)
+
+
+@pytest.mark.parametrize("flavour,model", [("ardupilot", "multirotor"), ("px4", "multirotor"), ("ardupilot", "ground")])
+def test_client_takes_control_and_tracks(flavour, model):
+    ap = Autopilot(7, model, Limits(1.0, 1.0, 2.84), 47.0, 8.0, 400.0, flavour=flavour)
+    srv = VehicleServer(ap, 0, 0)
+    th = threading.Thread(target=srv.serve, daemon=True)
+    th.start()
+    client = VehicleClient("127.0.0.1", srv.port)
+    try:
+        info = client.connect()
+        assert info.sysid == 7
+        assert info.autopilot == (mavlink.MAV_AUTOPILOT_PX4 if flavour == "px4" else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        client.prepare((0.0, 0.0, 0.0), take_off_alt_m=1.0 if model == "multirotor" else 0.0)
+        assert ap.mode == "GUIDED" and ap.armed
+        goal = np.array([1.0, 0.5, 1.0 if model == "multirotor" else 0.0])  # ENU
+        end = time.monotonic() + 6.0
+        while time.monotonic() < end:
+            client.send_setpoint(goal, (0.0, 0.0, 0.0))
+            client.poll()
+            time.sleep(0.05)
+        assert client.pos_enu_m is not None
+        np.testing.assert_allclose(client.pos_enu_m, goal, atol=0.15)
+        np.testing.assert_allclose(ap.dyn.pos, enu_to_ned(goal), atol=0.15)  # the vehicle's own NED agrees
+        assert not client.link_lost
+    finally:
+        client.close()
+        srv.stop()
+        th.join(timeout=5)
+        srv.close()
+
+
+def test_px4_refuses_offboard_without_a_setpoint_stream():
+    ap = Autopilot(7, "multirotor", Limits(1.0, 1.0, 2.84), 47.0, 8.0, 400.0, flavour="px4")
+    srv = VehicleServer(ap, 0, 0)
+    th = threading.Thread(target=srv.serve, daemon=True)
+    th.start()
+    client = VehicleClient("127.0.0.1", srv.port)
+    try:
+        client.connect()
+        ack = client.peer.command(7, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6)
+        assert ack.result == mavlink.MAV_RESULT_DENIED
+    finally:
+        client.close()
+        srv.stop()
+        th.join(timeout=5)
+        srv.close()
+
+
+def test_no_vehicle_is_a_clear_error():
+    from sim.launcher import free_port
+
+    client = VehicleClient("127.0.0.1", free_port())
+    try:
+        with pytest.raises(VehicleError, match="no heartbeat"):
+            client.connect(timeout_s=1.0)
+    finally:
+        client.close()
