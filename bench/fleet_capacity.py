@@ -43,7 +43,7 @@ def trial(n: int, per_process: int, duration_s: float) -> dict:
     m = mission_from_dict(mission(n, duration_s), source="bench")
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.monotonic()
-        summary = Launch(m, Path(tmp), speedup=1.0, agents_per_process=per_process).run()
+        summary = Launch(m, Path(tmp), speedup=1.0, agents_per_process=per_process, mavlink=False).run()
         wall = time.monotonic() - t0
         procs = json.loads((Path(tmp) / "messages.json").read_text())["processes"]
     agent_procs = [p for p in procs if p["process"] == "agent"]

@@ -226,7 +226,7 @@ def cmd_run(args) -> int:
     progress = None if args.quiet else Progress(f"run {mission.name} x{args.speedup:g}")
     summary = Launch(mission, out, speedup=args.speedup, faults=faults, agents_per_process=args.agents_per_process,
                      avoidance=False if args.no_avoidance else None, progress=progress,
-                     mavlink=getattr(args, "mavlink", False)).run()
+                     mavlink=not getattr(args, "no_mavlink", False)).run()
     print(format_summary(summary))
     print(f"run directory: {out}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/)")
     return 0 if not summary.get("failed_processes") else 1
@@ -310,8 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="process fault: kill:ID@T[:restart@T2] or stop:ground_station@T (mission seconds)")
     p.add_argument("--agents-per-process", type=int, default=1)
-    p.add_argument("--mavlink", action="store_true",
-                   help="one simulated MAVLink vehicle per vehicle; the agents command them over MAVLink 2")
+    p.add_argument("--no-mavlink", action="store_true",
+                   help="no simulated MAVLink vehicles: the agents move their vehicle models themselves "
+                        "(by default each vehicle is a MAVLink 2 SITL-like process the agent commands)")
     p.add_argument("--no-avoidance", action="store_true")
     p.add_argument("--seed", type=int)
     p.add_argument("--quiet", action="store_true")

@@ -124,7 +124,7 @@ class Launch:
     avoidance: bool | None = None
     progress: Callable[[float], None] | None = None
     startup_s: float | None = None  # real seconds between launch and mission time 0
-    mavlink: bool = False  # simulated MAVLink vehicles, commanded by the agents over MAVLink 2
+    mavlink: bool = True  # simulated MAVLink vehicles, commanded by the agents over MAVLink 2
 
     def run(self) -> dict:
         mission, out = self.mission, Path(self.out_dir)

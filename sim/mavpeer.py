@@ -34,8 +34,9 @@ class MavPeer:
     def send_raw(self, data: bytes) -> None:
         self.sock.sendto(data, self.addr)
 
-    def poll(self, timeout_s: float = 0.0) -> list:
-        """Messages received within ``timeout_s`` (all that are waiting)."""
+    def poll(self, timeout_s: float = 0.0, *, full: bool = False) -> list:
+        """What has arrived: returns as soon as something has (after draining the socket), or
+        after ``timeout_s``; ``full=True`` collects for the whole ``timeout_s``."""
         out = []
         deadline = time.monotonic() + timeout_s
         while True:
@@ -49,7 +50,7 @@ class MavPeer:
                 except (BlockingIOError, InterruptedError):
                     break
                 out.extend(m for m in (self.mav.parse_buffer(data) or []) if m.get_type() != "BAD_DATA")
-            if out and timeout_s == 0.0:
+            if out and not full:
                 break
         self.inbox.extend(out)
         return out

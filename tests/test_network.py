@@ -45,8 +45,9 @@ def timeseries(run_dir):
 
 @pytest.mark.timeout(240)
 def test_networked_72_matches_the_simulator(tmp_path, mission_72_data):
+    """Agents moving their own vehicle models (no MAVLink): the link and the law alone."""
     mission = mission_from_dict(mission_72_data)
-    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP).run()
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=False).run()
     sim = simulate(mission, Options(baseline=False)).summary
     assert net["failed_processes"] == []
     assert net["collision_free"]
@@ -91,7 +92,7 @@ def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data)
     fault = ProcessFault.parse("kill:robot2@20:restart@30", mission)
     launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=[fault])
     net = launch.run()
-    assert len(launch.pids) == 7  # router, ground station, obstacle, 3 agents, 1 restart
+    assert len(launch.pids) == 10  # router, ground station, obstacle, 3 vehicles, 3 agents, 1 restart
     for pid in launch.pids:  # no orphan: every child was waited for
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
@@ -186,7 +187,7 @@ def test_followers_keep_coordinating_when_the_ground_station_stops(tmp_path, mis
 def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
     """Agents command simulated rovers over MAVLink 2; distances come from the vehicles' reports."""
     mission = mission_from_dict(mission_72_data)
-    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=True)
+    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP)  # MAVLink vehicles are the default
     net = launch.run()
     sim = simulate(mission, Options(baseline=False)).summary
     assert net["failed_processes"] == []

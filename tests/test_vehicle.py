@@ -159,14 +159,14 @@ def test_stream_rates_and_request_message(vehicle):
         R = mavlink
         ack = p.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000)
         assert ack.result == R.MAV_RESULT_ACCEPTED
-        p.poll(0.2)
+        p.poll(0.2, full=True)
         p.inbox.clear()
-        got = [m for m in p.poll(2.0) if m.get_type() == "LOCAL_POSITION_NED"]
+        got = [m for m in p.poll(2.0, full=True) if m.get_type() == "LOCAL_POSITION_NED"]
         assert 80 <= len(got) <= 110  # 50 Hz for 2 s
         assert p.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1).result == 0
-        p.poll(0.2)
+        p.poll(0.2, full=True)
         p.inbox.clear()
-        assert not [m for m in p.poll(1.0) if m.get_type() == "LOCAL_POSITION_NED"]
+        assert not [m for m in p.poll(1.0, full=True) if m.get_type() == "LOCAL_POSITION_NED"]
         assert p.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 1e5).result == \
             R.MAV_RESULT_UNSUPPORTED
         assert p.command(SYS, R.MAV_CMD_REQUEST_MESSAGE, R.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == R.MAV_RESULT_ACCEPTED
