@@ -33,7 +33,7 @@ SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is n
 
 class GroundStation:
     def __init__(self, mission: Mission, transport: Transport, keys: Keys, clock: MissionClock,
-                 run_dir: Path | None, *, avoidance: bool | None = None):
+                 run_dir: Path | None, *, avoidance: bool | None = None, traffic_port: int | None = None):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
         self.run_dir = Path(run_dir) if run_dir else None
         self.avoidance_on = mission.avoidance.enabled if avoidance is None else avoidance
@@ -52,8 +52,15 @@ class GroundStation:
         # ... and every remote agent's telemetry (5x rarer than states), for staleness reports.
         self._last_heard: dict[str, float] = {}
         self._telemetry_subs = [transport.subscribe(keys.telemetry(v), self._telemetry_handler(v)) for v in remote]
-        self.sensor = (LatestValue(transport, keys.sensor(mission.obstacle.id), decode_sensor, "sensor")
-                       if mission.obstacle is not None else None)
+        if mission.obstacle is None:
+            self.sensor = None
+        elif traffic_port is not None:  # the obstacle as MAVLink traffic (ADSB_VEHICLE over UDP)
+            from sim.traffic import TrafficReceiver
+            from sim.vehicle import DEFAULT_HOME
+
+            self.sensor = TrafficReceiver(traffic_port, DEFAULT_HOME, clock.now_s)
+        else:
+            self.sensor = LatestValue(transport, keys.sensor(mission.obstacle.id), decode_sensor, "sensor")
         self.estimate: ObstacleEstimate | None = None
         self.pace = PaceState(mission.pace.target(0.0), 0.0)
         self.stats = TickStats()

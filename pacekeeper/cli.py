@@ -157,7 +157,7 @@ def cmd_ground_station(args) -> int:
     clock = MissionClock(epoch, args.speedup)
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         gs = GroundStation(mission, transport, _keys(args, mission), clock, Path(args.run_dir) if args.run_dir else None,
-                           avoidance=False if args.no_avoidance else None)
+                           avoidance=False if args.no_avoidance else None, traffic_port=args.traffic_port)
         try:
             gs.run(int(round(mission.duration_s / mission.dt_s)), stop_at_s=args.stop_at)
         except KeyboardInterrupt:
@@ -182,11 +182,21 @@ def cmd_obstacle(args) -> int:
     keys = _keys(args, mission)
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         ep = wait_for_epoch(transport, keys)
+        traffic = None
+        if args.traffic:
+            from sim.traffic import TrafficSender
+            from sim.vehicle import DEFAULT_HOME
+
+            host, _, port = args.traffic.rpartition(":")
+            traffic = TrafficSender(host or "127.0.0.1", int(port), DEFAULT_HOME)
         try:
             run_obstacle(mission, transport, keys, MissionClock(ep.epoch_monotonic_s, ep.speedup),
-                         Path(args.run_dir) if args.run_dir else None)
+                         Path(args.run_dir) if args.run_dir else None, traffic)
         except KeyboardInterrupt:
             return 130
+        finally:
+            if traffic is not None:
+                traffic.close()
     return 0
 
 
@@ -291,10 +301,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epoch-monotonic", type=float, help=argparse.SUPPRESS)
     p.add_argument("--no-avoidance", action="store_true")
     p.add_argument("--stop-at", type=float, help="stop at this mission time (fault injection)")
+    p.add_argument("--traffic-port", type=int, help="sense the obstacle as MAVLink ADSB_VEHICLE traffic on this UDP port")
     p.set_defaults(func=cmd_ground_station)
 
     p = sub.add_parser("obstacle", help="the simulated non-cooperative obstacle")
     process_args(p)
+    p.add_argument("--traffic", metavar="HOST:PORT", help="report as MAVLink ADSB_VEHICLE traffic to this UDP endpoint")
     p.set_defaults(func=cmd_obstacle)
 
     p = sub.add_parser("router", help="an embedded zenoh router (router-mode session)")

@@ -166,6 +166,9 @@ class Launch:
                 time.sleep(0.05)
             epoch = time.monotonic() + startup
             gs_argv = py + ["ground-station", "--epoch-monotonic", repr(epoch), "--speedup", repr(self.speedup)] + common
+            traffic_port = free_port() if (self.mavlink and mission.obstacle is not None) else None
+            if traffic_port is not None:
+                gs_argv += ["--traffic-port", str(traffic_port)]
             if self.avoidance is False:
                 gs_argv.append("--no-avoidance")
             stop_gs = [f for f in self.faults if f.action == "stop"]
@@ -175,7 +178,9 @@ class Launch:
             gs.start()
             children.append(gs)
             if mission.obstacle is not None:
-                obstacle = Child("obstacle", py + ["obstacle"] + common, logs / "obstacle.log")
+                obstacle = Child("obstacle", py + ["obstacle"] + common
+                                 + (["--traffic", f"127.0.0.1:{traffic_port}"] if traffic_port else []),
+                                 logs / "obstacle.log")
                 obstacle.start()
                 children.append(obstacle)
             for v in vehicles:

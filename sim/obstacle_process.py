@@ -36,7 +36,10 @@ class ObstacleSim:
         self.pace += float(np.clip(self.ob.pace.target(t_s) - self.pace, -step_max, step_max))
 
 
-def run_obstacle(mission: Mission, transport: Transport, keys: Keys, clock: MissionClock, run_dir: Path | None) -> None:
+def run_obstacle(mission: Mission, transport: Transport, keys: Keys, clock: MissionClock, run_dir: Path | None,
+                 traffic=None) -> None:
+    """``traffic``: a ``sim.traffic.TrafficSender`` to report as MAVLink ADSB_VEHICLE traffic;
+    without it the measurements go on the Zenoh sensor key."""
     sim = ObstacleSim(mission)
     rec = CsvRecorder(Path(run_dir) / "parts" / "obstacle.csv", OBSTACLE_COLUMNS) if run_dir else None
     dt = mission.dt_s
@@ -49,8 +52,11 @@ def run_obstacle(mission: Mission, transport: Transport, keys: Keys, clock: Miss
             if k >= now_k:
                 clock.sleep_until(k * dt)
             pos, vel = sim.measure()
-            transport.publish(keys.sensor(mission.obstacle.id), encode_sensor(SensorMsg(
-                k, k * dt, tuple(float(x) for x in pos), tuple(float(x) for x in vel))))
+            if traffic is not None:
+                traffic.send(pos, vel)
+            else:
+                transport.publish(keys.sensor(mission.obstacle.id), encode_sensor(SensorMsg(
+                    k, k * dt, tuple(float(x) for x in pos), tuple(float(x) for x in vel))))
             if rec is not None:
                 rec.add((k, fmt(k * dt), fmt(sim.s), fmt(sim.pace), fmt(pos[0]), fmt(pos[1]), fmt(pos[2])))
             sim.advance(k * dt)

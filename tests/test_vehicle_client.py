@@ -76,3 +76,31 @@ def test_no_vehicle_is_a_clear_error():
             client.connect(timeout_s=1.0)
     finally:
         client.close()
+
+
+def test_obstacle_traffic_round_trip_over_adsb():
+    """The obstacle's ADSB_VEHICLE reports as the ground station reads them (ENU, metres)."""
+    from sim.launcher import free_port
+    from sim.traffic import TrafficReceiver, TrafficSender
+    from sim.vehicle import DEFAULT_HOME
+
+    port = free_port()
+    rx = TrafficReceiver(port, DEFAULT_HOME, lambda: 12.5)
+    tx = TrafficSender("127.0.0.1", port, DEFAULT_HOME)
+    try:
+        assert rx.get() is None
+        tx.send((-3.2, 1.7, 0.0), (0.45, 0.0076, 0.0))
+        rx.sock.sendto(b"\xfd\x09garbage", ("127.0.0.1", port))  # junk on the traffic port
+        deadline = time.monotonic() + 2.0
+        while rx.get() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        m = rx.get()
+        assert m is not None and m.t_s == 12.5
+        np.testing.assert_allclose(m.pos_enu_m, (-3.2, 1.7, 0.0), atol=0.02)  # 1e-7 deg, mm altitude
+        np.testing.assert_allclose(m.vel_enu_mps, (0.45, 0.0076, 0.0), atol=0.006)  # cm/s speed, cdeg heading
+        time.sleep(0.1)
+        rx.get()
+        assert sum(rx.rejected.values()) >= 1
+    finally:
+        tx.close()
+        rx.close()
