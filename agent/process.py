@@ -157,7 +157,9 @@ def connect_vehicles(mission: Mission, endpoints: dict) -> dict:
 
     clients = {}
     for vid, (host, port) in endpoints.items():
-        vc = VehicleClient(host, port)
+        cfg = mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {}
+        key_hex = cfg.get("signing_key_hex")
+        vc = VehicleClient(host, port, signing_key=bytes.fromhex(key_hex) if key_hex else None)
         info = vc.connect()
         start = mission.vehicle(vid).trajectory.position_enu_m(mission.vehicle(vid).gamma0_s)[0]
         vc.prepare(start, take_off_alt_m=float(start[2]))

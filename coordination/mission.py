@@ -395,6 +395,35 @@ def _connected(ids: list[str], edges) -> bool:
     return len(seen) == len(ids)
 
 
+def _mavlink_section(m: _Reader) -> None:
+    """The vehicle's MAVLink side: model, system id, home, signing secret, failsafe timeout."""
+    m.string("model", "multirotor", choices=("multirotor", "ground"))
+    if m.has("sysid"):
+        sysid = m.integer("sysid", ge=1)
+        if sysid > 250:
+            m.fail("sysid", f"must be at most 250 (got {sysid})")
+    else:
+        m.raw("sysid", None)
+    home = m.sub("home", {})
+    if home.has("lat_deg"):
+        home.number("lat_deg", ge=-90, le=90)
+    if home.has("lon_deg"):
+        home.number("lon_deg", ge=-180, le=180)
+    if home.has("alt_m"):
+        home.number("alt_m")
+    home.done()
+    if m.has("signing_key_hex"):
+        key = m.string("signing_key_hex")
+        try:
+            if len(bytes.fromhex(key)) != 32:
+                raise ValueError
+        except ValueError:
+            m.fail("signing_key_hex", "must be 64 hex digits (a 32-byte MAVLink 2 signing secret)")
+    m.number("setpoint_timeout_s", 1.0, gt=0)
+    m.number("max_yaw_rate_radps", 2.84, gt=0)
+    m.done()
+
+
 def _case_and_gamma_safe(a: _Reader) -> tuple[int | None, float | None]:
     case_raw = a.raw("case", "auto")
     if case_raw not in ("auto", 1, 2):
@@ -480,7 +509,7 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
             virtual,
         ))
         vi.done()
-        v.raw("mavlink", {})  # endpoints, read by the MAVLink layer
+        _mavlink_section(v.sub("mavlink", {}))
         v.done()
     if not vehicles:
         r.fail("vehicles", "needs at least one vehicle")

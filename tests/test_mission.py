@@ -75,6 +75,9 @@ MISTAKES = [
     ("partition with unknown vehicle", "network",
      {"faults": {"partitions": [{"start_s": 1, "end_s": 2, "groups": [["q"]]}]}},
      "network.faults.partitions[0].groups[0].0", "unknown vehicle 'q'"),
+    ("bad MAVLink signing secret", "vehicles.1.mavlink", {"signing_key_hex": "zz"},
+     "vehicles[1].mavlink.signing_key_hex", "64 hex digits"),
+    ("MAVLink system id out of range", "vehicles.1.mavlink", {"sysid": 300}, "vehicles[1].mavlink.sysid", "at most 250"),
     ("window that ends first", "network", {"faults": {"down": [{"from": "a", "start_s": 3, "end_s": 1}]}},
      "network.faults.down[0].end_s", "must be after start_s"),
 ]

@@ -104,3 +104,66 @@ def test_obstacle_traffic_round_trip_over_adsb():
     finally:
         tx.close()
         rx.close()
+
+
+def test_lost_vehicle_link_is_reported_and_retried_never_raised():
+    ap = Autopilot(7, "ground", Limits(1.0, 1.0, 2.84), 47.0, 8.0, 400.0)
+    srv = VehicleServer(ap, 0, None)
+    th = threading.Thread(target=srv.serve, daemon=True)
+    th.start()
+    client = VehicleClient("127.0.0.1", srv.port)
+    try:
+        client.connect()
+        srv.stop()  # the vehicle goes silent
+        th.join(timeout=5)
+        end = time.monotonic() + 4.0
+        while time.monotonic() < end and not client.link_lost:
+            client.poll()  # never raises
+            client.send_setpoint((0, 0, 0), (0, 0, 0))
+            time.sleep(0.05)
+        assert client.link_lost
+        th = threading.Thread(target=srv.serve, daemon=True)  # it comes back
+        srv._stop.clear()
+        th.start()
+        end = time.monotonic() + 4.0
+        while time.monotonic() < end and client.link_lost:
+            client.poll()
+            time.sleep(0.05)
+        assert not client.link_lost
+    finally:
+        client.close()
+        srv.stop()
+        th.join(timeout=5)
+        srv.close()
+
+
+def test_signed_mission_vehicle_and_client(tmp_path):
+    """A mission's signing secret is used by both the vehicle and the agent's client."""
+    from coordination.mission import mission_from_dict
+    from sim.vehicle import vehicle_from_mission
+
+    from .conftest import minimal_mission
+
+    key = "ab" * 32
+    data = minimal_mission()
+    data["vehicles"][1]["mavlink"] = {"model": "ground", "sysid": 9, "signing_key_hex": key}
+    mission = mission_from_dict(data)
+    srv = vehicle_from_mission(mission, "b", 0, None)
+    th = threading.Thread(target=srv.serve, daemon=True)
+    th.start()
+    signed = VehicleClient("127.0.0.1", srv.port, signing_key=bytes.fromhex(key))
+    unsigned = VehicleClient("127.0.0.1", srv.port)
+    try:
+        assert signed.connect().sysid == 9
+        signed.prepare((0, 0, 0), 0.0)
+        assert srv.ap.armed and srv.ap.mode == "GUIDED"
+        unsigned.info = signed.info
+        with pytest.raises(VehicleError):
+            unsigned._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, what="disarming unsigned")
+        assert srv.ap.armed and srv.ap.counters.bad_signature >= 1
+    finally:
+        signed.close()
+        unsigned.close()
+        srv.stop()
+        th.join(timeout=5)
+        srv.close()
