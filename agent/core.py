@@ -56,6 +56,12 @@ class AgentCore:
         self.pos = self.target.copy()
         self.vel = self.spec.trajectory.velocity_enu_mps(self.spec.gamma0_s) * self.spec.gamma_dot0
         self.gdd = 0.0
+        self._unicycle = None
+        if m.type == "unicycle":
+            from sim.models import UnicycleGroup
+
+            self._unicycle = UnicycleGroup(self.pos, self.vel, [m.max_speed_mps], [m.max_accel_mps2],
+                                           [m.max_yaw_rate_radps])
 
     def take_up(self, t_s: float, latest: dict) -> bool:
         """Rejoin rule: start from the neighbours' latest states, extrapolated to now.
@@ -109,8 +115,11 @@ class AgentCore:
         g = self.state.gamma[0]
         self.target = self.spec.trajectory.position_enu_m(g)
         ff = self.spec.trajectory.velocity_enu_mps(g) * self.state.gamma_dot[0]
-        kind, kp, kd, vmax, amax = self._model
-        self.pos, self.vel = track(kind, self.pos, self.vel, self.target, ff, kp, kd, vmax, amax, dt)
+        if self._unicycle is not None:
+            self.pos, self.vel = self._unicycle.step(self.target, ff, dt)
+        else:
+            kind, kp, kd, vmax, amax = self._model
+            self.pos, self.vel = track(kind, self.pos, self.vel, self.target, ff, kp, kd, vmax, amax, dt)
         return rec
 
     def setpoint(self) -> tuple[np.ndarray, np.ndarray]:

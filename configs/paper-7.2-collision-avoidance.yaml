@@ -28,18 +28,18 @@ vehicles:
     trajectory: {type: hover, position_m: [0, 0, 1.5]}
   - id: robot1
     role: follower
-    model: {type: second_order, max_speed_mps: 0.3, max_accel_mps2: 0.5}
-    mavlink: {model: ground, sysid: 2}   # a Turtlebot3-like rover when run with --mavlink
+    model: {type: unicycle, max_speed_mps: 0.3, max_accel_mps2: 0.5, max_yaw_rate_radps: 2.84}
+    mavlink: {model: ground, sysid: 2}   # the same unicycle as a MAVLink rover in networked runs
     trajectory: {type: circle, center_m: [0, 0, 0], radius_m: 1.5, omega_radps: 0.15, phase_rad: 0.0}
   - id: robot2
     role: follower
-    model: {type: second_order, max_speed_mps: 0.3, max_accel_mps2: 0.5}
-    mavlink: {model: ground, sysid: 3}   # a Turtlebot3-like rover when run with --mavlink
+    model: {type: unicycle, max_speed_mps: 0.3, max_accel_mps2: 0.5, max_yaw_rate_radps: 2.84}
+    mavlink: {model: ground, sysid: 3}
     trajectory: {type: circle, center_m: [0, 0, 0], radius_m: 1.5, omega_radps: 0.15, phase_rad: 2.0943951023931953}
   - id: robot3
     role: follower
-    model: {type: second_order, max_speed_mps: 0.3, max_accel_mps2: 0.5}
-    mavlink: {model: ground, sysid: 4}   # a Turtlebot3-like rover when run with --mavlink
+    model: {type: unicycle, max_speed_mps: 0.3, max_accel_mps2: 0.5, max_yaw_rate_radps: 2.84}
+    mavlink: {model: ground, sysid: 4}
     trajectory: {type: circle, center_m: [0, 0, 0], radius_m: 1.5, omega_radps: 0.15, phase_rad: 4.1887902047863905}
 network:
   topology: all_to_all

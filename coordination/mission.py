@@ -19,7 +19,7 @@ from .graph import TOPOLOGIES, GraphError, topology_edges
 from .law import Bounds, Gains
 
 SCHEMA_VERSION = 1
-VEHICLE_MODELS = ("ideal", "first_order", "second_order")
+VEHICLE_MODELS = ("ideal", "first_order", "second_order", "unicycle")
 _MISSING = object()
 
 
@@ -137,6 +137,7 @@ class VehicleModel:
     max_accel_mps2: float
     kp: float  # position gain [1/s] (first order), [1/s^2] (second order)
     kd: float  # velocity gain [1/s] (second order)
+    max_yaw_rate_radps: float = math.inf  # unicycle turn-rate limit
 
 
 @dataclass(frozen=True)
@@ -497,6 +498,9 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
             model = VehicleModel(mtype, math.inf, math.inf, 0.0, 0.0)
         elif mtype == "first_order":
             model = VehicleModel(mtype, m.number("max_speed_mps", gt=0), math.inf, m.number("kp", 1.0, gt=0), 0.0)
+        elif mtype == "unicycle":  # a ground robot: heading and forward speed (Turtlebot3-like defaults)
+            model = VehicleModel(mtype, m.number("max_speed_mps", 0.22, gt=0), m.number("max_accel_mps2", 0.5, gt=0),
+                                 0.0, 0.0, m.number("max_yaw_rate_radps", 2.84, gt=0))
         else:
             model = VehicleModel(mtype, m.number("max_speed_mps", gt=0), m.number("max_accel_mps2", gt=0),
                                  m.number("kp", 2.0, gt=0), m.number("kd", 2.5, gt=0))

@@ -35,7 +35,7 @@ from coordination.mission import Mission
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle, find_conflicts, select_conflict
 from coordination.trajectories import TrajectoryBank
 
-from .models import track
+from .models import UnicycleGroup, track
 
 # Above this many vehicles pairwise separation is not computed every tick (O(N^2)).
 SEPARATION_MAX_N = 300
@@ -208,6 +208,12 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
     all_ideal = bool(np.all(m_ideal))
     model_groups = [(kind, np.flatnonzero(model_type == kind)) for kind in ("ideal", "first_order", "second_order")
                     if np.any(model_type == kind)]
+    uni_idx = np.flatnonzero(model_type == "unicycle")
+    unicycles = None
+    if uni_idx.size:
+        wmax = np.array([v.model.max_yaw_rate_radps for v in vehicles])
+        unicycles = UnicycleGroup(pos[uni_idx], dpdg[uni_idx] * state.gamma_dot[uni_idx, None], vmax[uni_idx],
+                                  amax[uni_idx], wmax[uni_idx])
 
     ob = mission.obstacle
     conflicts = conflicts_for(mission) if (ob is not None and mission.avoidance.protect) else {}
@@ -403,6 +409,8 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
             for kind, idx in model_groups:
                 pos[idx], vel[idx] = track(kind, pos[idx], vel[idx], target[idx], ff[idx],
                                            kp[idx], kd[idx], vmax[idx], amax[idx], dt)
+            if unicycles is not None:
+                pos[uni_idx], vel[uni_idx] = unicycles.step(target[uni_idx], ff[uni_idx], dt)
 
     if options.progress is not None:
         options.progress(1.0)

@@ -27,6 +27,8 @@ import numpy as np
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # the MAVLink 2 codec
 
+from .models import Dynamics, Limits, Setpoint, _wrap  # noqa: F401  (Limits: part of this module's API)
+
 PORT_BASE = 14560
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
 ROVER_MODES = {"MANUAL": 0, "HOLD": 4, "GUIDED": 15, "RTL": 11}
@@ -58,88 +60,6 @@ IGNORE_YAW_RATE = 1 << 11
 
 def port_for(index: int, gcs: bool = False) -> int:
     return PORT_BASE + 10 * index + (1 if gcs else 0)
-
-
-@dataclass
-class Limits:
-    max_speed_mps: float
-    max_accel_mps2: float
-    max_yaw_rate_radps: float
-
-
-@dataclass
-class Setpoint:
-    pos_ned_m: np.ndarray | None
-    vel_ned_mps: np.ndarray | None
-    acc_ned_mps2: np.ndarray | None
-    yaw_rad: float | None
-
-
-class Dynamics:
-    """Multirotor: point mass with speed and acceleration limits, tracked by a PD position loop.
-    Ground robot: unicycle (heading, forward speed) with Turtlebot3-like limits; ignores altitude."""
-
-    def __init__(self, kind: str, limits: Limits, pos_ned_m, yaw_rad: float = 0.0):
-        self.kind, self.limits = kind, limits
-        self.pos = np.array(pos_ned_m, dtype=float)
-        self.vel = np.zeros(3)
-        self.yaw = float(yaw_rad)
-        self.yaw_rate = 0.0
-        self.kp, self.kd = 1.5, 2.0  # position loop [1/s^2], velocity loop [1/s]
-
-    @property
-    def flying(self) -> bool:
-        return self.kind == "multirotor" and -self.pos[2] > 0.1
-
-    def step(self, sp: Setpoint | None, dt: float) -> None:
-        lim = self.limits
-        if self.kind == "multirotor":
-            if sp is None:  # hold: brake to zero velocity
-                acc = -self.kd * self.vel
-            else:
-                v_ref = sp.vel_ned_mps if sp.vel_ned_mps is not None else np.zeros(3)
-                acc = self.kd * (v_ref - self.vel)
-                if sp.pos_ned_m is not None:
-                    acc += self.kp * (sp.pos_ned_m - self.pos)
-                if sp.acc_ned_mps2 is not None:
-                    acc += sp.acc_ned_mps2
-            acc = _clip(acc, lim.max_accel_mps2)
-            self.vel = _clip(self.vel + acc * dt, lim.max_speed_mps)
-            self.pos = self.pos + self.vel * dt
-            if self.pos[2] > 0.0:  # the ground
-                self.pos[2], self.vel[2] = 0.0, min(self.vel[2], 0.0)
-            if np.linalg.norm(self.vel[:2]) > 0.05:
-                self.yaw = math.atan2(self.vel[1], self.vel[0])
-            return
-        # ground robot: unicycle in the horizontal plane
-        speed = float(np.linalg.norm(self.vel[:2]))
-        if sp is None:
-            want = np.zeros(2)
-        else:
-            want = sp.vel_ned_mps[:2].copy() if sp.vel_ned_mps is not None else np.zeros(2)
-            if sp.pos_ned_m is not None:
-                want += 1.0 * (sp.pos_ned_m[:2] - self.pos[:2])
-        want_speed = float(np.linalg.norm(want))
-        if want_speed > 1e-3:
-            err = _wrap(math.atan2(want[1], want[0]) - self.yaw)
-            self.yaw_rate = float(np.clip(4.0 * err, -lim.max_yaw_rate_radps, lim.max_yaw_rate_radps))
-            target_speed = min(want_speed * max(math.cos(err), 0.0), lim.max_speed_mps)
-        else:
-            self.yaw_rate, target_speed = 0.0, 0.0
-        speed += float(np.clip(target_speed - speed, -lim.max_accel_mps2 * dt, lim.max_accel_mps2 * dt))
-        self.yaw = _wrap(self.yaw + self.yaw_rate * dt)
-        self.vel = np.array([speed * math.cos(self.yaw), speed * math.sin(self.yaw), 0.0])
-        self.pos = self.pos + self.vel * dt
-        self.pos[2] = 0.0
-
-
-def _clip(v: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    return v * (limit / n) if n > limit else v
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 @dataclass
@@ -634,7 +554,7 @@ def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, 
     m = spec.model
     limits = Limits(m.max_speed_mps if math.isfinite(m.max_speed_mps) else 2.0,
                     m.max_accel_mps2 if math.isfinite(m.max_accel_mps2) else 2.0,
-                    float(cfg.get("max_yaw_rate_radps", 2.84)))
+                    m.max_yaw_rate_radps if math.isfinite(m.max_yaw_rate_radps) else float(cfg.get("max_yaw_rate_radps", 2.84)))
     start = spec.trajectory.position_enu_m(spec.gamma0_s)[0]
     start_ned = (start[1], start[0], 0.0)  # on the ground at the start of its path
     key_hex = cfg.get("signing_key_hex")

@@ -191,7 +191,8 @@ def test_followers_keep_coordinating_when_the_ground_station_stops(tmp_path, mis
 @pytest.mark.mavlink
 @pytest.mark.timeout(240)
 def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
-    """Agents command simulated rovers over MAVLink 2; distances come from the vehicles' reports."""
+    """Agents command simulated rovers over MAVLink 2; distances come from the vehicles' reports.
+    The mission's robots are unicycles, the model the simulator flies too (sim.models.Dynamics)."""
     mission = mission_from_dict(mission_72_data)
     launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP)  # MAVLink vehicles are the default
     net = launch.run()
