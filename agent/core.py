@@ -131,3 +131,13 @@ class AgentCore:
 
 AGENT_COLUMNS = ("k", "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",
                  "x_m", "y_m", "z_m", "target_x_m", "target_y_m", "target_z_m", "neighbours_fresh", "pace_stale")
+
+
+def record_row(rec: TickRecord, vid: str, role: str) -> tuple:
+    """One AGENT_COLUMNS row of a tick record (ENU metres)."""
+    from pacekeeper.runtime import fmt
+
+    p, q = rec.pos_enu_m[0], rec.target_enu_m[0]
+    return (rec.k, fmt(rec.t_s), vid, role, fmt(rec.gamma), fmt(rec.gamma_dot), fmt(rec.gamma_ddot), fmt(rec.chi_i),
+            fmt(rec.pace), fmt(p[0]), fmt(p[1]), fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh,
+            int(rec.pace_stale))

@@ -11,10 +11,10 @@ from pathlib import Path
 from coordination.mission import Mission
 from pacekeeper.inbox import Inbox, LatestValue
 from pacekeeper.link import Transport
-from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, fmt, wait_for
+from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, wait_for
 from pacekeeper.wire import Keys, StateMsg, decode_epoch, encode_map, encode_state
 
-from .core import AGENT_COLUMNS, AgentCore
+from .core import AGENT_COLUMNS, AgentCore, record_row
 
 log = logging.getLogger("pacekeeper.agent")
 
@@ -82,11 +82,7 @@ class AgentHost:
                     "tracking_error_m": float(math.dist(rec.pos_enu_m[0], rec.target_enu_m[0])),
                 }))
             if vid in self.recorders:
-                p, q = rec.pos_enu_m[0], rec.target_enu_m[0]
-                self.recorders[vid].add((k, fmt(t_s), vid, core.spec.role, fmt(rec.gamma), fmt(rec.gamma_dot),
-                                         fmt(rec.gamma_ddot), fmt(rec.chi_i), fmt(rec.pace), fmt(p[0]), fmt(p[1]),
-                                         fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh,
-                                         int(rec.pace_stale)))
+                self.recorders[vid].add(record_row(rec, vid, core.spec.role))
 
     def hold_until_start(self) -> None:
         """Before mission time 0, keep the vehicles' setpoint streams alive (their failsafe would

@@ -12,7 +12,7 @@ import threading
 import time
 from pathlib import Path
 
-from agent.core import AGENT_COLUMNS, AgentCore
+from agent.core import AGENT_COLUMNS, AgentCore, record_row
 from agent.process import first_tick
 from coordination.avoidance import PaceState
 from coordination.faults import FaultSpec
@@ -153,10 +153,7 @@ class GroundStation:
             self.transport.publish(self.keys.state(vid), encode_state(StateMsg(
                 vid, k, t_s + mission.dt_s, float(core.state.gamma[0]), float(core.state.gamma_dot[0]), core.spec.role)))
             if vid in self.recorders:
-                p, q = rec.pos_enu_m[0], rec.target_enu_m[0]
-                self.recorders[vid].add((k, fmt(t_s), vid, core.spec.role, fmt(rec.gamma), fmt(rec.gamma_dot),
-                                         fmt(rec.gamma_ddot), fmt(rec.chi_i), fmt(rec.pace), fmt(p[0]), fmt(p[1]),
-                                         fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh, 0))
+                self.recorders[vid].add(record_row(rec, vid, core.spec.role))
         if self.gs_rec is not None:
             est = self.estimate
             self.gs_rec.add((k, fmt(t_s), fmt(self.pace.pace), fmt(decision.raw_pace),
