@@ -11,6 +11,7 @@ from pathlib import Path
 from coordination.mission import MissionError
 from pacekeeper.link import LinkError
 from pacekeeper.runtime import RuntimeFault
+from agent.vehicle_client import VehicleError
 from sim.launcher import LaunchError
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
@@ -345,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     except MissionError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except (LinkError, RuntimeFault, LaunchError) as exc:
+    except (LinkError, RuntimeFault, LaunchError, VehicleError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:

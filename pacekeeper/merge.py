@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -92,7 +93,9 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     t = np.arange(K) * dt
     b = mission.bounds
     tol = 1e-9
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        # ticks before a late process's first one are all-NaN rows: they simply carry no data
+        warnings.simplefilter("ignore", RuntimeWarning)
         spread = np.nanmax(gamma, axis=1) - np.nanmin(gamma, axis=1) if n > 1 else np.zeros(K)
         after1 = t >= 1.0 - tol
         last10 = t >= mission.duration_s - 10.0 - tol

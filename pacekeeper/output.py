@@ -75,6 +75,10 @@ def write_run(out_dir: str | Path, mission: Mission, result, *, plots: bool = Tr
 
 def format_summary(summary: dict) -> str:
     """A few lines a person reads after a run."""
+    if summary.get("max_coordination_error_s") is None or summary.get("final_pace") is None:
+        failed = ", ".join(summary.get("failed_processes") or []) or "none"
+        return (f"mission {summary['mission']} ({summary['runner']}): no usable record "
+                f"(failed processes: {failed}; see logs/)")
     lines = [
         f"mission {summary['mission']} ({summary['runner']}, {summary['vehicles']} vehicles, "
         f"{summary['duration_s']:g} s, avoidance {'on' if summary['avoidance'] else 'off'})",

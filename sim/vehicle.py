@@ -549,19 +549,19 @@ def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, 
     """A vehicle server for mission vehicle ``vid``: its ``mavlink`` section, model limits, start."""
     spec = mission.vehicle(vid)
     cfg = dict(mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {})
-    model = cfg.get("model", "multirotor")
-    home = cfg.get("home", {})
+    model = cfg.get("model") or "multirotor"
+    home = cfg.get("home") or {}
     m = spec.model
     limits = Limits(m.max_speed_mps if math.isfinite(m.max_speed_mps) else 2.0,
                     m.max_accel_mps2 if math.isfinite(m.max_accel_mps2) else 2.0,
-                    m.max_yaw_rate_radps if math.isfinite(m.max_yaw_rate_radps) else float(cfg.get("max_yaw_rate_radps", 2.84)))
+                    m.max_yaw_rate_radps if math.isfinite(m.max_yaw_rate_radps) else float(cfg.get("max_yaw_rate_radps") or 2.84))
     start = spec.trajectory.position_enu_m(spec.gamma0_s)[0]
     start_ned = (start[1], start[0], 0.0)  # on the ground at the start of its path
     key_hex = cfg.get("signing_key_hex")
-    ap = Autopilot(int(cfg.get("sysid", mission.ids.index(vid) + 1)), model, limits,
+    ap = Autopilot(int(cfg.get("sysid") or mission.ids.index(vid) + 1), model, limits,
                    float(home.get("lat_deg", DEFAULT_HOME[0])), float(home.get("lon_deg", DEFAULT_HOME[1])),
                    float(home.get("alt_m", DEFAULT_HOME[2])), start_ned,
-                   setpoint_timeout_s=float(cfg.get("setpoint_timeout_s", 1.0)))
+                   setpoint_timeout_s=float(cfg.get("setpoint_timeout_s") or 1.0))
     if model == "ground":
         # face along the path at the start, as a robot placed on its track would
         v = spec.trajectory.velocity_enu_mps(spec.gamma0_s)[0]

@@ -207,3 +207,19 @@ def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
             os.kill(pid, 0)
     log = (tmp_path / "net" / "logs" / "agent-robot1.log").read_text()
     assert "vehicle sysid 2 (type 10, autopilot 3) ready" in log  # a ground rover, ArduPilot conventions
+
+
+@pytest.mark.mavlink
+@pytest.mark.timeout(240)
+def test_networked_71_with_mavlink_multirotors(tmp_path, mission_71_data):
+    """Section 7.1 as processes: two simulated quadrotors (take-off, GUIDED), pace known to drone1 only."""
+    mission = mission_from_dict(mission_71_data)
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP).run()
+    sim = simulate(mission, Options(baseline=False)).summary
+    assert net["failed_processes"] == []
+    assert net["final_coordination_error_s"] < 1e-3
+    assert abs(net["max_coordination_error_s"] - sim["max_coordination_error_s"]) < COORD_TOL_S
+    assert net["final_pace"] == pytest.approx(0.8, abs=PACE_TOL)
+    assert net["min_separation_m"] > 2.5  # phase shift pi on a 1.5 m circle, flown by real tracking
+    log = (tmp_path / "net" / "logs" / "agent-drone2.log").read_text()
+    assert "(type 2, autopilot 3) ready" in log  # a quadrotor, ArduPilot conventions
