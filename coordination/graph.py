@@ -112,6 +112,32 @@ def pe_mu(laplacians: np.ndarray, dt_s: float, window_s: float) -> float:
     return float(eig[:, 0].min())
 
 
+class LinkSchedule:
+    """The links that were actually up, averaged over bins of ``bin_s``, for eq. 10's ``mu``."""
+
+    def __init__(self, n: int, src: np.ndarray, dst: np.ndarray, dt_s: float, bin_s: float = 0.1):
+        self.n, self.src, self.dst, self.bin_s = n, src, dst, bin_s
+        self.per_bin = max(1, int(round(bin_s / dt_s)))
+        self.bins: list[np.ndarray] = []
+        self._acc = np.zeros((n, n))
+        self._count = 0
+
+    def add(self, up: np.ndarray) -> None:
+        """One control tick: ``up[e]`` says whether directed link ``src[e] -> dst[e]`` was fresh."""
+        self._acc += directed_laplacian(self.n, self.src, self.dst, up)
+        self._count += 1
+        if self._count == self.per_bin:
+            self.bins.append(self._acc / self.per_bin)
+            self._acc = np.zeros((self.n, self.n))
+            self._count = 0
+
+    def mu(self, window_s: float) -> float | None:
+        """Eq. 10's ``mu`` for windows of ``window_s``, or None if the schedule is shorter."""
+        if len(self.bins) * self.bin_s < window_s:
+            return None
+        return pe_mu(np.array(self.bins), self.bin_s, window_s)
+
+
 def theorem1_rate_bound(a: float, b: float, n: int, n_leaders: int, mu: float, window_s: float) -> float:
     """Theorem 1: ``lambda_TC < (N_L / N) (1 / 4b) mu / (T (1 + (a/b) N T)^2)``."""
     return (n_leaders / n) * (1.0 / (4.0 * b)) * mu / (window_s * (1.0 + (a / b) * n * window_s) ** 2)

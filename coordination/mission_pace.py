@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from .avoidance import PaceState, avoidance_pace, combine_paces, limit_pace
 from .mission import Mission
-from .obstacle import Conflict, ObstacleEstimate
+from .obstacle import Conflict, ObstacleEstimate, gamma_delta_s
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ def decide_pace(
     active = avoidance_on and (av.switch_off_s is None or t_s < av.switch_off_s)
     paces, cases = [], []
     for vid, c in conflicts.items():
-        deltas[vid] = gamma_leader_s - (estimate.s_s + c.gamma_o0_s)
+        deltas[vid] = gamma_delta_s(gamma_leader_s, estimate.s_s, c)
         if active:
             paces.append(float(avoidance_pace(deltas[vid], estimate.pace_o, c.gamma_safe_s, av.epsilon_s, av.eta, c.case)))
             cases.append(c.case)

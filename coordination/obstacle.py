@@ -38,6 +38,20 @@ class Conflict:
         """``gamma_o(0) = gamma_* - t_*`` (eq. 14)."""
         return self.gamma_star_s - self.t_star_s
 
+    def worst(self, gamma_deltas) -> float | None:
+        """The value that matters of a gamma_delta series: its largest (case 2) or smallest (case 1)."""
+        finite = [float(g) for g in gamma_deltas if g == g]
+        if not finite:
+            return None
+        return max(finite) if self.case == 2 else min(finite)
+
+    def summary(self, worst: float | None) -> dict:
+        """The conflict as a run summary reports it, with the worst gamma_delta while the law acted."""
+        kept = None if worst is None else bool(worst <= self.gamma_safe_s if self.case == 2 else worst >= self.gamma_safe_s)
+        return {"gamma_star_s": self.gamma_star_s, "t_star_s": self.t_star_s, "case": self.case,
+                "gamma_safe_s": self.gamma_safe_s, "min_distance_m": self.min_distance_m,
+                "gamma_delta_worst_while_active_s": worst, "gamma_safe_kept": kept}
+
     @property
     def nominal_gamma_delta_s(self) -> float:
         """``gamma_delta`` if both move nominally: ``t - (t + gamma_* - t_*)``."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from coordination.faults import LinkFaultModel
-from coordination.graph import directed_laplacian, laplacian, pe_mu, theorem1_check, theorem2_check
+from coordination.graph import LinkSchedule, laplacian, theorem1_check, theorem2_check
 from coordination.mission import Mission
 from coordination.trajectories import min_pairwise_distance_m
 
@@ -27,24 +27,16 @@ def link_schedule_mu(mission: Mission, window_s: float) -> float | None:
     model = LinkFaultModel([ids[i] for i in src], [ids[i] for i in dst], mission.network.faults,
                            np.random.default_rng(mission.seed))
     dt = mission.dt_s
-    steps = int(round(mission.duration_s / dt))
     fresh = mission.network.freshness_s
     last = np.full(src.size, -np.inf)
-    per_bin = max(1, int(round(PE_DT_S / dt)))
-    bins, acc = [], np.zeros((n, n))
-    for k in range(steps):
+    schedule = LinkSchedule(n, src, dst, dt, PE_DT_S)
+    for k in range(int(round(mission.duration_s / dt))):
         t = k * dt
         delivered, delay = model.sample(t)
-        arrive = t + delay
-        last = np.where(delivered & (arrive <= t + dt), np.maximum(last, t), last)
-        up = (t - last) <= fresh
-        acc += directed_laplacian(n, src, dst, up)
-        if k % per_bin == per_bin - 1:
-            bins.append(acc / per_bin)
-            acc = np.zeros((n, n))
-    if len(bins) * PE_DT_S < window_s:
-        return None
-    return pe_mu(np.array(bins), PE_DT_S, window_s)
+        # a message counts from the tick it arrives on: delay beyond one tick postpones it
+        last = np.where(delivered & (t + delay <= t + dt), np.maximum(last, t), last)
+        schedule.add((t - last) <= fresh)
+    return schedule.mu(window_s)
 
 
 def analyse(mission: Mission, window_s: float = 1.0) -> dict:

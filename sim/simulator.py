@@ -30,7 +30,7 @@ from coordination import law
 from coordination.avoidance import PaceState, limit_pace
 from coordination.mission_pace import decide_pace
 from coordination.faults import LinkFaultModel
-from coordination.graph import directed_laplacian, pe_mu
+from coordination.graph import LinkSchedule
 from coordination.mission import Mission
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle, find_conflicts, select_conflict
 from coordination.trajectories import TrajectoryBank
@@ -188,9 +188,8 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
     track_links = links.n_links <= 400  # per-link counters in the summary for small fleets
     link_delivered = np.zeros(links.n_links, dtype=np.int64)
     link_dropped = np.zeros(links.n_links, dtype=np.int64)
-    pe_bins = [] if (n <= PE_MAX_N and n > 1) else None
-    pe_bin_ticks = max(1, int(round(PE_BIN_S / dt)))
-    pe_acc = np.zeros((n, n)) if pe_bins is not None else None
+    schedule = LinkSchedule(n, links.src, links.dst, dt, PE_BIN_S) if 1 < n <= PE_MAX_N else None
+    all_up = np.ones(links.n_links, dtype=bool)
 
     # --- paths, vehicles, obstacle -----------------------------------------------------------
     bank = TrajectoryBank([v.trajectory for v in vehicles])
@@ -315,11 +314,8 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
             contrib *= up
             links.matrix.data = contrib
             disagreement = links.matrix @ ones  # segment sum per receiver
-        if pe_bins is not None:
-            pe_acc += (directed_laplacian(n, links.src, links.dst, np.ones(links.n_links) if up is None else up))
-            if k % pe_bin_ticks == pe_bin_ticks - 1:
-                pe_bins.append(pe_acc / pe_bin_ticks)
-                pe_acc = np.zeros((n, n))
+        if schedule is not None:
+            schedule.add(all_up if up is None else up)
 
         # 3. obstacle and mission pace (the ground station)
         if ob is not None:
@@ -354,9 +350,8 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
                 min_sep, min_sep_pair = float(d[j]), (ids[sep_pairs[0][j]], ids[sep_pairs[1][j]])
         if conflict_ids and avoidance_on and (switch_off is None or t < switch_off):
             for vid, i in zip(conflict_ids, conflict_idx):
-                worst = max if conflicts[vid].case == 2 else min
-                value = float(gamma_delta[i])
-                gd_worst[vid] = value if gd_worst[vid] is None else worst(gd_worst[vid], value)
+                previous = () if gd_worst[vid] is None else (gd_worst[vid],)
+                gd_worst[vid] = conflicts[vid].worst((*previous, gamma_delta[i]))
 
         if rec is not None and k % rec_every == 0:
             r = k // rec_every
@@ -415,12 +410,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
     if options.progress is not None:
         options.progress(1.0)
 
-    pe = None
-    if pe_bins is not None and len(pe_bins) * PE_BIN_S >= 2.0:
-        try:
-            pe = pe_mu(np.array(pe_bins), PE_BIN_S, 1.0)
-        except ValueError:
-            pe = None
+    pe = schedule.mu(1.0) if schedule is not None and steps * dt >= 2.0 else None
     final_err = float(state.gamma.max() - state.gamma.min()) if n > 1 else 0.0
     real_ids = [ids[i] for i in real_idx]
     summary = {
@@ -443,15 +433,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
         "min_separation_pair": list(min_sep_pair) if min_sep_pair else None,
         "bound_violations": bound_violations,
         "saturated_steps": saturated_ticks,
-        "conflicts": {
-            vid: {"gamma_star_s": c.gamma_star_s, "t_star_s": c.t_star_s, "case": c.case,
-                  "gamma_safe_s": c.gamma_safe_s, "min_distance_m": c.min_distance_m,
-                  # case 2: the largest gamma_delta while the law was on; case 1: the smallest
-                  "gamma_delta_worst_while_active_s": gd_worst[vid],
-                  "gamma_safe_kept": None if gd_worst[vid] is None else bool(
-                      gd_worst[vid] <= c.gamma_safe_s if c.case == 2 else gd_worst[vid] >= c.gamma_safe_s)}
-            for vid, c in conflicts.items()
-        },
+        "conflicts": {vid: c.summary(gd_worst[vid]) for vid, c in conflicts.items()},
         "pe_mu_measured": pe,
         "messages": {**counters, "links": links.n_links},
     }

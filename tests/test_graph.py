@@ -95,3 +95,20 @@ def test_theorem_checks_report_conditions():
     t2 = graph.theorem2_check(2, -2.0, 0.3, 0.1, 0.05, 0.2, 0.1, 0.1)
     assert t2.pace_o_max_allowed == pytest.approx(1 - 0.8 * 2.3 / 2.0)
     assert t2.epsilon_ok and t2.eq27_ok
+
+
+def test_link_schedule_accumulates_the_links_that_were_up():
+    n = 4
+    edges = graph.topology_edges("ring", [str(i) for i in range(n)])
+    src = np.array([i for i, j in edges] + [j for i, j in edges])
+    dst = np.array([j for i, j in edges] + [i for i, j in edges])
+    sched = graph.LinkSchedule(n, src, dst, dt_s=0.02, bin_s=0.1)
+    for _ in range(100):  # 2 s, every link up
+        sched.add(np.ones(src.size, dtype=bool))
+    lam2 = np.linalg.eigvalsh(graph.laplacian(n, edges))[1]
+    assert sched.mu(1.0) == pytest.approx(lam2 * 1.0, rel=1e-9)
+    assert sched.mu(5.0) is None  # longer than the schedule
+    half = graph.LinkSchedule(n, src, dst, dt_s=0.02, bin_s=0.1)
+    for _ in range(100):  # one direction of every link lost: half a link each (eq. 10 is bidirectional)
+        half.add(np.arange(src.size) < len(edges))
+    assert half.mu(1.0) == pytest.approx(lam2 * 0.5, rel=1e-9)

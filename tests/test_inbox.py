@@ -49,7 +49,7 @@ def _exercise(publisher_transport, inbox, core, flush):
     """Accept one good message, then throw every kind of bad one; the law must not move."""
     pub = publisher_transport
     pub.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 10, 0.0, 0.5, 1.0, "leader")))
-    flush(lambda: inbox.counters()["a->b"]["delivered"] >= 0 and inbox.latest(0.0).get("a"))
+    flush(lambda: inbox.latest(0.0).get("a"))
     for key, payload, _ in bad_traffic():
         (pub.put if hasattr(pub, "put") and "*" in key else pub.publish)(key, payload)
     expected = {}
@@ -84,7 +84,6 @@ def test_zenoh_inbox_rejects_bad_traffic(zenoh_endpoint):
     with ZenohTransport(opts) as tb, ZenohTransport(opts) as ta:
         inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 0.0)
         core = AgentCore(mission, "b")
-        wait_for(lambda: True, 1.0, "nothing")
         import time
 
         time.sleep(0.5)  # let the subscription reach the router before the first put

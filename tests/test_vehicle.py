@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import threading
 import time
 
 import numpy as np
@@ -26,9 +25,7 @@ class Running:
     def __init__(self, model="multirotor", signing_key=None, timeout_s=1.0, speedup=1.0):
         self.ap = Autopilot(SYS, model, Limits(2.0, 2.0, 2.84), 47.397742, 8.545594, 488.0,
                             setpoint_timeout_s=timeout_s)
-        self.srv = VehicleServer(self.ap, 0, 0, signing_key=signing_key, speedup=speedup)
-        self.thread = threading.Thread(target=self.srv.serve, daemon=True)
-        self.thread.start()
+        self.srv = VehicleServer(self.ap, 0, 0, signing_key=signing_key, speedup=speedup).start()
 
     def peer(self, gcs=False, **kw) -> MavPeer:
         p = MavPeer("127.0.0.1", self.srv.gcs_port if gcs else self.srv.port, **kw)
@@ -37,7 +34,6 @@ class Running:
 
     def close(self):
         self.srv.stop()
-        self.thread.join(timeout=5)
         self.srv.close()
 
 
@@ -198,22 +194,58 @@ def test_parameters(vehicle):
         assert math.hypot(*vehicle.ap.dyn.vel[:2]) <= 0.5 + 1e-9  # the new limit applies
 
 
-def test_failsafe_on_lost_setpoints_and_resumption(vehicle):
-    with vehicle.peer() as p:
-        guided_armed(p)
-        stream_setpoints(p, 1.5, VEL_ONLY, vel=(0.5, 0, 0))
-        time.sleep(1.6)  # silence for longer than PK_SP_TIMEOUT = 1 s
-        assert p.wait_for("STATUSTEXT", 3, lambda m: "Failsafe" in m.text)  # it says so ...
-        hb = p.latest("HEARTBEAT", 3)
+def test_failsafe_on_lost_setpoints_and_resumption():
+    """Driven on the vehicle's injected clock: no wall-clock waiting for the timeout."""
+    now = {"t": 0.0}
+    ap = Autopilot(SYS, "multirotor", Limits(2.0, 2.0, 2.84), 47.397742, 8.545594, 488.0, setpoint_timeout_s=1.0)
+    srv = VehicleServer(ap, 0, None, monotonic=lambda: now["t"])
+    with srv, MavPeer("127.0.0.1", srv.port) as p:
+        def run_for(seconds, vel=None):
+            """Advance the vehicle by ``seconds`` in 10 ms polls, streaming a velocity setpoint at 20 Hz."""
+            for i in range(int(round(seconds / 0.01))):
+                if vel is not None and i % 5 == 0:
+                    p.send(p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_LOCAL_NED,
+                                                                      VEL_ONLY, 0, 0, 0, *vel, 0, 0, 0, 0, 0))
+                now["t"] += 0.01
+                srv.poll(0.0)
+
+        def newest_heartbeat():
+            """The last HEARTBEAT the vehicle sent during the time just run."""
+            p.poll(0.1, full=True)
+            hbs = [m for m in p.inbox if m.get_type() == "HEARTBEAT"]
+            p.inbox.clear()
+            return hbs[-1]
+
+        def command(*args):
+            p.send(p.mav.command_long_encode(SYS, 1, args[0], 0, *(list(args[1:]) + [0.0] * (8 - len(args)))))
+            run_for(0.02)
+            return p.wait_for("COMMAND_ACK", 2, lambda m: m.command == args[0]).result
+
+        p.send(p.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        run_for(0.02)
+        assert command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
+        assert command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+        assert command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+        run_for(1.5, vel=(0.5, 0, 0))
+        assert ap.mode == "GUIDED" and ap.dyn.vel[0] > 0.3
+        run_for(0.9)  # silent, but not yet for PK_SP_TIMEOUT = 1 s
+        assert ap.mode == "GUIDED"
+        run_for(0.2)  # now longer than the timeout
+        assert p.wait_for("STATUSTEXT", 2, lambda m: "Failsafe" in m.text)  # it says so ...
+        p.inbox.clear()
+        run_for(1.0)
+        hb = newest_heartbeat()
         assert hb.custom_mode == 17 and hb.system_status == mavlink.MAV_STATE_CRITICAL  # ... and in BRAKE
-        time.sleep(1.0)
-        assert np.linalg.norm(vehicle.ap.dyn.vel) < 0.05  # braked and holding
-        stream_setpoints(p, 0.5, VEL_ONLY, vel=(0.5, 0, 0))
-        assert vehicle.ap.mode == "BRAKE" and np.linalg.norm(vehicle.ap.dyn.vel) < 0.05  # setpoints alone do not resume
-        assert p.command(SYS, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER).result == mavlink.MAV_RESULT_ACCEPTED
-        stream_setpoints(p, 2.0, VEL_ONLY, vel=(0.5, 0, 0))
-        assert vehicle.ap.dyn.vel[0] == pytest.approx(0.5, abs=0.05)
-        assert p.latest("HEARTBEAT", 3).system_status == mavlink.MAV_STATE_ACTIVE
+        assert np.linalg.norm(ap.dyn.vel) < 0.05  # braked and holding
+        run_for(0.5, vel=(0.5, 0, 0))
+        assert ap.mode == "BRAKE" and np.linalg.norm(ap.dyn.vel) < 0.05  # setpoints alone do not resume
+        assert command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
+        run_for(2.0, vel=(0.5, 0, 0))
+        assert ap.dyn.vel[0] == pytest.approx(0.5, abs=0.05)
+        p.poll(0.1, full=True)
+        p.inbox.clear()
+        run_for(1.0, vel=(0.5, 0, 0))
+        assert newest_heartbeat().system_status == mavlink.MAV_STATE_ACTIVE
 
 
 def test_signing_accepts_only_correctly_signed_commands():
@@ -234,7 +266,7 @@ def test_signing_accepts_only_correctly_signed_commands():
             time.sleep(0.2)
             ack = good.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 1)
             assert ack is not None and ack.result == R.MAV_RESULT_ACCEPTED and v.ap.armed
-            assert ack.get_signed() if hasattr(ack, "get_signed") else True
+            assert ack.get_msgbuf()[2] & mavlink.MAVLINK_IFLAG_SIGNED  # and the vehicle signs its answer
     finally:
         v.close()
 
@@ -261,7 +293,7 @@ def test_bad_input_is_counted_and_never_moves_the_vehicle(vehicle):
         time.sleep(0.5)
         assert c.bad_data >= 2 and c.unknown_id == 1 and c.bad_setpoint == 2 and c.wrong_target == 1
         assert np.linalg.norm(vehicle.ap.dyn.pos - start) < 0.05
-        assert vehicle.thread.is_alive()
+        assert vehicle.srv.serving
         assert p.command(SYS, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HEARTBEAT).result == 0  # still serving
 
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import threading
 import time
+from contextlib import closing
 
 import numpy as np
 import pytest
@@ -23,11 +23,7 @@ def test_frames_cross_explicitly():
 @pytest.mark.parametrize("flavour,model", [("ardupilot", "multirotor"), ("px4", "multirotor"), ("ardupilot", "ground")])
 def test_client_takes_control_and_tracks(flavour, model):
     ap = Autopilot(7, model, Limits(1.0, 1.0, 2.84), 47.0, 8.0, 400.0, flavour=flavour)
-    srv = VehicleServer(ap, 0, 0)
-    th = threading.Thread(target=srv.serve, daemon=True)
-    th.start()
-    client = VehicleClient("127.0.0.1", srv.port)
-    try:
+    with VehicleServer(ap, 0, 0).start() as srv, closing(VehicleClient("127.0.0.1", srv.port)) as client:
         info = client.connect()
         assert info.sysid == 7
         assert info.autopilot == (mavlink.MAV_AUTOPILOT_PX4 if flavour == "px4" else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
@@ -43,28 +39,14 @@ def test_client_takes_control_and_tracks(flavour, model):
         np.testing.assert_allclose(client.pos_enu_m, goal, atol=0.15)
         np.testing.assert_allclose(ap.dyn.pos, enu_to_ned(goal), atol=0.15)  # the vehicle's own NED agrees
         assert not client.link_lost
-    finally:
-        client.close()
-        srv.stop()
-        th.join(timeout=5)
-        srv.close()
 
 
 def test_px4_refuses_offboard_without_a_setpoint_stream():
     ap = Autopilot(7, "multirotor", Limits(1.0, 1.0, 2.84), 47.0, 8.0, 400.0, flavour="px4")
-    srv = VehicleServer(ap, 0, 0)
-    th = threading.Thread(target=srv.serve, daemon=True)
-    th.start()
-    client = VehicleClient("127.0.0.1", srv.port)
-    try:
+    with VehicleServer(ap, 0, 0).start() as srv, closing(VehicleClient("127.0.0.1", srv.port)) as client:
         client.connect()
         ack = client.peer.command(7, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6)
         assert ack.result == mavlink.MAV_RESULT_DENIED
-    finally:
-        client.close()
-        srv.stop()
-        th.join(timeout=5)
-        srv.close()
 
 
 def test_no_vehicle_is_a_clear_error():
@@ -108,33 +90,21 @@ def test_obstacle_traffic_round_trip_over_adsb():
 
 def test_lost_vehicle_link_is_reported_and_retried_never_raised():
     ap = Autopilot(7, "ground", Limits(1.0, 1.0, 2.84), 47.0, 8.0, 400.0)
-    srv = VehicleServer(ap, 0, None)
-    th = threading.Thread(target=srv.serve, daemon=True)
-    th.start()
-    client = VehicleClient("127.0.0.1", srv.port)
-    try:
+    with VehicleServer(ap, 0, None).start() as srv, closing(VehicleClient("127.0.0.1", srv.port)) as client:
         client.connect()
         srv.stop()  # the vehicle goes silent
-        th.join(timeout=5)
         end = time.monotonic() + 4.0
         while time.monotonic() < end and not client.link_lost:
             client.poll()  # never raises
             client.send_setpoint((0, 0, 0), (0, 0, 0))
             time.sleep(0.05)
         assert client.link_lost
-        th = threading.Thread(target=srv.serve, daemon=True)  # it comes back
-        srv._stop.clear()
-        th.start()
+        srv.start()  # it comes back
         end = time.monotonic() + 4.0
         while time.monotonic() < end and client.link_lost:
             client.poll()
             time.sleep(0.05)
         assert not client.link_lost
-    finally:
-        client.close()
-        srv.stop()
-        th.join(timeout=5)
-        srv.close()
 
 
 def test_signed_mission_vehicle_and_client(tmp_path):
@@ -148,12 +118,9 @@ def test_signed_mission_vehicle_and_client(tmp_path):
     data = minimal_mission()
     data["vehicles"][1]["mavlink"] = {"model": "ground", "sysid": 9, "signing_key_hex": key}
     mission = mission_from_dict(data)
-    srv = vehicle_from_mission(mission, "b", 0, None)
-    th = threading.Thread(target=srv.serve, daemon=True)
-    th.start()
-    signed = VehicleClient("127.0.0.1", srv.port, signing_key=bytes.fromhex(key))
-    unsigned = VehicleClient("127.0.0.1", srv.port)
-    try:
+    with vehicle_from_mission(mission, "b", 0, None).start() as srv, \
+            closing(VehicleClient("127.0.0.1", srv.port, signing_key=bytes.fromhex(key))) as signed, \
+            closing(VehicleClient("127.0.0.1", srv.port)) as unsigned:
         assert signed.connect().sysid == 9
         signed.prepare((0, 0, 0), 0.0)
         assert srv.ap.armed and srv.ap.mode == "GUIDED"
@@ -161,9 +128,3 @@ def test_signed_mission_vehicle_and_client(tmp_path):
         with pytest.raises(VehicleError):
             unsigned._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, what="disarming unsigned")
         assert srv.ap.armed and srv.ap.counters.bad_signature >= 1
-    finally:
-        signed.close()
-        unsigned.close()
-        srv.stop()
-        th.join(timeout=5)
-        srv.close()
