@@ -122,6 +122,14 @@ class AgentCore:
             self.pos, self.vel = track(kind, self.pos, self.vel, self.target, ff, kp, kd, vmax, amax, dt)
         return rec
 
+    def state_msg(self, k: int, t_s: float):
+        """The state just computed on tick ``k``, stamped with the time it is the state of
+        (``t + dt``): a neighbour reading it on its next tick sees no age, as in the simulator."""
+        from pacekeeper.wire import StateMsg
+
+        return StateMsg(self.id, k, t_s + self.mission.dt_s, float(self.state.gamma[0]),
+                        float(self.state.gamma_dot[0]), self.spec.role)
+
     def setpoint(self) -> tuple[np.ndarray, np.ndarray]:
         """Virtual target ``p_i(gamma_i)`` [m, ENU] and its velocity ``p_i'(gamma_i) gamma_dot_i`` [m/s]."""
         g = self.state.gamma[0]

@@ -12,7 +12,7 @@ from coordination.mission import Mission
 from pacekeeper.inbox import Inbox, LatestValue
 from pacekeeper.link import Transport
 from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, wait_for
-from pacekeeper.wire import Keys, StateMsg, decode_epoch, encode_map, encode_state
+from pacekeeper.wire import Keys, decode_epoch, encode_map, encode_state
 
 from .core import AGENT_COLUMNS, AgentCore, record_row
 
@@ -71,10 +71,7 @@ class AgentHost:
                     rec.pos_enu_m = vc.pos_enu_m[None, :].copy()
                     rec.vel_enu_mps = vc.vel_enu_mps[None, :].copy()
                 vc.send_setpoint(*core.setpoint())
-            # publish the state just computed, stamped with the time it is the state of (t + dt):
-            # a neighbour reading it on its next tick sees no age, as in the simulator
-            self.transport.publish(self.keys.state(vid), encode_state(StateMsg(
-                vid, k, t_s + mission.dt_s, float(core.state.gamma[0]), float(core.state.gamma_dot[0]), core.spec.role)))
+            self.transport.publish(self.keys.state(vid), encode_state(core.state_msg(k, t_s)))
             if k % TELEMETRY_EVERY == 0:
                 self.transport.publish(self.keys.telemetry(vid), encode_map("telemetry", {
                     "id": vid, "seq": k, "t": t_s, "pos_enu_m": [float(x) for x in rec.pos_enu_m[0]],
@@ -106,18 +103,38 @@ class AgentHost:
                     core.state.gamma = core.state.gamma + k * dt * core.state.gamma_dot
         while k <= k_end:
             self.stats.note(self.clock.sleep_until(k * dt))
+            behind_s = self.clock.now_s() - k * dt
+            if behind_s > frozen_s(self.mission):
+                k = self.skip_ahead(k, behind_s)
             self.step(k, k * dt)
             k += 1
+
+    def skip_ahead(self, k: int, behind_s: float) -> int:
+        """Woken after a freeze (a paused container, a suspended laptop): replaying the missed
+        ticks in a burst would run the law on copies that are all stale and flood the link, so
+        jump to the current tick and take gamma up from the neighbours, as a restart does."""
+        k_now = math.ceil(self.clock.now_s() / self.mission.dt_s - 1e-9)
+        log.warning("%s: frozen for %.2f s of mission time: skipping %d ticks and rejoining",
+                    ",".join(self.cores), behind_s, k_now - k)
+        self.stats.skipped += k_now - k
+        for core in self.cores.values():
+            core.joined = False
+        return k_now
 
     def close(self) -> None:
         for inbox in self.inboxes.values():
             inbox.close()
-        for tok in self.tokens:
-            tok.undeclare()
         for r in self.recorders.values():
             r.close()
         for vc in self.vehicles.values():
             vc.close()
+        try:
+            self._write_counters()  # before the tokens go: "left" means "its records are complete"
+        finally:
+            for tok in self.tokens:
+                tok.undeclare()
+
+    def _write_counters(self) -> None:
         if self.run_dir is not None:
             counters = {}
             for inbox in self.inboxes.values():
@@ -132,6 +149,22 @@ class AgentHost:
 def process_name(ids: list[str]) -> str:
     """A short, file-safe name for the agents of one process."""
     return ids[0] if len(ids) == 1 else f"{ids[0]}-to-{ids[-1]}-x{len(ids)}"
+
+
+def frozen_s(mission: Mission) -> float:
+    """Behind schedule by more than this (mission seconds), a process has been frozen rather
+    than slow (a busy machine stalls a tick by a few tens of ms): its copies are long stale."""
+    return max(4.0 * mission.network.freshness_s, 25.0 * mission.dt_s)
+
+
+def next_incarnation(run_dir: Path | None, ids: list[str]) -> int:
+    """A restarted process (a container started again with the same command, say) records
+    under the next free incarnation number instead of overwriting its earlier records."""
+    if run_dir is None:
+        return 0
+    used = [int(p.stem.rpartition("-")[2]) for vid in ids for p in (Path(run_dir) / "parts").glob(f"agent-{vid}-*.csv")
+            if p.stem.rpartition("-")[2].isdigit() and p.stem.rpartition("-")[0] == f"agent-{vid}"]
+    return max(used) + 1 if used else 0
 
 
 def first_tick(now_s: float, dt: float) -> int:
@@ -165,13 +198,15 @@ def connect_vehicles(mission: Mission, endpoints: dict) -> dict:
 
 
 def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Keys, run_dir: Path | None,
-               *, rejoin: bool = False, incarnation: int = 0, vehicle_endpoints: dict | None = None) -> dict:
+               *, rejoin: bool = False, incarnation: int | None = None, vehicle_endpoints: dict | None = None) -> dict:
     ep = wait_for_epoch(transport, keys)
     # after the epoch: from arming on, the vehicles need a setpoint stream (hold_until_start)
     vehicles = connect_vehicles(mission, vehicle_endpoints or {})
     clock = MissionClock(ep.epoch_monotonic_s, ep.speedup)
     if clock.now_s() > LATE_START_S:
         rejoin = True  # the fleet is already flying: starting from gamma(0) would drag it back
+    if incarnation is None:
+        incarnation = next_incarnation(run_dir, ids)
     host = AgentHost(mission, ids, transport, keys, clock, run_dir, rejoin=rejoin, incarnation=incarnation,
                      vehicles=vehicles)
     try:

@@ -54,7 +54,10 @@ class VehicleInfo:
 
 class VehicleClient:
     def __init__(self, host: str, port: int, *, signing_key: bytes | None = None, stream_hz: float = 20.0):
-        self.peer = MavPeer(host, port, sysid=250, compid=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, signing_key=signing_key)
+        try:
+            self.peer = MavPeer(host, port, sysid=250, compid=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, signing_key=signing_key)
+        except OSError as exc:  # an unknown host name (a container not up yet), say
+            raise VehicleError(f"cannot reach the vehicle at {host}:{port}: {exc}") from None
         self.stream_hz = stream_hz
         self.info: VehicleInfo | None = None
         self.pos_enu_m: np.ndarray | None = None

@@ -22,7 +22,7 @@ from coordination.obstacle import ObstacleEstimate, estimate_obstacle
 from pacekeeper.inbox import GROUND_STATION, Inbox, LatestValue
 from pacekeeper.link import Transport
 from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, fmt
-from pacekeeper.wire import EpochMsg, Keys, PaceMsg, StateMsg, decode_sensor, encode_epoch, encode_map, encode_pace, encode_state
+from pacekeeper.wire import EpochMsg, Keys, PaceMsg, decode_sensor, encode_epoch, encode_map, encode_pace, encode_state
 from sim.simulator import conflicts_for
 
 log = logging.getLogger("pacekeeper.ground_station")
@@ -33,7 +33,8 @@ SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is n
 
 class GroundStation:
     def __init__(self, mission: Mission, transport: Transport, keys: Keys, clock: MissionClock,
-                 run_dir: Path | None, *, avoidance: bool | None = None, traffic_port: int | None = None):
+                 run_dir: Path | None, *, avoidance: bool | None = None, traffic_port: int | None = None,
+                 traffic_host: str = "127.0.0.1"):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
         self.run_dir = Path(run_dir) if run_dir else None
         self.avoidance_on = mission.avoidance.enabled if avoidance is None else avoidance
@@ -58,7 +59,7 @@ class GroundStation:
             from sim.traffic import TrafficReceiver
             from sim.vehicle import DEFAULT_HOME
 
-            self.sensor = TrafficReceiver(traffic_port, DEFAULT_HOME, clock.now_s)
+            self.sensor = TrafficReceiver(traffic_port, DEFAULT_HOME, clock.now_s, traffic_host)
         else:
             self.sensor = LatestValue(transport, keys.sensor(mission.obstacle.id), decode_sensor, "sensor")
         self.estimate: ObstacleEstimate | None = None
@@ -150,8 +151,7 @@ class GroundStation:
         for vid, core in self.cores.items():
             nbs = self.inboxes[vid].neighbours(t_s, mission.network.freshness_s)
             rec = core.tick(k, t_s, nbs, self.pace.pace)
-            self.transport.publish(self.keys.state(vid), encode_state(StateMsg(
-                vid, k, t_s + mission.dt_s, float(core.state.gamma[0]), float(core.state.gamma_dot[0]), core.spec.role)))
+            self.transport.publish(self.keys.state(vid), encode_state(core.state_msg(k, t_s)))
             if vid in self.recorders:
                 self.recorders[vid].add(record_row(rec, vid, core.spec.role))
         if self.gs_rec is not None:
@@ -201,3 +201,37 @@ class GroundStation:
                    if self.sensor is not None else None,
                    "conflicts": {v: c.__dict__ for v, c in self.conflicts.items()}}
             (self.run_dir / "parts" / "counters-ground_station.json").write_text(json.dumps(out, indent=1, default=float))
+
+
+def open_run_dir(run_dir: Path, mission: Mission, clock: MissionClock) -> None:
+    """The ground station owns a run directory it will merge (a compose deployment): clear an
+    earlier run's records and say when mission time 0 is on the wall clock, for tools outside
+    the fleet (container fault injection) that schedule by mission time."""
+    from pacekeeper.missionfile import dump_mission
+
+    parts = Path(run_dir) / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    for old in parts.glob("*"):
+        old.unlink()
+    (Path(run_dir) / "mission.yaml").write_text(dump_mission(mission), encoding="utf-8")
+    epoch_unix_s = time.time() + (clock.epoch_monotonic_s - time.monotonic())
+    (parts / "epoch.json").write_text(json.dumps({"epoch_unix_s": epoch_unix_s, "speedup": clock.speedup,
+                                                  "duration_s": mission.duration_s}))
+
+
+def finish_run(run_dir: Path, mission: Mission, *, avoidance: bool | None, wait_s: float = 20.0,
+               extra: dict | None = None) -> dict:
+    """Wait (at most ``wait_s`` real seconds) for every agent's and the obstacle's records to be
+    complete, then merge them into the run layout; what never came is named in the summary."""
+    from pacekeeper.merge import baseline_for, merge_run, records_complete
+
+    parts = Path(run_dir) / "parts"
+    deadline = time.monotonic() + wait_s
+    missing = records_complete(parts, mission)
+    while missing and time.monotonic() < deadline:
+        time.sleep(0.2)
+        missing = records_complete(parts, mission)
+    if missing:
+        log.warning("merging without complete records from: %s", ", ".join(missing))
+    return merge_run(run_dir, mission, runner="network", baseline=baseline_for(mission, avoidance),
+                     extra={**(extra or {}), "incomplete_records": missing})

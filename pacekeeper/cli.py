@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -13,6 +14,7 @@ from pacekeeper.link import LinkError
 from pacekeeper.runtime import RuntimeFault
 from agent.vehicle_client import VehicleError
 from sim.launcher import LaunchError
+from pacekeeper.containers import ContainerError
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
 
@@ -123,7 +125,7 @@ def cmd_agent(args) -> int:
 
     _setup_logging(args.verbose)
     install_stop_signals()
-    mission = load_mission(args.mission, args.set)
+    mission = load_mission(args.mission, args.set, environ=os.environ)
     ids = [x for x in args.id.split(",") if x]
     for vid in ids:
         if vid not in mission.ids:
@@ -146,25 +148,37 @@ def cmd_agent(args) -> int:
 
 
 def cmd_ground_station(args) -> int:
-    from ground_station.station import GroundStation
+    from ground_station.station import GroundStation, finish_run, open_run_dir
     from pacekeeper.link import ZenohTransport, zenoh_options_from_args
     from pacekeeper.missionfile import load_mission
     from pacekeeper.runtime import MissionClock, install_stop_signals
 
     _setup_logging(args.verbose)
     install_stop_signals()
-    mission = load_mission(args.mission, args.set)
+    mission = load_mission(args.mission, args.set, environ=os.environ)
     epoch = args.epoch_monotonic if args.epoch_monotonic is not None else time.monotonic() + args.start_in
     clock = MissionClock(epoch, args.speedup)
+    run_dir = Path(args.run_dir) if args.run_dir else None
+    if args.merge:
+        if run_dir is None:
+            raise MissionError("--merge", "--run-dir", "merging needs a run directory")
+        open_run_dir(run_dir, mission, clock)
+    avoidance = False if args.no_avoidance else None
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
-        gs = GroundStation(mission, transport, _keys(args, mission), clock, Path(args.run_dir) if args.run_dir else None,
-                           avoidance=False if args.no_avoidance else None, traffic_port=args.traffic_port)
+        gs = GroundStation(mission, transport, _keys(args, mission), clock, run_dir, avoidance=avoidance,
+                           traffic_port=args.traffic_port, traffic_host=args.traffic_bind)
         try:
             gs.run(int(round(mission.duration_s / mission.dt_s)), stop_at_s=args.stop_at)
         except KeyboardInterrupt:
             return 130
         finally:
             gs.close()
+    if args.merge:
+        from pacekeeper.output import format_summary
+
+        summary = finish_run(run_dir, mission, avoidance=avoidance, extra={"speedup": args.speedup})
+        print(format_summary(summary), flush=True)
+        print(f"run directory: {run_dir}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png)", flush=True)
     return 0
 
 
@@ -177,7 +191,7 @@ def cmd_obstacle(args) -> int:
 
     _setup_logging(args.verbose)
     install_stop_signals()
-    mission = load_mission(args.mission, args.set)
+    mission = load_mission(args.mission, args.set, environ=os.environ)
     if mission.obstacle is None:
         raise MissionError(args.mission, "obstacle", "this mission has no obstacle")
     keys = _keys(args, mission)
@@ -207,13 +221,13 @@ def cmd_vehicle(args) -> int:
     from sim.vehicle import port_for, vehicle_from_mission
 
     install_stop_signals()
-    mission = load_mission(args.mission, args.set)
+    mission = load_mission(args.mission, args.set, environ=os.environ)
     if args.id not in mission.ids:
         raise MissionError(args.mission, "--id", f"unknown vehicle {args.id!r}")
     index = mission.ids.index(args.id)
     server = vehicle_from_mission(mission, args.id, args.port if args.port is not None else port_for(index),
                                   args.gcs_port if args.gcs_port is not None else port_for(index, gcs=True),
-                                  speedup=args.speedup)
+                                  speedup=args.speedup, host=args.host)
     print(f"vehicle {args.id}: sysid {server.ap.sysid}, {server.ap.model}, UDP {server.port} (companion), "
           f"{server.gcs_port} (GCS)", flush=True)
     try:
@@ -230,7 +244,7 @@ def cmd_run(args) -> int:
     from pacekeeper.output import format_summary
     from sim.launcher import Launch, ProcessFault
 
-    mission = load_mission(args.mission, args.set, seed=args.seed)
+    mission = load_mission(args.mission, args.set, seed=args.seed, environ=os.environ)
     faults = [ProcessFault.parse(f, mission) for f in args.fault]
     faults += [ProcessFault(**f) for f in mission.resolved.get("process_faults") or []]
     out = Path(args.out or _default_out(mission.name, "run"))
@@ -241,6 +255,37 @@ def cmd_run(args) -> int:
     print(format_summary(summary))
     print(f"run directory: {out}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/)")
     return 0 if not summary.get("failed_processes") else 1
+
+
+def cmd_compose(args) -> int:
+    from pacekeeper.compose import relative_mission_path, render
+    from pacekeeper.missionfile import load_mission
+
+    mission = load_mission(args.mission)
+    out = Path(args.output) if args.output else Path("docker-compose.yml")
+    text = render(mission, relative_mission_path(args.mission, out), args.run_dir)
+    if args.output == "-":
+        sys.stdout.write(text)
+    else:
+        out.write_text(text, encoding="utf-8")
+        print(f"wrote {out}: {len(mission.ids)} vehicles; build the image, then docker-compose -f {out} up", file=sys.stderr)
+    return 0
+
+
+def cmd_compose_run(args) -> int:
+    from pacekeeper.containers import ComposeProject, ComposeRun, ContainerFault, host_run_dir
+    from pacekeeper.output import format_summary
+
+    env = {**os.environ, "SPEEDUP": repr(args.speedup)}
+    project = ComposeProject(args.file, args.project_name, env=env)
+    faults = [ContainerFault.parse(f, project.services()) for f in args.fault]
+    run_dir = host_run_dir(args.file)
+    progress = None if args.quiet else Progress(f"compose {Path(args.file).name} x{args.speedup:g}")
+    summary = ComposeRun(project, run_dir, faults, timeout_s=args.timeout, progress=progress).run()
+    print(format_summary(summary))
+    print(f"run directory: {run_dir}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/, "
+          "container_faults.json)")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -281,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     process_args(p)
     p.add_argument("--id", required=True, help="vehicle id, or several separated by commas")
     p.add_argument("--rejoin", action="store_true", help="take up gamma from the neighbours (after a restart)")
-    p.add_argument("--incarnation", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--incarnation", type=int, help=argparse.SUPPRESS)  # default: the next free one in the run dir
     p.add_argument("--vehicle", action="append", default=[], metavar="ID=HOST:PORT",
                    help="command this vehicle over MAVLink 2 (UDP), e.g. robot1=127.0.0.1:14560")
     p.set_defaults(func=cmd_agent)
@@ -292,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", required=True)
     p.add_argument("--port", type=int, help="companion endpoint (default 14560 + 10 * index)")
     p.add_argument("--gcs-port", type=int, help="GCS endpoint (default 14561 + 10 * index)")
+    p.add_argument("--host", default="127.0.0.1", help="address both endpoints bind (0.0.0.0 in a container)")
     p.add_argument("--speedup", type=float, default=1.0)
     p.set_defaults(func=cmd_vehicle)
 
@@ -303,6 +349,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-avoidance", action="store_true")
     p.add_argument("--stop-at", type=float, help="stop at this mission time (fault injection)")
     p.add_argument("--traffic-port", type=int, help="sense the obstacle as MAVLink ADSB_VEHICLE traffic on this UDP port")
+    p.add_argument("--traffic-bind", default="127.0.0.1", metavar="HOST",
+                   help="address the traffic port binds (0.0.0.0 in a container)")
+    p.add_argument("--merge", action="store_true",
+                   help="own the run directory: clear it at the start, merge every process's records at the end "
+                        "(a deployment without the launcher, such as docker-compose)")
     p.set_defaults(func=cmd_ground_station)
 
     p = sub.add_parser("obstacle", help="the simulated non-cooperative obstacle")
@@ -331,6 +382,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
 
+    p = sub.add_parser("compose", help="write the docker-compose deployment of a mission")
+    p.add_argument("mission", help="mission file (YAML)")
+    p.add_argument("-o", "--output", help="compose file to write (default docker-compose.yml; - for stdout)")
+    p.add_argument("--run-dir", default="./runs/compose", help="host run directory, relative to the compose file")
+    p.set_defaults(func=cmd_compose)
+
+    p = sub.add_parser("compose-run", help="run a compose deployment to its end, with container-level faults")
+    p.add_argument("--file", "-f", default="docker-compose.yml")
+    p.add_argument("--project-name", "-p", default="pacekeeper")
+    p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="kill:ID@T[:restart@T2] | pause:ID@T:resume@T2 | disconnect:ID@T:reconnect@T2 "
+                        "(ID: a vehicle id or a service; T: mission seconds)")
+    p.add_argument("--timeout", type=float, default=600.0, help="real seconds before giving up (default 600)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_compose_run)
+
     p = sub.add_parser("demo", help="run the default mission (paper section 7.2) as a networked fleet, write plots")
     p.add_argument("--out", help="run directory (default: runs/demo)")
     p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
@@ -346,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
     except MissionError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except (LinkError, RuntimeFault, LaunchError, VehicleError) as exc:
+    except (LinkError, RuntimeFault, LaunchError, VehicleError, ContainerError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:

@@ -172,6 +172,8 @@ class ZenohOptions:
     listen: tuple[str, ...] = ()
     mode: str | None = None  # peer | client | router; default: client when connecting, else peer
     multicast_scouting: bool = False  # off unless asked: tests and containers must not scout
+    connect_timeout_s: float | None = None  # keep retrying the connect endpoints this long (containers
+    # start in any order); None: zenoh's default, which for a client is to fail at once
 
     def to_config(self):
         import zenoh
@@ -189,6 +191,10 @@ class ZenohOptions:
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.connect_timeout_s is not None:
+            conf.insert_json5("connect/timeout_ms", str(int(self.connect_timeout_s * 1000)))
+            conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
+                                                           "period_increase_factor": 2}))
         return conf
 
 
@@ -273,7 +279,10 @@ def add_zenoh_arguments(parser) -> None:
     parser.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT",
                         help="endpoint to listen on")
     parser.add_argument("--mode", choices=("peer", "client", "router"), help="zenoh session mode")
+    parser.add_argument("--connect-timeout", type=float, metavar="S",
+                        help="keep retrying the connect endpoints for S seconds (default: fail at once)")
 
 
 def zenoh_options_from_args(args) -> ZenohOptions:
-    return ZenohOptions(args.zenoh_config, tuple(args.connect), tuple(args.listen), args.mode)
+    return ZenohOptions(args.zenoh_config, tuple(args.connect), tuple(args.listen), args.mode,
+                        connect_timeout_s=args.connect_timeout)

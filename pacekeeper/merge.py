@@ -110,17 +110,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
             if np.any(np.isfinite(d)) and np.nanmin(d) < min_sep:
                 min_sep, pair = float(np.nanmin(d)), [ids[real[a]], ids[real[c]]]
     final_row = np.flatnonzero(np.isfinite(spread))
-    conflicts_out = {}
-    for vid, c in conflicts.items():
-        gd = gamma_delta[active, index[vid]]
-        worst = None
-        if np.any(np.isfinite(gd)):
-            worst = float(np.nanmax(gd) if c.case == 2 else np.nanmin(gd))
-        conflicts_out[vid] = {"gamma_star_s": c.gamma_star_s, "t_star_s": c.t_star_s, "case": c.case,
-                              "gamma_safe_s": c.gamma_safe_s, "min_distance_m": c.min_distance_m,
-                              "gamma_delta_worst_while_active_s": worst,
-                              "gamma_safe_kept": None if worst is None else bool(
-                                  worst <= c.gamma_safe_s if c.case == 2 else worst >= c.gamma_safe_s)}
+    conflicts_out = {vid: c.summary(c.worst(gamma_delta[active, index[vid]])) for vid, c in conflicts.items()}
     summary = {
         "mission": mission.name, "runner": runner, "seed": mission.seed,
         "avoidance": bool(mission.avoidance.enabled), "duration_s": mission.duration_s, "rate_hz": mission.rate_hz,
@@ -191,3 +181,41 @@ def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:
     totals = {key: sum(acc[key] for acc in links.values()) for key in ("sent", "received", "delivered", "dropped",
                                                                         "rejected", "stale")}
     return {"links": links, "totals": totals, "processes": processes}
+
+
+def records_complete(parts: Path, mission: Mission) -> list[str]:
+    """What a merge would still miss: agents whose newest incarnation has not written its
+    counters (it writes them as it exits), and an obstacle record that has not reached the end."""
+    newest: dict[str, int] = {}
+    for path in parts.glob("agent-*-*.csv"):
+        vid, _, inc = path.stem[len("agent-"):].rpartition("-")
+        if inc.isdigit():
+            newest[vid] = max(newest.get(vid, -1), int(inc))
+    finished = set()
+    for path in parts.glob("counters-agent-*.json"):
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue  # being written
+        finished.update((vid, data.get("incarnation")) for vid in data.get("ids") or [])
+    missing = [f"agent {vid}" for vid in mission.ids if not mission.vehicle(vid).virtual
+               and vid in newest and (vid, newest[vid]) not in finished]
+    missing += [f"agent {vid} (no record at all)" for vid in mission.ids
+                if not mission.vehicle(vid).virtual and vid not in newest]
+    if mission.obstacle is not None:
+        k_end = int(round(mission.duration_s / mission.dt_s))
+        ob = parts / "obstacle.csv"
+        rows = _read_csv(ob) if ob.exists() else []
+        if not rows or int(rows[-1]["k"]) < k_end:
+            missing.append("obstacle")
+    return missing
+
+
+def baseline_for(mission: Mission, avoidance: bool | None):
+    """The same mission in the simulator without avoidance (the paper's comparison line), when
+    the run itself avoids; else None."""
+    if mission.obstacle is None or not mission.avoidance.enabled or avoidance is False:
+        return None
+    from sim.simulator import Options, simulate
+
+    return simulate(mission, Options(avoidance=False, baseline=False))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import yaml
@@ -80,10 +81,43 @@ def read_mission_data(path: str | Path) -> dict:
     return data
 
 
-def load_mission(path: str | Path, overrides: list[str] | None = None, *, seed: int | None = None) -> Mission:
-    """Read, override and validate a mission file."""
+# Link faults for every directed link from the environment (a compose deployment passes the
+# user's LOSS / DELAY_MS / JITTER_MS to every container under these names).
+FAULT_ENV = {"PACEKEEPER_LOSS": "loss probability in [0, 1)", "PACEKEEPER_DELAY_MS": "mean delay [ms] >= 0",
+             "PACEKEEPER_JITTER_MS": "delay jitter [ms] >= 0"}
+
+
+def env_fault_overrides(environ) -> list[str]:
+    """``--set`` overrides of ``network.faults.default`` from PACEKEEPER_LOSS, PACEKEEPER_DELAY_MS and
+    PACEKEEPER_JITTER_MS; unset or empty variables leave the mission's own faults alone."""
+    values = {}
+    for name, meaning in FAULT_ENV.items():
+        text = (environ.get(name) or "").strip()
+        if not text:
+            continue
+        try:
+            x = float(text)
+        except ValueError:
+            raise MissionError("environment", name, f"{text!r} is not a number ({meaning})") from None
+        if not math.isfinite(x) or x < 0 or (name == "PACEKEEPER_LOSS" and x >= 1):
+            raise MissionError("environment", name, f"{text!r} is out of range ({meaning})")
+        values[name] = x
+    out = []
+    if "PACEKEEPER_LOSS" in values:
+        out.append(f"network.faults.default.loss={{model: bernoulli, p: {values['PACEKEEPER_LOSS']!r}}}")
+    if "PACEKEEPER_DELAY_MS" in values:
+        out.append(f"network.faults.default.delay.mean_s={values['PACEKEEPER_DELAY_MS'] / 1000.0!r}")
+    if "PACEKEEPER_JITTER_MS" in values:
+        out.append(f"network.faults.default.delay.jitter_s={values['PACEKEEPER_JITTER_MS'] / 1000.0!r}")
+    return out
+
+
+def load_mission(path: str | Path, overrides: list[str] | None = None, *, seed: int | None = None,
+                 environ=None) -> Mission:
+    """Read, override and validate a mission file; with ``environ``, its PACEKEEPER_* link faults
+    apply first (the command line's ``--set`` wins)."""
     data = read_mission_data(path)
-    apply_overrides(data, list(overrides or []))
+    apply_overrides(data, (env_fault_overrides(environ) if environ is not None else []) + list(overrides or []))
     if seed is not None:
         data["seed"] = seed
     return mission_from_dict(data, source=str(path))

@@ -43,6 +43,7 @@ class TickStats:
     ticks: int = 0
     late: int = 0  # ticks started more than LATE_S after their due time
     worst_late_s: float = 0.0
+    skipped: int = 0  # ticks jumped over after a freeze (see AgentHost.skip_ahead)
     LATE_S: float = 0.002
 
     def note(self, late_s: float) -> None:
@@ -53,7 +54,7 @@ class TickStats:
 
     def as_dict(self) -> dict:
         return {"ticks": self.ticks, "late_ticks": self.late, "late_threshold_s": self.LATE_S,
-                "worst_late_s": self.worst_late_s}
+                "worst_late_s": self.worst_late_s, "skipped_ticks": self.skipped}
 
 
 @dataclass

@@ -21,7 +21,7 @@ from typing import Callable
 
 from agent.process import process_name
 from coordination.mission import Mission, MissionError
-from pacekeeper.merge import merge_run
+from pacekeeper.merge import baseline_for, merge_run
 from pacekeeper.missionfile import dump_mission
 
 GROUND_STATION = "ground_station"
@@ -199,12 +199,7 @@ class Launch:
                 c.stop()
         failed = [c.name for c in children if c is not router and c.expected_exit and c.proc.returncode not in (0, None)]
         self.pids = [pid for c in children for pid in c.pids]
-        baseline = None
-        if mission.obstacle is not None and mission.avoidance.enabled and self.avoidance is not False:
-            from sim.simulator import Options, simulate
-
-            baseline = simulate(mission, Options(avoidance=False, baseline=False))
-        summary = merge_run(out, mission, runner="network", baseline=baseline, extra={
+        summary = merge_run(out, mission, runner="network", baseline=baseline_for(mission, self.avoidance), extra={
             "speedup": self.speedup,
             "process_faults": [f.__dict__ for f in self.faults],
             "failed_processes": failed,

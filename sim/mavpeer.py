@@ -6,6 +6,7 @@ vehicle's endpoint and reads what comes back.
 
 from __future__ import annotations
 
+import ipaddress
 import select
 import socket
 import time
@@ -16,9 +17,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 class MavPeer:
     def __init__(self, host: str, port: int, *, sysid: int = 255, compid: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
                  signing_key: bytes | None = None):
-        self.addr = (host, port)
+        self.addr = (socket.gethostbyname(host), port)  # once: a container's service name, say
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        # a loopback socket cannot reach another host (a container): bind wide only when needed
+        self.sock.bind(("127.0.0.1" if ipaddress.ip_address(self.addr[0]).is_loopback else "0.0.0.0", 0))
         self.sock.setblocking(False)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
@@ -27,12 +29,18 @@ class MavPeer:
             self.mav.signing.sign_outgoing = True
             self.mav.signing.timestamp = int((time.time() - 1420070400) * 100000)
         self.inbox: list = []
+        self.send_errors = 0
+        self.last_send_error: str | None = None
 
     def send(self, msg) -> None:
-        self.sock.sendto(msg.pack(self.mav), self.addr)
+        self.send_raw(msg.pack(self.mav))
 
     def send_raw(self, data: bytes) -> None:
-        self.sock.sendto(data, self.addr)
+        try:
+            self.sock.sendto(data, self.addr)
+        except OSError as exc:  # no route to the vehicle for now: counted, and the missing
+            self.send_errors += 1  # heartbeats report the lost link; UDP is fire-and-forget anyway
+            self.last_send_error = exc.strerror
 
     def poll(self, timeout_s: float = 0.0, *, full: bool = False) -> list:
         """What has arrived: returns as soon as something has (after draining the socket), or

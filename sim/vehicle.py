@@ -27,7 +27,7 @@ import numpy as np
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # the MAVLink 2 codec
 
-from .models import Dynamics, Limits, Setpoint, _wrap  # noqa: F401  (Limits: part of this module's API)
+from .models import Dynamics, Limits, Setpoint, _wrap  # noqa: F401  (Limits: re-exported for callers)
 
 PORT_BASE = 14560
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
@@ -344,6 +344,7 @@ class VehicleServer:
                 p.signing.allow_unsigned_callback = lambda mav, msg_id: False  # nothing unsigned
                 p.signing.timestamp = self.mav.signing.timestamp
         self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
         self._t0 = monotonic()
         self.sent = 0
         self.param_names = list(self.ap.params)
@@ -388,12 +389,12 @@ class VehicleServer:
             health = sensors
             msg = m.sys_status_encode(sensors, sensors, health, 150, 12600, 500, 90, 0, 0, 0, 0, 0, 0)
         elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
-            msg = m.attitude_encode(t_ms, 0.0, 0.0, _wrap_ned_yaw(d.yaw), 0.0, 0.0, d.yaw_rate)
+            msg = m.attitude_encode(t_ms, 0.0, 0.0, _wrap(d.yaw), 0.0, 0.0, d.yaw_rate)
         elif mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             msg = m.local_position_ned_encode(t_ms, *[float(x) for x in d.pos], *[float(x) for x in d.vel])
         elif mid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             lat, lon, alt, rel = ap.global_position()
-            hdg = int(round(math.degrees(_wrap_ned_yaw(d.yaw)) % 360 * 100))
+            hdg = int(round(math.degrees(_wrap(d.yaw)) % 360 * 100))
             msg = m.global_position_int_encode(t_ms, lat, lon, alt, rel, *[int(round(v * 100)) for v in d.vel], hdg)
         elif mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
@@ -522,8 +523,22 @@ class VehicleServer:
             next_t += period
             self.poll(max(0.0, next_t - self.monotonic()))
 
+    def start(self) -> "VehicleServer":
+        """Serve on a background thread (tests, or several vehicles in one process)."""
+        self._stop.clear()
+        self._thread = threading.Thread(target=self.serve, name=f"vehicle-{self.ap.sysid}", daemon=True)
+        self._thread.start()
+        return self
+
     def stop(self) -> None:
         self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    @property
+    def serving(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
 
     def close(self) -> None:
         for ep in self.endpoints:
@@ -537,15 +552,11 @@ class VehicleServer:
         self.close()
 
 
-def _wrap_ned_yaw(yaw_rad: float) -> float:
-    """Heading in NED is measured from north; Dynamics keeps it that way already."""
-    return _wrap(yaw_rad)
-
-
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # the usual SITL home (Zurich), overridable per vehicle
 
 
-def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, speedup: float = 1.0) -> VehicleServer:
+def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, speedup: float = 1.0,
+                         host: str = "127.0.0.1") -> VehicleServer:
     """A vehicle server for mission vehicle ``vid``: its ``mavlink`` section, model limits, start."""
     spec = mission.vehicle(vid)
     cfg = dict(mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {})
@@ -567,5 +578,5 @@ def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, 
         v = spec.trajectory.velocity_enu_mps(spec.gamma0_s)[0]
         if np.linalg.norm(v[:2]) > 0:
             ap.dyn.yaw = math.atan2(v[0], v[1])  # NED heading from north: atan2(east, north)
-    return VehicleServer(ap, port, gcs_port, speedup=speedup,
+    return VehicleServer(ap, port, gcs_port, host, speedup=speedup,
                          signing_key=bytes.fromhex(key_hex) if key_hex else None)

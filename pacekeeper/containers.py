@@ -1,0 +1,243 @@
+"""A compose deployment driven from the host: bring it up, inject container-level faults at
+mission times, wait for the mission to end, collect logs and tear everything down.
+
+Faults act on containers by their compose service (never on processes by name):
+``kill:ID@T:restart@T2`` (SIGKILL the agent's container, start it again: the same command,
+which rejoins from its neighbours), ``pause:ID@T:resume@T2`` (freeze it, sockets open),
+``disconnect:ID@T:reconnect@T2`` (cut it off the compose network: a partition). ``ID`` is a
+vehicle id (its agent) or a service name; times are mission seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+from .compose import agent_service
+
+ACTIONS = {"kill": "restart", "pause": "resume", "disconnect": "reconnect"}
+
+
+class ContainerError(RuntimeError):
+    """The container engine refused, or the deployment did not finish."""
+
+
+@dataclass(frozen=True)
+class ContainerFault:
+    action: str  # kill | pause | disconnect
+    target: str  # compose service
+    at_s: float
+    until_s: float | None = None  # restart / resume / reconnect time
+
+    @classmethod
+    def parse(cls, text: str, services: list[str] | None = None) -> "ContainerFault":
+        usage = "expected kill:ID@T[:restart@T2], pause:ID@T:resume@T2 or disconnect:ID@T:reconnect@T2"
+        try:
+            action, rest = text.split(":", 1)
+            if action not in ACTIONS:
+                raise ContainerError(f"--fault {text!r}: unknown action {action!r} ({', '.join(ACTIONS)})")
+            head, sep, tail = rest.partition(f":{ACTIONS[action]}@")
+            target, at = head.rsplit("@", 1)
+            fault = cls(action, target, float(at), float(tail) if sep else None)
+        except ValueError:
+            raise ContainerError(f"--fault {text!r}: {usage}") from None
+        if services is not None and fault.target not in services:
+            service = agent_service(fault.target)
+            if service not in services:
+                raise ContainerError(f"--fault {text!r}: no service {fault.target!r} or {service!r} in the compose file")
+            fault = cls(fault.action, service, fault.at_s, fault.until_s)
+        if fault.action != "kill" and fault.until_s is None:
+            raise ContainerError(f"--fault {text!r}: a {action} needs its end (:{ACTIONS[action]}@T2)")
+        if fault.until_s is not None and fault.until_s <= fault.at_s:
+            raise ContainerError(f"--fault {text!r}: the {ACTIONS[action]} must come after the {action}")
+        return fault
+
+    def steps(self) -> list[tuple[float, str]]:
+        """(mission time, verb) pairs in order."""
+        out = [(self.at_s, self.action)]
+        if self.until_s is not None:
+            out.append((self.until_s, ACTIONS[self.action]))
+        return out
+
+
+def compose_command() -> list[str]:
+    """``docker compose`` (the plugin) where it exists, else ``docker-compose`` (v1)."""
+    if shutil.which("docker") and subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
+        return ["docker", "compose"]
+    if shutil.which("docker-compose"):
+        return ["docker-compose"]
+    raise ContainerError("neither `docker compose` nor `docker-compose` is installed")
+
+
+Runner = Callable[..., subprocess.CompletedProcess]
+
+
+class ComposeProject:
+    """One compose project (file + project name) and the engine commands on its containers."""
+
+    def __init__(self, file: str | Path, project: str, *, env: dict | None = None, run: Runner = subprocess.run,
+                 compose: list[str] | None = None):
+        self.file, self.project, self.env, self._run = str(file), project, env, run
+        self.compose = compose or compose_command()
+        self._ids: dict[str, str] = {}
+
+    def _call(self, argv: list[str], *, timeout_s: float = 120.0, check: bool = True) -> str:
+        try:
+            res = self._run(argv, capture_output=True, text=True, timeout=timeout_s, env=self.env)
+        except subprocess.TimeoutExpired:
+            raise ContainerError(f"`{' '.join(argv)}` did not finish within {timeout_s:g} s") from None
+        if check and res.returncode != 0:
+            raise ContainerError(f"`{' '.join(argv)}` failed ({res.returncode}): {(res.stderr or res.stdout).strip()[-800:]}")
+        return res.stdout
+
+    def cc(self, *args: str, **kw) -> str:
+        return self._call([*self.compose, "-f", self.file, "-p", self.project, *args], **kw)
+
+    def services(self) -> list[str]:
+        return self.cc("config", "--services").split()
+
+    def container(self, service: str) -> str:
+        if service not in self._ids:  # a container keeps its id through kill/start and pause
+            cid = self.cc("ps", "-a", "-q", service).strip().splitlines()
+            if not cid:
+                raise ContainerError(f"service {service!r} has no container")
+            self._ids[service] = cid[0]
+        return self._ids[service]
+
+    def network(self) -> str:
+        return f"{self.project}_fleet"
+
+    def up(self) -> None:
+        self.cc("up", "-d", "--no-build", timeout_s=300.0)
+
+    def down(self) -> None:
+        self._ids.clear()
+        self.cc("down", "-v", "--remove-orphans", "-t", "10", timeout_s=180.0, check=False)
+
+    def logs(self, service: str) -> str:
+        return self.cc("logs", "--no-color", service, check=False)
+
+    def exit_code(self, service: str) -> int | None:
+        """None while it runs."""
+        state = json.loads(self._call(["docker", "inspect", "-f", "{{json .State}}", self.container(service)]))
+        return None if state.get("Running") or state.get("Paused") else int(state.get("ExitCode", -1))
+
+    def apply(self, verb: str, service: str) -> None:
+        cid = self.container(service)
+        if verb == "kill":
+            self._call(["docker", "kill", cid])  # SIGKILL: a crash, no goodbye
+        elif verb == "restart":
+            self._call(["docker", "start", cid])  # the same command again: it finds the fleet flying and rejoins
+        elif verb in ("pause", "resume"):
+            self._call(["docker", "pause" if verb == "pause" else "unpause", cid])
+        elif verb == "disconnect":
+            self._call(["docker", "network", "disconnect", self.network(), cid])
+        elif verb == "reconnect":
+            self._call(["docker", "network", "connect", "--alias", service, self.network(), cid])
+        else:
+            raise ContainerError(f"unknown verb {verb!r}")
+
+
+def host_run_dir(compose_file: str | Path) -> Path:
+    """Where the ground station's run directory is on the host, from its bind mount."""
+    import yaml
+
+    from .compose import RUN_DIR_IN_CONTAINER
+
+    path = Path(compose_file)
+    try:
+        spec = yaml.safe_load(path.read_text(encoding="utf-8"))
+        volumes = spec["services"]["ground-station"]["volumes"]
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as exc:
+        raise ContainerError(f"{path}: no ground-station service with volumes ({exc})") from None
+    for v in volumes:
+        host, _, inside = str(v).partition(":")
+        if inside.split(":")[0] == RUN_DIR_IN_CONTAINER:
+            return (path.resolve().parent / host).resolve()
+    raise ContainerError(f"{path}: the ground station mounts no {RUN_DIR_IN_CONTAINER}")
+
+
+def epoch_path(run_dir: Path) -> Path:
+    return Path(run_dir) / "parts" / "epoch.json"
+
+
+def clear_epoch(run_dir: Path) -> None:
+    """An earlier run's note must not be taken for this one's."""
+    try:
+        epoch_path(run_dir).unlink(missing_ok=True)
+    except OSError as exc:  # written by a container as another user, say
+        raise ContainerError(f"cannot remove the earlier run's {epoch_path(run_dir)}: {exc.strerror}") from None
+
+
+def read_epoch(run_dir: Path, timeout_s: float, alive: Callable[[], bool]) -> dict:
+    """The ground station's epoch note (mission time 0 on the wall clock)."""
+    path = epoch_path(run_dir)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):
+            if not alive():
+                break
+            time.sleep(0.2)
+    raise ContainerError(f"the ground station did not write {path} (see its log)")
+
+
+@dataclass
+class ComposeRun:
+    project: ComposeProject
+    run_dir: Path
+    faults: list
+    timeout_s: float = 600.0
+    progress: Callable[[float], None] | None = None
+    wall: Callable[[], float] = time.time
+    sleep: Callable[[float], None] = time.sleep
+
+    def run(self) -> dict:
+        """Up, faults, wait for the ground station to finish, logs, down. Returns the summary."""
+        p, out = self.project, Path(self.run_dir)
+        applied = []
+        clear_epoch(out)
+        try:
+            p.up()
+            gs_alive = lambda: p.exit_code("ground-station") is None  # noqa: E731
+            ep = read_epoch(out, 120.0, gs_alive)
+            schedule = sorted((t, verb, f.target) for f in self.faults for t, verb in f.steps())
+            deadline = self.wall() + self.timeout_s
+            end_s = ep["duration_s"]
+            while True:
+                t_s = (self.wall() - ep["epoch_unix_s"]) * ep["speedup"]
+                while schedule and t_s >= schedule[0][0]:
+                    when, verb, service = schedule.pop(0)
+                    p.apply(verb, service)
+                    applied.append({"t_s": round(t_s, 3), "planned_s": when, "action": verb, "service": service})
+                if self.progress is not None:
+                    self.progress(min(1.0, max(0.0, t_s / end_s)))
+                code = p.exit_code("ground-station")
+                if code is not None:
+                    break
+                if self.wall() > deadline:
+                    raise ContainerError(f"the mission did not finish within {self.timeout_s:g} s")
+                self.sleep(0.2)
+            if code != 0:
+                raise ContainerError(f"the ground station exited with {code}: {p.logs('ground-station')[-1500:]}")
+        finally:
+            logs = out / "logs"
+            logs.mkdir(parents=True, exist_ok=True)
+            try:
+                for service in p.services():
+                    (logs / f"{service}.log").write_text(p.logs(service), encoding="utf-8")
+            except ContainerError:
+                pass
+            (out / "container_faults.json").write_text(json.dumps({"planned": [asdict(f) for f in self.faults],
+                                                                   "applied": applied}, indent=1))
+            p.down()
+        summary_path = out / "summary.json"
+        if not summary_path.exists():
+            raise ContainerError(f"no {summary_path}: the ground station did not merge the run")
+        return json.loads(summary_path.read_text())
