@@ -45,6 +45,8 @@ class AgentHost:
         self.stats = TickStats()
         self.run_dir = run_dir
         self.incarnation = incarnation
+        self._own_state_at_s: dict[str, float] = {}  # after a freeze: what to fall back on
+        self._fallback_after_s = math.inf
         self.recorders = {}
         if run_dir is not None:
             for vid in ids:
@@ -55,9 +57,11 @@ class AgentHost:
         for vid, core in self.cores.items():
             inbox = self.inboxes[vid]
             if not core.joined:
-                if not core.take_up(t_s, inbox.neighbours(t_s, mission.network.freshness_s)):
+                if core.take_up(t_s, inbox.neighbours(t_s, mission.network.freshness_s)):
+                    self._own_state_at_s.pop(vid, None)
+                    log.info("%s rejoined at t=%.2f s with gamma=%.3f", vid, t_s, core.state.gamma[0])
+                elif not self._resume_own(vid, t_s):
                     continue
-                log.info("%s rejoined at t=%.2f s with gamma=%.3f", vid, t_s, core.state.gamma[0])
             pace_target = None
             if core.is_leader:
                 msg = inbox.pace(t_s)
@@ -112,14 +116,31 @@ class AgentHost:
     def skip_ahead(self, k: int, behind_s: float) -> int:
         """Woken after a freeze (a paused container, a suspended laptop): replaying the missed
         ticks in a burst would run the law on copies that are all stale and flood the link, so
-        jump to the current tick and take gamma up from the neighbours, as a restart does."""
+        jump to the current tick and take gamma up from the neighbours, as a restart does. Its
+        own state, carried forward at its own rate, would land off by the pace change it slept
+        through (0.74 s seen after a 10 s freeze during an avoidance slow-down); it is only the
+        fallback for a whole neighbourhood frozen together, used when no neighbour has a fresh
+        state within ``freshness_s``."""
         k_now = math.ceil(self.clock.now_s() / self.mission.dt_s - 1e-9)
         log.warning("%s: frozen for %.2f s of mission time: skipping %d ticks and rejoining",
                     ",".join(self.cores), behind_s, k_now - k)
+        for vid, core in self.cores.items():
+            if core.joined:
+                core.joined = False
+                self._own_state_at_s[vid] = k * self.mission.dt_s  # the time its state is for
+        self._fallback_after_s = k_now * self.mission.dt_s + self.mission.network.freshness_s
         self.stats.skipped += k_now - k
-        for core in self.cores.values():
-            core.joined = False
         return k_now
+
+    def _resume_own(self, vid: str, t_s: float) -> bool:
+        """The frozen-neighbourhood fallback of ``skip_ahead``."""
+        if vid not in self._own_state_at_s or t_s < self._fallback_after_s:
+            return False
+        core = self.cores[vid]
+        core.state.gamma = core.state.gamma + (t_s - self._own_state_at_s.pop(vid)) * core.state.gamma_dot
+        core.joined = True
+        log.info("%s: no fresh neighbour after the freeze: resumed its own state at t=%.2f s", vid, t_s)
+        return True
 
     def close(self) -> None:
         for inbox in self.inboxes.values():

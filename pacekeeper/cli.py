@@ -14,6 +14,7 @@ from pacekeeper.link import LinkError
 from pacekeeper.runtime import RuntimeFault
 from agent.vehicle_client import VehicleError
 from sim.launcher import LaunchError
+from pacekeeper.acceptance import VerifyError
 from pacekeeper.containers import ContainerError
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
@@ -288,6 +289,20 @@ def cmd_compose_run(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    from pacekeeper.acceptance import verify
+
+    summary, problems = verify(args.run_dir, like=args.like, max_coordination_error_s=args.max_coordination_error,
+                               rejoined=tuple(args.rejoined))
+    for p in problems:
+        print(f"FAIL {args.run_dir}: {p}")
+    if not problems:
+        what = f", agrees with {args.like}" if args.like else ""
+        print(f"ok {args.run_dir}: collision-free, coordination error {summary['max_coordination_error_s']:.4f} s "
+              f"<= {args.max_coordination_error} s{what}")
+    return 1 if problems else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pacekeeper", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -399,6 +414,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_compose_run)
 
+    p = sub.add_parser("verify", help="check a run directory's summary (collision-free, coordination bound, agreement)")
+    p.add_argument("run_dir")
+    p.add_argument("--like", metavar="RUN_DIR", help="another run of the same mission and seed to agree with")
+    p.add_argument("--max-coordination-error", type=float, default=0.1, metavar="S",
+                   help="bound on the max coordination error after the first second (default 0.1 s)")
+    p.add_argument("--rejoined", action="append", default=[], metavar="ID", help="this agent must have rejoined")
+    p.set_defaults(func=cmd_verify)
+
     p = sub.add_parser("demo", help="run the default mission (paper section 7.2) as a networked fleet, write plots")
     p.add_argument("--out", help="run directory (default: runs/demo)")
     p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
@@ -414,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     except MissionError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except (LinkError, RuntimeFault, LaunchError, VehicleError, ContainerError) as exc:
+    except (LinkError, RuntimeFault, LaunchError, VehicleError, ContainerError, VerifyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:

@@ -42,7 +42,9 @@ class ContainerFault:
             if action not in ACTIONS:
                 raise ContainerError(f"--fault {text!r}: unknown action {action!r} ({', '.join(ACTIONS)})")
             head, sep, tail = rest.partition(f":{ACTIONS[action]}@")
-            target, at = head.rsplit("@", 1)
+            target, at = head.split("@")  # exactly one '@': ID@T
+            if ":" in head or not target:
+                raise ValueError(head)
             fault = cls(action, target, float(at), float(tail) if sep else None)
         except ValueError:
             raise ContainerError(f"--fault {text!r}: {usage}") from None

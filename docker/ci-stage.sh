@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# CI's docker stage: build the offline image, run the default compose mission and one
+# container-fault scenario (an agent killed and started again), check both summaries and the
+# agreement with the local launcher, and leave no container, network or volume behind.
+# Without a reachable Docker engine it says so and exits 0.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! command -v docker >/dev/null; then
+    echo "docker stage: skipped (no docker client installed)"; exit 0
+fi
+if ! reason="$(docker info 2>&1 >/dev/null)"; then
+    echo "docker stage: skipped (no reachable Docker engine: ${reason##*$'\n'})"; exit 0
+fi
+PROJECT="pacekeeper-ci-$$"
+PK=(python3 -m pacekeeper.cli)  # the installed project, whether or not its script is on PATH
+COMPOSE=("${PK[@]}" compose-run -f docker-compose.yml -p "$PROJECT" --speedup 4 --timeout 300 --quiet)
+leftovers() {
+    docker ps -aq --filter "label=com.docker.compose.project=$PROJECT"
+    docker network ls -q --filter "label=com.docker.compose.project=$PROJECT"
+    docker volume ls -q --filter "label=com.docker.compose.project=$PROJECT"
+}
+cleanup() {
+    if [ -n "$(leftovers)" ]; then
+        docker-compose -f docker-compose.yml -p "$PROJECT" down -v --remove-orphans -t 5 >/dev/null 2>&1 || true
+    fi
+}
+trap cleanup EXIT
+start=$SECONDS
+echo "== docker stage: the generated compose file is the committed one"
+"${PK[@]}" compose configs/paper-7.2-collision-avoidance.yaml -o - | diff -u docker-compose.yml -
+echo "== docker stage: image (debootstrap base, wheelhouse, offline build)"
+docker/build-image.sh pacekeeper:latest
+echo "== docker stage: the same mission and seed with the local launcher, for comparison"
+"${PK[@]}" run configs/paper-7.2-collision-avoidance.yaml --out runs/ci-local --quiet >/dev/null
+echo "== docker stage: compose, no fault"
+"${COMPOSE[@]}"
+rm -rf runs/ci-compose && cp -r runs/compose runs/ci-compose
+"${PK[@]}" verify runs/ci-compose --max-coordination-error 0.1 --like runs/ci-local
+echo "== docker stage: compose, agent-robot3 killed at 20 s and started again at 30 s"
+"${COMPOSE[@]}" --fault kill:robot3@20:restart@30
+rm -rf runs/ci-compose-kill && cp -r runs/compose runs/ci-compose-kill
+"${PK[@]}" verify runs/ci-compose-kill --max-coordination-error 0.2 --rejoined robot3
+left="$(leftovers)"
+if [ -n "$left" ]; then
+    echo "docker stage: FAILED, left behind: $left"; exit 1
+fi
+echo "== docker stage: passed in $((SECONDS - start)) s, nothing left running"

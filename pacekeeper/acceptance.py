@@ -1,0 +1,99 @@
+"""``pacekeeper verify RUN_DIR``: the checks a deployment's run must pass, on its summary.
+
+Used by CI on the compose runs, and by anyone who wants to know whether a run (of any runner)
+is acceptable: collision-free, coordinated within a bound, and (``--like``) within stated
+tolerances of another run of the same mission and seed, such as the local launcher's.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """How far two runs of the same mission may differ and still agree. Each runner's processes
+    are scheduled by a different OS (containers, loopback processes), so ticks land a few ms
+    apart and the obstacle is sensed at slightly different instants: these bounds are about 3x
+    the spread seen between repeated runs of one runner (docs/deploy.md)."""
+
+    min_obstacle_distance_m: float = 0.05
+    max_coordination_error_s: float = 0.05
+    final_coordination_error_s: float = 0.01
+    final_pace: float = 0.01
+
+
+class VerifyError(RuntimeError):
+    """The run directory has no readable summary."""
+
+
+def read_summary(run_dir: str | Path) -> dict:
+    path = Path(run_dir) / "summary.json"
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise VerifyError(f"{path}: no summary (did the run finish?)") from None
+    except (OSError, ValueError) as exc:
+        raise VerifyError(f"{path}: unreadable summary ({exc})") from None
+
+
+def check_run(summary: dict, *, max_coordination_error_s: float, final_coordination_error_s: float = 0.01,
+              rejoined: tuple[str, ...] = ()) -> list[str]:
+    """What is wrong with one run (empty: nothing)."""
+    problems = []
+    if not summary.get("collision_free"):
+        problems.append(f"not collision-free: obstacle distances {summary.get('min_obstacle_distance_m')}, "
+                        f"separation {summary.get('min_separation_m')} m, d_safe {summary.get('d_safe_m')} m")
+    err = summary.get("max_coordination_error_s")
+    if err is None or err > max_coordination_error_s:
+        problems.append(f"max coordination error {err} s above {max_coordination_error_s} s")
+    final = summary.get("final_coordination_error_s")
+    if final is None or final > final_coordination_error_s:
+        problems.append(f"final coordination error {final} s above {final_coordination_error_s} s")
+    if summary.get("bound_violations"):
+        problems.append(f"{summary['bound_violations']} feasibility-bound violations")
+    if summary.get("incomplete_records"):
+        problems.append(f"records incomplete from {summary['incomplete_records']}")
+    if summary.get("failed_processes"):
+        problems.append(f"failed processes {summary['failed_processes']}")
+    ticks = summary.get("ticks_recorded") or {}
+    for vid in rejoined:
+        incarnations = [p for p in (summary.get("processes") or []) if vid in (p.get("ids") or [])]
+        back = [p for p in incarnations if (p.get("rejoined_at_s") or {}).get(vid) is not None]
+        if not back:
+            problems.append(f"{vid} did not rejoin (processes: {incarnations})")
+        if not ticks.get(vid):
+            problems.append(f"{vid} recorded no tick")
+    return problems
+
+
+def compare(a: dict, b: dict, tol: Tolerances = Tolerances()) -> list[str]:
+    """Where run ``a`` and run ``b`` (same mission, same seed) disagree beyond ``tol``."""
+    problems = []
+    for key in ("mission", "seed", "avoidance"):
+        if a.get(key) != b.get(key):
+            problems.append(f"different {key}: {a.get(key)!r} vs {b.get(key)!r}")
+    for vid, da in (a.get("min_obstacle_distance_m") or {}).items():
+        db = (b.get("min_obstacle_distance_m") or {}).get(vid)
+        if da is None or db is None or abs(da - db) > tol.min_obstacle_distance_m:
+            problems.append(f"{vid}: closest to the obstacle {da} m vs {db} m (tolerance {tol.min_obstacle_distance_m} m)")
+    for key, bound in (("max_coordination_error_s", tol.max_coordination_error_s),
+                       ("final_coordination_error_s", tol.final_coordination_error_s), ("final_pace", tol.final_pace)):
+        x, y = a.get(key), b.get(key)
+        if x is None or y is None or abs(x - y) > bound:
+            problems.append(f"{key}: {x} vs {y} (tolerance {bound})")
+    return problems
+
+
+def verify(run_dir: str | Path, *, like: str | Path | None = None, max_coordination_error_s: float = 0.1,
+           rejoined: tuple[str, ...] = ()) -> tuple[dict, list[str]]:
+    summary = read_summary(run_dir)
+    messages = Path(run_dir) / "messages.json"
+    if rejoined and messages.exists():
+        summary = {**summary, "processes": json.loads(messages.read_text()).get("processes")}
+    problems = check_run(summary, max_coordination_error_s=max_coordination_error_s, rejoined=rejoined)
+    if like is not None:
+        problems += [f"vs {like}: {p}" for p in compare(summary, read_summary(like))]
+    return summary, problems

@@ -1,0 +1,340 @@
+"""The compose deployment's pure parts: generated file, environment faults, fault specs and the
+fault schedule (on a fake engine and an injected clock), run-directory bookkeeping, verify.
+The real containers run in CI's docker stage (docker/ci-stage.sh)."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+import yaml
+
+from agent.process import next_incarnation
+from coordination.mission import MissionError, mission_from_dict
+from pacekeeper.acceptance import Tolerances, check_run, compare
+from pacekeeper.compose import compose_spec, relative_mission_path, render
+from pacekeeper.containers import ComposeRun, ContainerError, ContainerFault
+from pacekeeper.merge import records_complete
+from pacekeeper.missionfile import env_fault_overrides, load_mission
+
+from .conftest import CONFIGS, ROOT, minimal_mission
+
+DEFAULT = CONFIGS / "paper-7.2-collision-avoidance.yaml"
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def test_the_committed_compose_file_is_what_the_generator_writes():
+    compose_file = ROOT / "docker-compose.yml"
+    expected = render(load_mission(DEFAULT), relative_mission_path(DEFAULT, compose_file))
+    assert compose_file.read_text(encoding="utf-8") == expected, \
+        "regenerate: pacekeeper compose configs/paper-7.2-collision-avoidance.yaml"
+
+
+def test_one_container_per_process_wired_by_service_name():
+    mission = load_mission(DEFAULT)
+    spec = compose_spec(mission, "./m.yaml")
+    services = spec["services"]
+    real = [v.id for v in mission.vehicles if not v.virtual]
+    assert set(services) == {"router", "ground-station", "obstacle", *(f"vehicle-{v}" for v in real),
+                             *(f"agent-{v}" for v in real)}
+    assert "leader" not in " ".join(services)  # the virtual leader lives in the ground station
+    gs = services["ground-station"]["command"]
+    assert "--merge" in gs and gs[gs.index("--traffic-port") + 1] == "14550"
+    assert services["obstacle"]["command"][-2:] == ["--traffic", "ground-station:14550"]
+    for vid in real:
+        agent, vehicle = services[f"agent-{vid}"], services[f"vehicle-{vid}"]
+        cmd = agent["command"]
+        assert cmd[cmd.index("--vehicle") + 1] == f"{vid}=vehicle-{vid}:14560"
+        assert cmd[cmd.index("--connect") + 1] == "tcp/router:7447"
+        assert set(agent["networks"]) == {"fleet", "vehicles"}  # radio and autopilot wire
+        assert vehicle["networks"] == ["vehicles"]  # an autopilot is not on the radio
+        assert vehicle["ports"][0].startswith("127.0.0.1:")  # the GCS endpoint only on the host's loopback
+    for s in services.values():
+        assert s["environment"]["PACEKEEPER_LOSS"] == "${LOSS:-}"
+        assert "./m.yaml:/mission/mission.yaml:ro" in s["volumes"]
+
+
+def test_a_vehicle_id_that_cannot_name_a_container_is_refused():
+    data = minimal_mission()
+    data["vehicles"][1]["id"] = "B"
+    with pytest.raises(MissionError, match="lower-case"):
+        compose_spec(mission_from_dict(data), "./m.yaml")
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose is not installed")
+def test_docker_compose_accepts_the_file():
+    res = subprocess.run(["docker-compose", "-f", str(ROOT / "docker-compose.yml"), "config", "-q"],
+                         capture_output=True, text=True, timeout=60, env={"PATH": "/usr/bin:/bin:/usr/local/bin"})
+    assert res.returncode == 0, res.stderr
+
+
+def test_link_faults_from_the_environment():
+    env = {"PACEKEEPER_LOSS": "0.3", "PACEKEEPER_DELAY_MS": "100", "PACEKEEPER_JITTER_MS": "20", "PATH": "x"}
+    mission = load_mission(DEFAULT, environ=env)
+    raw = mission.resolved["network"]["faults"]["default"]
+    assert raw["loss"] == {"model": "bernoulli", "p": 0.3}
+    assert raw["delay"]["mean_s"] == pytest.approx(0.1) and raw["delay"]["jitter_s"] == pytest.approx(0.02)
+    # empty or absent variables leave the mission alone; --set wins over the environment
+    assert env_fault_overrides({"PACEKEEPER_LOSS": ""}) == []
+    assert load_mission(DEFAULT, environ={}).resolved == load_mission(DEFAULT).resolved
+    m = load_mission(DEFAULT, ["network.faults.default.loss.p=0.1"], environ=env)
+    assert m.resolved["network"]["faults"]["default"]["loss"]["p"] == 0.1
+
+
+@pytest.mark.parametrize("name,value,reason", [
+    ("PACEKEEPER_LOSS", "lots", "not a number"),
+    ("PACEKEEPER_LOSS", "1.0", "out of range"),
+    ("PACEKEEPER_LOSS", "nan", "out of range"),
+    ("PACEKEEPER_DELAY_MS", "-5", "out of range"),
+    ("PACEKEEPER_JITTER_MS", "inf", "out of range"),
+])
+def test_bad_fault_variables_name_the_variable(name, value, reason):
+    with pytest.raises(MissionError) as err:
+        load_mission(DEFAULT, environ={name: value})
+    assert name in str(err.value) and reason in str(err.value) and "environment" in str(err.value)
+
+
+SERVICES = ["router", "ground-station", "agent-robot1", "agent-robot2", "vehicle-robot1"]
+
+
+def test_fault_specs():
+    f = ContainerFault.parse("kill:robot2@20:restart@30", SERVICES)
+    assert f == ContainerFault("kill", "agent-robot2", 20.0, 30.0)
+    assert f.steps() == [(20.0, "kill"), (30.0, "restart")]
+    assert ContainerFault.parse("kill:robot1@5", SERVICES).until_s is None  # killed for good
+    assert ContainerFault.parse("pause:vehicle-robot1@1:resume@2.5", SERVICES).target == "vehicle-robot1"
+    assert ContainerFault.parse("disconnect:robot1@40:reconnect@50", SERVICES).steps()[1] == (50.0, "reconnect")
+
+
+@pytest.mark.parametrize("spec,match", [
+    ("stop:robot1@3", "unknown action"),
+    ("kill:robot9@3", "no service"),
+    ("pause:robot1@3", "needs its end"),
+    ("pause:robot1@3:reconnect@5", "expected"),
+    ("kill:@3", "expected"),
+    ("kill:robot1@30:restart@20", "must come after"),
+    ("kill:robot1", "expected"),
+    ("kill:robot1@soon", "expected"),
+])
+def test_bad_fault_specs(spec, match):
+    with pytest.raises(ContainerError, match=match):
+        ContainerFault.parse(spec, SERVICES)
+
+
+class FakeProject:
+    """The engine as ComposeRun sees it: up writes the ground station's epoch note; the ground
+    station 'exits' once the fake wall clock passes the mission's end."""
+
+    def __init__(self, run_dir, clock, *, epoch_unix_s=1000.0, speedup=4.0, duration_s=80.0, exit_code=0):
+        self.run_dir, self.clock, self.calls = run_dir, clock, []
+        self.epoch = {"epoch_unix_s": epoch_unix_s, "speedup": speedup, "duration_s": duration_s}
+        self.exit = exit_code
+
+    def up(self):
+        self.calls.append(("up", None, self.clock["t"]))
+        (self.run_dir / "parts").mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "parts" / "epoch.json").write_text(json.dumps(self.epoch))
+        (self.run_dir / "summary.json").write_text(json.dumps({"collision_free": True}))
+
+    def exit_code(self, service):
+        t_s = (self.clock["t"] - self.epoch["epoch_unix_s"]) * self.epoch["speedup"]
+        return self.exit if t_s > self.epoch["duration_s"] else None
+
+    def apply(self, verb, service):
+        t_s = (self.clock["t"] - self.epoch["epoch_unix_s"]) * self.epoch["speedup"]
+        self.calls.append((verb, service, t_s))
+
+    def services(self):
+        return ["ground-station", "agent-robot2"]
+
+    def logs(self, service):
+        return f"log of {service}\n"
+
+    def down(self):
+        self.calls.append(("down", None, self.clock["t"]))
+
+
+def _fake_run(tmp_path, faults, **kw):
+    clock = {"t": 990.0}
+    project = FakeProject(tmp_path, clock, **kw)
+
+    def sleep(s):
+        clock["t"] += s
+
+    run = ComposeRun(project, tmp_path, faults, timeout_s=200.0, wall=lambda: clock["t"], sleep=sleep)
+    return project, run
+
+
+def test_faults_land_at_their_mission_times_and_everything_is_torn_down(tmp_path):
+    (tmp_path / "parts").mkdir()
+    (tmp_path / "parts" / "epoch.json").write_text(json.dumps({"epoch_unix_s": 0.0, "speedup": 1.0, "duration_s": 1}))
+    faults = [ContainerFault("kill", "agent-robot2", 20.0, 30.0), ContainerFault("pause", "agent-robot2", 40.0, 45.0)]
+    project, run = _fake_run(tmp_path, faults)
+    summary = run.run()
+    assert summary == {"collision_free": True}
+    verbs = [(v, s) for v, s, _ in project.calls]
+    assert verbs == [("up", None), ("kill", "agent-robot2"), ("restart", "agent-robot2"), ("pause", "agent-robot2"),
+                     ("resume", "agent-robot2"), ("down", None)]
+    times = [t for v, _, t in project.calls if v not in ("up", "down")]
+    # applied at the first poll (every 0.2 s real = 0.8 s mission here) at or after the planned time
+    for (planned, _), t in zip(sorted(s for f in faults for s in f.steps()), times):
+        assert planned <= t < planned + 0.8 + 1e-9
+    applied = json.loads((tmp_path / "container_faults.json").read_text())["applied"]
+    assert [a["action"] for a in applied] == ["kill", "restart", "pause", "resume"]
+    assert (tmp_path / "logs" / "agent-robot2.log").read_text() == "log of agent-robot2\n"
+
+
+def test_a_failed_ground_station_is_an_error_and_still_torn_down(tmp_path):
+    project, run = _fake_run(tmp_path, [], exit_code=3)
+    with pytest.raises(ContainerError, match="exited with 3"):
+        run.run()
+    assert project.calls[-1][0] == "down"
+
+
+def test_a_mission_that_never_ends_times_out_and_is_torn_down(tmp_path):
+    project, run = _fake_run(tmp_path, [], duration_s=math.inf)
+    with pytest.raises(ContainerError, match="did not finish"):
+        run.run()
+    assert project.calls[-1][0] == "down"
+
+
+def test_a_restarted_agent_records_under_the_next_incarnation(tmp_path):
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    assert next_incarnation(tmp_path, ["robot1"]) == 0
+    (parts / "agent-robot1-0.csv").write_text("k\n")
+    (parts / "agent-robot10-4.csv").write_text("k\n")  # another vehicle whose id starts alike
+    (parts / "agent-robot1-x-9.csv").write_text("k\n")
+    assert next_incarnation(tmp_path, ["robot1"]) == 1
+    (parts / "agent-robot1-1.csv").write_text("k\n")
+    assert next_incarnation(tmp_path, ["robot1"]) == 2
+    assert next_incarnation(None, ["robot1"]) == 0
+
+
+def test_records_complete_waits_for_the_newest_incarnation_and_the_obstacle(tmp_path):
+    data = minimal_mission()
+    data["obstacle"] = {"id": "o", "trajectory": {"type": "hover", "position_m": [5, 5, 0]}}
+    mission = mission_from_dict(data)
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    assert set(records_complete(parts, mission)) == {"agent a (no record at all)", "agent b (no record at all)", "obstacle"}
+    for vid in ("a", "b"):
+        (parts / f"agent-{vid}-0.csv").write_text("k\n")
+        (parts / f"counters-agent-{vid}-0.json").write_text(json.dumps({"ids": [vid], "incarnation": 0}))
+    (parts / "agent-b-1.csv").write_text("k\n")  # b restarted and has not finished yet
+    k_end = round(mission.duration_s / mission.dt_s)
+    (parts / "obstacle.csv").write_text(f"k,t_s\n0,0\n{k_end - 1},9.98\n")
+    assert records_complete(parts, mission) == ["agent b", "obstacle"]
+    (parts / "counters-agent-b-1.json").write_text(json.dumps({"ids": ["b"], "incarnation": 1}))
+    (parts / "obstacle.csv").write_text(f"k,t_s\n0,0\n{k_end},10\n")
+    assert records_complete(parts, mission) == []
+
+
+GOOD = {"mission": "m", "seed": 1, "avoidance": True, "collision_free": True, "max_coordination_error_s": 0.06,
+        "final_coordination_error_s": 2e-4, "final_pace": 1.0, "bound_violations": 0,
+        "min_obstacle_distance_m": {"robot1": 0.52, "robot2": 1.8}, "ticks_recorded": {"robot2": 3000}}
+
+
+def test_verify_accepts_a_good_run_and_names_what_is_wrong():
+    assert check_run(GOOD, max_coordination_error_s=0.1) == []
+    bad = {**GOOD, "collision_free": False, "max_coordination_error_s": 0.3, "incomplete_records": ["obstacle"]}
+    problems = check_run(bad, max_coordination_error_s=0.1)
+    assert len(problems) == 3 and "collision-free" in problems[0] and "0.3" in problems[1]
+    rejoined = {**GOOD, "processes": [{"ids": ["robot2"], "rejoined_at_s": {"robot2": 33.8}}]}
+    assert check_run(rejoined, max_coordination_error_s=0.1, rejoined=("robot2",)) == []
+    assert "did not rejoin" in check_run(GOOD, max_coordination_error_s=0.1, rejoined=("robot2",))[0]
+
+
+def test_two_runs_agree_within_the_tolerances():
+    assert compare(GOOD, {**GOOD, "min_obstacle_distance_m": {"robot1": 0.53, "robot2": 1.79}}) == []
+    far = {**GOOD, "min_obstacle_distance_m": {"robot1": 0.40, "robot2": 1.8}, "seed": 2}
+    problems = compare(GOOD, far, Tolerances())
+    assert any("seed" in p for p in problems) and any("robot1" in p for p in problems)
+    assert compare(GOOD, {**GOOD, "final_pace": 0.95}) != []
+
+
+def test_compose_file_yaml_is_plain(tmp_path):
+    """A user's compose tool, whatever its version, reads the file: plain YAML, no Python tags."""
+    text = (ROOT / "docker-compose.yml").read_text()
+    assert "!!python" not in text
+    assert yaml.safe_load(text)["version"] == "2.4"
+
+
+def test_a_frozen_process_skips_ahead_instead_of_replaying_ticks():
+    """A paused container hosting a whole neighbourhood wakes behind schedule: it jumps to the
+    current tick, publishes nothing for the ticks it slept through, finds no fresh neighbour
+    (they were all frozen with it) and after freshness_s resumes its own states."""
+    from agent.process import AgentHost, frozen_s
+    from pacekeeper import wire
+    from pacekeeper.link import MemoryBus, MemoryTransport
+    from pacekeeper.runtime import MissionClock
+
+    mission = mission_from_dict(minimal_mission(duration_s=6))
+    dt = mission.dt_s
+    now = {"t": 0.0, "frozen": False}
+
+    def sleep(s):  # the freeze: once, 3 s of mission time pass during one sleep
+        now["t"] += s
+        if now["t"] >= 2.0 and not now["frozen"]:
+            now["frozen"] = True
+            now["t"] += 3.0
+
+    clock = MissionClock(0.0, 1.0, monotonic=lambda: now["t"], sleep=sleep)
+    keys = wire.Keys("pk", mission.name)
+    published = []
+    with MemoryTransport(MemoryBus()) as tr:
+        tr.subscribe(keys.state("a"), lambda key, payload: published.append(wire.decode_state(payload).seq))
+        host = AgentHost(mission, ["a", "b"], tr, keys, clock, None)
+        host.run(int(round(mission.duration_s / dt)))
+        host.close()
+    assert 3.0 > frozen_s(mission)
+    assert host.stats.skipped == pytest.approx(3.0 / dt, abs=1)
+    gaps = np.diff(published)
+    silent = (3.0 + mission.network.freshness_s) / dt  # asleep, then waiting for a neighbour
+    assert gaps.max() == pytest.approx(silent, abs=2) and np.count_nonzero(gaps > 1) == 1  # one jump, no burst
+    for core in host.cores.values():  # pace 1 all along: gamma is mission time, freeze or not
+        assert core.state.gamma[0] == pytest.approx(mission.duration_s + dt, abs=0.01)
+
+
+def test_a_frozen_agent_takes_gamma_up_from_a_neighbour_that_kept_going():
+    from agent.process import AgentHost
+    from pacekeeper import wire
+    from pacekeeper.link import MemoryBus, MemoryTransport
+    from pacekeeper.runtime import MissionClock
+
+    data = minimal_mission(duration_s=10)
+    data["pace"] = {"schedule": [{"t_s": 0, "pace": 1.0}, {"t_s": 2.5, "pace": 0.85}]}
+    mission = mission_from_dict(data)
+    dt = mission.dt_s
+    now = {"t": 0.0}
+    clock = MissionClock(0.0, 1.0, monotonic=lambda: now["t"], sleep=lambda s: None)
+    keys = wire.Keys("pk", mission.name)
+    bus = MemoryBus()
+    with MemoryTransport(bus) as tr_a, MemoryTransport(bus) as tr_b, MemoryTransport(bus) as tr_gs:
+        leader, follower = AgentHost(mission, ["a"], tr_a, keys, clock, None), AgentHost(mission, ["b"], tr_b, keys, clock, None)
+
+        def tick(k, hosts):
+            now["t"] = k * dt
+            tr_gs.publish(keys.pace, wire.encode_pace(wire.PaceMsg(k, k * dt, mission.pace.target(k * dt), 0.0)))
+            for h in hosts:
+                h.step(k, k * dt)
+
+        for k in range(100):
+            tick(k, [leader, follower])
+        for k in range(100, 300):  # b frozen for 4 s while the pace drops from 1 to 0.85
+            tick(k, [leader])
+        now["t"] = 300 * dt
+        assert follower.skip_ahead(100, now["t"] - 100 * dt) == 300
+        tick(300, [leader, follower])
+        a, b = leader.cores["a"], follower.cores["b"]
+        assert b.joined and b.rejoined_at_s == pytest.approx(300 * dt)
+        # it lands where its neighbour is, not where its own rate would have carried it
+        assert abs(b.state.gamma[0] - a.state.gamma[0]) < 0.02
+        assert abs((2.0 + 4.0 * 1.0) - b.state.gamma[0]) > 0.3
+        leader.close()
+        follower.close()
