@@ -269,7 +269,9 @@ def cmd_compose(args) -> int:
         sys.stdout.write(text)
     else:
         out.write_text(text, encoding="utf-8")
-        print(f"wrote {out}: {len(mission.ids)} vehicles; build the image, then docker-compose -f {out} up", file=sys.stderr)
+        real = sum(not v.virtual for v in mission.vehicles)
+        print(f"wrote {out}: {real} vehicles and agents, router, ground station{', obstacle' if mission.obstacle else ''}; "
+              f"build the image, then docker-compose -f {out} up", file=sys.stderr)
     return 0
 
 
