@@ -40,6 +40,10 @@ echo "== docker stage: compose, agent-robot3 killed at 20 s and started again at
 "${COMPOSE[@]}" --fault kill:robot3@20:restart@30
 rm -rf runs/ci-compose-kill && cp -r runs/compose runs/ci-compose-kill
 "${PK[@]}" verify runs/ci-compose-kill --max-coordination-error 0.2 --rejoined robot3
+echo "== docker stage: compose, LOSS=0.3 DELAY_MS=100 JITTER_MS=20 from the environment"
+LOSS=0.3 DELAY_MS=100 JITTER_MS=20 "${COMPOSE[@]}"
+rm -rf runs/ci-compose-lossy && cp -r runs/compose runs/ci-compose-lossy
+"${PK[@]}" verify runs/ci-compose-lossy --max-coordination-error 0.1 --dropped 0.25:0.35
 left="$(leftovers)"
 if [ -n "$left" ]; then
     echo "docker stage: FAILED, left behind: $left"; exit 1

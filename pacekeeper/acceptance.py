@@ -40,9 +40,15 @@ def read_summary(run_dir: str | Path) -> dict:
 
 
 def check_run(summary: dict, *, max_coordination_error_s: float, final_coordination_error_s: float = 0.01,
-              rejoined: tuple[str, ...] = ()) -> list[str]:
-    """What is wrong with one run (empty: nothing)."""
+              rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None) -> list[str]:
+    """What is wrong with one run (empty: nothing). ``dropped``: the range the fraction of
+    received messages dropped by the fault model must fall in (the link faults took effect)."""
     problems = []
+    if dropped is not None:
+        m = summary.get("messages") or {}
+        fraction = m.get("dropped", 0) / m["received"] if m.get("received") else None
+        if fraction is None or not dropped[0] <= fraction <= dropped[1]:
+            problems.append(f"fraction of messages dropped by the link faults {fraction} outside {list(dropped)}")
     if not summary.get("collision_free"):
         problems.append(f"not collision-free: obstacle distances {summary.get('min_obstacle_distance_m')}, "
                         f"separation {summary.get('min_separation_m')} m, d_safe {summary.get('d_safe_m')} m")
@@ -88,12 +94,13 @@ def compare(a: dict, b: dict, tol: Tolerances = Tolerances()) -> list[str]:
 
 
 def verify(run_dir: str | Path, *, like: str | Path | None = None, max_coordination_error_s: float = 0.1,
-           rejoined: tuple[str, ...] = ()) -> tuple[dict, list[str]]:
+           rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None) -> tuple[dict, list[str]]:
     summary = read_summary(run_dir)
     messages = Path(run_dir) / "messages.json"
     if rejoined and messages.exists():
         summary = {**summary, "processes": json.loads(messages.read_text()).get("processes")}
-    problems = check_run(summary, max_coordination_error_s=max_coordination_error_s, rejoined=rejoined)
+    problems = check_run(summary, max_coordination_error_s=max_coordination_error_s, rejoined=rejoined,
+                         dropped=dropped)
     if like is not None:
         problems += [f"vs {like}: {p}" for p in compare(summary, read_summary(like))]
     return summary, problems

@@ -294,8 +294,15 @@ def cmd_compose_run(args) -> int:
 def cmd_verify(args) -> int:
     from pacekeeper.acceptance import verify
 
+    dropped = None
+    if args.dropped:
+        try:
+            lo, hi = (float(x) for x in args.dropped.split(":"))
+        except ValueError:
+            raise MissionError("--dropped", args.dropped, "expected LO:HI, e.g. 0.25:0.35") from None
+        dropped = (lo, hi)
     summary, problems = verify(args.run_dir, like=args.like, max_coordination_error_s=args.max_coordination_error,
-                               rejoined=tuple(args.rejoined))
+                               rejoined=tuple(args.rejoined), dropped=dropped)
     for p in problems:
         print(f"FAIL {args.run_dir}: {p}")
     if not problems:
@@ -422,6 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-coordination-error", type=float, default=0.1, metavar="S",
                    help="bound on the max coordination error after the first second (default 0.1 s)")
     p.add_argument("--rejoined", action="append", default=[], metavar="ID", help="this agent must have rejoined")
+    p.add_argument("--dropped", metavar="LO:HI", help="the fraction of messages dropped by the link faults lies in [LO, HI]")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("demo", help="run the default mission (paper section 7.2) as a networked fleet, write plots")

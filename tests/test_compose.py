@@ -250,6 +250,14 @@ def test_verify_accepts_a_good_run_and_names_what_is_wrong():
     assert "did not rejoin" in check_run(GOOD, max_coordination_error_s=0.1, rejoined=("robot2",))[0]
 
 
+def test_verify_checks_that_the_link_faults_took_effect():
+    lossy = {**GOOD, "messages": {"received": 1000, "dropped": 300}}
+    assert check_run(lossy, max_coordination_error_s=0.1, dropped=(0.25, 0.35)) == []
+    assert "outside" in check_run(GOOD, max_coordination_error_s=0.1, dropped=(0.25, 0.35))[0]  # no counters
+    clean = {**GOOD, "messages": {"received": 1000, "dropped": 0}}
+    assert "0.0 outside" in check_run(clean, max_coordination_error_s=0.1, dropped=(0.25, 0.35))[0]
+
+
 def test_two_runs_agree_within_the_tolerances():
     assert compare(GOOD, {**GOOD, "min_obstacle_distance_m": {"robot1": 0.53, "robot2": 1.79}}) == []
     far = {**GOOD, "min_obstacle_distance_m": {"robot1": 0.40, "robot2": 1.8}, "seed": 2}
