@@ -92,8 +92,17 @@ class AgentCore:
         ``neighbours`` maps id -> StateMsg (fresh copies only); ``pace_target`` is the pace from
         the ground station, or None when it is stale (the leader then holds its last pace).
         """
+        rec, dis = self.begin(k, t_s, neighbours, pace_target)
+        res = law.step(self.state, np.array([dis]), self.pace.pace, self.mission.gains, self.mission.bounds,
+                       self.mission.dt_s)
+        self.finish(res.state, float(res.gamma_ddot[0]))
+        return rec
+
+    def begin(self, k: int, t_s: float, neighbours: dict, pace_target: float | None) -> tuple[TickRecord, float]:
+        """The first half of ``tick``: the record of ``t_s``, the pace update and this agent's
+        disagreement ``sum_j (gamma_i - gamma_j)``; the law step itself may then be taken for
+        all the agents of a process at once (``step_agents``)."""
         mission = self.mission
-        dt = mission.dt_s
         comp = mission.network.delay_compensation
         gamma = float(self.state.gamma[0])
         dis = 0.0
@@ -103,15 +112,20 @@ class AgentCore:
         if self.is_leader and not stale:
             # the ground station already limits the pace; limiting again costs nothing and means
             # a corrupted or replayed pace can never ask this leader for a jump
-            self.pace = limit_pace(self.pace, pace_target, mission.bounds, dt)
+            self.pace = limit_pace(self.pace, pace_target, mission.bounds, mission.dt_s)
         rec = TickRecord(
             k, t_s, gamma, float(self.state.gamma_dot[0]), self.gdd,
             float(self.state.chi_i[0]) if not self.is_leader else math.nan, self.pace.pace,
             self.pos.copy(), self.target.copy(), self.vel.copy(), len(neighbours), stale,
         )
-        res = law.step(self.state, np.array([dis]), self.pace.pace, mission.gains, mission.bounds, dt)
-        self.state = res.state
-        self.gdd = float(res.gamma_ddot[0])
+        return rec, dis
+
+    def finish(self, state: law.CoordState, gamma_ddot: float) -> None:
+        """The second half of ``tick``: take the stepped state, move the virtual target and the
+        vehicle model."""
+        dt = self.mission.dt_s
+        self.state = state
+        self.gdd = gamma_ddot
         g = self.state.gamma[0]
         self.target = self.spec.trajectory.position_enu_m(g)
         ff = self.spec.trajectory.velocity_enu_mps(g) * self.state.gamma_dot[0]
@@ -120,7 +134,6 @@ class AgentCore:
         else:
             kind, kp, kd, vmax, amax = self._model
             self.pos, self.vel = track(kind, self.pos, self.vel, self.target, ff, kp, kd, vmax, amax, dt)
-        return rec
 
     def state_msg(self, k: int, t_s: float):
         """The state just computed on tick ``k``, stamped with the time it is the state of
@@ -135,6 +148,25 @@ class AgentCore:
         g = self.state.gamma[0]
         return (self.spec.trajectory.position_enu_m(g)[0],
                 self.spec.trajectory.velocity_enu_mps(g)[0] * self.state.gamma_dot[0])
+
+
+def step_agents(cores: list, dis: list[float]) -> None:
+    """One law step (eq. 18) for several agents of one process as one vectorised call, each
+    with its own disagreement and pace: the same element-wise arithmetic as one ``law.step``
+    per agent, so the same numbers, without numpy's per-call overhead on length-1 arrays."""
+    if not cores:
+        return
+    mission = cores[0].mission
+    state = law.CoordState(np.concatenate([c.state.gamma for c in cores]),
+                           np.concatenate([c.state.gamma_dot for c in cores]),
+                           np.concatenate([c.state.chi_i for c in cores]),
+                           np.concatenate([c.state.is_leader for c in cores]))
+    pace = np.array([c.pace.pace for c in cores])
+    res = law.step(state, np.asarray(dis, dtype=float), pace, mission.gains, mission.bounds, mission.dt_s)
+    for i, c in enumerate(cores):
+        s = slice(i, i + 1)
+        c.finish(law.CoordState(res.state.gamma[s], res.state.gamma_dot[s], res.state.chi_i[s],
+                                res.state.is_leader[s]), float(res.gamma_ddot[i]))
 
 
 AGENT_COLUMNS = ("k", "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",

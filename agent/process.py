@@ -14,7 +14,7 @@ from pacekeeper.link import Transport
 from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, wait_for
 from pacekeeper.wire import Keys, decode_epoch, encode_map, encode_state
 
-from .core import AGENT_COLUMNS, AgentCore, record_row
+from .core import AGENT_COLUMNS, AgentCore, record_row, step_agents
 
 log = logging.getLogger("pacekeeper.agent")
 
@@ -54,6 +54,7 @@ class AgentHost:
 
     def step(self, k: int, t_s: float) -> None:
         mission = self.mission
+        ticking, dis, records = [], [], []
         for vid, core in self.cores.items():
             inbox = self.inboxes[vid]
             if not core.joined:
@@ -67,7 +68,13 @@ class AgentHost:
                 msg = inbox.pace(t_s)
                 if msg is not None and t_s - msg.t_s <= pace_stale_s(mission):
                     pace_target = msg.pace
-            rec = core.tick(k, t_s, inbox.neighbours(t_s, mission.network.freshness_s), pace_target)
+            rec, d = core.begin(k, t_s, inbox.neighbours(t_s, mission.network.freshness_s), pace_target)
+            ticking.append(core)
+            dis.append(d)
+            records.append(rec)
+        step_agents(ticking, dis)  # the law for all of this process's agents in one call
+        for core, rec in zip(ticking, records):
+            vid = core.id
             vc = self.vehicles.get(vid)
             if vc is not None:
                 vc.poll()

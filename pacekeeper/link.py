@@ -60,6 +60,7 @@ class MemoryBus:
 
     subs: list = field(default_factory=list)  # (expr, callback)
     exact: dict = field(default_factory=dict)  # key -> [(expr, callback)], for fast exact delivery
+    patterns: list = field(default_factory=list)  # the subs whose expression has a wildcard
     tokens: dict = field(default_factory=dict)  # key -> count
     watchers: list = field(default_factory=list)
     lock: threading.RLock = field(default_factory=threading.RLock)
@@ -91,7 +92,7 @@ class MemoryTransport:
                 targets = [cb for expr, cb in self.bus.subs if _intersects(expr, key)]
             else:  # the common case: exact subscribers by dict, patterns by matching
                 targets = [cb for expr, cb in self.bus.exact.get(key, ())]
-                targets += [cb for expr, cb in self.bus.subs if "*" in expr and _intersects(expr, key)]
+                targets += [cb for expr, cb in self.bus.patterns if _intersects(expr, key)]
         for cb in targets:
             cb(key, bytes(payload))
 
@@ -100,10 +101,13 @@ class MemoryTransport:
         with self.bus.lock:
             self.bus.subs.append(entry)
             self.bus.exact.setdefault(key, []).append(entry)
+            if "*" in key:
+                self.bus.patterns.append(entry)
 
         def undo():
             self._remove(self.bus.subs, entry)
             self._remove(self.bus.exact.get(key, []), entry)
+            self._remove(self.bus.patterns, entry)
 
         h = _MemHandle(undo)
         self._handles.append(h)
