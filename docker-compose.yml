@@ -10,7 +10,7 @@ services:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, router, --listen, 'tcp/0.0.0.0:7447']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
-      PYTHONUNBUFFERED: '1'}
+      PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
     networks: [fleet]
     init: true
@@ -22,7 +22,7 @@ services:
       '30', --run-dir, /data/run, --speedup, '${SPEEDUP:-4}', --start-in, '${START_IN_S:-15}', --merge, --traffic-port, '14550',
       --traffic-bind, 0.0.0.0]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
-      PYTHONUNBUFFERED: '1'}
+      PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
     networks: [fleet]
     init: true
@@ -34,7 +34,7 @@ services:
     command: [pacekeeper, obstacle, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout, '30',
       --run-dir, /data/run, --traffic, 'ground-station:14550']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
-      PYTHONUNBUFFERED: '1'}
+      PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
     networks: [fleet]
     init: true
@@ -46,7 +46,7 @@ services:
     command: [pacekeeper, vehicle, --mission, /mission/mission.yaml, --id, robot1, --host, 0.0.0.0, --port, '14560', --gcs-port,
       '14561', --speedup, '${SPEEDUP:-4}']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
-      PYTHONUNBUFFERED: '1'}
+      PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
     networks: [vehicles]
     init: true
@@ -58,7 +58,7 @@ services:
     command: [pacekeeper, agent, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout, '30',
       --run-dir, /data/run, --id, robot1, --vehicle, 'robot1=vehicle-robot1:14560']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
-      PYTHONUNBUFFERED: '1'}
+      PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
     networks: [fleet, vehicles]
     init: true
@@ -70,7 +70,7 @@ services:
     command: [pacekeeper, vehicle, --mission, /mission/mission.yaml, --id, robot2, --host, 0.0.0.0, --port, '14560', --gcs-port,
       '14561', --speedup, '${SPEEDUP:-4}']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
-      PYTHONUNBUFFERED: '1'}
+      PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
     networks: [vehicles]
     init: true
@@ -82,7 +82,7 @@ services:
     command: [pacekeeper, agent, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout, '30',
       --run-dir, /data/run, --id, robot2, --vehicle, 'robot2=vehicle-robot2:14560']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
-      PYTHONUNBUFFERED: '1'}
+      PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
     networks: [fleet, vehicles]
     init: true
@@ -94,7 +94,7 @@ services:
     command: [pacekeeper, vehicle, --mission, /mission/mission.yaml, --id, robot3, --host, 0.0.0.0, --port, '14560', --gcs-port,
       '14561', --speedup, '${SPEEDUP:-4}']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
-      PYTHONUNBUFFERED: '1'}
+      PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
     networks: [vehicles]
     init: true
@@ -106,7 +106,7 @@ services:
     command: [pacekeeper, agent, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout, '30',
       --run-dir, /data/run, --id, robot3, --vehicle, 'robot3=vehicle-robot3:14560']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
-      PYTHONUNBUFFERED: '1'}
+      PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
     networks: [fleet, vehicles]
     init: true

@@ -179,7 +179,8 @@ def cmd_ground_station(args) -> int:
 
         summary = finish_run(run_dir, mission, avoidance=avoidance, extra={"speedup": args.speedup})
         print(format_summary(summary), flush=True)
-        print(f"run directory: {run_dir}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png)", flush=True)
+        shown = os.environ.get("PACEKEEPER_RUN_DIR_ON_HOST") or run_dir  # a container's mount, as its host sees it
+        print(f"run directory: {shown}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png)", flush=True)
     return 0
 
 

@@ -55,7 +55,8 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
             raise MissionError("compose", f"vehicles.{vid}", "id must be lower-case letters, digits, '_', '.' or '-' "
                                "to name a container")
     env = {"PACEKEEPER_LOSS": "${LOSS:-}", "PACEKEEPER_DELAY_MS": "${DELAY_MS:-}",
-           "PACEKEEPER_JITTER_MS": "${JITTER_MS:-}", "PYTHONUNBUFFERED": "1"}
+           "PACEKEEPER_JITTER_MS": "${JITTER_MS:-}", "PYTHONUNBUFFERED": "1",
+           "PACEKEEPER_RUN_DIR_ON_HOST": run_dir}  # so the summary names the directory the user sees
     volumes = [f"{mission_path}:{MISSION_IN_CONTAINER}:ro", f"{run_dir}:{RUN_DIR_IN_CONTAINER}"]
     speedup = "${SPEEDUP:-4}"
     fleet = ["--mission", MISSION_IN_CONTAINER, "--connect", f"tcp/router:{ROUTER_PORT}", "--connect-timeout",
