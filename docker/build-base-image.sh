@@ -8,6 +8,10 @@ SUITE="${SUITE:-bookworm}"
 if docker image inspect "$TAG" >/dev/null 2>&1 && [ -z "${REBUILD:-}" ]; then
     echo "base image $TAG exists (REBUILD=1 to rebuild)"; exit 0
 fi
+if [ "$(id -u)" != 0 ]; then
+    echo "debootstrap needs root; without it, build on a registry's base: docker build -t pacekeeper:latest ." >&2
+    exit 1
+fi
 if ! command -v debootstrap >/dev/null; then
     echo "installing debootstrap from Debian's packages"
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq debootstrap >/dev/null

@@ -11,6 +11,9 @@ fi
 if ! reason="$(docker info 2>&1 >/dev/null)"; then
     echo "docker stage: skipped (no reachable Docker engine: ${reason##*$'\n'})"; exit 0
 fi
+if ! docker compose version >/dev/null 2>&1 && ! command -v docker-compose >/dev/null; then
+    echo "docker stage: skipped (an engine but no compose tool: neither \`docker compose\` nor docker-compose)"; exit 0
+fi
 PROJECT="pacekeeper-ci-$$"
 PK=(python3 -m pacekeeper.cli)  # the installed project, whether or not its script is on PATH
 COMPOSE=("${PK[@]}" compose-run -f docker-compose.yml -p "$PROJECT" --speedup 4 --timeout 300 --quiet)
