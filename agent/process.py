@@ -36,11 +36,14 @@ class AgentHost:
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
         self.vehicles = vehicles or {}  # vid -> VehicleClient: command real vehicles over MAVLink
         self.cores = {vid: AgentCore(mission, vid, rejoin=rejoin) for vid in ids}
+        hosted = frozenset(ids)
         self.inboxes = {
             vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
-                       mission.seed, clock.now_s, pace=self.cores[vid].is_leader)
+                       mission.seed, clock.now_s, pace=self.cores[vid].is_leader, local_senders=hosted)
             for vid in ids
         }
+        # sender -> the hosted agents that have it as a neighbour (handed its state directly)
+        self._local_receivers = {vid: [r for r in ids if vid in mission.neighbours(r)] for vid in ids}
         self.tokens = [transport.declare_token(keys.alive(vid)) for vid in ids]
         self.stats = TickStats()
         self.run_dir = run_dir
@@ -82,7 +85,10 @@ class AgentHost:
                     rec.pos_enu_m = vc.pos_enu_m[None, :].copy()
                     rec.vel_enu_mps = vc.vel_enu_mps[None, :].copy()
                 vc.send_setpoint(*core.setpoint())
-            self.transport.publish(self.keys.state(vid), encode_state(core.state_msg(k, t_s)))
+            key, payload = self.keys.state(vid), encode_state(core.state_msg(k, t_s))
+            self.transport.publish(key, payload)  # for the other processes and the ground station
+            for r in self._local_receivers[vid]:
+                self.inboxes[r].deliver(vid, key, payload)
             if k % TELEMETRY_EVERY == 0:
                 self.transport.publish(self.keys.telemetry(vid), encode_map("telemetry", {
                     "id": vid, "seq": k, "t": t_s, "pos_enu_m": [float(x) for x in rec.pos_enu_m[0]],

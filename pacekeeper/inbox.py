@@ -74,14 +74,20 @@ class Inbox:
         now_s: Callable[[], float],
         *,
         pace: bool = False,
+        local_senders: frozenset = frozenset(),
     ):
+        """``local_senders``: neighbours hosted by the same process, whose states the host hands
+        over with ``deliver`` instead of through a subscription (the same checks and faults
+        apply; it spares zenoh a local subscription, whose cost per put grows with their number)."""
         self.keys, self.receiver, self.now_s = keys, receiver, now_s
         self.known = set(known_ids)
         self._lock = threading.Lock()
         self.channels = {nb: _Channel(nb, receiver, faults, seed) for nb in neighbours}
         self.pace_channel = _Channel(GROUND_STATION, receiver, faults, seed) if pace else None
         self._log_budget = 20  # log the first few rejections in full, then only count them
-        self._subs = [transport.subscribe(keys.state(nb), self._state_handler(nb)) for nb in neighbours]
+        self._local = {nb: self._state_handler(nb) for nb in neighbours if nb in local_senders}
+        self._subs = [transport.subscribe(keys.state(nb), self._state_handler(nb)) for nb in neighbours
+                      if nb not in self._local]
         if pace:
             self._subs.append(transport.subscribe(keys.pace, self._on_pace))
 
@@ -89,6 +95,10 @@ class Inbox:
         for s in self._subs:
             s.undeclare()
         self._subs = []
+
+    def deliver(self, sender: str, key: str, payload: bytes) -> None:
+        """A co-located neighbour's state, handed over by the host (see ``local_senders``)."""
+        self._local[sender](key, payload)
 
     # --- receive side (transport threads) ---------------------------------------------------------
 

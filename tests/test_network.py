@@ -127,7 +127,8 @@ def rejoined_at(tmp_path) -> float:
 
 
 def _lockstep(transport_factory, steps=250):
-    """Three agents in one process, stepped tick by tick, each tick's messages delivered before the next."""
+    """Three agents, one host each (so that their states cross the link: agents of one host hand
+    theirs over directly), stepped tick by tick, each tick's messages delivered before the next."""
     data = minimal_mission(duration_s=steps * 0.02)
     data["vehicles"].append({"id": "c", "role": "follower",
                              "trajectory": {"type": "circle", "radius_m": 1.5, "omega_radps": 0.15, "phase_rad": 1.0}})
@@ -139,7 +140,7 @@ def _lockstep(transport_factory, steps=250):
     now = {"t": 0.0}
     clock = MissionClock(0.0, 1.0, monotonic=lambda: now["t"], sleep=lambda s: None)
     with transport_factory() as tr:
-        host = AgentHost(mission, mission.ids, tr, keys, clock, None)
+        hosts = [AgentHost(mission, [vid], tr, keys, clock, None) for vid in mission.ids]
         time.sleep(0.3 if isinstance(tr, ZenohTransport) else 0)
         gammas = []
         expected = {vid: 0 for vid in mission.ids}
@@ -150,7 +151,7 @@ def _lockstep(transport_factory, steps=250):
             expected = {vid: expected[vid] + 1 for vid in expected}
 
             def all_in():
-                for vid, inbox in host.inboxes.items():
+                for vid, inbox in ((v, i) for h in hosts for v, i in h.inboxes.items()):
                     for name, c in inbox.counters().items():
                         src = name.split("->")[0]
                         want = k + 1 if src == "ground_station" else k
@@ -159,9 +160,11 @@ def _lockstep(transport_factory, steps=250):
                 return True
 
             wait_for(all_in, 10.0, "lockstep delivery")
-            host.step(k, t)
-            gammas.append([float(host.cores[v].state.gamma[0]) for v in mission.ids])
-        host.close()
+            for h in hosts:
+                h.step(k, t)
+            gammas.append([float(h.cores[v].state.gamma[0]) for h, v in zip(hosts, mission.ids)])
+        for h in hosts:
+            h.close()
     return np.array(gammas)
 
 
