@@ -86,6 +86,10 @@ class AgentCore:
         self.rejoined_at_s = t_s
         return True
 
+    def carry_forward(self, seconds: float) -> None:
+        """Move gamma on by ``seconds`` at the agent's own rate (a late start, a freeze)."""
+        self.state.gamma = self.state.gamma + seconds * self.state.gamma_dot
+
     def tick(self, k: int, t_s: float, neighbours: dict, pace_target: float | None) -> TickRecord:
         """Record the state at ``t_s`` and advance it by one period.
 

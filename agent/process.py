@@ -11,7 +11,7 @@ from pathlib import Path
 from coordination.mission import Mission
 from pacekeeper.inbox import Inbox, LatestValue
 from pacekeeper.link import Transport
-from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, wait_for
+from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, agent_incarnations, agent_record_path, wait_for
 from pacekeeper.wire import Keys, decode_epoch, encode_map, encode_state
 
 from .core import AGENT_COLUMNS, AgentCore, record_row, step_agents
@@ -53,7 +53,8 @@ class AgentHost:
         self.recorders = {}
         if run_dir is not None:
             for vid in ids:
-                self.recorders[vid] = CsvRecorder(Path(run_dir) / "parts" / f"agent-{vid}-{incarnation}.csv", AGENT_COLUMNS)
+                self.recorders[vid] = CsvRecorder(agent_record_path(Path(run_dir) / "parts", vid, incarnation),
+                                                  AGENT_COLUMNS)
 
     def step(self, k: int, t_s: float) -> None:
         mission = self.mission
@@ -117,7 +118,7 @@ class AgentHost:
             # would have carried us, not at gamma(0) behind the fleet.
             for core in self.cores.values():
                 if core.joined and core.rejoined_at_s is None:
-                    core.state.gamma = core.state.gamma + k * dt * core.state.gamma_dot
+                    core.carry_forward(k * dt)
         while k <= k_end:
             self.stats.note(self.clock.sleep_until(k * dt))
             behind_s = self.clock.now_s() - k * dt
@@ -150,7 +151,7 @@ class AgentHost:
         if vid not in self._own_state_at_s or t_s < self._fallback_after_s:
             return False
         core = self.cores[vid]
-        core.state.gamma = core.state.gamma + (t_s - self._own_state_at_s.pop(vid)) * core.state.gamma_dot
+        core.carry_forward(t_s - self._own_state_at_s.pop(vid))
         core.joined = True
         log.info("%s: no fresh neighbour after the freeze: resumed its own state at t=%.2f s", vid, t_s)
         return True
@@ -196,8 +197,8 @@ def next_incarnation(run_dir: Path | None, ids: list[str]) -> int:
     under the next free incarnation number instead of overwriting its earlier records."""
     if run_dir is None:
         return 0
-    used = [int(p.stem.rpartition("-")[2]) for vid in ids for p in (Path(run_dir) / "parts").glob(f"agent-{vid}-*.csv")
-            if p.stem.rpartition("-")[2].isdigit() and p.stem.rpartition("-")[0] == f"agent-{vid}"]
+    recorded = agent_incarnations(Path(run_dir) / "parts")
+    used = [inc for vid in ids for inc in recorded.get(vid, ())]
     return max(used) + 1 if used else 0
 
 

@@ -21,7 +21,7 @@ from coordination.mission_pace import decide_pace, next_pace
 from coordination.obstacle import ObstacleEstimate, estimate_obstacle
 from pacekeeper.inbox import GROUND_STATION, Inbox, LatestValue
 from pacekeeper.link import Transport
-from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, fmt
+from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, agent_record_path, clear_run_dir, fmt
 from pacekeeper.wire import EpochMsg, Keys, PaceMsg, decode_sensor, encode_epoch, encode_map, encode_pace, encode_state
 from sim.simulator import conflicts_for
 
@@ -82,7 +82,7 @@ class GroundStation:
                                       ("k", "t_s", "pace", "pace_raw", "pace_o", "s_obstacle_s", "gamma_leader",
                                        "avoidance_active", *[f"gamma_delta_{v}" for v in self.conflict_ids]))
             for vid in self.virtual:
-                self.recorders[vid] = CsvRecorder(parts / f"agent-{vid}-0.csv", AGENT_COLUMNS)
+                self.recorders[vid] = CsvRecorder(agent_record_path(parts, vid, 0), AGENT_COLUMNS)
 
     def _event(self, kind: str, who: str) -> None:
         with self._events_lock:
@@ -209,13 +209,9 @@ def open_run_dir(run_dir: Path, mission: Mission, clock: MissionClock) -> None:
     the fleet (container fault injection) that schedule by mission time."""
     from pacekeeper.missionfile import dump_mission
 
-    parts = Path(run_dir) / "parts"
-    parts.mkdir(parents=True, exist_ok=True)
-    for old in parts.glob("*"):
-        old.unlink()
-    (Path(run_dir) / "mission.yaml").write_text(dump_mission(mission), encoding="utf-8")
+    clear_run_dir(run_dir, dump_mission(mission))
     epoch_unix_s = time.time() + (clock.epoch_monotonic_s - time.monotonic())
-    (parts / "epoch.json").write_text(json.dumps({"epoch_unix_s": epoch_unix_s, "speedup": clock.speedup,
+    (Path(run_dir) / "parts" / "epoch.json").write_text(json.dumps({"epoch_unix_s": epoch_unix_s, "speedup": clock.speedup,
                                                   "duration_s": mission.duration_s}))
 
 

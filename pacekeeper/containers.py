@@ -176,17 +176,18 @@ def clear_epoch(run_dir: Path) -> None:
         raise ContainerError(f"cannot remove the earlier run's {epoch_path(run_dir)}: {exc.strerror}") from None
 
 
-def read_epoch(run_dir: Path, timeout_s: float, alive: Callable[[], bool]) -> dict:
+def read_epoch(run_dir: Path, timeout_s: float, alive: Callable[[], bool], *,
+               wall: Callable[[], float] = time.time, sleep: Callable[[float], None] = time.sleep) -> dict:
     """The ground station's epoch note (mission time 0 on the wall clock)."""
     path = epoch_path(run_dir)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    deadline = wall() + timeout_s
+    while wall() < deadline:
         try:
             return json.loads(path.read_text())
         except (OSError, ValueError):
             if not alive():
                 break
-            time.sleep(0.2)
+            sleep(0.2)
     raise ContainerError(f"the ground station did not write {path} (see its log)")
 
 
@@ -208,7 +209,7 @@ class ComposeRun:
         try:
             p.up()
             gs_alive = lambda: p.exit_code("ground-station") is None  # noqa: E731
-            ep = read_epoch(out, 120.0, gs_alive)
+            ep = read_epoch(out, 120.0, gs_alive, wall=self.wall, sleep=self.sleep)
             schedule = sorted((t, verb, f.target) for f in self.faults for t, verb in f.steps())
             deadline = self.wall() + self.timeout_s
             end_s = ep["duration_s"]

@@ -19,6 +19,7 @@ from coordination.mission import Mission
 from coordination.obstacle import Conflict
 
 from .output import write_summary, write_timeseries
+from .runtime import agent_incarnations
 
 
 def _read_csv(path: Path) -> list[dict]:
@@ -186,11 +187,7 @@ def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:
 def records_complete(parts: Path, mission: Mission) -> list[str]:
     """What a merge would still miss: agents whose newest incarnation has not written its
     counters (it writes them as it exits), and an obstacle record that has not reached the end."""
-    newest: dict[str, int] = {}
-    for path in parts.glob("agent-*-*.csv"):
-        vid, _, inc = path.stem[len("agent-"):].rpartition("-")
-        if inc.isdigit():
-            newest[vid] = max(newest.get(vid, -1), int(inc))
+    newest = {vid: max(incs) for vid, incs in agent_incarnations(parts).items()}
     finished = set()
     for path in parts.glob("counters-agent-*.json"):
         try:

@@ -87,6 +87,33 @@ class CsvRecorder:
             self._fh.close()
 
 
+def agent_record_path(parts: Path, vid: str, incarnation: int) -> Path:
+    """Where one incarnation of one agent records: ``parts/agent-<id>-<incarnation>.csv``."""
+    return Path(parts) / f"agent-{vid}-{incarnation}.csv"
+
+
+def agent_incarnations(parts: Path) -> dict[str, list[int]]:
+    """Vehicle id -> the incarnations that have records in ``parts`` (ids may contain '-')."""
+    out: dict[str, list[int]] = {}
+    for path in Path(parts).glob("agent-*-*.csv"):
+        vid, _, inc = path.stem[len("agent-"):].rpartition("-")
+        if inc.isdigit():
+            out.setdefault(vid, []).append(int(inc))
+    return out
+
+
+def clear_run_dir(run_dir: Path, mission_yaml: str) -> Path:
+    """A run directory for a new run: ``parts/`` emptied of an earlier run's records, the
+    resolved mission written beside it. Returns the mission file's path."""
+    parts = Path(run_dir) / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    for old in parts.glob("*"):
+        old.unlink()
+    path = Path(run_dir) / "mission.yaml"
+    path.write_text(mission_yaml, encoding="utf-8")
+    return path
+
+
 def install_stop_signals() -> None:
     """SIGTERM behaves like Ctrl-C, so ``finally`` blocks close sessions and flush records."""
 

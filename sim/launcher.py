@@ -23,6 +23,7 @@ from agent.process import process_name
 from coordination.mission import Mission, MissionError
 from pacekeeper.merge import baseline_for, merge_run
 from pacekeeper.missionfile import dump_mission
+from pacekeeper.runtime import clear_run_dir
 
 GROUND_STATION = "ground_station"
 
@@ -128,12 +129,7 @@ class Launch:
 
     def run(self) -> dict:
         mission, out = self.mission, Path(self.out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "parts").mkdir(exist_ok=True)
-        for old in (out / "parts").glob("*"):
-            old.unlink()
-        mission_path = out / "mission.yaml"
-        mission_path.write_text(dump_mission(mission), encoding="utf-8")
+        mission_path = clear_run_dir(out, dump_mission(mission))
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
         py = [sys.executable, "-m", "pacekeeper.cli"]

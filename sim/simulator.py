@@ -244,7 +244,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
     bound_violations = 0
     saturated_ticks = 0
     pace_err_last10 = 0.0
-    gd_worst = {vid: None for vid in conflicts}  # max gamma_delta (case 2) / min (case 1) while active
+    gd_active = {vid: [] for vid in conflicts}  # gamma_delta while the law acts (its worst goes in the summary)
     gdd = np.zeros(n)
     gamma_delta = np.full(n, np.nan)
     real_idx = np.flatnonzero(real)
@@ -350,8 +350,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
                 min_sep, min_sep_pair = float(d[j]), (ids[sep_pairs[0][j]], ids[sep_pairs[1][j]])
         if conflict_ids and avoidance_on and (switch_off is None or t < switch_off):
             for vid, i in zip(conflict_ids, conflict_idx):
-                previous = () if gd_worst[vid] is None else (gd_worst[vid],)
-                gd_worst[vid] = conflicts[vid].worst((*previous, gamma_delta[i]))
+                gd_active[vid].append(float(gamma_delta[i]))
 
         if rec is not None and k % rec_every == 0:
             r = k // rec_every
@@ -433,7 +432,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
         "min_separation_pair": list(min_sep_pair) if min_sep_pair else None,
         "bound_violations": bound_violations,
         "saturated_steps": saturated_ticks,
-        "conflicts": {vid: c.summary(gd_worst[vid]) for vid, c in conflicts.items()},
+        "conflicts": {vid: c.summary(c.worst(gd_active[vid])) for vid, c in conflicts.items()},
         "pe_mu_measured": pe,
         "messages": {**counters, "links": links.n_links},
     }

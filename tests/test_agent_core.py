@@ -82,3 +82,78 @@ def test_agents_of_one_process_hand_their_states_over_with_the_same_checks_and_f
         c = counters[link]
         assert c["received"] >= 400 and 0.2 < c["dropped"] / c["received"] < 0.4, (link, c)
     assert counters["a->b"]["rejected_total"] == 1
+
+
+def test_a_frozen_process_skips_ahead_instead_of_replaying_ticks():
+    """A paused container hosting a whole neighbourhood wakes behind schedule: it jumps to the
+    current tick, publishes nothing for the ticks it slept through, finds no fresh neighbour
+    (they were all frozen with it) and after freshness_s resumes its own states."""
+    from agent.process import AgentHost, frozen_s
+    from pacekeeper import wire
+    from pacekeeper.link import MemoryBus, MemoryTransport
+    from pacekeeper.runtime import MissionClock
+
+    mission = mission_from_dict(minimal_mission(duration_s=6))
+    dt = mission.dt_s
+    now = {"t": 0.0, "frozen": False}
+
+    def sleep(s):  # the freeze: once, 3 s of mission time pass during one sleep
+        now["t"] += s
+        if now["t"] >= 2.0 and not now["frozen"]:
+            now["frozen"] = True
+            now["t"] += 3.0
+
+    clock = MissionClock(0.0, 1.0, monotonic=lambda: now["t"], sleep=sleep)
+    keys = wire.Keys("pk", mission.name)
+    published = []
+    with MemoryTransport(MemoryBus()) as tr:
+        tr.subscribe(keys.state("a"), lambda key, payload: published.append(wire.decode_state(payload).seq))
+        host = AgentHost(mission, ["a", "b"], tr, keys, clock, None)
+        host.run(int(round(mission.duration_s / dt)))
+        host.close()
+    assert 3.0 > frozen_s(mission)
+    assert host.stats.skipped == pytest.approx(3.0 / dt, abs=1)
+    gaps = np.diff(published)
+    silent = (3.0 + mission.network.freshness_s) / dt  # asleep, then waiting for a neighbour
+    assert gaps.max() == pytest.approx(silent, abs=2) and np.count_nonzero(gaps > 1) == 1  # one jump, no burst
+    for core in host.cores.values():  # pace 1 all along: gamma is mission time, freeze or not
+        assert core.state.gamma[0] == pytest.approx(mission.duration_s + dt, abs=0.01)
+
+
+def test_a_frozen_agent_takes_gamma_up_from_a_neighbour_that_kept_going():
+    from agent.process import AgentHost
+    from pacekeeper import wire
+    from pacekeeper.link import MemoryBus, MemoryTransport
+    from pacekeeper.runtime import MissionClock
+
+    data = minimal_mission(duration_s=10)
+    data["pace"] = {"schedule": [{"t_s": 0, "pace": 1.0}, {"t_s": 2.5, "pace": 0.85}]}
+    mission = mission_from_dict(data)
+    dt = mission.dt_s
+    now = {"t": 0.0}
+    clock = MissionClock(0.0, 1.0, monotonic=lambda: now["t"], sleep=lambda s: None)
+    keys = wire.Keys("pk", mission.name)
+    bus = MemoryBus()
+    with MemoryTransport(bus) as tr_a, MemoryTransport(bus) as tr_b, MemoryTransport(bus) as tr_gs:
+        leader, follower = AgentHost(mission, ["a"], tr_a, keys, clock, None), AgentHost(mission, ["b"], tr_b, keys, clock, None)
+
+        def tick(k, hosts):
+            now["t"] = k * dt
+            tr_gs.publish(keys.pace, wire.encode_pace(wire.PaceMsg(k, k * dt, mission.pace.target(k * dt), 0.0)))
+            for h in hosts:
+                h.step(k, k * dt)
+
+        for k in range(100):
+            tick(k, [leader, follower])
+        for k in range(100, 300):  # b frozen for 4 s while the pace drops from 1 to 0.85
+            tick(k, [leader])
+        now["t"] = 300 * dt
+        assert follower.skip_ahead(100, now["t"] - 100 * dt) == 300
+        tick(300, [leader, follower])
+        a, b = leader.cores["a"], follower.cores["b"]
+        assert b.joined and b.rejoined_at_s == pytest.approx(300 * dt)
+        # it lands where its neighbour is, not where its own rate would have carried it
+        assert abs(b.state.gamma[0] - a.state.gamma[0]) < 0.02
+        assert abs((2.0 + 4.0 * 1.0) - b.state.gamma[0]) > 0.3
+        leader.close()
+        follower.close()
