@@ -10,6 +10,8 @@ ENV PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 MPLBAC
 COPY wheelhouse/ /wheelhouse/
 COPY pyproject.toml README.md /src/
 COPY coordination /src/coordination
+COPY fleetlink /src/fleetlink
+COPY mavlinkio /src/mavlinkio
 COPY agent /src/agent
 COPY ground_station /src/ground_station
 COPY sim /src/sim

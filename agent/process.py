@@ -9,12 +9,12 @@ import time
 from pathlib import Path
 
 from coordination.mission import Mission
-from pacekeeper.inbox import Inbox, LatestValue
-from pacekeeper.link import Transport
-from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, agent_incarnations, agent_record_path, wait_for
-from pacekeeper.wire import Keys, decode_epoch, encode_map, encode_state
-
-from .core import AGENT_COLUMNS, AgentCore, record_row, step_agents
+from fleetlink.inbox import Inbox, LatestValue
+from fleetlink.transport import Transport
+from coordination.agent_core import AgentCore, step_agents
+from fleetlink.runtime import (AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_incarnations,
+                               agent_record_path, first_tick, record_row, wait_for)
+from fleetlink.wire import Keys, StateMsg, decode_epoch, encode_map, encode_state
 
 log = logging.getLogger("pacekeeper.agent")
 
@@ -86,7 +86,7 @@ class AgentHost:
                     rec.pos_enu_m = vc.pos_enu_m[None, :].copy()
                     rec.vel_enu_mps = vc.vel_enu_mps[None, :].copy()
                 vc.send_setpoint(*core.setpoint())
-            key, payload = self.keys.state(vid), encode_state(core.state_msg(k, t_s))
+            key, payload = self.keys.state(vid), encode_state(StateMsg(vid, k, *core.published(t_s), core.spec.role))
             self.transport.publish(key, payload)  # for the other processes and the ground station
             for r in self._local_receivers[vid]:
                 self.inboxes[r].deliver(vid, key, payload)
@@ -200,11 +200,6 @@ def next_incarnation(run_dir: Path | None, ids: list[str]) -> int:
     recorded = agent_incarnations(Path(run_dir) / "parts")
     used = [inc for vid in ids for inc in recorded.get(vid, ())]
     return max(used) + 1 if used else 0
-
-
-def first_tick(now_s: float, dt: float) -> int:
-    """Tick 0 for a process ready before mission time 0 (or within half a tick of it), else the next due one."""
-    return 0 if now_s <= 0.5 * dt else math.ceil(now_s / dt - 1e-9)
 
 
 def wait_for_epoch(transport: Transport, keys: Keys, timeout_s: float = EPOCH_TIMEOUT_S):

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sim.mavpeer import MavPeer
+from coordination.geo import enu_to_ned, ned_to_enu
+from mavlinkio.peer import MavPeer
 
 log = logging.getLogger("pacekeeper.vehicle_client")
 
@@ -29,16 +30,6 @@ LINK_LOST_S = 3.0  # real seconds without a heartbeat
 
 class VehicleError(RuntimeError):
     """The vehicle refused or did not answer a step of the set-up."""
-
-
-def enu_to_ned(v) -> np.ndarray:
-    x, y, z = v
-    return np.array([y, x, -z], dtype=float)
-
-
-def ned_to_enu(v) -> np.ndarray:
-    n, e, d = v
-    return np.array([e, n, -d], dtype=float)
 
 
 @dataclass

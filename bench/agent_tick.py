@@ -23,12 +23,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import agent.process as process  # noqa: E402
-from agent.core import step_agents  # noqa: E402
+from coordination.agent_core import step_agents  # noqa: E402
 from coordination import law  # noqa: E402
 from coordination.mission import mission_from_dict  # noqa: E402
-from pacekeeper import wire  # noqa: E402
-from pacekeeper.link import MemoryBus, MemoryTransport  # noqa: E402
-from pacekeeper.runtime import MissionClock  # noqa: E402
+from fleetlink import wire  # noqa: E402
+from fleetlink.transport import MemoryBus, MemoryTransport  # noqa: E402
+from fleetlink.runtime import MissionClock  # noqa: E402
 
 
 def one_step_per_agent(cores, dis):

@@ -22,7 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from coordination.mission import mission_from_dict  # noqa: E402
-from sim.launcher import Launch  # noqa: E402
+from pacekeeper.deploy.launcher import Launch  # noqa: E402
 
 LATE_FRACTION_MAX = 0.01
 

@@ -25,10 +25,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from coordination.faults import FaultSpec  # noqa: E402
-from pacekeeper import wire  # noqa: E402
-from pacekeeper.inbox import Inbox  # noqa: E402
-from pacekeeper.link import ZenohOptions, ZenohTransport  # noqa: E402
-from sim.launcher import free_port  # noqa: E402
+from fleetlink import wire  # noqa: E402
+from fleetlink.inbox import Inbox  # noqa: E402
+from fleetlink.transport import ZenohOptions, ZenohTransport  # noqa: E402
+from pacekeeper.deploy.launcher import free_port  # noqa: E402
 
 KEYS = wire.Keys("pk", "bench")
 
@@ -60,7 +60,7 @@ def bench_project(endpoint: str, n: int, rate: float, warmup: int) -> np.ndarray
     with ZenohTransport(ZenohOptions(connect=(endpoint,))) as rx, ZenohTransport(ZenohOptions(connect=(endpoint,))) as tx:
         inbox = Inbox.__new__(Inbox)  # the inbox's receive path, without its own subscription
         Inbox.__init__(inbox, rx, KEYS, "b", [], ["a", "b"], FaultSpec(), 0, lambda: 0.0)
-        from pacekeeper.inbox import _Channel
+        from fleetlink.inbox import _Channel
 
         inbox.channels["a"] = _Channel("a", "b", FaultSpec(), 0)
         handler = inbox._state_handler("a")

@@ -13,6 +13,10 @@ class GraphError(ValueError):
 
 
 TOPOLOGIES = ("all_to_all", "ring", "line", "star", "random")
+# The PE-like condition of eq. 10 is measured from the links actually up for fleets up to this
+# size (its schedule is O(N^2) per bin), in bins of this many seconds.
+PE_MAX_N = 40
+PE_BIN_S = 0.1
 
 
 def topology_edges(name: str, ids: list[str], *, hub: str | None = None, p: float = 0.3, seed: int = 0):

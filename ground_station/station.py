@@ -12,18 +12,19 @@ import threading
 import time
 from pathlib import Path
 
-from agent.core import AGENT_COLUMNS, AgentCore, record_row
-from agent.process import first_tick
+from coordination.agent_core import AgentCore
 from coordination.avoidance import PaceState
+from coordination.conflicts import conflicts_for
 from coordination.faults import FaultSpec
+from coordination.geo import DEFAULT_HOME
 from coordination.mission import Mission
 from coordination.mission_pace import decide_pace, next_pace
 from coordination.obstacle import ObstacleEstimate, estimate_obstacle
-from pacekeeper.inbox import GROUND_STATION, Inbox, LatestValue
-from pacekeeper.link import Transport
-from pacekeeper.runtime import CsvRecorder, MissionClock, TickStats, agent_record_path, clear_run_dir, fmt
-from pacekeeper.wire import EpochMsg, Keys, PaceMsg, decode_sensor, encode_epoch, encode_map, encode_pace, encode_state
-from sim.simulator import conflicts_for
+from fleetlink.inbox import GROUND_STATION, Inbox, LatestValue
+from fleetlink.transport import Transport
+from fleetlink.runtime import AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_record_path, first_tick, fmt, record_row
+from .traffic import TrafficReceiver
+from fleetlink.wire import EpochMsg, Keys, PaceMsg, StateMsg, decode_sensor, encode_epoch, encode_map, encode_pace, encode_state
 
 log = logging.getLogger("pacekeeper.ground_station")
 
@@ -56,9 +57,6 @@ class GroundStation:
         if mission.obstacle is None:
             self.sensor = None
         elif traffic_port is not None:  # the obstacle as MAVLink traffic (ADSB_VEHICLE over UDP)
-            from sim.traffic import TrafficReceiver
-            from sim.vehicle import DEFAULT_HOME
-
             self.sensor = TrafficReceiver(traffic_port, DEFAULT_HOME, clock.now_s, traffic_host)
         else:
             self.sensor = LatestValue(transport, keys.sensor(mission.obstacle.id), decode_sensor, "sensor")
@@ -151,7 +149,7 @@ class GroundStation:
         for vid, core in self.cores.items():
             nbs = self.inboxes[vid].neighbours(t_s, mission.network.freshness_s)
             rec = core.tick(k, t_s, nbs, self.pace.pace)
-            self.transport.publish(self.keys.state(vid), encode_state(core.state_msg(k, t_s)))
+            self.transport.publish(self.keys.state(vid), encode_state(StateMsg(vid, k, *core.published(t_s), core.spec.role)))
             if vid in self.recorders:
                 self.recorders[vid].add(record_row(rec, vid, core.spec.role))
         if self.gs_rec is not None:
@@ -201,33 +199,3 @@ class GroundStation:
                    if self.sensor is not None else None,
                    "conflicts": {v: c.__dict__ for v, c in self.conflicts.items()}}
             (self.run_dir / "parts" / "counters-ground_station.json").write_text(json.dumps(out, indent=1, default=float))
-
-
-def open_run_dir(run_dir: Path, mission: Mission, clock: MissionClock) -> None:
-    """The ground station owns a run directory it will merge (a compose deployment): clear an
-    earlier run's records and say when mission time 0 is on the wall clock, for tools outside
-    the fleet (container fault injection) that schedule by mission time."""
-    from pacekeeper.missionfile import dump_mission
-
-    clear_run_dir(run_dir, dump_mission(mission))
-    epoch_unix_s = time.time() + (clock.epoch_monotonic_s - time.monotonic())
-    (Path(run_dir) / "parts" / "epoch.json").write_text(json.dumps({"epoch_unix_s": epoch_unix_s, "speedup": clock.speedup,
-                                                  "duration_s": mission.duration_s}))
-
-
-def finish_run(run_dir: Path, mission: Mission, *, avoidance: bool | None, wait_s: float = 20.0,
-               extra: dict | None = None) -> dict:
-    """Wait (at most ``wait_s`` real seconds) for every agent's and the obstacle's records to be
-    complete, then merge them into the run layout; what never came is named in the summary."""
-    from pacekeeper.merge import baseline_for, merge_run, records_complete
-
-    parts = Path(run_dir) / "parts"
-    deadline = time.monotonic() + wait_s
-    missing = records_complete(parts, mission)
-    while missing and time.monotonic() < deadline:
-        time.sleep(0.2)
-        missing = records_complete(parts, mission)
-    if missing:
-        log.warning("merging without complete records from: %s", ", ".join(missing))
-    return merge_run(run_dir, mission, runner="network", baseline=baseline_for(mission, avoidance),
-                     extra={**(extra or {}), "incomplete_records": missing})

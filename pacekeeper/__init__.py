@@ -1,3 +1,5 @@
-"""pacekeeper: command line, mission files and run output shared by every runner."""
+"""pacekeeper, the top layer: the command line (``cli``), mission files (``missionfile``), process
+orchestration (``deploy``) and run output (``report``). Nothing below imports it; see
+docs/architecture.md."""
 
 __version__ = "0.1.0"

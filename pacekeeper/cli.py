@@ -10,12 +10,12 @@ import time
 from pathlib import Path
 
 from coordination.mission import MissionError
-from pacekeeper.link import LinkError
-from pacekeeper.runtime import RuntimeFault
+from fleetlink.transport import LinkError
+from fleetlink.runtime import RuntimeFault
 from agent.vehicle_client import VehicleError
-from sim.launcher import LaunchError
-from pacekeeper.acceptance import VerifyError
-from pacekeeper.containers import ContainerError
+from pacekeeper.deploy.launcher import LaunchError
+from pacekeeper.report.verify import VerifyError
+from pacekeeper.deploy.containers import ContainerError
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
 
@@ -54,7 +54,7 @@ def _default_out(mission_name: str, runner: str) -> Path:
 
 def cmd_sim(args) -> int:
     from pacekeeper.missionfile import load_mission
-    from pacekeeper.output import format_summary, write_run
+    from pacekeeper.report.output import format_summary, write_run
     from sim.simulator import Options, simulate
 
     mission = load_mission(args.mission, args.set, seed=args.seed)
@@ -68,7 +68,7 @@ def cmd_sim(args) -> int:
 
 def cmd_check(args) -> int:
     from pacekeeper.missionfile import load_mission
-    from sim.analysis import analyse, format_analysis
+    from coordination.analysis import analyse, format_analysis
 
     mission = load_mission(args.mission, args.set)
     report = analyse(mission, window_s=args.window)
@@ -95,7 +95,7 @@ def _setup_logging(verbose: bool = False) -> None:
 
 
 def _keys(args, mission):
-    from pacekeeper.wire import Keys
+    from fleetlink.wire import Keys
 
     return Keys(args.prefix, mission.name)
 
@@ -104,8 +104,8 @@ def cmd_router(args) -> int:
     """An embedded Zenoh router: a zenoh-python session in router mode, until SIGINT/SIGTERM."""
     import threading
 
-    from pacekeeper.link import ZenohOptions, ZenohTransport
-    from pacekeeper.runtime import install_stop_signals
+    from fleetlink.transport import ZenohOptions, ZenohTransport
+    from fleetlink.runtime import install_stop_signals
 
     install_stop_signals()
     opts = ZenohOptions(args.zenoh_config, tuple(args.connect), tuple(args.listen or ["tcp/127.0.0.1:7447"]), "router")
@@ -120,9 +120,9 @@ def cmd_router(args) -> int:
 
 def cmd_agent(args) -> int:
     from agent.process import run_agents
-    from pacekeeper.link import ZenohTransport, zenoh_options_from_args
+    from fleetlink.transport import ZenohTransport, zenoh_options_from_args
     from pacekeeper.missionfile import load_mission
-    from pacekeeper.runtime import install_stop_signals
+    from fleetlink.runtime import install_stop_signals
 
     _setup_logging(args.verbose)
     install_stop_signals()
@@ -149,10 +149,12 @@ def cmd_agent(args) -> int:
 
 
 def cmd_ground_station(args) -> int:
-    from ground_station.station import GroundStation, finish_run, open_run_dir
-    from pacekeeper.link import ZenohTransport, zenoh_options_from_args
+    from ground_station.station import GroundStation
+    from pacekeeper.deploy.containers import open_run_dir
+    from pacekeeper.report.merge import finish_run
+    from fleetlink.transport import ZenohTransport, zenoh_options_from_args
     from pacekeeper.missionfile import load_mission
-    from pacekeeper.runtime import MissionClock, install_stop_signals
+    from fleetlink.runtime import MissionClock, install_stop_signals
 
     _setup_logging(args.verbose)
     install_stop_signals()
@@ -175,7 +177,7 @@ def cmd_ground_station(args) -> int:
         finally:
             gs.close()
     if args.merge:
-        from pacekeeper.output import format_summary
+        from pacekeeper.report.output import format_summary
 
         summary = finish_run(run_dir, mission, avoidance=avoidance, extra={"speedup": args.speedup})
         print(format_summary(summary), flush=True)
@@ -186,9 +188,9 @@ def cmd_ground_station(args) -> int:
 
 def cmd_obstacle(args) -> int:
     from agent.process import wait_for_epoch
-    from pacekeeper.link import ZenohTransport, zenoh_options_from_args
+    from fleetlink.transport import ZenohTransport, zenoh_options_from_args
     from pacekeeper.missionfile import load_mission
-    from pacekeeper.runtime import MissionClock, install_stop_signals
+    from fleetlink.runtime import MissionClock, install_stop_signals
     from sim.obstacle_process import run_obstacle
 
     _setup_logging(args.verbose)
@@ -219,7 +221,7 @@ def cmd_obstacle(args) -> int:
 
 def cmd_vehicle(args) -> int:
     from pacekeeper.missionfile import load_mission
-    from pacekeeper.runtime import install_stop_signals
+    from fleetlink.runtime import install_stop_signals
     from sim.vehicle import port_for, vehicle_from_mission
 
     install_stop_signals()
@@ -243,8 +245,8 @@ def cmd_vehicle(args) -> int:
 
 def cmd_run(args) -> int:
     from pacekeeper.missionfile import load_mission
-    from pacekeeper.output import format_summary
-    from sim.launcher import Launch, ProcessFault
+    from pacekeeper.report.output import format_summary
+    from pacekeeper.deploy.launcher import Launch, ProcessFault
 
     mission = load_mission(args.mission, args.set, seed=args.seed, environ=os.environ)
     faults = [ProcessFault.parse(f, mission) for f in args.fault]
@@ -260,7 +262,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_compose(args) -> int:
-    from pacekeeper.compose import relative_mission_path, render
+    from pacekeeper.deploy.compose import relative_mission_path, render
     from pacekeeper.missionfile import load_mission
 
     mission = load_mission(args.mission)
@@ -277,8 +279,8 @@ def cmd_compose(args) -> int:
 
 
 def cmd_compose_run(args) -> int:
-    from pacekeeper.containers import ComposeProject, ComposeRun, ContainerFault, host_run_dir
-    from pacekeeper.output import format_summary
+    from pacekeeper.deploy.containers import ComposeProject, ComposeRun, ContainerFault, host_run_dir
+    from pacekeeper.report.output import format_summary
 
     env = {**os.environ, "SPEEDUP": repr(args.speedup)}
     project = ComposeProject(args.file, args.project_name, env=env)
@@ -293,7 +295,7 @@ def cmd_compose_run(args) -> int:
 
 
 def cmd_verify(args) -> int:
-    from pacekeeper.acceptance import verify
+    from pacekeeper.report.verify import verify
 
     dropped = None
     if args.dropped:
@@ -338,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_check)
 
     def process_args(p):
-        from pacekeeper.link import add_zenoh_arguments
+        from fleetlink.transport import add_zenoh_arguments
 
         p.add_argument("--mission", required=True, help="mission file (YAML)")
         p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
@@ -387,7 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_obstacle)
 
     p = sub.add_parser("router", help="an embedded zenoh router (router-mode session)")
-    from pacekeeper.link import add_zenoh_arguments
+    from fleetlink.transport import add_zenoh_arguments
 
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_router)

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from coordination.mission import Mission
-from pacekeeper.link import Transport
-from pacekeeper.runtime import CsvRecorder, MissionClock, fmt
-from pacekeeper.wire import Keys, SensorMsg, encode_sensor
+from fleetlink.transport import Transport
+from fleetlink.runtime import CsvRecorder, MissionClock, fmt
+from fleetlink.wire import Keys, SensorMsg, encode_sensor
 
 OBSTACLE_COLUMNS = ("k", "t_s", "s_s", "pace_o", "x_m", "y_m", "z_m")
 

@@ -30,24 +30,16 @@ from coordination import law
 from coordination.avoidance import PaceState, limit_pace
 from coordination.mission_pace import decide_pace
 from coordination.faults import LinkFaultModel
-from coordination.graph import LinkSchedule
+from coordination.conflicts import conflicts_for
+from coordination.graph import PE_BIN_S, PE_MAX_N, LinkSchedule
 from coordination.mission import Mission
-from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle, find_conflicts, select_conflict
+from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle
 from coordination.trajectories import TrajectoryBank
 
-from .models import UnicycleGroup, track
+from coordination.tracking import UnicycleGroup, track
 
 # Above this many vehicles pairwise separation is not computed every tick (O(N^2)).
 SEPARATION_MAX_N = 300
-# PE-like condition measured from the links actually up, for fleets up to this size.
-PE_MAX_N = 40
-PE_BIN_S = 0.1
-
-
-class SimulationError(RuntimeError):
-    """A mission the simulator cannot run."""
-
-
 @dataclass
 class Options:
     avoidance: bool | None = None  # None: as the mission says
@@ -84,35 +76,6 @@ class SimResult:
     summary: dict
     conflicts: dict[str, Conflict] = field(default_factory=dict)
     baseline: "SimResult | None" = None
-
-
-def conflicts_for(mission: Mission) -> dict[str, Conflict]:
-    """The selected conflict of every protected vehicle whose path meets the obstacle's."""
-    out: dict[str, Conflict] = {}
-    if mission.obstacle is None:
-        return out
-    ob = mission.obstacle
-    for vid in mission.avoidance.protect:
-        v = mission.vehicle(vid)
-        found = find_conflicts(vid, v.trajectory, ob.trajectory, mission.d_safe_m,
-                               gamma_end_s=mission.duration_s * (1 + mission.bounds.gamma_dot_max),
-                               t_end_s=ob.horizon_s)
-        chosen = select_conflict(found)
-        if chosen is None:
-            continue
-        case, gs = mission.avoidance.for_vehicle(vid)
-        if case is not None or gs is not None:
-            case = case or (2 if gs < 0 else 1)
-            if gs is None:
-                if case != chosen.case:
-                    raise SimulationError(
-                        f"vehicle {vid}: the geometry gives case {chosen.case}, the mission asks case {case}; "
-                        "give gamma_safe_s for it explicitly"
-                    )
-                gs = chosen.gamma_safe_s
-            chosen = Conflict(**{**chosen.__dict__, "case": case, "gamma_safe_s": gs})
-        out[vid] = chosen
-    return out
 
 
 class _Links:

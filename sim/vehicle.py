@@ -27,7 +27,9 @@ import numpy as np
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # the MAVLink 2 codec
 
-from .models import Dynamics, Limits, Setpoint, _wrap  # noqa: F401  (Limits: re-exported for callers)
+from coordination.geo import DEFAULT_HOME  # noqa: F401  (re-exported for callers)
+from coordination.tracking import Dynamics, Limits, Setpoint, _wrap  # noqa: F401  (Limits: re-exported for callers)
+from mavlinkio.codec import drop_partial_frame, new_codec
 
 PORT_BASE = 14560
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
@@ -331,8 +333,7 @@ class VehicleServer:
             self.endpoints.append(Endpoint(self._bind(host, gcs_port)))
         self.port = self.endpoints[0].sock.getsockname()[1]
         self.gcs_port = self.endpoints[1].sock.getsockname()[1] if gcs_port is not None else None
-        self.mav = mavlink.MAVLink(None, srcSystem=autopilot.sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
-        self.mav.robust_parsing = True
+        self.mav = new_codec(autopilot.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1)
         self.rx = {id(ep): self._parser() for ep in self.endpoints}
         self.signing_key = signing_key
         if signing_key is not None:
@@ -357,9 +358,7 @@ class VehicleServer:
         return s
 
     def _parser(self):
-        p = mavlink.MAVLink(None, srcSystem=self.ap.sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
-        p.robust_parsing = True
-        return p
+        return new_codec(self.ap.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1)
 
     def vehicle_time(self) -> float:
         return (self.monotonic() - self._t0) * self.speedup
@@ -485,13 +484,8 @@ class VehicleServer:
             except Exception:  # pymavlink raises on some malformed input even in robust mode
                 msgs = []
                 self.ap.counters.bad_data += 1
-            if parser.buf_len() > 0:
-                # A datagram carries whole frames: a truncated one at its end is garbage, and kept
-                # it would swallow the start of the next (good) datagram.
+            if drop_partial_frame(parser):
                 self.ap.counters.bad_data += 1
-                parser.buf = bytearray()
-                parser.buf_index = 0
-                parser.expected_length = mavlink.HEADER_LEN_V1 + 2
             for msg in msgs:
                 if saved is not None and msg.get_type() == "BAD_DATA":
                     parser.signing.stream_timestamps = saved
@@ -550,9 +544,6 @@ class VehicleServer:
     def __exit__(self, *exc):
         self.stop()
         self.close()
-
-
-DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # the usual SITL home (Zurich), overridable per vehicle
 
 
 def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, speedup: float = 1.0,

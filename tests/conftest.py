@@ -48,8 +48,8 @@ def minimal_mission(**extra) -> dict:
 @pytest.fixture
 def zenoh_endpoint():
     """A router-mode zenoh session on a free loopback port, multicast scouting off."""
-    from pacekeeper.link import ZenohOptions, ZenohTransport
-    from sim.launcher import free_port
+    from fleetlink.transport import ZenohOptions, ZenohTransport
+    from pacekeeper.deploy.launcher import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = ZenohTransport(ZenohOptions(listen=(endpoint,), mode="router"))

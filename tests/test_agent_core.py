@@ -7,7 +7,7 @@ import copy
 import numpy as np
 import pytest
 
-from agent.core import AgentCore, step_agents
+from coordination.agent_core import AgentCore, step_agents
 from coordination import law
 from coordination.mission import mission_from_dict
 
@@ -47,9 +47,9 @@ def test_one_vectorised_step_for_a_process_equals_one_step_per_agent():
 
 def test_agents_of_one_process_hand_their_states_over_with_the_same_checks_and_faults():
     from agent.process import AgentHost
-    from pacekeeper import wire
-    from pacekeeper.link import MemoryBus, MemoryTransport
-    from pacekeeper.runtime import MissionClock
+    from fleetlink import wire
+    from fleetlink.transport import MemoryBus, MemoryTransport
+    from fleetlink.runtime import MissionClock
 
     data = minimal_mission()
     data["vehicles"].append({"id": "c", "role": "follower",
@@ -89,9 +89,9 @@ def test_a_frozen_process_skips_ahead_instead_of_replaying_ticks():
     current tick, publishes nothing for the ticks it slept through, finds no fresh neighbour
     (they were all frozen with it) and after freshness_s resumes its own states."""
     from agent.process import AgentHost, frozen_s
-    from pacekeeper import wire
-    from pacekeeper.link import MemoryBus, MemoryTransport
-    from pacekeeper.runtime import MissionClock
+    from fleetlink import wire
+    from fleetlink.transport import MemoryBus, MemoryTransport
+    from fleetlink.runtime import MissionClock
 
     mission = mission_from_dict(minimal_mission(duration_s=6))
     dt = mission.dt_s
@@ -122,9 +122,9 @@ def test_a_frozen_process_skips_ahead_instead_of_replaying_ticks():
 
 def test_a_frozen_agent_takes_gamma_up_from_a_neighbour_that_kept_going():
     from agent.process import AgentHost
-    from pacekeeper import wire
-    from pacekeeper.link import MemoryBus, MemoryTransport
-    from pacekeeper.runtime import MissionClock
+    from fleetlink import wire
+    from fleetlink.transport import MemoryBus, MemoryTransport
+    from fleetlink.runtime import MissionClock
 
     data = minimal_mission(duration_s=10)
     data["pace"] = {"schedule": [{"t_s": 0, "pace": 1.0}, {"t_s": 2.5, "pace": 0.85}]}

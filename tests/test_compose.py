@@ -14,10 +14,10 @@ import yaml
 
 from agent.process import next_incarnation
 from coordination.mission import MissionError, mission_from_dict
-from pacekeeper.acceptance import Tolerances, check_run, compare
-from pacekeeper.compose import compose_spec, relative_mission_path, render
-from pacekeeper.containers import ComposeRun, ContainerError, ContainerFault
-from pacekeeper.merge import records_complete
+from pacekeeper.report.verify import Tolerances, check_run, compare
+from pacekeeper.deploy.compose import compose_spec, relative_mission_path, render
+from pacekeeper.deploy.containers import ComposeRun, ContainerError, ContainerFault
+from pacekeeper.report.merge import records_complete
 from pacekeeper.missionfile import env_fault_overrides, load_mission
 
 from .conftest import CONFIGS, ROOT, minimal_mission

@@ -8,13 +8,13 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.core import AgentCore
+from coordination.agent_core import AgentCore
 from coordination.faults import FaultSpec, LinkFault, LossSpec
 from coordination.mission import mission_from_dict
-from pacekeeper import wire
-from pacekeeper.inbox import Inbox
-from pacekeeper.link import MemoryBus, MemoryTransport, ZenohOptions, ZenohTransport, _intersects
-from pacekeeper.runtime import wait_for
+from fleetlink import wire
+from fleetlink.inbox import Inbox
+from fleetlink.transport import MemoryBus, MemoryTransport, ZenohOptions, ZenohTransport, _intersects
+from fleetlink.runtime import wait_for
 
 from .conftest import minimal_mission
 
@@ -108,7 +108,7 @@ def test_fault_injection_on_receive_is_seeded_per_link():
     assert results[0] == results[1]
     assert 150 < results[0][0] < 250 and 150 < results[0][1] < 250
     # each directed link has its own stream, fixed by the seed and the two names
-    from pacekeeper.inbox import link_rng
+    from fleetlink.inbox import link_rng
 
     assert not np.array_equal(link_rng(7, "a", "b").random(50), link_rng(7, "c", "b").random(50))
     assert not np.array_equal(link_rng(7, "a", "b").random(50), link_rng(7, "b", "a").random(50))
@@ -183,7 +183,7 @@ def test_zenoh_config_file_is_honoured(tmp_path, zenoh_endpoint):
 
 
 def test_bad_zenoh_config_file_is_a_clear_error(tmp_path):
-    from pacekeeper.link import LinkError
+    from fleetlink.transport import LinkError
 
     bad = tmp_path / "bad.json5"
     bad.write_text("{ mode: ")

@@ -11,10 +11,10 @@ import pytest
 
 from agent.process import AgentHost
 from coordination.mission import mission_from_dict
-from pacekeeper import wire
-from pacekeeper.link import MemoryBus, MemoryTransport, ZenohOptions, ZenohTransport
-from pacekeeper.runtime import MissionClock, wait_for
-from sim.launcher import Launch, ProcessFault
+from fleetlink import wire
+from fleetlink.transport import MemoryBus, MemoryTransport, ZenohOptions, ZenohTransport
+from fleetlink.runtime import MissionClock, wait_for
+from pacekeeper.deploy.launcher import Launch, ProcessFault
 from sim.simulator import Options, simulate
 
 from .conftest import minimal_mission
@@ -198,7 +198,7 @@ def test_followers_keep_coordinating_when_the_ground_station_stops(tmp_path, mis
 @pytest.mark.timeout(240)
 def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
     """Agents command simulated rovers over MAVLink 2; distances come from the vehicles' reports.
-    The mission's robots are unicycles, the model the simulator flies too (sim.models.Dynamics)."""
+    The mission's robots are unicycles, the model the simulator flies too (coordination.tracking.Dynamics)."""
     mission = mission_from_dict(mission_72_data)
     launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP)  # MAVLink vehicles are the default
     net = launch.run()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from coordination.mission import mission_from_dict
-from pacekeeper.output import write_run
+from pacekeeper.report.output import write_run
 from sim.simulator import Options, simulate
 
 SETTLING_S = 6.0  # stated settling time of the follower's rate after a pace step (7.1)

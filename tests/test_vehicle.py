@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from sim.mavpeer import MavPeer
+from mavlinkio.peer import MavPeer
 from sim.vehicle import Autopilot, Limits, VehicleServer, mavlink
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.timeout(60)]

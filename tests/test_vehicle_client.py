@@ -8,7 +8,8 @@ from contextlib import closing
 import numpy as np
 import pytest
 
-from agent.vehicle_client import VehicleClient, VehicleError, enu_to_ned, ned_to_enu
+from agent.vehicle_client import VehicleClient, VehicleError
+from coordination.geo import enu_to_ned, ned_to_enu
 from sim.vehicle import Autopilot, Limits, VehicleServer, mavlink
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.timeout(60)]
@@ -50,7 +51,7 @@ def test_px4_refuses_offboard_without_a_setpoint_stream():
 
 
 def test_no_vehicle_is_a_clear_error():
-    from sim.launcher import free_port
+    from pacekeeper.deploy.launcher import free_port
 
     client = VehicleClient("127.0.0.1", free_port())
     try:
@@ -62,8 +63,9 @@ def test_no_vehicle_is_a_clear_error():
 
 def test_obstacle_traffic_round_trip_over_adsb():
     """The obstacle's ADSB_VEHICLE reports as the ground station reads them (ENU, metres)."""
-    from sim.launcher import free_port
-    from sim.traffic import TrafficReceiver, TrafficSender
+    from pacekeeper.deploy.launcher import free_port
+    from ground_station.traffic import TrafficReceiver
+    from sim.traffic import TrafficSender
     from sim.vehicle import DEFAULT_HOME
 
     port = free_port()

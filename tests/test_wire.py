@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pacekeeper import wire
+from fleetlink import wire
 
 ids = st.text(st.characters(min_codepoint=48, max_codepoint=122), min_size=1, max_size=12)
 

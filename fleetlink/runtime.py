@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import math
 import signal
 import time
 from dataclasses import dataclass, field
@@ -85,6 +86,23 @@ class CsvRecorder:
         if self._fh is not None and not self._fh.closed:
             self._fh.flush()
             self._fh.close()
+
+
+AGENT_COLUMNS = ("k", "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",
+                 "x_m", "y_m", "z_m", "target_x_m", "target_y_m", "target_z_m", "neighbours_fresh", "pace_stale")
+
+
+def record_row(rec, vid: str, role: str) -> tuple:
+    """One AGENT_COLUMNS row of a tick record (ENU metres)."""
+    p, q = rec.pos_enu_m[0], rec.target_enu_m[0]
+    return (rec.k, fmt(rec.t_s), vid, role, fmt(rec.gamma), fmt(rec.gamma_dot), fmt(rec.gamma_ddot), fmt(rec.chi_i),
+            fmt(rec.pace), fmt(p[0]), fmt(p[1]), fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh,
+            int(rec.pace_stale))
+
+
+def first_tick(now_s: float, dt: float) -> int:
+    """Tick 0 for a process ready before mission time 0 (or within half a tick of it), else the next due one."""
+    return 0 if now_s <= 0.5 * dt else math.ceil(now_s / dt - 1e-9)
 
 
 def agent_record_path(parts: Path, vid: str, incarnation: int) -> Path:

@@ -1,4 +1,4 @@
-"""One vehicle's coordination state and tick, independent of clock and transport.
+"""One vehicle's coordination state and tick, independent of clock and transport (pure).
 
 The agent process (and the ground station, for virtual leaders) calls ``tick`` once per control
 period with the fresh neighbour states the inbox holds and, for a leader, the latest pace.
@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coordination import law
-from coordination.avoidance import PaceState, limit_pace
-from coordination.mission import Mission
-from sim.models import track
+from . import law
+from .avoidance import PaceState, limit_pace
+from .mission import Mission
+from .tracking import UnicycleGroup, track
 
 # A leader holds the last pace it received while the pace is stale (see docs/network.md).
 PACE_POLICY = "hold-last"
@@ -58,8 +58,6 @@ class AgentCore:
         self.gdd = 0.0
         self._unicycle = None
         if m.type == "unicycle":
-            from sim.models import UnicycleGroup
-
             self._unicycle = UnicycleGroup(self.pos, self.vel, [m.max_speed_mps], [m.max_accel_mps2],
                                            [m.max_yaw_rate_radps])
 
@@ -139,13 +137,11 @@ class AgentCore:
             kind, kp, kd, vmax, amax = self._model
             self.pos, self.vel = track(kind, self.pos, self.vel, self.target, ff, kp, kd, vmax, amax, dt)
 
-    def state_msg(self, k: int, t_s: float):
-        """The state just computed on tick ``k``, stamped with the time it is the state of
-        (``t + dt``): a neighbour reading it on its next tick sees no age, as in the simulator."""
-        from pacekeeper.wire import StateMsg
-
-        return StateMsg(self.id, k, t_s + self.mission.dt_s, float(self.state.gamma[0]),
-                        float(self.state.gamma_dot[0]), self.spec.role)
+    def published(self, t_s: float) -> tuple[float, float, float]:
+        """``(t, gamma, gamma_dot)`` of the state just computed on the tick at ``t_s``, stamped
+        with the time it is the state of (``t + dt``): a neighbour reading it on its next tick
+        sees no age, as in the simulator."""
+        return t_s + self.mission.dt_s, float(self.state.gamma[0]), float(self.state.gamma_dot[0])
 
     def setpoint(self) -> tuple[np.ndarray, np.ndarray]:
         """Virtual target ``p_i(gamma_i)`` [m, ENU] and its velocity ``p_i'(gamma_i) gamma_dot_i`` [m/s]."""
@@ -171,17 +167,3 @@ def step_agents(cores: list, dis: list[float]) -> None:
         s = slice(i, i + 1)
         c.finish(law.CoordState(res.state.gamma[s], res.state.gamma_dot[s], res.state.chi_i[s],
                                 res.state.is_leader[s]), float(res.gamma_ddot[i]))
-
-
-AGENT_COLUMNS = ("k", "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",
-                 "x_m", "y_m", "z_m", "target_x_m", "target_y_m", "target_z_m", "neighbours_fresh", "pace_stale")
-
-
-def record_row(rec: TickRecord, vid: str, role: str) -> tuple:
-    """One AGENT_COLUMNS row of a tick record (ENU metres)."""
-    from pacekeeper.runtime import fmt
-
-    p, q = rec.pos_enu_m[0], rec.target_enu_m[0]
-    return (rec.k, fmt(rec.t_s), vid, role, fmt(rec.gamma), fmt(rec.gamma_dot), fmt(rec.gamma_ddot), fmt(rec.chi_i),
-            fmt(rec.pace), fmt(p[0]), fmt(p[1]), fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh,
-            int(rec.pace_stale))

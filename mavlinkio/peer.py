@@ -13,6 +13,8 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from .codec import new_codec
+
 
 class MavPeer:
     def __init__(self, host: str, port: int, *, sysid: int = 255, compid: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
@@ -22,8 +24,7 @@ class MavPeer:
         # a loopback socket cannot reach another host (a container): bind wide only when needed
         self.sock.bind(("127.0.0.1" if ipaddress.ip_address(self.addr[0]).is_loopback else "0.0.0.0", 0))
         self.sock.setblocking(False)
-        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self.mav.robust_parsing = True
+        self.mav = new_codec(sysid, compid)
         if signing_key is not None:
             self.mav.signing.secret_key = signing_key
             self.mav.signing.sign_outgoing = True

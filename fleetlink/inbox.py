@@ -21,11 +21,11 @@ import numpy as np
 
 from coordination.faults import FaultSpec, LinkFaultModel
 
-from .link import Transport
+from .transport import Transport
 from .wire import (PaceMsg, StateMsg, WireError, decode_pace, decode_sensor, decode_state)
 
 GROUND_STATION = "ground_station"
-log = logging.getLogger("pacekeeper.inbox")
+log = logging.getLogger("fleetlink.inbox")
 
 
 def link_rng(seed: int, src: str, dst: str) -> np.random.Generator:

@@ -18,6 +18,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
+from coordination.mission import Mission
+from fleetlink.runtime import MissionClock, clear_run_dir
+from pacekeeper.missionfile import dump_mission
+
 from .compose import agent_service
 
 ACTIONS = {"kill": "restart", "pause": "resume", "disconnect": "reconnect"}
@@ -244,3 +248,13 @@ class ComposeRun:
         if not summary_path.exists():
             raise ContainerError(f"no {summary_path}: the ground station did not merge the run")
         return json.loads(summary_path.read_text())
+
+
+def open_run_dir(run_dir: Path, mission: Mission, clock: MissionClock) -> None:
+    """The ground station owns a run directory it will merge (a compose deployment): clear an
+    earlier run's records and say when mission time 0 is on the wall clock, for tools outside
+    the fleet (container fault injection) that schedule by mission time."""
+    clear_run_dir(run_dir, dump_mission(mission))
+    epoch_unix_s = time.time() + (clock.epoch_monotonic_s - time.monotonic())
+    (Path(run_dir) / "parts" / "epoch.json").write_text(json.dumps({"epoch_unix_s": epoch_unix_s, "speedup": clock.speedup,
+                                                  "duration_s": mission.duration_s}))

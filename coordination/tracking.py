@@ -1,4 +1,5 @@
-"""Simulated vehicle dynamics tracking a virtual target (explicit Euler), vectorised over vehicles.
+"""Vehicle dynamics tracking a virtual target: the model an agent predicts its vehicle with, and the
+simulated vehicles' own dynamics (explicit Euler), vectorised over vehicles.
 
 ``ideal``: on the target. ``first_order``: velocity = feed-forward + kp * error, speed-limited.
 ``second_order``: point mass, acceleration = kp * error + kd * velocity error, acceleration- and
@@ -11,6 +12,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from .geo import enu_to_ned, ned_to_enu
 
 
 def clip_norm(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
@@ -115,15 +118,6 @@ def _clip(v: np.ndarray, limit: float) -> np.ndarray:
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
-
-
-
-def enu_to_ned(v) -> np.ndarray:
-    return np.array([v[1], v[0], -v[2]], dtype=float)
-
-
-def ned_to_enu(v) -> np.ndarray:
-    return np.array([v[1], v[0], -v[2]], dtype=float)
 
 
 class UnicycleGroup:

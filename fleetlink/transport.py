@@ -3,7 +3,7 @@ in-memory one for tests. Payloads are bytes; keys are exact (no wildcard subscri
 
 A subscriber is handed ``(key, payload)`` and must check the key itself: Zenoh delivers any put
 whose key expression *intersects* the subscription, so a put on ``.../agent/*/state`` reaches
-every state subscriber. ``pacekeeper.inbox`` rejects such samples.
+every state subscriber. ``fleetlink.inbox`` rejects such samples.
 """
 
 from __future__ import annotations

@@ -21,9 +21,9 @@ from typing import Callable
 
 from agent.process import process_name
 from coordination.mission import Mission, MissionError
-from pacekeeper.merge import baseline_for, merge_run
+from pacekeeper.report.merge import baseline_for, merge_run
 from pacekeeper.missionfile import dump_mission
-from pacekeeper.runtime import clear_run_dir
+from fleetlink.runtime import clear_run_dir
 
 GROUND_STATION = "ground_station"
 

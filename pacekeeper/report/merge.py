@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
+import time
 import warnings
 from pathlib import Path
 
@@ -18,8 +20,11 @@ import numpy as np
 from coordination.mission import Mission
 from coordination.obstacle import Conflict
 
+from fleetlink.runtime import agent_incarnations
+
 from .output import write_summary, write_timeseries
-from .runtime import agent_incarnations
+
+log = logging.getLogger("pacekeeper.merge")
 
 
 def _read_csv(path: Path) -> list[dict]:
@@ -216,3 +221,19 @@ def baseline_for(mission: Mission, avoidance: bool | None):
     from sim.simulator import Options, simulate
 
     return simulate(mission, Options(avoidance=False, baseline=False))
+
+
+def finish_run(run_dir: Path, mission: Mission, *, avoidance: bool | None, wait_s: float = 20.0,
+               extra: dict | None = None) -> dict:
+    """Wait (at most ``wait_s`` real seconds) for every agent's and the obstacle's records to be
+    complete, then merge them into the run layout; what never came is named in the summary."""
+    parts = Path(run_dir) / "parts"
+    deadline = time.monotonic() + wait_s
+    missing = records_complete(parts, mission)
+    while missing and time.monotonic() < deadline:
+        time.sleep(0.2)
+        missing = records_complete(parts, mission)
+    if missing:
+        log.warning("merging without complete records from: %s", ", ".join(missing))
+    return merge_run(run_dir, mission, runner="network", baseline=baseline_for(mission, avoidance),
+                     extra={**(extra or {}), "incomplete_records": missing})

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from coordination.faults import LinkFaultModel
-from coordination.graph import LinkSchedule, laplacian, theorem1_check, theorem2_check
-from coordination.mission import Mission
-from coordination.trajectories import min_pairwise_distance_m
-
-from .simulator import PE_MAX_N, conflicts_for
+from .conflicts import conflicts_for
+from .faults import LinkFaultModel
+from .graph import PE_MAX_N, LinkSchedule, laplacian, theorem1_check, theorem2_check
+from .mission import Mission
+from .trajectories import min_pairwise_distance_m
 
 PE_DT_S = 0.1
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from coordination.mission import Mission
 
-from .missionfile import dump_mission
+from pacekeeper.missionfile import dump_mission
 
 TIMESERIES_COLUMNS = (
     "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",

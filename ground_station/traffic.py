@@ -1,0 +1,57 @@
+"""The ground station's obstacle sensor over MAVLink: the newest valid ADSB_VEHICLE report from
+the obstacle's transponder, as a ``SensorMsg``."""
+
+from __future__ import annotations
+
+import math
+import socket
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from fleetlink.wire import SensorMsg
+from mavlinkio.adsb import FLAGS, ICAO_ADDRESS, decode_adsb
+from mavlinkio.codec import drop_partial_frame, new_codec
+
+
+class TrafficReceiver:
+    def __init__(self, port: int, home: tuple[float, float, float], now_s, host: str = "127.0.0.1"):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.sock.setblocking(False)
+        self.home, self.now_s = home, now_s
+        self.mav = new_codec(255, mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        self.value: SensorMsg | None = None
+        self.received = 0
+        self.rejected: dict = {}
+        self._seq = 0
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def get(self) -> SensorMsg | None:
+        while True:
+            try:
+                data = self.sock.recv(65535)
+            except (BlockingIOError, InterruptedError, OSError):
+                break
+            self.received += 1
+            msgs = self.mav.parse_buffer(data) or []
+            if drop_partial_frame(self.mav):
+                self._reject("truncated")
+            for m in msgs:
+                if m.get_type() != "ADSB_VEHICLE":
+                    self._reject("bad_data" if m.get_type() == "BAD_DATA" else "other_message")
+                    continue
+                if m.ICAO_address != ICAO_ADDRESS or (m.flags & FLAGS) != FLAGS:
+                    self._reject("unknown_or_incomplete")
+                    continue
+                pos, vel = decode_adsb(m, self.home)
+                if not all(math.isfinite(x) for x in (*pos, *vel)):
+                    self._reject("non_finite")
+                    continue
+                self._seq += 1
+                self.value = SensorMsg(self._seq, self.now_s(), pos, vel)
+        return self.value
+
+    def close(self) -> None:
+        self.sock.close()

@@ -1,0 +1,2 @@
+"""Run output: the merge of per-process records, the summary, the time series, the plots and
+``verify``."""
