@@ -19,8 +19,8 @@ services:
   ground-station:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, ground-station, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout,
-      '30', --run-dir, /data/run, --speedup, '${SPEEDUP:-4}', --start-in, '${START_IN_S:-15}', --merge, --traffic-port, '14550',
-      --traffic-bind, 0.0.0.0]
+      '30', --run-dir, /data/run, --speedup, '${SPEEDUP:-4}', --ready-timeout, '180', --merge, --traffic-port, '14550', --traffic-bind,
+      0.0.0.0]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
@@ -44,7 +44,7 @@ services:
   vehicle-robot1:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, vehicle, --mission, /mission/mission.yaml, --id, robot1, --host, 0.0.0.0, --port, '14560', --gcs-port,
-      '14561', --speedup, '${SPEEDUP:-4}']
+      '14561', --speedup, '${SPEEDUP:-4}', --run-dir, /data/run]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
@@ -68,7 +68,7 @@ services:
   vehicle-robot2:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, vehicle, --mission, /mission/mission.yaml, --id, robot2, --host, 0.0.0.0, --port, '14560', --gcs-port,
-      '14561', --speedup, '${SPEEDUP:-4}']
+      '14561', --speedup, '${SPEEDUP:-4}', --run-dir, /data/run]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
@@ -92,7 +92,7 @@ services:
   vehicle-robot3:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, vehicle, --mission, /mission/mission.yaml, --id, robot3, --host, 0.0.0.0, --port, '14560', --gcs-port,
-      '14561', --speedup, '${SPEEDUP:-4}']
+      '14561', --speedup, '${SPEEDUP:-4}', --run-dir, /data/run]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']

@@ -19,6 +19,7 @@ from fleetlink.wire import Keys, StateMsg, decode_epoch, encode_map, encode_stat
 log = logging.getLogger("pacekeeper.agent")
 
 EPOCH_TIMEOUT_S = 30.0
+READY_TIMEOUT_S = 300.0  # real seconds a ready agent waits for the mission to start (the whole fleet coming up)
 TELEMETRY_EVERY = 5
 LATE_START_S = 0.5  # mission seconds: an agent that starts later than this rejoins  # ticks between telemetry messages
 
@@ -32,7 +33,8 @@ class AgentHost:
     """Agents of one process: their cores, inboxes, tokens and records over one transport."""
 
     def __init__(self, mission: Mission, ids: list[str], transport: Transport, keys: Keys, clock: MissionClock,
-                 run_dir: Path | None, *, rejoin: bool = False, incarnation: int = 0, vehicles: dict | None = None):
+                 run_dir: Path | None, *, rejoin: bool = False, incarnation: int = 0, vehicles: dict | None = None,
+                 tokens: list | None = None):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
         self.vehicles = vehicles or {}  # vid -> VehicleClient: command real vehicles over MAVLink
         self.cores = {vid: AgentCore(mission, vid, rejoin=rejoin) for vid in ids}
@@ -44,7 +46,8 @@ class AgentHost:
         }
         # sender -> the hosted agents that have it as a neighbour (handed its state directly)
         self._local_receivers = {vid: [r for r in ids if vid in mission.neighbours(r)] for vid in ids}
-        self.tokens = [transport.declare_token(keys.alive(vid)) for vid in ids]
+        # liveliness: "ready, holding its vehicle"; run_agents declares it before the epoch exists
+        self.tokens = tokens if tokens is not None else [transport.declare_token(keys.alive(vid)) for vid in ids]
         self.stats = TickStats()
         self.run_dir = run_dir
         self.incarnation = incarnation
@@ -103,10 +106,7 @@ class AgentHost:
         """Before mission time 0, keep the vehicles' setpoint streams alive (their failsafe would
         otherwise brake them) at the start of their paths."""
         while self.vehicles and self.clock.now_s() < -self.mission.dt_s:
-            for vid, vc in self.vehicles.items():
-                vc.poll()
-                pos, _ = self.cores[vid].setpoint()
-                vc.send_setpoint(pos, (0.0, 0.0, 0.0))  # hold still: the path's pace starts at t = 0
+            hold_vehicles(self.mission, self.vehicles)
             time.sleep(0.05)
 
     def run(self, k_end: int) -> None:
@@ -181,6 +181,14 @@ class AgentHost:
                 json.dumps(out, indent=1))
 
 
+def hold_vehicles(mission: Mission, vehicles: dict) -> None:
+    """One hold setpoint to each vehicle: still, at the start of its path (the path's pace starts at t = 0)."""
+    for vid, vc in vehicles.items():
+        vc.poll()
+        spec = mission.vehicle(vid)
+        vc.send_setpoint(spec.trajectory.position_enu_m(spec.gamma0_s)[0], (0.0, 0.0, 0.0))
+
+
 def process_name(ids: list[str]) -> str:
     """A short, file-safe name for the agents of one process."""
     return ids[0] if len(ids) == 1 else f"{ids[0]}-to-{ids[-1]}-x{len(ids)}"
@@ -202,10 +210,20 @@ def next_incarnation(run_dir: Path | None, ids: list[str]) -> int:
     return max(used) + 1 if used else 0
 
 
-def wait_for_epoch(transport: Transport, keys: Keys, timeout_s: float = EPOCH_TIMEOUT_S):
+def wait_for_epoch(transport: Transport, keys: Keys, timeout_s: float = EPOCH_TIMEOUT_S,
+                   while_waiting=None):
+    """The ground station's epoch announcement; ``while_waiting`` is called about every 50 ms
+    meanwhile (to keep the vehicles' setpoint streams alive)."""
     epoch = LatestValue(transport, keys.epoch, decode_epoch, "epoch")
     try:
-        return wait_for(epoch.get, timeout_s, "the ground station's epoch announcement")
+        if while_waiting is None:
+            return wait_for(epoch.get, timeout_s, "the ground station's epoch announcement")
+
+        def poll():
+            while_waiting()
+            return epoch.get()
+
+        return wait_for(poll, timeout_s, "the ground station's epoch announcement", poll_s=0.05)
     finally:
         epoch.close()
 
@@ -229,16 +247,26 @@ def connect_vehicles(mission: Mission, endpoints: dict) -> dict:
 
 def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Keys, run_dir: Path | None,
                *, rejoin: bool = False, incarnation: int | None = None, vehicle_endpoints: dict | None = None) -> dict:
-    ep = wait_for_epoch(transport, keys)
-    # after the epoch: from arming on, the vehicles need a setpoint stream (hold_until_start)
+    # Ready first, then the epoch: the ground station starts the mission once every agent holds
+    # its vehicle (armed, in the mode that takes setpoints) and has said so with its token.
     vehicles = connect_vehicles(mission, vehicle_endpoints or {})
+    tokens = [transport.declare_token(keys.alive(vid)) for vid in ids]
+    try:
+        # from arming on, a vehicle needs a setpoint stream, or its failsafe brakes it
+        ep = wait_for_epoch(transport, keys, READY_TIMEOUT_S, while_waiting=lambda: hold_vehicles(mission, vehicles))
+    except BaseException:
+        for tok in tokens:
+            tok.undeclare()
+        for vc in vehicles.values():
+            vc.close()
+        raise
     clock = MissionClock(ep.epoch_monotonic_s, ep.speedup)
     if clock.now_s() > LATE_START_S:
         rejoin = True  # the fleet is already flying: starting from gamma(0) would drag it back
     if incarnation is None:
         incarnation = next_incarnation(run_dir, ids)
     host = AgentHost(mission, ids, transport, keys, clock, run_dir, rejoin=rejoin, incarnation=incarnation,
-                     vehicles=vehicles)
+                     vehicles=vehicles, tokens=tokens)
     try:
         host.run(int(round(mission.duration_s / mission.dt_s)))
     finally:

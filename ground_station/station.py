@@ -32,6 +32,21 @@ EPOCH_PERIOD_S = 0.2  # real seconds between epoch announcements (late joiners l
 SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
 
 
+READY_LOG_EVERY_S = 5.0  # real seconds between "waiting for ..." lines while the fleet starts
+
+
+class FleetNotReady(RuntimeError):
+    """Some processes never said they were ready: the mission does not start without them."""
+
+    def __init__(self, missing: list[str], timeout_s: float):
+        super().__init__(f"not ready after {timeout_s:g} s: {', '.join(missing)}")
+        self.missing = missing
+
+
+def epoch_note_path(run_dir: Path) -> Path:
+    return Path(run_dir) / "parts" / "epoch.json"
+
+
 class GroundStation:
     def __init__(self, mission: Mission, transport: Transport, keys: Keys, clock: MissionClock,
                  run_dir: Path | None, *, avoidance: bool | None = None, traffic_port: int | None = None,
@@ -84,7 +99,8 @@ class GroundStation:
 
     def _event(self, kind: str, who: str) -> None:
         with self._events_lock:
-            self.events.append({"t_s": round(self.clock.now_s(), 3), "event": kind, "who": who})
+            t_s = self.clock.now_s()  # -inf before the mission has an epoch (the fleet starting up)
+            self.events.append({"t_s": round(t_s, 3) if math.isfinite(t_s) else None, "event": kind, "who": who})
         log.info("fleet: %s %s", who, kind)
 
     def _telemetry_handler(self, vid: str):
@@ -101,6 +117,51 @@ class GroundStation:
         if self._alive_state.get(who) != alive:
             self._alive_state[who] = alive
             self._event("joined" if alive else "left", who)
+
+    def expected_ready(self) -> list[str]:
+        """Who must be up before mission time 0: every agent (its liveliness token says it holds
+        its vehicle, armed and ready) and the obstacle simulator, if the mission has one."""
+        out = [v.id for v in self.mission.vehicles if not v.virtual]
+        return out + ([self.mission.obstacle.id] if self.mission.obstacle is not None else [])
+
+    def wait_for_fleet(self, timeout_s: float, lead_s: float, *, monotonic=time.monotonic, sleep=time.sleep) -> None:
+        """Start when everyone is there, not after a fixed window: wait (at most ``timeout_s``
+        real seconds) for every expected liveliness token, then put mission time 0 ``lead_s``
+        real seconds ahead, long enough for the epoch announcement to reach every process."""
+        expected = self.expected_ready()
+        start = monotonic()
+        said = start
+        while True:
+            missing = [w for w in expected if not self._alive_state.get(w)]
+            if not missing:
+                break
+            now = monotonic()
+            if now - start > timeout_s:
+                self._write_note("ready.json", {"ready": False, "missing": missing, "timeout_s": timeout_s})
+                raise FleetNotReady(missing, timeout_s)
+            if now - said >= READY_LOG_EVERY_S:
+                log.info("waiting for: %s", ", ".join(missing))
+                said = now
+            sleep(0.02)
+        self.clock.epoch_monotonic_s = monotonic() + lead_s
+        log.info("every process is ready after %.1f s: mission time 0 in %.1f s", monotonic() - start, lead_s)
+        self._write_note("ready.json", {"ready": True, "after_s": monotonic() - start})
+
+    def write_epoch_note(self) -> None:
+        """Mission time 0 on the host's monotonic clock and on the wall clock, for what is not on
+        the fleet link: the launcher and container tooling schedule faults by it, and the merge
+        maps the vehicles' own (monotonic) truth records to mission time with it."""
+        c = self.clock
+        self._write_note("epoch.json", {
+            "epoch_monotonic_s": c.epoch_monotonic_s, "epoch_unix_s": time.time() + (c.epoch_monotonic_s - time.monotonic()),
+            "speedup": c.speedup, "duration_s": self.mission.duration_s})
+
+    def _write_note(self, name: str, data: dict) -> None:
+        if self.run_dir is not None:
+            path = self.run_dir / "parts" / name
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(data))
+            tmp.replace(path)  # readers never see half a note
 
     def announce_epoch(self, force: bool = False) -> None:
         now = time.monotonic()
@@ -161,6 +222,7 @@ class GroundStation:
 
     def run(self, k_end: int, stop_at_s: float | None = None) -> None:
         dt = self.mission.dt_s
+        self.write_epoch_note()
         self.announce_epoch(force=True)
         # announce until mission time 0 so every process starts on the same tick
         while self.clock.now_s() < -dt:

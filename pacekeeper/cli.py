@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -17,6 +18,9 @@ from pacekeeper.deploy.launcher import LaunchError
 from pacekeeper.report.verify import VerifyError
 from pacekeeper.deploy.containers import ContainerError
 
+# A compose ground station clears the last run's records but keeps what was written since shortly
+# before it started: containers start in any order, and a vehicle may already record this run.
+PROCESS_STARTED_UNIX_S = time.time() - 30.0
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
 
 
@@ -149,7 +153,7 @@ def cmd_agent(args) -> int:
 
 
 def cmd_ground_station(args) -> int:
-    from ground_station.station import GroundStation
+    from ground_station.station import FleetNotReady, GroundStation
     from pacekeeper.deploy.containers import open_run_dir
     from pacekeeper.report.merge import finish_run
     from fleetlink.transport import ZenohTransport, zenoh_options_from_args
@@ -159,21 +163,32 @@ def cmd_ground_station(args) -> int:
     _setup_logging(args.verbose)
     install_stop_signals()
     mission = load_mission(args.mission, args.set, environ=os.environ)
-    epoch = args.epoch_monotonic if args.epoch_monotonic is not None else time.monotonic() + args.start_in
+    when_ready = args.epoch_monotonic is None and args.start_in is None
+    if args.epoch_monotonic is not None:
+        epoch = args.epoch_monotonic
+    elif args.start_in is not None:
+        epoch = time.monotonic() + args.start_in
+    else:
+        epoch = math.inf  # set once every process is ready
     clock = MissionClock(epoch, args.speedup)
     run_dir = Path(args.run_dir) if args.run_dir else None
     if args.merge:
         if run_dir is None:
             raise MissionError("--merge", "--run-dir", "merging needs a run directory")
-        open_run_dir(run_dir, mission, clock)
+        open_run_dir(run_dir, mission, started_unix_s=PROCESS_STARTED_UNIX_S)
     avoidance = False if args.no_avoidance else None
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         gs = GroundStation(mission, transport, _keys(args, mission), clock, run_dir, avoidance=avoidance,
                            traffic_port=args.traffic_port, traffic_host=args.traffic_bind)
         try:
+            if when_ready:
+                gs.wait_for_fleet(args.ready_timeout, args.start_lead)
             gs.run(int(round(mission.duration_s / mission.dt_s)), stop_at_s=args.stop_at)
         except KeyboardInterrupt:
             return 130
+        except FleetNotReady as exc:
+            print(f"pacekeeper ground-station: the mission did not start: {exc}", file=sys.stderr, flush=True)
+            return 3
         finally:
             gs.close()
     if args.merge:
@@ -187,7 +202,7 @@ def cmd_ground_station(args) -> int:
 
 
 def cmd_obstacle(args) -> int:
-    from agent.process import wait_for_epoch
+    from agent.process import READY_TIMEOUT_S, wait_for_epoch
     from fleetlink.transport import ZenohTransport, zenoh_options_from_args
     from pacekeeper.missionfile import load_mission
     from fleetlink.runtime import MissionClock, install_stop_signals
@@ -200,7 +215,8 @@ def cmd_obstacle(args) -> int:
         raise MissionError(args.mission, "obstacle", "this mission has no obstacle")
     keys = _keys(args, mission)
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
-        ep = wait_for_epoch(transport, keys)
+        ready = transport.declare_token(keys.alive(mission.obstacle.id))  # the mission waits for it
+        ep = wait_for_epoch(transport, keys, READY_TIMEOUT_S)
         traffic = None
         if args.traffic:
             from sim.traffic import TrafficSender
@@ -216,6 +232,7 @@ def cmd_obstacle(args) -> int:
         finally:
             if traffic is not None:
                 traffic.close()
+            ready.undeclare()
     return 0
 
 
@@ -231,7 +248,8 @@ def cmd_vehicle(args) -> int:
     index = mission.ids.index(args.id)
     server = vehicle_from_mission(mission, args.id, args.port if args.port is not None else port_for(index),
                                   args.gcs_port if args.gcs_port is not None else port_for(index, gcs=True),
-                                  speedup=args.speedup, host=args.host)
+                                  speedup=args.speedup, host=args.host,
+                                  run_dir=Path(args.run_dir) if args.run_dir else None)
     print(f"vehicle {args.id}: sysid {server.ap.sysid}, {server.ap.model}, UDP {server.port} (companion), "
           f"{server.gcs_port} (GCS)", flush=True)
     try:
@@ -258,7 +276,17 @@ def cmd_run(args) -> int:
                      mavlink=not getattr(args, "no_mavlink", False)).run()
     print(format_summary(summary))
     print(f"run directory: {out}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/)")
-    return 0 if not summary.get("failed_processes") else 1
+    return _exit_with_verdict(summary)
+
+
+def _exit_with_verdict(summary: dict) -> int:
+    """Unsafe, incomplete or failed runs say why in one line (stderr) and exit non-zero."""
+    from pacekeeper.report.verify import verdict
+
+    code, reason = verdict(summary)
+    if code:
+        print(f"pacekeeper: {reason}", file=sys.stderr, flush=True)
+    return code
 
 
 def cmd_compose(args) -> int:
@@ -291,7 +319,7 @@ def cmd_compose_run(args) -> int:
     print(format_summary(summary))
     print(f"run directory: {run_dir}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/, "
           "container_faults.json)")
-    return 0
+    return _exit_with_verdict(summary)
 
 
 def cmd_verify(args) -> int:
@@ -305,13 +333,15 @@ def cmd_verify(args) -> int:
             raise MissionError("--dropped", args.dropped, "expected LO:HI, e.g. 0.25:0.35") from None
         dropped = (lo, hi)
     summary, problems = verify(args.run_dir, like=args.like, max_coordination_error_s=args.max_coordination_error,
-                               rejoined=tuple(args.rejoined), dropped=dropped)
+                               rejoined=tuple(args.rejoined), dropped=dropped,
+                               max_tracking_error_m=args.max_tracking_error)
     for p in problems:
         print(f"FAIL {args.run_dir}: {p}")
     if not problems:
         what = f", agrees with {args.like}" if args.like else ""
-        print(f"ok {args.run_dir}: collision-free, coordination error {summary['max_coordination_error_s']:.4f} s "
-              f"<= {args.max_coordination_error} s{what}")
+        print(f"ok {args.run_dir}: collision-free on the vehicles' true states, record complete, "
+              f"coordination error {summary['max_coordination_error_s']:.4f} s <= {args.max_coordination_error} s, "
+              f"tracking error <= {args.max_tracking_error} m{what}")
     return 1 if problems else 0
 
 
@@ -365,13 +395,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, help="companion endpoint (default 14560 + 10 * index)")
     p.add_argument("--gcs-port", type=int, help="GCS endpoint (default 14561 + 10 * index)")
     p.add_argument("--host", default="127.0.0.1", help="address both endpoints bind (0.0.0.0 in a container)")
-    p.add_argument("--speedup", type=float, default=1.0)
+    p.add_argument("--speedup", type=float, default=1.0, help="vehicle seconds per real second")
+    p.add_argument("--run-dir", help="record the vehicle's true state after every physics step in "
+                                     "RUN_DIR/parts/vehicle-ID.csv (what the summary judges safety on)")
     p.set_defaults(func=cmd_vehicle)
 
     p = sub.add_parser("ground-station", help="the virtual leader: epoch, obstacle sensing, avoidance, pace")
     process_args(p)
     p.add_argument("--speedup", type=float, default=1.0, help="mission seconds per real second")
-    p.add_argument("--start-in", type=float, default=3.0, help="real seconds until mission time 0")
+    p.add_argument("--start-in", type=float, metavar="S",
+                   help="start mission time 0 this many real seconds after start-up, whoever is there "
+                        "(default: when every agent and the obstacle have said they are ready)")
+    p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S",
+                   help="real seconds to wait for every process to be ready before giving up (exit 3)")
+    p.add_argument("--start-lead", type=float, default=1.0, metavar="S",
+                   help="real seconds from 'everyone is ready' to mission time 0")
     p.add_argument("--epoch-monotonic", type=float, help=argparse.SUPPRESS)
     p.add_argument("--no-avoidance", action="store_true")
     p.add_argument("--stop-at", type=float, help="stop at this mission time (fault injection)")
@@ -433,6 +471,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bound on the max coordination error after the first second (default 0.1 s)")
     p.add_argument("--rejoined", action="append", default=[], metavar="ID", help="this agent must have rejoined")
     p.add_argument("--dropped", metavar="LO:HI", help="the fraction of messages dropped by the link faults lies in [LO, HI]")
+    p.add_argument("--max-tracking-error", type=float, default=1.0, metavar="M",
+                   help="bound on each vehicle's distance from its planned p_i(gamma_i), on its true state (default 1 m)")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("demo", help="run the default mission (paper section 7.2) as a networked fleet, write plots")

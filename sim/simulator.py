@@ -202,6 +202,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
         )
     max_coord_err = 0.0
     min_ob_dist = np.full(n, np.inf)
+    track_err_max, track_err_sum, track_err_ticks = np.zeros(n), np.zeros(n), 0  # |p_i(gamma_i) - p_i|
     min_sep = np.inf
     min_sep_pair = None
     bound_violations = 0
@@ -300,6 +301,11 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
             max_coord_err = max(max_coord_err, err)
         if t >= mission.duration_s - 10.0 - tol:
             pace_err_last10 = max(pace_err_last10, float(np.max(np.abs(state.gamma_dot - pace.pace))))
+        if positions_each_tick:
+            te = np.linalg.norm(pos - target, axis=1)
+            np.fmax(track_err_max, te, out=track_err_max)
+            track_err_sum += te
+            track_err_ticks += 1
         if ob is not None:
             ob_dist = np.linalg.norm(pos - ob_pos, axis=1)
             ob_dist[virtual] = np.nan
@@ -393,6 +399,11 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
         ),
         "min_separation_m": float(min_sep) if np.isfinite(min_sep) else None,
         "min_separation_pair": list(min_sep_pair) if min_sep_pair else None,
+        "tracking_error_m": {vid: {"max": float(track_err_max[index[vid]]),
+                                   "mean": float(track_err_sum[index[vid]] / max(track_err_ticks, 1))}
+                             for vid in real_ids},
+        # the simulator's vehicle models are the truth, and it records them on every tick
+        "record": {"complete": True, "truth": {vid: "model" for vid in real_ids}, "missing_ticks": {}},
         "bound_violations": bound_violations,
         "saturated_steps": saturated_ticks,
         "conflicts": {vid: c.summary(c.worst(gd_active[vid])) for vid, c in conflicts.items()},

@@ -21,6 +21,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -29,6 +30,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # the MAVLink 2 cod
 
 from coordination.geo import DEFAULT_HOME  # noqa: F401  (re-exported for callers)
 from coordination.tracking import Dynamics, Limits, Setpoint, _wrap  # noqa: F401  (Limits: re-exported for callers)
+from fleetlink.runtime import CsvRecorder, fmt
 from mavlinkio.codec import drop_partial_frame, new_codec
 
 PORT_BASE = 14560
@@ -314,6 +316,30 @@ class Autopilot:
         return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((alt0 - d) * 1000)), int(round(-d * 1000))
 
 
+TRUTH_COLUMNS = ("mono_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps", "armed", "mode")
+
+
+class TruthLog:
+    """The vehicle's own true state after every physics step, whatever its agent does: the record
+    that safety and the summary are judged on (``parts/vehicle-<id>.csv``, ENU, stamped with the
+    host's monotonic clock, which the merge maps to mission time through the announced epoch)."""
+
+    def __init__(self, path: Path):
+        self.rec = CsvRecorder(Path(path), TRUTH_COLUMNS)
+
+    def add(self, mono_s: float, ap: "Autopilot") -> None:
+        n, e, d = ap.dyn.pos
+        vn, ve, vd = ap.dyn.vel
+        self.rec.add((f"{mono_s:.6f}", fmt(e), fmt(n), fmt(-d), fmt(ve), fmt(vn), fmt(-vd), int(ap.armed), ap.mode))
+
+    def close(self) -> None:
+        self.rec.close()
+
+
+def truth_path(parts: Path, vid: str) -> Path:
+    return Path(parts) / f"vehicle-{vid}.csv"
+
+
 @dataclass
 class Endpoint:
     sock: socket.socket
@@ -325,8 +351,9 @@ class VehicleServer:
 
     def __init__(self, autopilot: Autopilot, port: int, gcs_port: int | None = None, host: str = "127.0.0.1",
                  *, speedup: float = 1.0, rate_hz: float = 100.0, signing_key: bytes | None = None,
-                 monotonic: Callable[[], float] = time.monotonic):
+                 monotonic: Callable[[], float] = time.monotonic, truth: "TruthLog | None" = None):
         self.ap = autopilot
+        self.truth = truth
         self.speedup, self.rate_hz, self.monotonic = speedup, rate_hz, monotonic
         self.endpoints = [Endpoint(self._bind(host, port))]
         if gcs_port is not None:
@@ -496,15 +523,21 @@ class VehicleServer:
             text = self.ap.status_texts.pop(0)
             self._send(self.mav.statustext_encode(mavlink.MAV_SEVERITY_CRITICAL, text.encode()[:50]))
 
-    def poll(self, timeout_s: float) -> None:
-        """Wait up to ``timeout_s`` real seconds for packets, handle them, step and stream."""
+    def receive(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` real seconds for packets and handle what came."""
         socks = [ep.sock for ep in self.endpoints]
         ready, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
         for ep in self.endpoints:
             if ep.sock in ready:
                 self._receive(ep)
+
+    def poll(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` real seconds for packets, handle them, step and stream."""
+        self.receive(timeout_s)
         now = self.vehicle_time()
         self.ap.step(now)
+        if self.truth is not None:
+            self.truth.add(self.monotonic(), self.ap)
         if self.ap.status_texts:
             self._flush_status()
         for mid in self.ap.due_streams(now):
@@ -514,8 +547,15 @@ class VehicleServer:
         period = 1.0 / self.rate_hz
         next_t = self.monotonic()
         while not self._stop.is_set() and not (until and until()):
-            next_t += period
-            self.poll(max(0.0, next_t - self.monotonic()))
+            now = self.monotonic()
+            if now < next_t:
+                # packets wake the wait, but the physics keeps its own cadence: counting a step per
+                # packet ran the schedule ahead of real time (200 setpoints/s at a speed-up of 4),
+                # and when the agent died the vehicle froze for as long as it had run ahead
+                self.receive(next_t - now)
+                continue
+            self.poll(0.0)
+            next_t = max(next_t + period, now)  # late: the next step at once, but never a burst
 
     def start(self) -> "VehicleServer":
         """Serve on a background thread (tests, or several vehicles in one process)."""
@@ -537,6 +577,8 @@ class VehicleServer:
     def close(self) -> None:
         for ep in self.endpoints:
             ep.sock.close()
+        if self.truth is not None:
+            self.truth.close()
 
     def __enter__(self):
         return self
@@ -547,7 +589,7 @@ class VehicleServer:
 
 
 def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, speedup: float = 1.0,
-                         host: str = "127.0.0.1") -> VehicleServer:
+                         host: str = "127.0.0.1", run_dir: Path | None = None) -> VehicleServer:
     """A vehicle server for mission vehicle ``vid``: its ``mavlink`` section, model limits, start."""
     spec = mission.vehicle(vid)
     cfg = dict(mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {})
@@ -570,4 +612,5 @@ def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, 
         if np.linalg.norm(v[:2]) > 0:
             ap.dyn.yaw = math.atan2(v[0], v[1])  # NED heading from north: atan2(east, north)
     return VehicleServer(ap, port, gcs_port, host, speedup=speedup,
-                         signing_key=bytes.fromhex(key_hex) if key_hex else None)
+                         signing_key=bytes.fromhex(key_hex) if key_hex else None,
+                         truth=TruthLog(truth_path(Path(run_dir) / "parts", vid)) if run_dir is not None else None)

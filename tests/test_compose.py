@@ -245,7 +245,9 @@ def test_records_complete_waits_for_the_newest_incarnation_and_the_obstacle(tmp_
 
 GOOD = {"mission": "m", "seed": 1, "avoidance": True, "collision_free": True, "max_coordination_error_s": 0.06,
         "final_coordination_error_s": 2e-4, "final_pace": 1.0, "bound_violations": 0,
-        "min_obstacle_distance_m": {"robot1": 0.52, "robot2": 1.8}, "ticks_recorded": {"robot2": 3000}}
+        "min_obstacle_distance_m": {"robot1": 0.52, "robot2": 1.8}, "ticks_recorded": {"robot2": 3000},
+        "record": {"complete": True, "missing_ticks": {}},
+        "tracking_error_m": {"robot1": {"max": 0.06, "mean": 0.01}, "robot2": {"max": 0.05, "mean": 0.01}}}
 
 
 def test_verify_accepts_a_good_run_and_names_what_is_wrong():

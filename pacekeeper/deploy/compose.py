@@ -23,8 +23,8 @@ TRAFFIC_PORT = 14550  # the ground station's MAVLink traffic (ADSB_VEHICLE) endp
 VEHICLE_PORT, VEHICLE_GCS_PORT = 14560, 14561  # each vehicle is its own host: the SITL default ports
 MISSION_IN_CONTAINER = "/mission/mission.yaml"
 RUN_DIR_IN_CONTAINER = "/data/run"
-DEFAULT_START_IN_S = 15  # real seconds from the ground station's start to mission time 0: every
-# container must be up, connected and its vehicle armed by then (about 8 s seen on 2 cores)
+READY_TIMEOUT_S = 180  # real seconds for every container to be up, connected and its vehicle armed
+# (about 8 s seen on 2 cores); the ground station starts the mission as soon as all are
 CONNECT_TIMEOUT_S = 30  # containers start in any order: wait this long for the router
 SERVICE_NAME = re.compile(r"^[a-z0-9][a-z0-9_.-]*$")
 
@@ -72,8 +72,8 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
 
     services = {
         "router": service(["router", "--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"]),
-        "ground-station": service(["ground-station", *fleet, "--speedup", speedup, "--start-in",
-                                   f"${{START_IN_S:-{DEFAULT_START_IN_S}}}", "--merge"]
+        "ground-station": service(["ground-station", *fleet, "--speedup", speedup, "--ready-timeout",
+                                   str(READY_TIMEOUT_S), "--merge"]
                                   + (["--traffic-port", str(TRAFFIC_PORT), "--traffic-bind", "0.0.0.0"]
                                      if mission.obstacle is not None else []), ["router"]),
     }
@@ -84,7 +84,8 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
         index = mission.ids.index(vid)
         services[vehicle_service(vid)] = service(
             ["vehicle", "--mission", MISSION_IN_CONTAINER, "--id", vid, "--host", "0.0.0.0", "--port",
-             str(VEHICLE_PORT), "--gcs-port", str(VEHICLE_GCS_PORT), "--speedup", speedup],
+             str(VEHICLE_PORT), "--gcs-port", str(VEHICLE_GCS_PORT), "--speedup", speedup,
+             "--run-dir", RUN_DIR_IN_CONTAINER],
             # the GCS endpoint on the host's loopback, where a local SITL's would be: MAVProxy attaches as usual
             networks=("vehicles",), ports=[f"127.0.0.1:{port_for(index, gcs=True)}:{VEHICLE_GCS_PORT}/udp"])
         services[agent_service(vid)] = service(

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Callable
 
 from coordination.mission import Mission
-from fleetlink.runtime import MissionClock, clear_run_dir
+from fleetlink.runtime import clear_run_dir
 from pacekeeper.missionfile import dump_mission
 
 from .compose import agent_service
@@ -250,11 +250,9 @@ class ComposeRun:
         return json.loads(summary_path.read_text())
 
 
-def open_run_dir(run_dir: Path, mission: Mission, clock: MissionClock) -> None:
+def open_run_dir(run_dir: Path, mission: Mission, started_unix_s: float) -> None:
     """The ground station owns a run directory it will merge (a compose deployment): clear an
-    earlier run's records and say when mission time 0 is on the wall clock, for tools outside
-    the fleet (container fault injection) that schedule by mission time."""
-    clear_run_dir(run_dir, dump_mission(mission))
-    epoch_unix_s = time.time() + (clock.epoch_monotonic_s - time.monotonic())
-    (Path(run_dir) / "parts" / "epoch.json").write_text(json.dumps({"epoch_unix_s": epoch_unix_s, "speedup": clock.speedup,
-                                                  "duration_s": mission.duration_s}))
+    earlier run's records, but not what this run's processes (started in any order) have
+    already written since ``started_unix_s``; it writes its epoch note there when the mission
+    starts, for tools outside the fleet (container fault injection) that schedule by mission time."""
+    clear_run_dir(run_dir, dump_mission(mission), keep_since_unix_s=started_unix_s)

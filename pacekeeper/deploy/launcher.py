@@ -9,6 +9,7 @@ on Ctrl-C (SIGINT first, SIGKILL only if it does not exit), and merges the recor
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -63,6 +64,21 @@ class ProcessFault:
             raise MissionError(source, field_name, "only the ground station can be stopped")
         if self.restart_s is not None and self.restart_s <= self.at_s:
             raise MissionError(source, field_name, "restart must come after the kill")
+
+
+def _last_line(path: Path) -> str:
+    try:
+        lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return "(no log)"
+    return lines[-1].strip() if lines else "(empty log)"
+
+
+def _ready_missing(out: Path) -> list[str]:
+    try:
+        return list(json.loads((out / "parts" / "ready.json").read_text()).get("missing") or [])
+    except (OSError, ValueError):
+        return []
 
 
 def free_port() -> int:
@@ -124,7 +140,7 @@ class Launch:
     agents_per_process: int = 1
     avoidance: bool | None = None
     progress: Callable[[float], None] | None = None
-    startup_s: float | None = None  # real seconds between launch and mission time 0
+    ready_timeout_s: float = 120.0  # real seconds for every process to come up before the launch fails
     mavlink: bool = True  # simulated MAVLink vehicles, commanded by the agents over MAVLink 2
 
     def run(self) -> dict:
@@ -144,14 +160,12 @@ class Launch:
                 v_port, gcs = free_port(), free_port()
                 vehicles.append(Child(f"vehicle-{vid}", py + ["vehicle", "--mission", str(mission_path), "--id", vid,
                                                               "--port", str(v_port), "--gcs-port", str(gcs),
-                                                              "--speedup", repr(self.speedup)],
+                                                              "--speedup", repr(self.speedup), "--run-dir", str(out)],
                                       logs / f"vehicle-{vid}.log"))
                 vehicle_args[vid] = ["--vehicle", f"{vid}=127.0.0.1:{v_port}"]
         agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common
                         + [a for vid in g for a in vehicle_args.get(vid, [])],
                         logs / f"agent-{process_name(g)}.log") for g in groups]
-        n_proc = 2 + len(agents) + len(vehicles) + (mission.obstacle is not None)
-        startup = self.startup_s if self.startup_s is not None else 3.0 + 0.4 * n_proc
         children = [router]
         try:
             router.start()
@@ -160,8 +174,9 @@ class Launch:
                 if not router.alive() or time.monotonic() > deadline:
                     raise LaunchError(f"the zenoh router did not start (see {router.log_path})")
                 time.sleep(0.05)
-            epoch = time.monotonic() + startup
-            gs_argv = py + ["ground-station", "--epoch-monotonic", repr(epoch), "--speedup", repr(self.speedup)] + common
+            # the ground station starts the mission when every agent and the obstacle are ready
+            gs_argv = py + ["ground-station", "--speedup", repr(self.speedup),
+                            "--ready-timeout", repr(self.ready_timeout_s)] + common
             traffic_port = free_port() if (self.mavlink and mission.obstacle is not None) else None
             if traffic_port is not None:
                 gs_argv += ["--traffic-port", str(traffic_port)]
@@ -185,6 +200,10 @@ class Launch:
             for a in agents:
                 a.start()
                 children.append(a)
+            by_id = {vid: a for a in agents for vid in a.argv[a.argv.index("--id") + 1].split(",")}
+            if mission.obstacle is not None:
+                by_id[mission.obstacle.id] = obstacle
+            epoch = self._wait_for_start(out, children, gs, by_id)
             self._supervise(children, agents, epoch)
         except KeyboardInterrupt:
             for c in children:
@@ -201,6 +220,33 @@ class Launch:
             "failed_processes": failed,
         })
         return summary
+
+    def _wait_for_start(self, out: Path, children: list, gs: "Child", by_id: dict) -> float:
+        """Mission time 0 (monotonic), from the ground station's epoch note, once every process
+        is ready; a process that dies first, or does not come up in time, fails the launch with
+        its name and the last line of its log."""
+        note = out / "parts" / "epoch.json"
+        deadline = time.monotonic() + self.ready_timeout_s + 30.0
+        while True:
+            try:
+                return float(json.loads(note.read_text())["epoch_monotonic_s"])
+            except (OSError, ValueError, KeyError):
+                pass
+            dead = [c for c in children if not c.alive()]
+            if dead and dead[0] is gs:
+                missing = _ready_missing(out)
+                if missing:
+                    raise LaunchError("the mission did not start: not ready in time: " + "; ".join(
+                        f"{m} (last log line: {_last_line(by_id[m].log_path) if m in by_id else 'no process'})"
+                        for m in missing))
+            if dead:
+                c = dead[0]
+                raise LaunchError(f"{c.name} exited during start-up with code {c.proc.returncode}: "
+                                  f"{_last_line(c.log_path)}")
+            if time.monotonic() > deadline:
+                raise LaunchError(f"the ground station did not start the mission in {self.ready_timeout_s:g} s: "
+                                  f"{_last_line(gs.log_path)}")
+            time.sleep(0.05)
 
     def _supervise(self, children: list, agents: list, epoch: float) -> None:
         mission = self.mission

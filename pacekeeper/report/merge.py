@@ -36,6 +36,62 @@ def _f(x: str) -> float:
     return float(x) if x not in ("", None) else math.nan
 
 
+# Mission seconds between two of a vehicle's truth samples beyond which the ticks between them
+# count as missing. The vehicle steps at 100 Hz real (0.04 mission s at a speed-up of 4); a loaded
+# machine stalls it for a few hundred ms now and then, and a robot at 0.3 m/s is then within
+# 0.3 * gap / 2 of the interpolation (0.15 m at the limit), which the summary states per vehicle.
+TRUTH_MAX_GAP_S = 1.0
+
+
+def read_epoch_note(parts: Path) -> dict | None:
+    try:
+        return json.loads((Path(parts) / "epoch.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def truth_on_grid(parts: Path, vid: str, epoch: dict, t_grid_s: np.ndarray) -> np.ndarray | None:
+    """A vehicle's own truth record (``vehicle-<id>.csv``, monotonic stamps) on the mission's
+    tick grid, linearly interpolated; NaN rows where it does not cover a tick (before its first
+    sample, after its last, or inside a gap longer than ``TRUTH_MAX_GAP_S``). None if the vehicle
+    kept no truth record (a run without MAVLink vehicles: the agent's model is the vehicle)."""
+    path = Path(parts) / f"vehicle-{vid}.csv"
+    if not path.exists():
+        return None
+    rows = _read_csv(path)
+    out = np.full((t_grid_s.size, 3), np.nan)
+    if not rows:
+        return out
+    t = (np.array([float(r["mono_s"]) for r in rows]) - epoch["epoch_monotonic_s"]) * epoch["speedup"]
+    xyz = np.array([[_f(r["x_m"]), _f(r["y_m"]), _f(r["z_m"])] for r in rows])
+    order = np.argsort(t, kind="stable")
+    t, xyz = t[order], xyz[order]
+    if t.size < 2:
+        return out
+    lo = np.clip(np.searchsorted(t, t_grid_s, side="right") - 1, 0, t.size - 2)
+    hi = lo + 1
+    gap = t[hi] - t[lo]
+    ok = (t_grid_s >= t[0]) & (t_grid_s <= t[-1]) & (gap <= TRUTH_MAX_GAP_S)
+    w = np.clip((t_grid_s - t[lo]) / np.where(gap > 0, gap, 1.0), 0.0, 1.0)
+    interp = xyz[lo] + w[:, None] * (xyz[hi] - xyz[lo])
+    out[ok] = interp[ok]
+    return out
+
+
+def worst_truth_gap_s(parts: Path, vid: str, epoch: dict, end_s: float) -> float | None:
+    """The longest stretch of mission time [0, end] between two of a vehicle's truth samples."""
+    path = Path(parts) / f"vehicle-{vid}.csv"
+    if not path.exists():
+        return None
+    t = np.sort((np.array([float(r["mono_s"]) for r in _read_csv(path)]) - epoch["epoch_monotonic_s"]) * epoch["speedup"])
+    inside = t[(t >= 0.0) & (t <= end_s)]
+    if inside.size == 0:
+        return end_s
+    edges = np.concatenate([[max(0.0, t[t < 0.0].max()) if np.any(t < 0.0) else 0.0], inside,
+                            [t[t > end_s].min() if np.any(t > end_s) else end_s]])
+    return float(np.diff(edges).max())
+
+
 def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network", plots: bool = True,
               extra: dict | None = None, baseline=None) -> dict:
     """``baseline``: a simulator result of the same mission without avoidance, for the paper's
@@ -94,6 +150,25 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
 
     virtual = np.array([v.virtual for v in mission.vehicles])
     real = np.flatnonzero(~virtual)
+    t_grid = np.arange(K) * dt
+    # The truth is the vehicles' real state, whatever their agents do or say: every vehicle that
+    # kept its own record is judged on it; the agents' rows are only what they believed.
+    truth_source, truth_gap = {}, {}
+    epoch = read_epoch_note(parts)
+    for i in real:
+        vid = ids[i]
+        truth = truth_on_grid(parts, vid, epoch, t_grid) if epoch is not None else None
+        if truth is not None:
+            pos[:, i] = truth
+            truth_source[vid] = "vehicle"
+            truth_gap[vid] = worst_truth_gap_s(parts, vid, epoch, mission.duration_s)
+        else:
+            truth_source[vid] = "agent"
+    missing_ticks = {ids[i]: int(np.count_nonzero(~np.all(np.isfinite(pos[:, i]), axis=1))) for i in real}
+    if mission.obstacle is not None:
+        missing_ticks["obstacle"] = int(np.count_nonzero(~np.all(np.isfinite(ob_pos), axis=1)))
+    missing_ticks = {who: c for who, c in missing_ticks.items() if c}
+    tracking = _tracking_error(mission, gamma, pos, target, real)
     ob_dist = np.linalg.norm(pos - ob_pos[:, None, :], axis=2)
     ob_dist[:, virtual] = np.nan
     t = np.arange(K) * dt
@@ -129,13 +204,18 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         "min_obstacle_distance_m": min_ob,
         "min_separation_m": min_sep if math.isfinite(min_sep) else None,
         "min_separation_pair": pair,
+        "tracking_error_m": tracking,
+        "record": {"complete": not missing_ticks, "truth": truth_source, "missing_ticks": missing_ticks,
+                   "worst_truth_gap_s": truth_gap, "max_truth_gap_s": TRUTH_MAX_GAP_S},
         "bound_violations": violations,
         "conflicts": conflicts_out,
         "ticks_recorded": ticks_by_vehicle,
         "fleet_events": gs_counters.get("events", []),
     }
     ob_ok = all(d is None or d >= mission.d_safe_m for d in min_ob.values())
-    summary["collision_free"] = bool(ob_ok and (summary["min_separation_m"] is None or min_sep >= mission.d_safe_m))
+    # an incomplete record can never be collision-free: what was not seen was not safe
+    summary["collision_free"] = bool(not missing_ticks and ob_ok
+                                     and (summary["min_separation_m"] is None or min_sep >= mission.d_safe_m))
     summary.update(extra or {})
     if baseline is not None:
         summary["without_avoidance"] = {
@@ -163,6 +243,31 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
 
         plot_run(out, SimResult(mission, ids, roles, virtual, record, summary, conflicts, baseline))
     return summary
+
+
+def _tracking_error(mission: Mission, gamma: np.ndarray, pos: np.ndarray, target: np.ndarray, real) -> dict:
+    """Max and mean distance of each vehicle's true position from its planned ``p_i(gamma_i)``.
+    While a vehicle's agent is down there is no ``gamma_i``: the plan is then where the fleet
+    is, ``p_i`` at the median gamma of the others on that tick."""
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # ticks where nobody recorded a gamma
+        for i in real:
+            vid = mission.ids[i]
+            plan = target[:, i].copy()
+            no_plan = ~np.all(np.isfinite(plan), axis=1)
+            if np.any(no_plan):
+                others = np.delete(gamma, i, axis=1)[no_plan]
+                g_fleet = np.nanmedian(others, axis=1) if others.shape[1] else np.full(others.shape[0], np.nan)
+                fill = np.full((g_fleet.size, 3), np.nan)
+                ok = np.isfinite(g_fleet)
+                if np.any(ok):
+                    fill[ok] = mission.vehicle(vid).trajectory.position_enu_m(g_fleet[ok])
+                plan[no_plan] = fill
+            err = np.linalg.norm(pos[:, i] - plan, axis=1)
+            err = err[np.isfinite(err)]
+            out[vid] = {"max": float(err.max()), "mean": float(err.mean())} if err.size else None
+    return out
 
 
 def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:

@@ -96,6 +96,16 @@ def format_summary(summary: dict) -> str:
         lines.append(f"  without avoidance it would have been {wo_min:.3f} m")
     if summary.get("min_separation_m") is not None:
         lines.append(f"  min separation between vehicles: {summary['min_separation_m']:.3f} m")
+    te = {v: x for v, x in (summary.get("tracking_error_m") or {}).items() if x is not None}
+    if te:
+        worst = max(te, key=lambda v: te[v]["max"])
+        lines.append(f"  tracking error (true position vs plan): worst {worst}, max {te[worst]['max']:.3f} m, "
+                     f"mean {te[worst]['mean']:.3f} m")
+    record = summary.get("record") or {}
+    if record:
+        missing = record.get("missing_ticks") or {}
+        lines.append("  record: complete (every vehicle's true state, every tick)" if record.get("complete") else
+                     "  record: INCOMPLETE, missing " + ", ".join(f"{n} ticks of {w}" for w, n in missing.items()))
     lines.append(f"  bound violations: {summary['bound_violations']}; "
                  f"collision free: {'yes' if summary['collision_free'] else 'NO'}")
     return "\n".join(lines)

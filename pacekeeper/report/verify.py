@@ -39,8 +39,54 @@ def read_summary(run_dir: str | Path) -> dict:
         raise VerifyError(f"{path}: unreadable summary ({exc})") from None
 
 
+EXIT_OK, EXIT_FAILED_PROCESS, EXIT_UNSAFE, EXIT_INCOMPLETE = 0, 1, 3, 4
+DEFAULT_MAX_TRACKING_ERROR_M = 1.0
+
+
+def unsafe_reasons(summary: dict) -> list[str]:
+    """Where the vehicles' true states came closer than d_safe (empty: nowhere)."""
+    d_safe = summary.get("d_safe_m")
+    out = [f"{vid} came {d:.3f} m from the obstacle" for vid, d in (summary.get("min_obstacle_distance_m") or {}).items()
+           if d is not None and d_safe is not None and d < d_safe]
+    sep = summary.get("min_separation_m")
+    if sep is not None and d_safe is not None and sep < d_safe:
+        out.append(f"{' and '.join(summary.get('min_separation_pair') or ['two vehicles'])} came {sep:.3f} m apart")
+    return out
+
+
+def incomplete_reasons(summary: dict) -> list[str]:
+    """What the record misses: ticks of a vehicle's or the obstacle's truth, process records."""
+    record = summary.get("record") or {}
+    out = [f"{n} ticks of {who}" for who, n in (record.get("missing_ticks") or {}).items()]
+    if record and not record.get("complete") and not out:
+        out.append("the truth record")
+    if summary.get("incomplete_records"):
+        out.append("records of " + ", ".join(summary["incomplete_records"]))
+    if not record:
+        out.append("the truth record (the summary has none)")
+    return out
+
+
+def verdict(summary: dict) -> tuple[int, str]:
+    """The exit code of a run and its one-line reason: a run that failed a process, is unsafe
+    or whose record is incomplete never exits 0."""
+    d_safe = summary.get("d_safe_m")
+    missing = incomplete_reasons(summary)
+    unsafe = unsafe_reasons(summary)
+    if summary.get("failed_processes"):
+        return EXIT_FAILED_PROCESS, "FAILED: processes exited with an error: " + ", ".join(summary["failed_processes"])
+    if unsafe:
+        return EXIT_UNSAFE, f"UNSAFE: {'; '.join(unsafe)} (d_safe {d_safe:g} m)"
+    if missing:
+        return EXIT_INCOMPLETE, "INCOMPLETE: the record misses " + "; ".join(missing) + ": safety cannot be shown"
+    if not summary.get("collision_free"):
+        return EXIT_UNSAFE, "UNSAFE: the summary says not collision-free"
+    return EXIT_OK, "ok: collision-free on the vehicles' true states, record complete"
+
+
 def check_run(summary: dict, *, max_coordination_error_s: float, final_coordination_error_s: float = 0.01,
-              rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None) -> list[str]:
+              rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None,
+              max_tracking_error_m: float = DEFAULT_MAX_TRACKING_ERROR_M) -> list[str]:
     """What is wrong with one run (empty: nothing). ``dropped``: the range the fraction of
     received messages dropped by the fault model must fall in (the link faults took effect)."""
     problems = []
@@ -60,8 +106,13 @@ def check_run(summary: dict, *, max_coordination_error_s: float, final_coordinat
         problems.append(f"final coordination error {final} s above {final_coordination_error_s} s")
     if summary.get("bound_violations"):
         problems.append(f"{summary['bound_violations']} feasibility-bound violations")
-    if summary.get("incomplete_records"):
-        problems.append(f"records incomplete from {summary['incomplete_records']}")
+    missing = incomplete_reasons(summary)
+    if missing:
+        problems.append("record incomplete: misses " + "; ".join(missing))
+    for vid, te in (summary.get("tracking_error_m") or {}).items():
+        if te is None or te["max"] > max_tracking_error_m:
+            problems.append(f"{vid}: tracking error {te and round(te['max'], 3)} m above {max_tracking_error_m} m "
+                            "(the vehicle did not follow its plan)")
     if summary.get("failed_processes"):
         problems.append(f"failed processes {summary['failed_processes']}")
     ticks = summary.get("ticks_recorded") or {}
@@ -94,13 +145,14 @@ def compare(a: dict, b: dict, tol: Tolerances = Tolerances()) -> list[str]:
 
 
 def verify(run_dir: str | Path, *, like: str | Path | None = None, max_coordination_error_s: float = 0.1,
-           rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None) -> tuple[dict, list[str]]:
+           rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None,
+           max_tracking_error_m: float = DEFAULT_MAX_TRACKING_ERROR_M) -> tuple[dict, list[str]]:
     summary = read_summary(run_dir)
     messages = Path(run_dir) / "messages.json"
     if rejoined and messages.exists():
         summary = {**summary, "processes": json.loads(messages.read_text()).get("processes")}
     problems = check_run(summary, max_coordination_error_s=max_coordination_error_s, rejoined=rejoined,
-                         dropped=dropped)
+                         dropped=dropped, max_tracking_error_m=max_tracking_error_m)
     if like is not None:
         problems += [f"vs {like}: {p}" for p in compare(summary, read_summary(like))]
     return summary, problems

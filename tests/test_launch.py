@@ -1,0 +1,119 @@
+"""The mission starts when every process is ready, not after a fixed window; a process that does
+not come up fails the launch loudly, with its name and its log's last line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from coordination.mission import mission_from_dict
+from fleetlink.transport import MemoryBus, MemoryTransport
+from fleetlink.runtime import MissionClock
+from fleetlink.wire import Keys
+from ground_station.station import FleetNotReady, GroundStation
+from pacekeeper.deploy.launcher import Child, Launch, LaunchError
+
+from .conftest import minimal_mission
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def monotonic(self):
+        return self.t
+
+    def sleep(self, s):
+        self.t += s
+
+
+def station(mission, bus, tmp_path):
+    clock = MissionClock(float("inf"), 1.0)
+    return GroundStation(mission, MemoryTransport(bus), Keys("pk", mission.name), clock, tmp_path), clock
+
+
+def test_the_ground_station_starts_the_mission_when_every_agent_is_ready(tmp_path):
+    mission = mission_from_dict(minimal_mission())  # agents a and b, no obstacle
+    bus = MemoryBus()
+    gs, clock = station(mission, bus, tmp_path)
+    fake = FakeClock()
+    agents = MemoryTransport(bus)
+    agents.declare_token(Keys("pk", mission.name).alive("a"))
+    late = []
+
+    def sleep(s):  # agent b says it is ready 7 s after the ground station started waiting
+        fake.sleep(s)
+        if fake.t >= 107.0 and not late:
+            late.append(agents.declare_token(Keys("pk", mission.name).alive("b")))
+
+    gs.wait_for_fleet(60.0, 1.0, monotonic=fake.monotonic, sleep=sleep)
+    assert clock.epoch_monotonic_s == pytest.approx(108.0, abs=0.05)  # ready at 107, lead 1 s
+    assert json.loads((tmp_path / "parts" / "ready.json").read_text())["ready"] is True
+    gs.close()
+
+
+def test_the_ground_station_names_who_never_came(tmp_path):
+    mission = mission_from_dict(minimal_mission())
+    bus = MemoryBus()
+    gs, _ = station(mission, bus, tmp_path)
+    MemoryTransport(bus).declare_token(Keys("pk", mission.name).alive("b"))
+    fake = FakeClock()
+    with pytest.raises(FleetNotReady, match="not ready after 30 s: a"):
+        gs.wait_for_fleet(30.0, 1.0, monotonic=fake.monotonic, sleep=fake.sleep)
+    assert json.loads((tmp_path / "parts" / "ready.json").read_text())["missing"] == ["a"]
+    gs.close()
+
+
+class Dead:
+    returncode = 3
+
+    def poll(self):
+        return 3
+
+
+def dead_child(tmp_path, name, last_line):
+    log = tmp_path / "logs" / f"{name}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    log.write_text(f"starting\n{last_line}\n")
+    c = Child(name, [], log)
+    c.proc = Dead()
+    return c
+
+
+def test_the_launch_fails_with_the_name_and_last_log_line_of_who_was_not_ready(tmp_path):
+    (tmp_path / "parts").mkdir()
+    (tmp_path / "parts" / "ready.json").write_text(json.dumps({"ready": False, "missing": ["robot2"]}))
+    gs = dead_child(tmp_path, "ground_station", "the mission did not start")
+    agent = dead_child(tmp_path, "agent-robot2", "robot2: vehicle does not answer on 127.0.0.1:5")
+    launch = Launch(mission_from_dict(minimal_mission()), tmp_path)
+    with pytest.raises(LaunchError) as err:
+        launch._wait_for_start(tmp_path, [gs], gs, {"robot2": agent})
+    assert "robot2 (last log line: robot2: vehicle does not answer on 127.0.0.1:5)" in str(err.value)
+
+
+def test_a_process_that_dies_during_start_up_fails_the_launch(tmp_path):
+    gs = Child("ground_station", [], tmp_path / "gs.log")
+    gs.proc = type("Alive", (), {"poll": lambda self: None})()
+    agent = dead_child(tmp_path, "agent-robot1", "pacekeeper: error: robot1: arming refused")
+    with pytest.raises(LaunchError, match="agent-robot1 exited during start-up with code 3: pacekeeper: error: robot1: arming refused"):
+        Launch(mission_from_dict(minimal_mission()), tmp_path)._wait_for_start(tmp_path, [gs, agent], gs, {})
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(90)
+def test_a_ground_station_alone_exits_non_zero_naming_the_missing_processes(tmp_path, zenoh_endpoint):
+    """A real ground station process on a real router, with nobody else: no silent start."""
+    from pacekeeper.missionfile import dump_mission
+
+    mission = mission_from_dict(minimal_mission())
+    path = tmp_path / "m.yaml"
+    path.write_text(dump_mission(mission))
+    res = subprocess.run([sys.executable, "-m", "pacekeeper.cli", "ground-station", "--mission", str(path),
+                          "--connect", zenoh_endpoint, "--ready-timeout", "2", "--run-dir", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 3
+    assert "the mission did not start: not ready after 2 s: a, b" in res.stderr
+    assert not (tmp_path / "parts" / "epoch.json").exists()

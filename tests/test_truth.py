@@ -1,0 +1,113 @@
+"""The truth is the vehicles' real state: the vehicle's own record, its mapping onto the mission's
+ticks, the summary judged on it, and the verdict a run exits with."""
+
+from __future__ import annotations
+
+import csv
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from pacekeeper.report.merge import TRUTH_MAX_GAP_S, truth_on_grid, worst_truth_gap_s
+from pacekeeper.report.verify import (EXIT_FAILED_PROCESS, EXIT_INCOMPLETE, EXIT_OK, EXIT_UNSAFE, check_run,
+                                      verdict)
+
+EPOCH = {"epoch_monotonic_s": 1000.0, "speedup": 4.0}
+
+
+def write_truth(parts, vid, mono_s, xyz):
+    parts.mkdir(parents=True, exist_ok=True)
+    with (parts / f"vehicle-{vid}.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(("mono_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps", "armed", "mode"))
+        for t, p in zip(mono_s, xyz):
+            w.writerow((f"{t:.6f}", p[0], p[1], p[2], 0, 0, 0, 1, "GUIDED"))
+
+
+def test_truth_is_interpolated_onto_the_ticks_and_gaps_are_missing(tmp_path):
+    parts = tmp_path / "parts"
+    # a vehicle moving at 0.1 m/s along x, sampled every 0.01 s real (0.04 mission s) from
+    # mission time -1 to 10, with a 1.2 s mission-time hole from 4.0 to 5.2
+    t_mission = np.arange(-1.0, 10.0 + 1e-9, 0.04)
+    t_mission = t_mission[(t_mission < 4.0) | (t_mission > 5.2)]
+    mono = EPOCH["epoch_monotonic_s"] + t_mission / EPOCH["speedup"]
+    write_truth(parts, "a", mono, [(0.1 * t, 0.0, 0.0) for t in t_mission])
+    grid = np.arange(0, 501) * 0.02
+    pos = truth_on_grid(parts, "a", EPOCH, grid)
+    ok = np.all(np.isfinite(pos), axis=1)
+    np.testing.assert_allclose(pos[ok, 0], 0.1 * grid[ok], atol=1e-9)  # linear motion: exact
+    hole = (grid > 4.0 - 0.04) & (grid < 5.2 + 0.04)
+    assert not ok[(grid > 4.0) & (grid < 5.2)].any() and ok[~hole].all()
+    assert worst_truth_gap_s(parts, "a", EPOCH, 10.0) > TRUTH_MAX_GAP_S
+    assert truth_on_grid(parts, "nobody", EPOCH, grid) is None  # no record: the agent's model is the vehicle
+
+
+def test_truth_that_stops_before_the_end_leaves_the_last_ticks_missing(tmp_path):
+    parts = tmp_path / "parts"
+    t_mission = np.arange(-0.5, 6.0, 0.04)
+    write_truth(parts, "a", EPOCH["epoch_monotonic_s"] + t_mission / 4.0, [(0, 0, 0)] * t_mission.size)
+    pos = truth_on_grid(parts, "a", EPOCH, np.arange(0, 501) * 0.02)
+    assert np.isnan(pos[-1]).all() and np.isfinite(pos[0]).all()
+
+
+SAFE = {"d_safe_m": 0.4, "collision_free": True, "min_obstacle_distance_m": {"r1": 0.52},
+        "min_separation_m": 2.5, "min_separation_pair": ["r1", "r2"],
+        "record": {"complete": True, "missing_ticks": {}}, "failed_processes": []}
+
+
+@pytest.mark.parametrize("summary, code, words", [
+    (SAFE, EXIT_OK, "ok"),
+    ({**SAFE, "collision_free": False, "min_separation_m": 0.006}, EXIT_UNSAFE, "r1 and r2 came 0.006 m apart"),
+    ({**SAFE, "collision_free": False, "min_obstacle_distance_m": {"r1": 0.12}}, EXIT_UNSAFE, "r1 came 0.120 m from the obstacle"),
+    ({**SAFE, "collision_free": False, "record": {"complete": False, "missing_ticks": {"r2": 995}}}, EXIT_INCOMPLETE,
+     "995 ticks of r2"),
+    ({**SAFE, "collision_free": False, "record": {}}, EXIT_INCOMPLETE, "truth record"),
+    ({**SAFE, "failed_processes": ["ground_station"]}, EXIT_FAILED_PROCESS, "ground_station"),
+])
+def test_the_verdict_of_a_run_says_why_in_one_line(summary, code, words):
+    got, reason = verdict(summary)
+    assert got == code and words in reason and "\n" not in reason
+
+
+def test_verify_fails_a_vehicle_that_never_followed_its_plan():
+    summary = {**SAFE, "max_coordination_error_s": 0.01, "final_coordination_error_s": 1e-4, "bound_violations": 0,
+               "tracking_error_m": {"r1": {"max": 3.0, "mean": 2.9}}}
+    problems = check_run(summary, max_coordination_error_s=0.1)
+    assert len(problems) == 1 and "r1: tracking error 3.0 m" in problems[0]
+    assert check_run(summary, max_coordination_error_s=0.1, max_tracking_error_m=5.0) == []
+
+
+@pytest.mark.mavlink
+@pytest.mark.timeout(60)
+def test_the_vehicle_keeps_its_cadence_when_a_fast_client_goes_quiet(tmp_path):
+    """Setpoints at 400/s used to run the vehicle's step schedule ahead of real time; when the
+    client stopped, the vehicle froze (no physics, no telemetry, no truth) until it caught up."""
+    from mavlinkio.peer import MavPeer
+    from sim.vehicle import Autopilot, Limits, TruthLog, VehicleServer, mavlink
+
+    ap = Autopilot(1, "ground", Limits(0.3, 0.5, 2.84), 47.0, 8.0, 400.0)
+    server = VehicleServer(ap, 0, None, speedup=4.0, truth=TruthLog(tmp_path / "truth.csv"))
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    try:
+        with MavPeer("127.0.0.1", server.port) as peer:
+            msg = peer.mav.set_position_target_local_ned_encode(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111000000,
+                                                                0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+            end = time.monotonic() + 1.5
+            while time.monotonic() < end:
+                peer.send(msg)
+                time.sleep(0.0025)
+        quiet_from = time.monotonic()
+        time.sleep(1.0)
+    finally:
+        server._stop.set()
+        thread.join(timeout=5)
+        server.close()
+    with (tmp_path / "truth.csv").open() as fh:
+        stamps = np.array([float(r["mono_s"]) for r in csv.DictReader(fh)])
+    after = stamps[stamps >= quiet_from]
+    assert after.size > 50  # it went on stepping at about 100 Hz after the client went quiet
+    assert np.diff(stamps).max() < 0.25  # no freeze (it was as long as the client's burst had run ahead)
