@@ -20,11 +20,12 @@ services:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, ground-station, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout,
       '30', --run-dir, /data/run, --speedup, '${SPEEDUP:-4}', --ready-timeout, '180', --merge, --traffic-port, '14550', --traffic-bind,
-      0.0.0.0]
+      0.0.0.0, --vehicle-gcs, 'robot1=vehicle-robot1:14561', --vehicle-gcs, 'robot2=vehicle-robot2:14561', --vehicle-gcs,
+      'robot3=vehicle-robot3:14561']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
-    networks: [fleet]
+    networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s
     restart: 'no'

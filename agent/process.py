@@ -12,15 +12,19 @@ from coordination.mission import Mission
 from fleetlink.inbox import Inbox, LatestValue
 from fleetlink.transport import Transport
 from coordination.agent_core import AgentCore, step_agents
+from coordination.conflicts import conflicts_for
+from coordination.safety import hold_without_ground_station, obstacle_s_bounds
 from fleetlink.runtime import (AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_incarnations,
                                agent_record_path, first_tick, record_row, wait_for)
-from fleetlink.wire import Keys, StateMsg, decode_epoch, encode_map, encode_state
+from fleetlink.wire import Keys, StateMsg, decode_epoch, decode_obstacle, decode_safe, encode_map, encode_state
 
 log = logging.getLogger("pacekeeper.agent")
 
 EPOCH_TIMEOUT_S = 30.0
 READY_TIMEOUT_S = 300.0  # real seconds a ready agent waits for the mission to start (the whole fleet coming up)
 TELEMETRY_EVERY = 5
+GS_LOSS_EVERY = 5  # ticks between two looks at the obstacle without the ground station
+GS_LOSS_LOOK_AHEAD_S = 20.0  # virtual seconds of its own path a protected vehicle checks then
 LATE_START_S = 0.5  # mission seconds: an agent that starts later than this rejoins  # ticks between telemetry messages
 
 
@@ -39,11 +43,18 @@ class AgentHost:
         self.vehicles = vehicles or {}  # vid -> VehicleClient: command real vehicles over MAVLink
         self.cores = {vid: AgentCore(mission, vid, rejoin=rejoin) for vid in ids}
         hosted = frozenset(ids)
+        # Ground-station loss: the protected vehicles' conflicts and the last obstacle estimate
+        ob = mission.obstacle
+        self.conflicts = dict(conflicts_for(mission, only=set(ids))) if ob is not None else {}
+        extra = {"safe": (keys.safe, decode_safe)}
         self.inboxes = {
             vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
-                       mission.seed, clock.now_s, pace=self.cores[vid].is_leader, local_senders=hosted)
+                       mission.seed, clock.now_s, pace=self.cores[vid].is_leader, local_senders=hosted,
+                       from_ground_station={**extra, **({"obstacle": (keys.obstacle(ob.id), decode_obstacle)}
+                                                        if vid in self.conflicts else {})})
             for vid in ids
         }
+        self._gs_loss_hold: dict[str, bool] = {}
         # sender -> the hosted agents that have it as a neighbour (handed its state directly)
         self._local_receivers = {vid: [r for r in ids if vid in mission.neighbours(r)] for vid in ids}
         # liveliness: "ready, holding its vehicle"; run_agents declares it before the epoch exists
@@ -65,9 +76,14 @@ class AgentHost:
         for vid, core in self.cores.items():
             inbox = self.inboxes[vid]
             if not core.joined:
-                if core.take_up(t_s, inbox.neighbours(t_s, mission.network.freshness_s)):
+                vc = self.vehicles.get(vid)
+                if vc is not None:
+                    vc.poll()
+                where = vc.pos_enu_m if vc is not None else None  # the truth, when there is a vehicle
+                if core.take_up(t_s, inbox.neighbours(t_s, mission.network.freshness_s), where):
                     self._own_state_at_s.pop(vid, None)
-                    log.info("%s rejoined at t=%.2f s with gamma=%.3f", vid, t_s, core.state.gamma[0])
+                    log.info("%s rejoined at t=%.2f s with gamma=%.3f (its vehicle %.2f s behind the fleet)",
+                             vid, t_s, core.state.gamma[0], core.rejoin_lag_s)
                 elif not self._resume_own(vid, t_s):
                     continue
             pace_target = None
@@ -75,6 +91,10 @@ class AgentHost:
                 msg = inbox.pace(t_s)
                 if msg is not None and t_s - msg.t_s <= pace_stale_s(mission):
                     pace_target = msg.pace
+            was = core.holding
+            core.set_hold(self.must_hold(vid, k, t_s))
+            if core.holding != was:
+                log.warning("%s: %s the safe state at t=%.2f s", vid, "enters" if core.holding else "leaves", t_s)
             rec, d = core.begin(k, t_s, inbox.neighbours(t_s, mission.network.freshness_s), pace_target)
             ticking.append(core)
             dis.append(d)
@@ -101,6 +121,35 @@ class AgentHost:
                 }))
             if vid in self.recorders:
                 self.recorders[vid].add(record_row(rec, vid, core.spec.role))
+
+    def must_hold(self, vid: str, k: int, t_s: float) -> bool:
+        """Whether this vehicle holds: if the ground station says it must; after the ground
+        station is lost (its safe-state message stale on this vehicle's link), its last word
+        stands, and a protected vehicle with a conflict still ahead holds clear of the obstacle's
+        path until the last estimate, extrapolated with its growing uncertainty, says the
+        obstacle is past (docs/law.md, ground-station loss)."""
+        inbox = self.inboxes[vid]
+        msg = inbox.from_ground_station("safe", t_s)
+        if msg is None:
+            return False
+        said = vid in msg.hold
+        if self.mission.safety.policy == "none" or t_s - msg.t_s <= pace_stale_s(self.mission):
+            self._gs_loss_hold.pop(vid, None)
+            return said
+        if vid in self.conflicts and k % GS_LOSS_EVERY == 0:
+            est = inbox.from_ground_station("obstacle", t_s)
+            if est is not None:
+                m, ob = self.mission, self.mission.obstacle
+                low, high = obstacle_s_bounds(est.s_s, est.pace_o, t_s - est.t_s, ob.pace_ddot_max,
+                                              1.0 + ob.pace_dev_max)
+                core = self.cores[vid]
+                verdict, why = hold_without_ground_station(
+                    core.spec.trajectory, float(core.state.gamma[0]), ob.trajectory, low, high,
+                    clearance_m=m.d_safe_m + m.safety.margin_m, look_ahead_s=GS_LOSS_LOOK_AHEAD_S, s_end=ob.horizon_s)
+                if verdict != self._gs_loss_hold.get(vid, False):
+                    log.warning("%s: ground station lost at t=%.2f s: %s", vid, t_s, why)
+                self._gs_loss_hold[vid] = verdict
+        return said or self._gs_loss_hold.get(vid, False)
 
     def hold_until_start(self) -> None:
         """Before mission time 0, keep the vehicles' setpoint streams alive (their failsafe would
@@ -176,6 +225,7 @@ class AgentHost:
                 counters.update(inbox.counters())
             out = {"process": "agent", "ids": list(self.cores), "incarnation": self.incarnation,
                    "ticks": self.stats.as_dict(), "links": counters,
+                   "proxied_ticks": {v: ib.proxied_ticks for v, ib in self.inboxes.items()},
                    "rejoined_at_s": {v: c.rejoined_at_s for v, c in self.cores.items()}}
             (Path(self.run_dir) / "parts" / f"counters-agent-{process_name(list(self.cores))}-{self.incarnation}.json").write_text(
                 json.dumps(out, indent=1))

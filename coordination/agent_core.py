@@ -14,10 +14,15 @@ import numpy as np
 from . import law
 from .avoidance import PaceState, limit_pace
 from .mission import Mission
+from .progress import gamma_from_position
 from .tracking import UnicycleGroup, track
 
 # A leader holds the last pace it received while the pace is stale (see docs/network.md).
 PACE_POLICY = "hold-last"
+# A rejoining agent looks this many seconds of virtual time either side of the fleet's gamma for
+# where its vehicle is on its path (an outage of up to this long, at the slowest pace).
+REJOIN_WINDOW_S = 60.0
+REJOIN_AHEAD_S = 2.0  # ... and this far ahead of it (a vehicle that was ahead when its agent died)
 
 
 @dataclass
@@ -34,6 +39,7 @@ class TickRecord:
     vel_enu_mps: np.ndarray
     neighbours_fresh: int
     pace_stale: bool
+    safe_state: int = 0  # 0 the law, 1 holding (the safe state), 2 ramping back up out of it
 
 
 class AgentCore:
@@ -50,6 +56,9 @@ class AgentCore:
         self.pace = PaceState(mission.pace.target(0.0), 0.0)
         self.joined = not rejoin
         self.rejoined_at_s: float | None = None
+        self.rejoin_lag_s = 0.0  # how far behind the fleet its vehicle was when it rejoined
+        self.holding = False  # the safe state: gamma frozen, the vehicle held at its target
+        self.resuming = False  # out of it: gamma_dot back up to 1 - gamma_dot_max at gamma_ddot_max
         m = self.spec.model
         self._model = (m.type, np.array([m.kp]), np.array([m.kd]), np.array([m.max_speed_mps]), np.array([m.max_accel_mps2]))
         self.target = self.spec.trajectory.position_enu_m(self.spec.gamma0_s)
@@ -61,12 +70,18 @@ class AgentCore:
             self._unicycle = UnicycleGroup(self.pos, self.vel, [m.max_speed_mps], [m.max_accel_mps2],
                                            [m.max_yaw_rate_radps])
 
-    def take_up(self, t_s: float, latest: dict) -> bool:
-        """Rejoin rule: start from the neighbours' latest states, extrapolated to now.
+    def take_up(self, t_s: float, latest: dict, vehicle_pos_enu_m=None) -> bool:
+        """Rejoin rule: start from the neighbours' latest states, extrapolated to now, and from
+        where the vehicle really is.
 
-        gamma = mean of (gamma_j + gamma_dot_j (t - t_j)), gamma_dot = chi_I = mean gamma_dot_j:
-        the restarted agent lands where the fleet is and at the pace the fleet flies, so it
-        neither drags the fleet back to its own stale start nor jumps its vehicle.
+        The fleet's gamma is the mean of ``gamma_j + gamma_dot_j (t - t_j)``, its rate the mean
+        ``gamma_dot_j``. Without a measured position the agent lands on the fleet's gamma. With
+        one (``vehicle_pos_enu_m``: its own vehicle, braked or parked while the agent was away)
+        it takes up ``gamma_hat``, the gamma whose ``p_i(gamma_hat)`` is nearest the vehicle near
+        the fleet's gamma: the target starts where the vehicle is and moves along the planned
+        path at the fleet's rate, and the consensus closes the remaining lag within the bounds of
+        eq. 5-6, instead of the vehicle cutting a straight chord through the fleet to a target far
+        ahead. ``gamma_dot = chi_I`` = the fleet's rate either way.
         """
         if not latest:
             return False
@@ -74,15 +89,55 @@ class AgentCore:
         gd = [m.gamma_dot for m in latest.values()]
         b = self.mission.bounds
         rate = float(np.clip(np.mean(gd), b.gamma_dot_low, b.gamma_dot_high))
-        self.state = law.CoordState(np.array([float(np.mean(g))]), np.array([rate]), np.array([rate]),
+        gamma = float(np.mean(g))
+        self.rejoin_lag_s = 0.0
+        if vehicle_pos_enu_m is not None:
+            # a vehicle left without its agent stopped: it is behind the fleet, not a lap ahead
+            found, _ = gamma_from_position(self.spec.trajectory, vehicle_pos_enu_m, gamma, window_s=REJOIN_WINDOW_S,
+                                           ahead_s=REJOIN_AHEAD_S, gamma_min_s=self.spec.gamma0_s)
+            self.rejoin_lag_s = gamma - found
+            gamma = found
+        self.state = law.CoordState(np.array([gamma]), np.array([rate]), np.array([rate]),
                                     np.array([self.is_leader]))
         self.pace = PaceState(rate, 0.0)
         self.target = self.spec.trajectory.position_enu_m(self.state.gamma[0])
-        self.pos = self.target.copy()
+        if vehicle_pos_enu_m is not None:
+            self.pos = np.asarray(vehicle_pos_enu_m, dtype=float)[None, :].copy()
+        else:
+            self.pos = self.target.copy()
         self.vel = self.spec.trajectory.velocity_enu_mps(self.state.gamma[0]) * rate
         self.joined = True
         self.rejoined_at_s = t_s
         return True
+
+    def set_hold(self, hold: bool) -> None:
+        """Enter or leave the safe state (docs/law.md): a declared stop outside eq. 5, taken only
+        when the pace cannot keep ``d_safe``; leaving it ramps back within eq. 6."""
+        if hold:
+            self.holding, self.resuming = True, False
+        elif self.holding:
+            self.holding, self.resuming = False, True
+
+    @property
+    def outside_law(self) -> bool:
+        return self.holding or self.resuming
+
+    def hold_step(self) -> None:
+        """A tick of the safe state, or of the ramp out of it, instead of the law: holding,
+        ``gamma_dot`` is 0 (the target stops where it is and the vehicle brakes to it);
+        resuming, it rises at ``gamma_ddot_max`` to the slowest nominal rate ``1 - gamma_dot_max``,
+        where the law takes over again."""
+        b, dt = self.mission.bounds, self.mission.dt_s
+        gd = float(self.state.gamma_dot[0])
+        if self.holding:
+            new_gd = 0.0
+        else:
+            new_gd = min(gd + b.gamma_ddot_max * dt, b.gamma_dot_low)
+            if new_gd >= b.gamma_dot_low:
+                self.resuming = False
+        state = law.CoordState(self.state.gamma + 0.5 * (gd + new_gd) * dt, np.array([new_gd]), self.state.chi_i,
+                               self.state.is_leader)
+        self.finish(state, (new_gd - gd) / dt)
 
     def carry_forward(self, seconds: float) -> None:
         """Move gamma on by ``seconds`` at the agent's own rate (a late start, a freeze)."""
@@ -95,6 +150,9 @@ class AgentCore:
         the ground station, or None when it is stale (the leader then holds its last pace).
         """
         rec, dis = self.begin(k, t_s, neighbours, pace_target)
+        if self.outside_law:
+            self.hold_step()
+            return rec
         res = law.step(self.state, np.array([dis]), self.pace.pace, self.mission.gains, self.mission.bounds,
                        self.mission.dt_s)
         self.finish(res.state, float(res.gamma_ddot[0]))
@@ -119,6 +177,7 @@ class AgentCore:
             k, t_s, gamma, float(self.state.gamma_dot[0]), self.gdd,
             float(self.state.chi_i[0]) if not self.is_leader else math.nan, self.pace.pace,
             self.pos.copy(), self.target.copy(), self.vel.copy(), len(neighbours), stale,
+            1 if self.holding else 2 if self.resuming else 0,
         )
         return rec, dis
 
@@ -154,6 +213,12 @@ def step_agents(cores: list, dis: list[float]) -> None:
     """One law step (eq. 18) for several agents of one process as one vectorised call, each
     with its own disagreement and pace: the same element-wise arithmetic as one ``law.step``
     per agent, so the same numbers, without numpy's per-call overhead on length-1 arrays."""
+    held = [c for c in cores if c.outside_law]
+    for c in held:
+        c.hold_step()
+    if held:
+        keep = [i for i, c in enumerate(cores) if not c.outside_law and c not in held]
+        cores, dis = [cores[i] for i in keep], [dis[i] for i in keep]
     if not cores:
         return
     mission = cores[0].mission

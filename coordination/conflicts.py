@@ -12,13 +12,16 @@ class ConflictError(ValueError):
     """The mission's avoidance settings contradict the geometry of its conflicts."""
 
 
-def conflicts_for(mission: Mission) -> dict[str, Conflict]:
-    """The selected conflict of every protected vehicle whose path meets the obstacle's."""
+def conflicts_for(mission: Mission, only: set | None = None) -> dict[str, Conflict]:
+    """The selected conflict of every protected vehicle (of ``only``, if given) whose path meets
+    the obstacle's."""
     out: dict[str, Conflict] = {}
     if mission.obstacle is None:
         return out
     ob = mission.obstacle
     for vid in mission.avoidance.protect:
+        if only is not None and vid not in only:
+            continue
         v = mission.vehicle(vid)
         found = find_conflicts(vid, v.trajectory, ob.trajectory, mission.d_safe_m,
                                gamma_end_s=mission.duration_s * (1 + mission.bounds.gamma_dot_max),

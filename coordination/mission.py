@@ -200,6 +200,22 @@ class AvoidanceSpec:
         return self.per_vehicle.get(vid, (self.case, self.gamma_safe_s))
 
 
+SAFETY_POLICIES = ("hold", "none")
+
+
+@dataclass(frozen=True)
+class SafetySpec:
+    """The last resort (docs/law.md, safe state): when the vehicles' measured states predict a
+    separation below ``d_safe_m + margin_m`` within ``horizon_s`` that the pace cannot prevent,
+    the vehicles closing in hold (``policy: hold``) until resuming is predicted safe; and a
+    protected vehicle that loses the ground station before its conflict holds clear of the
+    obstacle's path. ``none`` turns both off (for comparison)."""
+
+    policy: str = "hold"
+    horizon_s: float = 2.0
+    margin_m: float = 0.1
+
+
 @dataclass(frozen=True)
 class Mission:
     version: int
@@ -218,6 +234,7 @@ class Mission:
     obstacle: ObstacleSpec | None
     avoidance: AvoidanceSpec
     resolved: dict  # the mapping with every default filled in
+    safety: SafetySpec = SafetySpec()
 
     @property
     def ids(self) -> list[str]:
@@ -570,19 +587,25 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
         protect.append(value)
     a.done()
     avoidance = AvoidanceSpec(enabled, switch_off, case, gamma_safe, epsilon, eta, tuple(protect), per_vehicle)
+    sr = r.sub("safety", {})
+    safety = SafetySpec(sr.string("policy", "hold", choices=SAFETY_POLICIES), sr.number("horizon_s", 2.0, gt=0),
+                        sr.number("margin_m", 0.1, ge=0))
+    sr.done()
     for item in r.items("process_faults", []):
-        action = item.string("action", choices=("kill", "stop"))
+        action = item.string("action", choices=("kill", "stop", "pause"))
         target = item.string("target")
         at = item.number("at_s", ge=0)
         if item.has("restart_s"):
             item.number("restart_s", gt=at)
         else:
             item.raw("restart_s", None)
-        if action == "kill" and (target not in known_ids or vehicles[ids.index(target)].virtual):
+        if action in ("kill", "pause") and (target not in known_ids or vehicles[ids.index(target)].virtual):
             item.fail("target", f"unknown or virtual agent {target!r}")
+        if action == "pause" and not item.has("restart_s"):
+            item.fail("restart_s", "a pause needs the time it resumes")
         if action == "stop" and target != "ground_station":
             item.fail("target", "only the ground_station can be stopped")
         item.done()
     r.done()
     return Mission(version, name, source, duration, rate, record, seed, d_safe, gains, bounds, pace,
-                   tuple(vehicles), network, obstacle, avoidance, data)
+                   tuple(vehicles), network, obstacle, avoidance, data, safety)

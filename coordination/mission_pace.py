@@ -26,8 +26,14 @@ def decide_pace(
     gamma_leader_s: float,
     estimate: ObstacleEstimate | None,
     avoidance_on: bool,
+    gamma_by_vehicle_s: dict | None = None,
 ) -> PaceDecision:
-    """Raw mission pace at ``t_s``: the schedule, capped (case 2) or floored (case 1) by avoidance."""
+    """Raw mission pace at ``t_s``: the schedule, capped (case 2) or floored (case 1) by avoidance.
+
+    ``gamma_by_vehicle_s``: where each protected vehicle really is in virtual time, when that is
+    known and may differ from the leader's (a vehicle that rejoined behind the fleet meets the
+    obstacle later than its plan says); without it, every vehicle is taken at the leader's gamma,
+    as the paper does for a coordinated fleet."""
     schedule_pace = mission.pace.target(t_s)
     deltas: dict[str, float] = {}
     if estimate is None or not conflicts:
@@ -36,7 +42,8 @@ def decide_pace(
     active = avoidance_on and (av.switch_off_s is None or t_s < av.switch_off_s)
     paces, cases = [], []
     for vid, c in conflicts.items():
-        deltas[vid] = gamma_delta_s(gamma_leader_s, estimate.s_s, c)
+        gamma = gamma_leader_s if gamma_by_vehicle_s is None else gamma_by_vehicle_s.get(vid, gamma_leader_s)
+        deltas[vid] = gamma_delta_s(gamma, estimate.s_s, c)
         if active:
             paces.append(float(avoidance_pace(deltas[vid], estimate.pace_o, c.gamma_safe_s, av.epsilon_s, av.eta, c.case)))
             cases.append(c.case)

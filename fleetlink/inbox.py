@@ -75,6 +75,7 @@ class Inbox:
         *,
         pace: bool = False,
         local_senders: frozenset = frozenset(),
+        from_ground_station: dict | None = None,
     ):
         """``local_senders``: neighbours hosted by the same process, whose states the host hands
         over with ``deliver`` instead of through a subscription (the same checks and faults
@@ -88,8 +89,20 @@ class Inbox:
         self._local = {nb: self._state_handler(nb) for nb in neighbours if nb in local_senders}
         self._subs = [transport.subscribe(keys.state(nb), self._state_handler(nb)) for nb in neighbours
                       if nb not in self._local]
+        # The ground station's proxy of each neighbour, used only while the neighbour's own state
+        # is not fresh: a vehicle whose agent is down stays in the sum where it really is.
+        self.proxies = {nb: _Channel(f"{nb}@{GROUND_STATION}", receiver, faults, seed) for nb in neighbours}
+        self._subs += [transport.subscribe(keys.proxy(nb), self._state_handler(nb, proxy=True)) for nb in neighbours]
+        self.proxied_ticks = 0  # ticks on which a proxy stood in for a neighbour
         if pace:
             self._subs.append(transport.subscribe(keys.pace, self._on_pace))
+        # Further ground-station messages this receiver reads (name -> (key, decoder)): the same
+        # checks, seq rule and fault model of the ground station -> receiver link as the pace,
+        # so a partition that cuts the pace cuts them too.
+        self.gs_channels = {}
+        for name, (key, decode) in (from_ground_station or {}).items():
+            self.gs_channels[name] = _Channel(GROUND_STATION, receiver, faults, seed)
+            self._subs.append(transport.subscribe(key, self._gs_handler(name, key, decode)))
 
     def close(self) -> None:
         for s in self._subs:
@@ -108,12 +121,12 @@ class Inbox:
             self._log_budget -= 1
             log.warning("%s: dropped a message from %s: %s %s", self.receiver, ch.src, reason, detail)
 
-    def _state_handler(self, nb: str):
-        expected_key = self.keys.state(nb)
+    def _state_handler(self, nb: str, *, proxy: bool = False):
+        expected_key = self.keys.proxy(nb) if proxy else self.keys.state(nb)
 
         def handler(key: str, payload: bytes) -> None:
             with self._lock:
-                ch = self.channels[nb]
+                ch = self.proxies[nb] if proxy else self.channels[nb]
                 ch.counters.received += 1
                 if key != expected_key:
                     return self._reject(ch, "wrong_key", key)
@@ -139,6 +152,28 @@ class Inbox:
             except WireError as exc:
                 return self._reject(ch, exc.reason, str(exc))
             self._accept(ch, msg)
+
+    def _gs_handler(self, name: str, expected_key: str, decode):
+        def handler(key: str, payload: bytes) -> None:
+            with self._lock:
+                ch = self.gs_channels[name]
+                ch.counters.received += 1
+                if key != expected_key:
+                    return self._reject(ch, "wrong_key", key)
+                try:
+                    msg = decode(payload)
+                except WireError as exc:
+                    return self._reject(ch, exc.reason, str(exc))
+                self._accept(ch, msg)
+
+        return handler
+
+    def from_ground_station(self, name: str, t_s: float):
+        """The newest delivered message of one of the ``from_ground_station`` kinds, however old."""
+        with self._lock:
+            ch = self.gs_channels[name]
+            self._release(ch, t_s)
+            return ch.held
 
     def _accept(self, ch: _Channel, msg) -> None:
         if msg.seq <= ch.last_seq:
@@ -176,8 +211,13 @@ class Inbox:
                 self._release(ch, t_s)
                 if ch.held is not None and t_s - ch.held.t_s <= freshness_s:
                     out[nb] = ch.held
-                else:
-                    ch.counters.stale += 1
+                    continue
+                ch.counters.stale += 1
+                px = self.proxies[nb]
+                self._release(px, t_s)
+                if px.held is not None and t_s - px.held.t_s <= freshness_s:
+                    out[nb] = px.held
+                    self.proxied_ticks += 1
         return out
 
     def latest(self, t_s: float) -> dict[str, StateMsg]:
@@ -197,8 +237,12 @@ class Inbox:
     def counters(self) -> dict[str, dict]:
         with self._lock:
             out = {f"{nb}->{self.receiver}": ch.counters.as_dict() for nb, ch in self.channels.items()}
+            out.update({f"{px.src}->{self.receiver}": px.counters.as_dict() for px in self.proxies.values()
+                        if px.counters.received})
             if self.pace_channel is not None:
                 out[f"{GROUND_STATION}->{self.receiver}"] = self.pace_channel.counters.as_dict()
+            for name, ch in self.gs_channels.items():
+                out[f"{GROUND_STATION}:{name}->{self.receiver}"] = ch.counters.as_dict()
             return out
 
 

@@ -89,7 +89,8 @@ class CsvRecorder:
 
 
 AGENT_COLUMNS = ("k", "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",
-                 "x_m", "y_m", "z_m", "target_x_m", "target_y_m", "target_z_m", "neighbours_fresh", "pace_stale")
+                 "x_m", "y_m", "z_m", "target_x_m", "target_y_m", "target_z_m", "neighbours_fresh", "pace_stale",
+                 "safe_state")
 
 
 def record_row(rec, vid: str, role: str) -> tuple:
@@ -97,7 +98,7 @@ def record_row(rec, vid: str, role: str) -> tuple:
     p, q = rec.pos_enu_m[0], rec.target_enu_m[0]
     return (rec.k, fmt(rec.t_s), vid, role, fmt(rec.gamma), fmt(rec.gamma_dot), fmt(rec.gamma_ddot), fmt(rec.chi_i),
             fmt(rec.pace), fmt(p[0]), fmt(p[1]), fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh,
-            int(rec.pace_stale))
+            int(rec.pace_stale), rec.safe_state)
 
 
 def first_tick(now_s: float, dt: float) -> int:

@@ -32,7 +32,7 @@ class WireError(ValueError):
 
 @dataclass(frozen=True)
 class Keys:
-    """Key expressions of one mission (DESIGN.md, 'Wire')."""
+    """Key expressions of one mission (docs/network.md, keys)."""
 
     prefix: str
     mission: str
@@ -57,6 +57,16 @@ class Keys:
     def sensor(self, oid: str) -> str:
         """Raw obstacle measurements from the obstacle simulator (until sensing moves to MAVLink)."""
         return f"{self.root}/sensor/{oid}"
+
+    def proxy(self, vid: str) -> str:
+        """A vehicle's state as the ground station measures it (its own telemetry, placed on its
+        path), while its agent is down, frozen or stale."""
+        return f"{self.root}/proxy/{vid}/state"
+
+    @property
+    def safe(self) -> str:
+        """The safe state: which vehicles hold (docs/law.md, safe state)."""
+        return f"{self.root}/safe"
 
     @property
     def epoch(self) -> str:
@@ -101,6 +111,16 @@ class SensorMsg:
     t_s: float
     pos_enu_m: tuple[float, float, float]
     vel_enu_mps: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class SafeMsg:
+    seq: int
+    t_s: float
+    hold: tuple[str, ...]  # the vehicles that hold now
+
+
+MAX_HOLD_IDS = 10_000
 
 
 def _pack(kind: str, fields: dict) -> bytes:
@@ -169,6 +189,31 @@ def decode_state(payload: bytes) -> StateMsg:
         raise WireError("malformed", "id/role")
     return StateMsg(vid, _seq(d), _num(d, "t", *TIME_RANGE_S), _num(d, "gamma", *GAMMA_RANGE_S),
                     _num(d, "gamma_dot", *RATE_RANGE), role)
+
+
+def encode_safe(m: SafeMsg) -> bytes:
+    return _pack("safe", {"seq": m.seq, "t": m.t_s, "hold": list(m.hold)})
+
+
+def decode_safe(payload: bytes) -> SafeMsg:
+    d = _unpack(payload, "safe")
+    hold = d.get("hold")
+    if not isinstance(hold, list) or len(hold) > MAX_HOLD_IDS or not all(isinstance(x, str) for x in hold):
+        raise WireError("malformed", "hold")
+    return SafeMsg(_seq(d), _num(d, "t", *TIME_RANGE_S), tuple(hold))
+
+
+@dataclass(frozen=True)
+class ObstacleMsg:
+    seq: int
+    t_s: float
+    s_s: float  # the obstacle's estimated virtual time (eq. 13)
+    pace_o: float  # and pace (eq. 14)
+
+
+def decode_obstacle(payload: bytes) -> ObstacleMsg:
+    d = _unpack(payload, "obstacle")
+    return ObstacleMsg(_seq(d), _num(d, "t", *TIME_RANGE_S), _num(d, "s", *GAMMA_RANGE_S), _num(d, "pace_o", *RATE_RANGE))
 
 
 def decode_pace(payload: bytes) -> PaceMsg:

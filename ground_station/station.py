@@ -12,6 +12,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from coordination.agent_core import AgentCore
 from coordination.avoidance import PaceState
 from coordination.conflicts import conflicts_for
@@ -20,16 +22,23 @@ from coordination.geo import DEFAULT_HOME
 from coordination.mission import Mission
 from coordination.mission_pace import decide_pace, next_pace
 from coordination.obstacle import ObstacleEstimate, estimate_obstacle
+from coordination.progress import gamma_from_position
+from coordination.safety import vehicles_to_hold, vehicles_to_hold_for_obstacle
 from fleetlink.inbox import GROUND_STATION, Inbox, LatestValue
 from fleetlink.transport import Transport
 from fleetlink.runtime import AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_record_path, first_tick, fmt, record_row
+from fleetlink.wire import (EpochMsg, Keys, PaceMsg, SafeMsg, StateMsg, decode_sensor, encode_epoch, encode_map,
+                            encode_pace, encode_safe, encode_state)
+
 from .traffic import TrafficReceiver
-from fleetlink.wire import EpochMsg, Keys, PaceMsg, StateMsg, decode_sensor, encode_epoch, encode_map, encode_pace, encode_state
+from .vehicles import VehicleWatch
 
 log = logging.getLogger("pacekeeper.ground_station")
 
 EPOCH_PERIOD_S = 0.2  # real seconds between epoch announcements (late joiners learn it quickly)
 SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
+OFF_SCHEDULE_S = 0.5  # virtual seconds off the leader's gamma before a vehicle's own gamma decides its conflict
+SAFE_RELEASE_S = 0.5  # mission seconds a hold stays after it was last needed (no chatter at the edge)
 
 
 READY_LOG_EVERY_S = 5.0  # real seconds between "waiting for ..." lines while the fleet starts
@@ -50,7 +59,7 @@ def epoch_note_path(run_dir: Path) -> Path:
 class GroundStation:
     def __init__(self, mission: Mission, transport: Transport, keys: Keys, clock: MissionClock,
                  run_dir: Path | None, *, avoidance: bool | None = None, traffic_port: int | None = None,
-                 traffic_host: str = "127.0.0.1"):
+                 traffic_host: str = "127.0.0.1", vehicle_gcs: dict | None = None):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
         self.run_dir = Path(run_dir) if run_dir else None
         self.avoidance_on = mission.avoidance.enabled if avoidance is None else avoidance
@@ -64,8 +73,21 @@ class GroundStation:
         self.leader = next(v.id for v in mission.vehicles if v.role == "leader")
         # The leader's state, if it is a remote agent (no fault injection: the ground station is
         # an observer here, not a link of the law) ...
-        self.watch = Inbox(transport, keys, GROUND_STATION, [v for v in remote if v == self.leader], mission.ids,
-                           FaultSpec(), mission.seed, clock.now_s)
+        self.remote = remote
+        # Every remote agent's state (no fault injection: the ground station is an observer here,
+        # not a link of the law): the leader's gamma, and where a proxied vehicle was.
+        self.watch = Inbox(transport, keys, GROUND_STATION, remote, mission.ids, FaultSpec(), mission.seed,
+                           clock.now_s)
+        # The vehicles' own telemetry over MAVLink (their GCS endpoints): the truth for proxies
+        # and for the safe state.
+        keys_hex = {v["id"]: (v.get("mavlink") or {}).get("signing_key_hex") for v in mission.resolved["vehicles"]}
+        self.vehicles = VehicleWatch(vehicle_gcs, clock.now_s, signing_keys={
+            v: bytes.fromhex(h) for v, h in keys_hex.items() if h}) if vehicle_gcs else None
+        self.hold: dict[str, float] = {}  # vehicle -> mission time it last needed to hold
+        self.safe_engagements = 0
+        self.held_ticks = {v: 0 for v in remote}
+        self.proxied_ticks = {v: 0 for v in remote}
+        self._proxy_gamma: dict[str, float] = {}
         # ... and every remote agent's telemetry (5x rarer than states), for staleness reports.
         self._last_heard: dict[str, float] = {}
         self._telemetry_subs = [transport.subscribe(keys.telemetry(v), self._telemetry_handler(v)) for v in remote]
@@ -97,11 +119,14 @@ class GroundStation:
             for vid in self.virtual:
                 self.recorders[vid] = CsvRecorder(agent_record_path(parts, vid, 0), AGENT_COLUMNS)
 
-    def _event(self, kind: str, who: str) -> None:
+    def _event(self, kind: str, who: str, why: str | None = None) -> None:
         with self._events_lock:
             t_s = self.clock.now_s()  # -inf before the mission has an epoch (the fleet starting up)
-            self.events.append({"t_s": round(t_s, 3) if math.isfinite(t_s) else None, "event": kind, "who": who})
-        log.info("fleet: %s %s", who, kind)
+            ev = {"t_s": round(t_s, 3) if math.isfinite(t_s) else None, "event": kind, "who": who}
+            if why:
+                ev["why"] = why
+            self.events.append(ev)
+        log.info("fleet: %s %s%s", who, kind, f" ({why})" if why else "")
 
     def _telemetry_handler(self, vid: str):
         expected = self.keys.telemetry(vid)
@@ -199,7 +224,8 @@ class GroundStation:
                 pos = [p + v * age for p, v in zip(meas.pos_enu_m, meas.vel_enu_mps)]
                 self.estimate = estimate_obstacle(mission.obstacle.trajectory, pos, meas.vel_enu_mps, self.estimate)
         decision = decide_pace(mission, self.conflicts, t_s, gamma_leader if math.isfinite(gamma_leader) else 0.0,
-                               self.estimate if math.isfinite(gamma_leader) else None, self.avoidance_on)
+                               self.estimate if math.isfinite(gamma_leader) else None, self.avoidance_on,
+                               self._gammas_off_schedule(t_s, states, gamma_leader))
         if k > 0:
             self.pace = next_pace(mission, self.pace, decision)
         self.transport.publish(self.keys.pace, encode_pace(PaceMsg(k, t_s, self.pace.pace, self.pace.pace_dot)))
@@ -207,6 +233,13 @@ class GroundStation:
             self.transport.publish(self.keys.obstacle(mission.obstacle.id), encode_map("obstacle", {
                 "seq": k, "t": t_s, "s": self.estimate.s_s, "pace_o": self.estimate.pace_o,
                 "gamma_delta": {v: float(x) for v, x in decision.gamma_delta_s.items()}}))
+        if self.vehicles is not None:
+            self.vehicles.poll()
+            self._publish_proxies(k, t_s, states, gamma_leader)
+            if mission.safety.policy == "hold":
+                self._safe_state(k, t_s, states)
+        # every tick, also with nobody to hold: its silence is how the agents learn the ground station is gone
+        self.transport.publish(self.keys.safe, encode_safe(SafeMsg(k, t_s, tuple(sorted(self.hold)))))
         for vid, core in self.cores.items():
             nbs = self.inboxes[vid].neighbours(t_s, mission.network.freshness_s)
             rec = core.tick(k, t_s, nbs, self.pace.pace)
@@ -219,6 +252,97 @@ class GroundStation:
                              fmt(est.pace_o if est else math.nan), fmt(est.s_s if est else math.nan),
                              fmt(gamma_leader), int(decision.avoidance_active),
                              *[fmt(decision.gamma_delta_s.get(v, math.nan)) for v in self.conflict_ids]))
+
+    def _gammas_off_schedule(self, t_s: float, states: dict, gamma_leader: float) -> dict | None:
+        """The virtual time of each protected vehicle that is off the fleet's (by more than
+        ``OFF_SCHEDULE_S``): its proxy while its agent is down, else its own latest state. None
+        while everyone is with the leader, so a coordinated fleet is judged as the paper does."""
+        if self.vehicles is None or not math.isfinite(gamma_leader):
+            return None
+        out = {}
+        for vid in self.conflicts:
+            if vid in self._proxy_gamma:
+                g = self._proxy_gamma[vid]
+            elif vid in states:
+                m = states[vid]
+                g = m.gamma + m.gamma_dot * (t_s - m.t_s)
+            else:
+                continue
+            if abs(g - gamma_leader) > OFF_SCHEDULE_S:
+                out[vid] = g
+        return out or None
+
+    def _agent_down(self, vid: str) -> bool:
+        return vid in self._stale or self._alive_state.get(vid) is False
+
+    def _truth_age_s(self) -> float:
+        return max(0.5, 10 * self.mission.dt_s)
+
+    def _publish_proxies(self, k: int, t_s: float, states: dict, gamma_leader: float) -> None:
+        """While an agent is down, frozen or stale, its vehicle is still in the fleet: publish a
+        state for it from its own telemetry (``gamma_hat``: where it is on its path; its rate:
+        its speed along the path), so its neighbours coordinate with where it really is."""
+        mission, dt = self.mission, self.mission.dt_s
+        for vid in self.remote:
+            if not self._agent_down(vid):
+                self._proxy_gamma.pop(vid, None)
+                continue
+            seen = self.vehicles.truth(vid, t_s, self._truth_age_s())
+            if seen is None:
+                continue
+            spec = mission.vehicle(vid)
+            last = states.get(vid)
+            guess = self._proxy_gamma.get(vid)
+            if guess is None:
+                guess = last.gamma if last is not None else (gamma_leader if math.isfinite(gamma_leader) else t_s)
+            g, _ = gamma_from_position(spec.trajectory, seen.pos_enu_m, guess, window_s=5.0 + 10 * dt,
+                                       gamma_min_s=spec.gamma0_s)
+            tangent = spec.trajectory.velocity_enu_mps(g)[0]
+            speed2 = float(np.dot(tangent, tangent))
+            rate = float(np.dot(seen.vel_enu_mps, tangent) / speed2) if speed2 > 1e-9 else 0.0
+            rate = float(np.clip(rate, 0.0, mission.bounds.gamma_dot_high))
+            self._proxy_gamma[vid] = g
+            self.proxied_ticks[vid] += 1
+            self.transport.publish(self.keys.proxy(vid), encode_state(StateMsg(vid, k, t_s + dt, g, rate, spec.role)))
+
+    def _safe_state(self, k: int, t_s: float, states: dict) -> None:
+        """The last resort: vehicles whose measured motion closes on another within the horizon
+        hold until resuming is predicted safe (coordination.safety; docs/law.md)."""
+        mission = self.mission
+        sf = mission.safety
+        n = len(self.remote)
+        pos, vel = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
+        for i, vid in enumerate(self.remote):
+            seen = self.vehicles.truth(vid, t_s, self._truth_age_s())
+            if seen is None:
+                continue
+            pos[i], vel[i] = seen.pos_enu_m, seen.vel_enu_mps
+            if vid in self.hold:  # judged on the motion it would resume with, not on its standstill
+                m = states.get(vid)
+                g = self._proxy_gamma.get(vid, m.gamma if m is not None else None)
+                if g is not None:
+                    vel[i] = mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * mission.bounds.gamma_dot_low
+        need = vehicles_to_hold(self.remote, pos, vel, horizon_s=sf.horizon_s, threshold_m=mission.d_safe_m + sf.margin_m)
+        meas = self.sensor.get() if self.sensor is not None else None
+        if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
+            age = t_s - meas.t_s
+            ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age
+            # the avoidance law keeps d_safe from the obstacle; this only catches what it cannot
+            for vid, why in vehicles_to_hold_for_obstacle(self.remote, pos, vel, ob_pos, meas.vel_enu_mps,
+                                                          horizon_s=sf.horizon_s, threshold_m=mission.d_safe_m).items():
+                need.setdefault(vid, why)
+        for vid, why in need.items():
+            if vid not in self.hold:
+                self.safe_engagements += 1
+                self._event("hold", vid, why)
+                if self._agent_down(vid):
+                    self.vehicles.hold(vid)
+            self.hold[vid] = t_s
+        for vid in [v for v, last in self.hold.items() if v not in need and t_s - last >= SAFE_RELEASE_S]:
+            del self.hold[vid]
+            self._event("release", vid)
+        for vid in self.hold:
+            self.held_ticks[vid] += 1
 
     def run(self, k_end: int, stop_at_s: float | None = None) -> None:
         dt = self.mission.dt_s
@@ -245,6 +369,8 @@ class GroundStation:
             inbox.close()
         if self.sensor is not None:
             self.sensor.close()
+        if self.vehicles is not None:
+            self.vehicles.close()
         for tok in self.tokens:
             tok.undeclare()
         for r in [*self.recorders.values(), self.gs_rec]:
@@ -257,6 +383,9 @@ class GroundStation:
             observer = self.watch.counters()
             out = {"process": "ground_station", "ticks": self.stats.as_dict(), "links": counters,
                    "observer": observer, "events": self.events,
+                   "safe_state": {"policy": self.mission.safety.policy, "engagements": self.safe_engagements,
+                                  "held_ticks": self.held_ticks},
+                   "proxied_ticks": self.proxied_ticks,
                    "sensor": {"received": self.sensor.received, "rejected": dict(self.sensor.rejected)}
                    if self.sensor is not None else None,
                    "conflicts": {v: c.__dict__ for v, c in self.conflicts.items()}}

@@ -135,13 +135,7 @@ def cmd_agent(args) -> int:
     for vid in ids:
         if vid not in mission.ids:
             raise MissionError(args.mission, "--id", f"unknown vehicle {vid!r}")
-    endpoints = {}
-    for spec in args.vehicle:
-        vid, _, addr = spec.partition("=")
-        host, _, port = addr.rpartition(":")
-        if vid not in ids or not port.isdigit():
-            raise MissionError("--vehicle", spec, "expected ID=HOST:PORT for one of this process's --id")
-        endpoints[vid] = (host or "127.0.0.1", int(port))
+    endpoints = _endpoints(args.vehicle, ids, "--vehicle")
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         try:
             stats = run_agents(mission, ids, transport, _keys(args, mission), Path(args.run_dir) if args.run_dir else None,
@@ -150,6 +144,18 @@ def cmd_agent(args) -> int:
             return 130
     print(f"agents {','.join(ids)} done: {stats}", flush=True)
     return 0
+
+
+def _endpoints(specs: list[str], ids: list[str], option: str) -> dict:
+    """``ID=HOST:PORT`` options as ``{id: (host, port)}``."""
+    out = {}
+    for spec in specs:
+        vid, _, addr = spec.partition("=")
+        host, _, port = addr.rpartition(":")
+        if vid not in ids or not port.isdigit():
+            raise MissionError(option, spec, f"expected ID=HOST:PORT for one of {', '.join(ids)}")
+        out[vid] = (host or "127.0.0.1", int(port))
+    return out
 
 
 def cmd_ground_station(args) -> int:
@@ -179,7 +185,8 @@ def cmd_ground_station(args) -> int:
     avoidance = False if args.no_avoidance else None
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         gs = GroundStation(mission, transport, _keys(args, mission), clock, run_dir, avoidance=avoidance,
-                           traffic_port=args.traffic_port, traffic_host=args.traffic_bind)
+                           traffic_port=args.traffic_port, traffic_host=args.traffic_bind,
+                           vehicle_gcs=_endpoints(args.vehicle_gcs, mission.ids, "--vehicle-gcs"))
         try:
             if when_ready:
                 gs.wait_for_fleet(args.ready_timeout, args.start_lead)
@@ -416,6 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--traffic-port", type=int, help="sense the obstacle as MAVLink ADSB_VEHICLE traffic on this UDP port")
     p.add_argument("--traffic-bind", default="127.0.0.1", metavar="HOST",
                    help="address the traffic port binds (0.0.0.0 in a container)")
+    p.add_argument("--vehicle-gcs", action="append", default=[], metavar="ID=HOST:PORT",
+                   help="a vehicle's GCS MAVLink endpoint: its own telemetry, for proxy states and the safe state")
     p.add_argument("--merge", action="store_true",
                    help="own the run directory: clear it at the start, merge every process's records at the end "
                         "(a deployment without the launcher, such as docker-compose)")
@@ -437,7 +446,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default: runs/<mission>-run-<time>)")
     p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="process fault: kill:ID@T[:restart@T2] or stop:ground_station@T (mission seconds)")
+                   help="process fault: kill:ID@T[:restart@T2], pause:ID@T:resume@T2 (SIGSTOP/SIGCONT) or "
+                        "stop:ground_station@T (mission seconds)")
     p.add_argument("--agents-per-process", type=int, default=1)
     p.add_argument("--no-mavlink", action="store_true",
                    help="no simulated MAVLink vehicles: the agents move their vehicle models themselves "

@@ -66,17 +66,22 @@ def stream_setpoints(p, seconds, mask, pos=(0, 0, 0), vel=(0, 0, 0), acc=(0, 0, 
         time.sleep(1 / rate_hz)
 
 
-def test_heartbeat_is_honest(vehicle):
-    with vehicle.peer() as p:
-        hb = p.wait_for("HEARTBEAT")
-        assert hb.get_srcSystem() == SYS and hb.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
-        assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
-        assert hb.base_mode == CUSTOM and hb.custom_mode == 0 and hb.system_status == mavlink.MAV_STATE_STANDBY
-        assert hb.mavlink_version == 3 and hb.get_msgbuf()[0] == mavlink.PROTOCOL_MARKER_V2
-        guided_armed(p, take_off=False)
-        hb = p.latest("HEARTBEAT", 3)
-        assert hb.custom_mode == GUIDED_COPTER and hb.system_status == mavlink.MAV_STATE_ACTIVE
-        assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and hb.base_mode & mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+def test_heartbeat_is_honest():
+    # a setpoint timeout longer than the 1 Hz heartbeat: this test reads GUIDED, not the failsafe
+    vehicle = Running(timeout_s=5.0)
+    try:
+        with vehicle.peer() as p:
+            hb = p.wait_for("HEARTBEAT")
+            assert hb.get_srcSystem() == SYS and hb.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+            assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+            assert hb.base_mode == CUSTOM and hb.custom_mode == 0 and hb.system_status == mavlink.MAV_STATE_STANDBY
+            assert hb.mavlink_version == 3 and hb.get_msgbuf()[0] == mavlink.PROTOCOL_MARKER_V2
+            guided_armed(p, take_off=False)
+            hb = p.latest("HEARTBEAT", 3)
+            assert hb.custom_mode == GUIDED_COPTER and hb.system_status == mavlink.MAV_STATE_ACTIVE
+            assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and hb.base_mode & mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+    finally:
+        vehicle.close()
 
 
 def test_rover_heartbeat_and_gcs_endpoint(rover):

@@ -75,7 +75,9 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
         "ground-station": service(["ground-station", *fleet, "--speedup", speedup, "--ready-timeout",
                                    str(READY_TIMEOUT_S), "--merge"]
                                   + (["--traffic-port", str(TRAFFIC_PORT), "--traffic-bind", "0.0.0.0"]
-                                     if mission.obstacle is not None else []), ["router"]),
+                                     if mission.obstacle is not None else [])
+                                  + [a for vid in real for a in ("--vehicle-gcs", f"{vid}={vehicle_service(vid)}:{VEHICLE_GCS_PORT}")],
+                                  ["router"], networks=("fleet", "vehicles")),
     }
     if mission.obstacle is not None:
         services["obstacle"] = service(["obstacle", *fleet, "--traffic", f"ground-station:{TRAFFIC_PORT}"],

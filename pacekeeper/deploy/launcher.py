@@ -35,35 +35,42 @@ class LaunchError(RuntimeError):
 
 @dataclass(frozen=True)
 class ProcessFault:
-    action: str  # kill | stop
+    action: str  # kill | stop | pause
     target: str  # agent id or ground_station
     at_s: float
-    restart_s: float | None = None
+    restart_s: float | None = None  # kill: start it again then; pause: resume it then (SIGCONT)
 
     @classmethod
     def parse(cls, text: str, mission: Mission) -> "ProcessFault":
-        """``kill:ID@T[:restart@T2]`` or ``stop:ground_station@T`` (mission seconds)."""
+        """``kill:ID@T[:restart@T2]``, ``pause:ID@T:resume@T2`` (SIGSTOP, SIGCONT: a frozen
+        process) or ``stop:ground_station@T`` (mission seconds)."""
         try:
-            head, *rest = text.split(":restart@")
+            head, *rest = text.replace(":resume@", ":restart@").split(":restart@")
             action, target_at = head.split(":", 1)
             target, at = target_at.split("@", 1)
             fault = cls(action, target, float(at), float(rest[0]) if rest else None)
         except ValueError:
-            raise MissionError("--fault", text, "expected kill:ID@T[:restart@T2] or stop:ground_station@T") from None
+            raise MissionError("--fault", text, "expected kill:ID@T[:restart@T2], pause:ID@T:resume@T2 or "
+                                                "stop:ground_station@T") from None
         fault.check(mission, "--fault", text)
         return fault
 
     def check(self, mission: Mission, source: str, field_name: str) -> None:
-        if self.action not in ("kill", "stop"):
-            raise MissionError(source, field_name, f"unknown action {self.action!r} (kill or stop)")
-        if self.action == "kill" and self.target not in mission.ids:
+        if self.action not in ("kill", "stop", "pause"):
+            raise MissionError(source, field_name, f"unknown action {self.action!r} (kill, pause or stop)")
+        if self.action in ("kill", "pause") and self.target not in mission.ids:
             raise MissionError(source, field_name, f"unknown agent {self.target!r}")
-        if self.action == "kill" and mission.vehicle(self.target).virtual:
+        if self.action in ("kill", "pause") and mission.vehicle(self.target).virtual:
             raise MissionError(source, field_name, f"{self.target!r} is virtual (hosted by the ground station): stop the ground station instead")
         if self.action == "stop" and self.target != GROUND_STATION:
             raise MissionError(source, field_name, "only the ground station can be stopped")
+        if self.action == "pause" and self.restart_s is None:
+            raise MissionError(source, field_name, "a pause needs its resume: pause:ID@T:resume@T2")
         if self.restart_s is not None and self.restart_s <= self.at_s:
             raise MissionError(source, field_name, "restart must come after the kill")
+        for t in (self.at_s, self.restart_s):
+            if t is not None and not 0 <= t <= mission.duration_s:
+                raise MissionError(source, field_name, f"{t:g} s is outside the mission (0 to {mission.duration_s:g} s)")
 
 
 def _last_line(path: Path) -> str:
@@ -123,6 +130,7 @@ class Child:
         """SIGINT, then SIGKILL if it has not exited: always by PID."""
         if not self.alive():
             return
+        self.proc.send_signal(signal.SIGCONT)  # a paused child cannot handle SIGINT
         self.proc.send_signal(signal.SIGINT)
         try:
             self.proc.wait(timeout=timeout_s)
@@ -154,7 +162,7 @@ class Launch:
         router = Child("router", py + ["router", "--listen", endpoint], logs / "router.log")
         agents_ids = [v.id for v in mission.vehicles if not v.virtual]
         groups = [agents_ids[i:i + self.agents_per_process] for i in range(0, len(agents_ids), self.agents_per_process)]
-        vehicles, vehicle_args = [], {}
+        vehicles, vehicle_args, gcs_args = [], {}, []
         if self.mavlink:
             for vid in agents_ids:
                 v_port, gcs = free_port(), free_port()
@@ -163,6 +171,7 @@ class Launch:
                                                               "--speedup", repr(self.speedup), "--run-dir", str(out)],
                                       logs / f"vehicle-{vid}.log"))
                 vehicle_args[vid] = ["--vehicle", f"{vid}=127.0.0.1:{v_port}"]
+                gcs_args += ["--vehicle-gcs", f"{vid}=127.0.0.1:{gcs}"]
         agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common
                         + [a for vid in g for a in vehicle_args.get(vid, [])],
                         logs / f"agent-{process_name(g)}.log") for g in groups]
@@ -176,7 +185,7 @@ class Launch:
                 time.sleep(0.05)
             # the ground station starts the mission when every agent and the obstacle are ready
             gs_argv = py + ["ground-station", "--speedup", repr(self.speedup),
-                            "--ready-timeout", repr(self.ready_timeout_s)] + common
+                            "--ready-timeout", repr(self.ready_timeout_s)] + common + gcs_args
             traffic_port = free_port() if (self.mavlink and mission.obstacle is not None) else None
             if traffic_port is not None:
                 gs_argv += ["--traffic-port", str(traffic_port)]
@@ -251,7 +260,7 @@ class Launch:
     def _supervise(self, children: list, agents: list, epoch: float) -> None:
         mission = self.mission
         by_vehicle = {vid: a for a in agents for vid in a.argv[a.argv.index("--id") + 1].split(",")}
-        pending = sorted((f for f in self.faults if f.action == "kill"), key=lambda f: f.at_s)
+        pending = sorted((f for f in self.faults if f.action in ("kill", "pause")), key=lambda f: f.at_s)
         restarts: list = []
         end_real = epoch + mission.duration_s / self.speedup
         deadline = end_real + 30.0 + 0.5 * len(children)
@@ -264,16 +273,23 @@ class Launch:
                 if t_s >= f.at_s:
                     pending.remove(f)
                     child = by_vehicle[f.target]
+                    if f.action == "pause":
+                        child.signal(signal.SIGSTOP)  # frozen: a suspended machine, a stuck process
+                        restarts.append((f.restart_s, child, "resume"))
+                        continue
                     if child.alive():
                         child.expected_exit = False
                         child.proc.kill()  # a crash: no chance to say goodbye
                         child.proc.wait(timeout=5.0)
                     if f.restart_s is not None:
-                        restarts.append((f.restart_s, child))
+                        restarts.append((f.restart_s, child, "restart"))
             for item in list(restarts):
-                when, child = item
+                when, child, what = item
                 if t_s >= when:
                     restarts.remove(item)
+                    if what == "resume":
+                        child.signal(signal.SIGCONT)
+                        continue
                     child.incarnation += 1
                     child.expected_exit = True
                     child.start(["--rejoin", "--incarnation", str(child.incarnation)])

@@ -109,6 +109,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     gamma, gdot, gddot, chi = (np.full(shape, np.nan) for _ in range(4))
     pos, target = np.full((K, n, 3), np.nan), np.full((K, n, 3), np.nan)
     agent_pace = np.full(shape, np.nan)
+    safe = np.zeros(shape, dtype=bool)  # ticks in the safe state or its ramp: outside eq. 5-6 by design
     ticks_by_vehicle = {v: 0 for v in ids}
     for path in sorted(parts.glob("agent-*.csv")):
         for row in _read_csv(path):
@@ -119,6 +120,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
             ticks_by_vehicle[vid] += 1
             gamma[k, i], gdot[k, i], gddot[k, i] = _f(row["gamma"]), _f(row["gamma_dot"]), _f(row["gamma_ddot"])
             chi[k, i], agent_pace[k, i] = _f(row["chi_i"]), _f(row["pace"])
+            safe[k, i] = row.get("safe_state") not in (None, "", "0")
             pos[k, i] = (_f(row["x_m"]), _f(row["y_m"]), _f(row["z_m"]))
             target[k, i] = (_f(row["target_x_m"]), _f(row["target_y_m"]), _f(row["target_z_m"]))
 
@@ -181,7 +183,8 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         after1 = t >= 1.0 - tol
         last10 = t >= mission.duration_s - 10.0 - tol
         pace_err = np.abs(gdot - pace[:, None])[last10]
-        violations = int(np.nansum((np.abs(gdot - 1.0) > b.gamma_dot_max + tol) | (np.abs(gddot) > b.gamma_ddot_max + tol)))
+        outside = (np.abs(gdot - 1.0) > b.gamma_dot_max + tol) | (np.abs(gddot) > b.gamma_ddot_max + tol)
+        violations = int(np.nansum(outside & ~safe))
     min_ob = {ids[i]: float(np.nanmin(ob_dist[:, i])) if np.any(np.isfinite(ob_dist[:, i])) else None for i in real} \
         if mission.obstacle is not None else {}
     min_sep, pair = math.inf, None
@@ -211,6 +214,9 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         "conflicts": conflicts_out,
         "ticks_recorded": ticks_by_vehicle,
         "fleet_events": gs_counters.get("events", []),
+        "safe_state": {**(gs_counters.get("safe_state") or {"policy": mission.safety.policy, "engagements": 0}),
+                       "ticks_outside_law": {ids[i]: int(np.count_nonzero(safe[:, i])) for i in real}},
+        "proxied_ticks": gs_counters.get("proxied_ticks") or {},
     }
     ob_ok = all(d is None or d >= mission.d_safe_m for d in min_ob.values())
     # an incomplete record can never be collision-free: what was not seen was not safe

@@ -73,6 +73,10 @@ def write_run(out_dir: str | Path, mission: Mission, result, *, plots: bool = Tr
     return out
 
 
+def _num(x, spec: str) -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
 def format_summary(summary: dict) -> str:
     """A few lines a person reads after a run."""
     if summary.get("max_coordination_error_s") is None or summary.get("final_pace") is None:
@@ -84,7 +88,8 @@ def format_summary(summary: dict) -> str:
         f"{summary['duration_s']:g} s, avoidance {'on' if summary['avoidance'] else 'off'})",
         f"  coordination error: max {summary['max_coordination_error_s']:.4f} s after 1 s, "
         f"final {summary['final_coordination_error_s']:.2e} s",
-        f"  pace tracking error (last 10 s): {summary['pace_tracking_error']:.2e}; final pace {summary['final_pace']:.3f}",
+        f"  pace tracking error (last 10 s): {_num(summary['pace_tracking_error'], '.2e')}; "
+        f"final pace {summary['final_pace']:.3f}",
     ]
     ob = summary.get("min_obstacle_distance_m") or {}
     if ob:
@@ -106,6 +111,11 @@ def format_summary(summary: dict) -> str:
         missing = record.get("missing_ticks") or {}
         lines.append("  record: complete (every vehicle's true state, every tick)" if record.get("complete") else
                      "  record: INCOMPLETE, missing " + ", ".join(f"{n} ticks of {w}" for w, n in missing.items()))
+    ss = summary.get("safe_state") or {}
+    if ss.get("engagements"):
+        held = {v: n for v, n in (ss.get("held_ticks") or {}).items() if n}
+        lines.append(f"  safe state: engaged {ss['engagements']} times (held ticks: "
+                     + ", ".join(f"{v} {n}" for v, n in held.items()) + ")")
     lines.append(f"  bound violations: {summary['bound_violations']}; "
                  f"collision free: {'yes' if summary['collision_free'] else 'NO'}")
     return "\n".join(lines)

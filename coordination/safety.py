@@ -1,0 +1,115 @@
+"""The last resort when the pace cannot help (docs/law.md, "Safe state"): from the vehicles'
+measured positions and velocities, which vehicles must hold so that no predicted separation
+falls below ``d_safe``.
+
+The pace law moves every virtual target together and never below ``1 - gamma_dot_max``: it
+cannot stop a vehicle behind one that is parked on their shared path (its agent dead, frozen or
+restarting). Prediction here is constant velocity over a short horizon, on the truth (the
+vehicles' own telemetry), not on the plans or on what the agents say.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def closest_approach_m(dp: np.ndarray, dv: np.ndarray, horizon_s: float) -> np.ndarray:
+    """Min over ``tau`` in ``[0, horizon]`` of ``|dp + dv tau|``, for rows of relative position
+    and velocity (closed form: the unconstrained minimiser clipped to the horizon)."""
+    vv = np.einsum("ij,ij->i", dv, dv)
+    tau = np.where(vv > 1e-12, -np.einsum("ij,ij->i", dp, dv) / np.where(vv > 1e-12, vv, 1.0), 0.0)
+    tau = np.clip(tau, 0.0, horizon_s)
+    return np.linalg.norm(dp + dv * tau[:, None], axis=1)
+
+
+def vehicles_to_hold(ids: list[str], pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, *, horizon_s: float,
+                     threshold_m: float) -> dict[str, str]:
+    """Vehicle id -> why it holds: every vehicle of a pair whose predicted closest approach
+    within ``horizon_s`` is below ``threshold_m`` and whose own velocity closes the gap. A
+    vehicle that is moving away, or standing still, does not hold (holding it would not help,
+    and a parked vehicle is the very thing the others hold for).
+
+    ``vel_enu_mps`` of a vehicle that is holding is the velocity it would have if it resumed
+    (its path's velocity at its gamma), so a hold is only released when resuming is safe.
+    Rows with a non-finite position (no telemetry) are left out.
+    """
+    pos = np.asarray(pos_enu_m, dtype=float)
+    vel = np.asarray(vel_enu_mps, dtype=float)
+    ok = np.flatnonzero(np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1))
+    if ok.size < 2:
+        return {}
+    iu, ju = np.triu_indices(ok.size, 1)
+    a, b = ok[iu], ok[ju]
+    dp = pos[b] - pos[a]
+    dv = vel[b] - vel[a]
+    d = closest_approach_m(dp, dv, horizon_s)
+    out: dict[str, str] = {}
+    for k in np.flatnonzero(d < threshold_m):
+        i, j = int(a[k]), int(b[k])
+        gap = pos[j] - pos[i]
+        for me, other, towards in ((i, j, gap), (j, i, -gap)):
+            if float(np.dot(vel[me], towards)) > 1e-9:  # my own motion closes the gap
+                out.setdefault(ids[me], f"{ids[other]} predicted {d[k]:.2f} m away within {horizon_s:g} s")
+    return out
+
+
+def vehicles_to_hold_for_obstacle(ids: list[str], pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, obstacle_pos_enu_m,
+                                  obstacle_vel_enu_mps, *, horizon_s: float, threshold_m: float) -> dict[str, str]:
+    """The same rule against the non-cooperative obstacle, which never holds: a vehicle holds if
+    its predicted closest approach to the obstacle is below ``threshold_m`` and its own motion
+    closes the gap (an obstacle coming at a vehicle that stands still is not helped by holding)."""
+    pos = np.asarray(pos_enu_m, dtype=float)
+    vel = np.asarray(vel_enu_mps, dtype=float)
+    ob_p = np.asarray(obstacle_pos_enu_m, dtype=float)
+    ob_v = np.asarray(obstacle_vel_enu_mps, dtype=float)
+    ok = np.flatnonzero(np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1))
+    if ok.size == 0 or not (np.all(np.isfinite(ob_p)) and np.all(np.isfinite(ob_v))):
+        return {}
+    d = closest_approach_m(ob_p[None, :] - pos[ok], ob_v[None, :] - vel[ok], horizon_s)
+    out = {}
+    for k in np.flatnonzero(d < threshold_m):
+        i = int(ok[k])
+        if float(np.dot(vel[i], ob_p - pos[i])) > 1e-9:
+            out[ids[i]] = f"the obstacle predicted {d[k]:.2f} m away within {horizon_s:g} s"
+    return out
+
+
+def obstacle_s_bounds(s_est: float, pace_o: float, age_s: float, pace_ddot_max: float,
+                      pace_max: float) -> tuple[float, float]:
+    """Where the obstacle can be ``age_s`` after an estimate ``(s, pace_o)``, if its pace changes by
+    at most ``pace_ddot_max`` per second (eq. 15's bound) and stays in ``[0, pace_max]``: the
+    uncertainty the last estimate carries grows quadratically with its age."""
+    a, tau = max(pace_ddot_max, 1e-9), max(age_s, 0.0)
+    p0 = min(max(pace_o, 0.0), pace_max)
+    t_stop = p0 / a  # slowing as hard as it may, it stops then
+    low = s_est + (p0 * tau - 0.5 * a * tau * tau if tau < t_stop else p0 * p0 / (2 * a))
+    t_top = (pace_max - p0) / a
+    high = s_est + (p0 * tau + 0.5 * a * tau * tau if tau < t_top else
+                    p0 * t_top + 0.5 * a * t_top * t_top + pace_max * (tau - t_top))
+    return low, high
+
+
+def hold_without_ground_station(path, gamma_s: float, obstacle_path, s_low: float, s_high: float, *,
+                                clearance_m: float, look_ahead_s: float, s_end: float,
+                                step_s: float = 0.1) -> tuple[bool, str]:
+    """A protected vehicle that has lost the ground station (nobody senses the obstacle now):
+    hold while the obstacle may still be on or ahead of the part of its path it has yet to fly
+    (``look_ahead_s`` of virtual time), provided where it stands is clear of every place the
+    obstacle can still be; go on otherwise (already in the crossing: stopping there is worse).
+
+    Returns ``(hold, why)``. The obstacle is where it can be: anywhere from ``s_low`` on (it may
+    have stopped, or be anywhere ahead up to its path's end ``s_end``)."""
+    if s_low >= s_end:
+        return False, "the obstacle has left its path"
+    s = np.arange(s_low, s_end + 0.5 * step_s, step_s)
+    ob = obstacle_path.position_enu_m(s)
+    g = np.arange(gamma_s, gamma_s + look_ahead_s + 0.5 * step_s, step_s)
+    mine = path.position_enu_m(g)
+    # distance of every point the vehicle has yet to fly from every place the obstacle may be
+    d = np.linalg.norm(mine[:, None, :] - ob[None, :, :], axis=2)
+    if d.min() >= clearance_m:
+        return False, "no conflict left on its path"
+    here = d[0].min()
+    if here < clearance_m:
+        return False, f"already {here:.2f} m from the obstacle's path: going on through"
+    return True, f"the obstacle may still cross its path ahead (s >= {s_low:.1f}): holding {here:.2f} m clear"

@@ -1,0 +1,97 @@
+"""The ground station's own view of every vehicle: the autopilots' MAVLink telemetry on their GCS
+endpoints, which a real vehicle keeps sending when its companion computer (the agent) dies.
+
+This is the truth the safety supervisor and the proxy states are built on, not what the agents
+say about themselves over Zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from coordination.geo import ned_to_enu
+from mavlinkio.peer import MavPeer
+
+log = logging.getLogger("pacekeeper.ground_station")
+
+GCS_SYSID = 255
+STREAM_HZ = 10.0  # what the ground station asks for if nobody asked for more
+HEARTBEAT_EVERY_S = 0.5  # real seconds: the vehicle streams to the peers it hears from
+# ArduPilot custom modes that stop and hold a vehicle: Rover HOLD, Copter BRAKE
+HOLD_MODE = {mavlink.MAV_TYPE_GROUND_ROVER: 4, mavlink.MAV_TYPE_QUADROTOR: 17}
+
+
+@dataclass
+class Seen:
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    t_s: float  # mission time it arrived
+
+
+class VehicleWatch:
+    """One GCS link per vehicle (``vid -> (host, port)``, signed with the vehicle's key if it has one)."""
+
+    def __init__(self, endpoints: dict, now_s, *, signing_keys: dict | None = None, monotonic=time.monotonic):
+        self.now_s, self.monotonic = now_s, monotonic
+        self.peers: dict[str, MavPeer] = {}
+        for vid, (host, port) in endpoints.items():
+            key = (signing_keys or {}).get(vid)
+            self.peers[vid] = MavPeer(host, port, sysid=GCS_SYSID, signing_key=key)
+        self.seen: dict[str, Seen] = {}
+        self.mav_type: dict[str, int] = {}
+        self.sysid: dict[str, int] = {}
+        self.received = {vid: 0 for vid in endpoints}
+        self._last_hb = -math.inf
+        self._asked: set[str] = set()
+
+    def poll(self) -> None:
+        now_real = self.monotonic()
+        if now_real - self._last_hb >= HEARTBEAT_EVERY_S:
+            self._last_hb = now_real
+            for vid, peer in self.peers.items():
+                peer.send(peer.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                    mavlink.MAV_STATE_ACTIVE))
+                if vid not in self._asked and vid in self.sysid:
+                    # position at least at STREAM_HZ on this link too (the stream goes to every peer)
+                    peer.send(peer.mav.command_long_encode(self.sysid[vid], 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                           mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                                                           1e6 / STREAM_HZ, 0, 0, 0, 0, 0))
+                    self._asked.add(vid)
+        t_s = self.now_s()
+        for vid, peer in self.peers.items():
+            for m in peer.poll(0.0):
+                kind = m.get_type()
+                self.received[vid] += 1
+                if kind == "LOCAL_POSITION_NED":
+                    pos, vel = ned_to_enu((m.x, m.y, m.z)), ned_to_enu((m.vx, m.vy, m.vz))
+                    if np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)):
+                        self.seen[vid] = Seen(pos, vel, t_s)
+                elif kind == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                    self.mav_type[vid] = m.type
+                    self.sysid[vid] = m.get_srcSystem()
+            peer.inbox.clear()
+
+    def truth(self, vid: str, t_s: float, max_age_s: float) -> Seen | None:
+        s = self.seen.get(vid)
+        return s if s is not None and t_s - s.t_s <= max_age_s else None
+
+    def hold(self, vid: str) -> bool:
+        """Ask a vehicle without its agent to stop and hold (its own failsafe does it too, after
+        its setpoint timeout): returns whether a command went out."""
+        mode = HOLD_MODE.get(self.mav_type.get(vid))
+        if mode is None or vid not in self.sysid:
+            return False
+        peer = self.peers[vid]
+        peer.send(peer.mav.command_long_encode(self.sysid[vid], 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, 0, 0, 0, 0, 0))
+        return True
+
+    def close(self) -> None:
+        for peer in self.peers.values():
+            peer.close()

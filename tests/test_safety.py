@@ -1,0 +1,70 @@
+"""The last resort's pure parts: closest approach, who holds, and where a rejoining vehicle is
+along its path. Closed-form answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from coordination.progress import gamma_from_position
+from coordination.safety import closest_approach_m, vehicles_to_hold
+from coordination.trajectories import Trajectory  # noqa: F401  (the type the missions build)
+from coordination.mission import mission_from_dict
+
+from .conftest import minimal_mission
+
+
+def test_closest_approach_is_the_clipped_minimiser():
+    dp = np.array([[2.0, 1.0, 0.0], [2.0, 1.0, 0.0], [2.0, 1.0, 0.0]])
+    dv = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-0.5, 0.0, 0.0]])
+    d = closest_approach_m(dp, dv, 3.0)
+    # head-on at 1 m/s: passes at 1 m (tau = 2); moving apart: now (2.236); at 0.5 m/s the
+    # horizon ends first: at tau = 3 the gap is (0.5, 1)
+    np.testing.assert_allclose(d, [1.0, math.hypot(2, 1), math.hypot(0.5, 1.0)], rtol=1e-12)
+
+
+def test_the_vehicle_closing_in_on_a_parked_one_holds_and_nobody_else():
+    ids = ["r1", "r2", "r3"]
+    pos = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    vel = np.array([[0.3, 0.0, 0.0], [0.0, 0.0, 0.0], [0.3, 0.0, 0.0]])  # r2 parked, r1 behind it, r3 ahead
+    hold = vehicles_to_hold(ids, pos, vel, horizon_s=2.0, threshold_m=0.5)
+    assert list(hold) == ["r1"] and "r2" in hold["r1"]
+    # far enough for this horizon: 1 m - 0.6 m = 0.4 m predicted, threshold 0.3 m
+    assert vehicles_to_hold(ids, pos, vel, horizon_s=2.0, threshold_m=0.3) == {}
+    pos_nan = pos.copy()
+    pos_nan[1] = np.nan  # no telemetry from r2: nothing to predict with
+    assert vehicles_to_hold(ids, pos_nan, vel, horizon_s=2.0, threshold_m=0.5) == {}
+
+
+def test_two_vehicles_closing_head_on_both_hold():
+    hold = vehicles_to_hold(["a", "b"], np.array([[0.0, 0, 0], [1.0, 0, 0]]), np.array([[0.2, 0, 0], [-0.2, 0, 0]]),
+                            horizon_s=2.0, threshold_m=0.4)
+    assert set(hold) == {"a", "b"}
+
+
+def test_gamma_from_position_finds_where_the_vehicle_is_on_its_circle():
+    m = mission_from_dict(minimal_mission())  # circles of 1.5 m at 0.15 rad/s
+    tr = m.vehicle("b").trajectory
+    for g_true in (3.0, 17.25, 40.0):
+        p = tr.position_enu_m(g_true)[0] + np.array([0.0, 0.0, 0.05])  # 5 cm off the path
+        g, dist = gamma_from_position(tr, p, g_true + 4.0, window_s=10.0)
+        assert g == pytest.approx(g_true, abs=1e-3) and dist == pytest.approx(0.05, abs=1e-6)
+    # a circle comes back every 2 pi / 0.15 = 41.9 s: the window around the guess picks the lap
+    g, _ = gamma_from_position(tr, tr.position_enu_m(5.0)[0], 5.0 + 41.888, window_s=10.0)
+    assert g == pytest.approx(5.0 + 2 * math.pi / 0.15, abs=1e-3)
+    g, _ = gamma_from_position(tr, tr.position_enu_m(0.5)[0], 1.0, window_s=10.0, gamma_min_s=0.0)
+    assert g == pytest.approx(0.5, abs=1e-3)
+
+
+def test_a_vehicle_a_few_cm_off_its_circle_is_placed_on_the_lap_nearest_the_guess():
+    m = mission_from_dict(minimal_mission())
+    tr = m.vehicle("b").trajectory
+    period = 2 * math.pi / 0.15
+    for off in (0.0, 0.013, 0.031):  # off the path: the laps differ in distance only by the grid's rounding
+        p = tr.position_enu_m(20.0)[0] + np.array([off, 0.0, 0.0])
+        g, _ = gamma_from_position(tr, p, 32.0, window_s=60.0, ahead_s=60.0)
+        assert g == pytest.approx(20.0, abs=0.2), (off, g)
+        g, _ = gamma_from_position(tr, p, 32.0 + period - 5.0, window_s=60.0, ahead_s=60.0)
+        assert g == pytest.approx(20.0 + period, abs=0.2), (off, g)
