@@ -172,6 +172,41 @@ def step(
     )
 
 
+@dataclass(frozen=True)
+class TrackingTerm:
+    """Remark 4's tracking-error term in the mission pace (docs/law.md): the pace drops by
+    ``gain_per_m`` for every metre the worst vehicle lags its target along its path beyond
+    ``deadband_m``; gain 0 turns it off."""
+
+    gain_per_m: float = 0.5
+    deadband_m: float = 0.25
+    delta_mps: float = 0.05  # keeps the normalisation finite where a path stands still
+
+    @property
+    def on(self) -> bool:
+        return self.gain_per_m > 0.0
+
+
+def along_path_lag_m(tangent_enu: np.ndarray, tracking_error_enu_m: np.ndarray, delta_mps: float) -> np.ndarray:
+    """``(p_i'(gamma_i) . x_TT,i) / (|p_i'(gamma_i)| + delta)`` per vehicle, with ``x_TT = p_i(gamma_i)
+    - p_hat_i`` (eq. 4): positive while the vehicle is behind its target along its path [m]."""
+    tangent = np.asarray(tangent_enu, dtype=float)
+    along = np.einsum("ij,ij->i", tangent, np.asarray(tracking_error_enu_m, dtype=float))
+    return along / (np.linalg.norm(tangent, axis=1) + delta_mps)
+
+
+def pace_reduction(lag_m, term: TrackingTerm) -> float:
+    """``gain * max_i dz(lag_i)``: how much the worst lag beyond the dead zone takes off the mission
+    pace (a vehicle ahead of its target never speeds the fleet up). 0 when every vehicle is in
+    the dead zone, and the pace law is then the paper's to the bit."""
+    if not term.on or lag_m is None:
+        return 0.0
+    lag = np.asarray(lag_m, dtype=float)
+    lag = lag[np.isfinite(lag)]
+    beyond = float(lag.max()) - term.deadband_m if lag.size else 0.0
+    return term.gain_per_m * beyond if beyond > 0.0 else 0.0
+
+
 def coordination_error_s(gamma: np.ndarray) -> float:
     """``max_ij |gamma_i - gamma_j|`` for one instant."""
     return float(np.max(gamma) - np.min(gamma)) if gamma.size else 0.0

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from . import trajectories as tr
 from .faults import DelaySpec, DownWindow, FaultSpec, LinkFault, LossSpec, Partition
 from .graph import TOPOLOGIES, GraphError, topology_edges
-from .law import Bounds, Gains
+from .law import Bounds, Gains, TrackingTerm
 
 SCHEMA_VERSION = 1
 VEHICLE_MODELS = ("ideal", "first_order", "second_order", "unicycle")
@@ -235,6 +235,7 @@ class Mission:
     avoidance: AvoidanceSpec
     resolved: dict  # the mapping with every default filled in
     safety: SafetySpec = SafetySpec()
+    tracking: TrackingTerm = TrackingTerm()
 
     @property
     def ids(self) -> list[str]:
@@ -591,6 +592,11 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     safety = SafetySpec(sr.string("policy", "hold", choices=SAFETY_POLICIES), sr.number("horizon_s", 2.0, gt=0),
                         sr.number("margin_m", 0.1, ge=0))
     sr.done()
+    lr = r.sub("law", {})
+    tr_r = lr.sub("tracking", {})
+    tracking = TrackingTerm(tr_r.number("gain_per_m", 0.5, ge=0), tr_r.number("deadband_m", 0.25, ge=0))
+    tr_r.done()
+    lr.done()
     for item in r.items("process_faults", []):
         action = item.string("action", choices=("kill", "stop", "pause"))
         target = item.string("target")
@@ -608,4 +614,4 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
         item.done()
     r.done()
     return Mission(version, name, source, duration, rate, record, seed, d_safe, gains, bounds, pace,
-                   tuple(vehicles), network, obstacle, avoidance, data, safety)
+                   tuple(vehicles), network, obstacle, avoidance, data, safety, tracking)

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .avoidance import PaceState, avoidance_pace, combine_paces, limit_pace
+from .law import pace_reduction
 from .mission import Mission
 from .obstacle import Conflict, ObstacleEstimate, gamma_delta_s
 
@@ -27,14 +28,17 @@ def decide_pace(
     estimate: ObstacleEstimate | None,
     avoidance_on: bool,
     gamma_by_vehicle_s: dict | None = None,
+    lag_m=None,
 ) -> PaceDecision:
     """Raw mission pace at ``t_s``: the schedule, capped (case 2) or floored (case 1) by avoidance.
 
     ``gamma_by_vehicle_s``: where each protected vehicle really is in virtual time, when that is
     known and may differ from the leader's (a vehicle that rejoined behind the fleet meets the
     obstacle later than its plan says); without it, every vehicle is taken at the leader's gamma,
-    as the paper does for a coordinated fleet."""
-    schedule_pace = mission.pace.target(t_s)
+    as the paper does for a coordinated fleet. ``lag_m``: each vehicle's along-path lag behind
+    its target (``law.along_path_lag_m``), for Remark 4's tracking-error term: the pace drops
+    with the worst lag beyond a dead zone, so a vehicle that cannot keep up slows the fleet."""
+    schedule_pace = mission.pace.target(t_s) - pace_reduction(lag_m, mission.tracking)
     deltas: dict[str, float] = {}
     if estimate is None or not conflicts:
         return PaceDecision(schedule_pace, deltas, False)

@@ -19,6 +19,7 @@ from coordination.avoidance import PaceState
 from coordination.conflicts import conflicts_for
 from coordination.faults import FaultSpec
 from coordination.geo import DEFAULT_HOME
+from coordination.law import along_path_lag_m
 from coordination.mission import Mission
 from coordination.mission_pace import decide_pace, next_pace
 from coordination.obstacle import ObstacleEstimate, estimate_obstacle
@@ -225,7 +226,7 @@ class GroundStation:
                 self.estimate = estimate_obstacle(mission.obstacle.trajectory, pos, meas.vel_enu_mps, self.estimate)
         decision = decide_pace(mission, self.conflicts, t_s, gamma_leader if math.isfinite(gamma_leader) else 0.0,
                                self.estimate if math.isfinite(gamma_leader) else None, self.avoidance_on,
-                               self._gammas_off_schedule(t_s, states, gamma_leader))
+                               self._gammas_off_schedule(t_s, states, gamma_leader), lag_m=self._lags(t_s, states))
         if k > 0:
             self.pace = next_pace(mission, self.pace, decision)
         self.transport.publish(self.keys.pace, encode_pace(PaceMsg(k, t_s, self.pace.pace, self.pace.pace_dot)))
@@ -270,6 +271,22 @@ class GroundStation:
                 continue
             if abs(g - gamma_leader) > OFF_SCHEDULE_S:
                 out[vid] = g
+        return out or None
+
+    def _lags(self, t_s: float, states: dict) -> list[float] | None:
+        """Each live agent's vehicle's lag behind its target along its path, from the vehicle's own
+        telemetry and the agent's gamma: Remark 4's tracking-error term slows the pace with it."""
+        if self.vehicles is None or not self.mission.tracking.on:
+            return None
+        out = []
+        for vid in self.remote:
+            m, seen = states.get(vid), self.vehicles.truth(vid, t_s, self._truth_age_s())
+            if m is None or seen is None or self._agent_down(vid):
+                continue
+            traj = self.mission.vehicle(vid).trajectory
+            g = m.gamma + m.gamma_dot * (t_s - m.t_s)
+            out.append(float(along_path_lag_m(traj.velocity_enu_mps(g), traj.position_enu_m(g) - seen.pos_enu_m[None, :],
+                                              self.mission.tracking.delta_mps)[0]))
         return out or None
 
     def _agent_down(self, vid: str) -> bool:

@@ -219,6 +219,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
     positions_each_tick = (not all_ideal) or ob is not None or sep_pairs is not None
     tol = 1e-9
     progress_every = max(1, steps // 50)
+    track_lag = mission.tracking.on and positions_each_tick and not all_ideal  # Remark 4's term
 
     for k in range(steps + 1):
         t = k * dt
@@ -288,8 +289,10 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
             if k == 0:
                 est = ObstacleEstimate(ob_s, ob_pace)
             est = estimate_obstacle(ob.trajectory, ob_pos, ob_vel, est)
+        lag = (law.along_path_lag_m(dpdg[real_idx], target[real_idx] - pos[real_idx], mission.tracking.delta_mps)
+               if track_lag else None)
         decision = decide_pace(mission, conflicts, t, float(state.gamma[leader_idx]),
-                               est if ob is not None else None, avoidance_on)
+                               est if ob is not None else None, avoidance_on, lag_m=lag)
         for vid, value in decision.gamma_delta_s.items():
             gamma_delta[index[vid]] = value
         raw_pace = decision.raw_pace
