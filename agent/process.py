@@ -13,7 +13,7 @@ from fleetlink.inbox import Inbox, LatestValue
 from fleetlink.transport import Transport
 from coordination.agent_core import AgentCore, step_agents
 from coordination.conflicts import conflicts_for
-from coordination.safety import hold_without_ground_station, obstacle_s_bounds
+from coordination.safety import flying_on_and_standing_m, obstacle_s_bounds
 from fleetlink.runtime import (AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_incarnations,
                                agent_record_path, first_tick, record_row, wait_for)
 from fleetlink.wire import Keys, StateMsg, decode_epoch, decode_obstacle, decode_safe, encode_map, encode_state
@@ -55,6 +55,7 @@ class AgentHost:
             for vid in ids
         }
         self._gs_loss_hold: dict[str, bool] = {}
+        self._standing_clear: dict[str, bool] = {}
         # sender -> the hosted agents that have it as a neighbour (handed its state directly)
         self._local_receivers = {vid: [r for r in ids if vid in mission.neighbours(r)] for vid in ids}
         # liveliness: "ready, holding its vehicle"; run_agents declares it before the epoch exists
@@ -135,21 +136,37 @@ class AgentHost:
         said = vid in msg.hold
         if self.mission.safety.policy == "none" or t_s - msg.t_s <= pace_stale_s(self.mission):
             self._gs_loss_hold.pop(vid, None)
+            self._standing_clear.pop(vid, None)
             return said
         if vid in self.conflicts and k % GS_LOSS_EVERY == 0:
             est = inbox.from_ground_station("obstacle", t_s)
             if est is not None:
                 m, ob = self.mission, self.mission.obstacle
-                low, high = obstacle_s_bounds(est.s_s, est.pace_o, t_s - est.t_s, ob.pace_ddot_max,
-                                              1.0 + ob.pace_dev_max)
+                age = t_s - est.t_s
+
+                def reach(tau):
+                    return obstacle_s_bounds(est.s_s, est.pace_o, age + tau, ob.pace_ddot_max, 1.0 + ob.pace_dev_max)
+
                 core = self.cores[vid]
-                verdict, why = hold_without_ground_station(
-                    core.spec.trajectory, float(core.state.gamma[0]), ob.trajectory, low, high,
-                    clearance_m=m.d_safe_m + m.safety.margin_m, look_ahead_s=GS_LOSS_LOOK_AHEAD_S, s_end=ob.horizon_s)
-                if verdict != self._gs_loss_hold.get(vid, False):
-                    log.warning("%s: ground station lost at t=%.2f s: %s", vid, t_s, why)
+                rate = max(float(core.state.gamma_dot[0]), m.bounds.gamma_dot_low)  # held: as it would resume
+                was = self._gs_loss_hold.get(vid, False)
+                clearance = m.d_safe_m + m.safety.margin_m * (2.0 if was else 1.0)  # no chatter at the edge
+                d_on, d_here = flying_on_and_standing_m(core.spec.trajectory, float(core.state.gamma[0]), rate,
+                                                        ob.trajectory, reach, look_ahead_s=GS_LOSS_LOOK_AHEAD_S)
+                verdict = d_on < clearance and d_here >= clearance
+                self._standing_clear[vid] = d_here >= m.d_safe_m + m.safety.margin_m
+                if verdict != was:
+                    log.warning("%s: ground station lost at t=%.2f s: %s (flying on %.2f m, standing %.2f m from "
+                                "wherever the obstacle can be)", vid, t_s, "holding" if verdict else "flying on",
+                                d_on, d_here)
                 self._gs_loss_hold[vid] = verdict
-        return said or self._gs_loss_hold.get(vid, False)
+        if self._gs_loss_hold.get(vid, False):
+            return True
+        # Nobody watches the separations now: the plan keeps vehicles apart only while their gammas
+        # agree, so a vehicle whose neighbour holds (gamma_dot exactly 0) holds with it, if where
+        # it stands is clear of the obstacle.
+        fresh = inbox.neighbours(t_s, self.mission.network.freshness_s)
+        return said or (self._standing_clear.get(vid, True) and any(nb.gamma_dot == 0.0 for nb in fresh.values()))
 
     def hold_until_start(self) -> None:
         """Before mission time 0, keep the vehicles' setpoint streams alive (their failsafe would
@@ -179,11 +196,11 @@ class AgentHost:
     def skip_ahead(self, k: int, behind_s: float) -> int:
         """Woken after a freeze (a paused container, a suspended laptop): replaying the missed
         ticks in a burst would run the law on copies that are all stale and flood the link, so
-        jump to the current tick and take gamma up from the neighbours, as a restart does. Its
-        own state, carried forward at its own rate, would land off by the pace change it slept
-        through (0.74 s seen after a 10 s freeze during an avoidance slow-down); it is only the
-        fallback for a whole neighbourhood frozen together, used when no neighbour has a fresh
-        state within ``freshness_s``."""
+        jump to the current tick and take gamma up from the neighbours and its own vehicle's
+        position, as a restart does. Without a fresh neighbour within ``freshness_s`` (a whole
+        neighbourhood frozen together, or their backlog still arriving) it resumes where its
+        vehicle is. Never its own state carried forward over the freeze: its vehicle stood still
+        meanwhile, and a target 16 s ahead was a chord through the fleet (0.003 m seen)."""
         k_now = math.ceil(self.clock.now_s() / self.mission.dt_s - 1e-9)
         log.warning("%s: frozen for %.2f s of mission time: skipping %d ticks and rejoining",
                     ",".join(self.cores), behind_s, k_now - k)
@@ -200,9 +217,11 @@ class AgentHost:
         if vid not in self._own_state_at_s or t_s < self._fallback_after_s:
             return False
         core = self.cores[vid]
-        core.carry_forward(t_s - self._own_state_at_s.pop(vid))
-        core.joined = True
-        log.info("%s: no fresh neighbour after the freeze: resumed its own state at t=%.2f s", vid, t_s)
+        self._own_state_at_s.pop(vid)
+        vc = self.vehicles.get(vid)
+        core.resume_at(vc.pos_enu_m if vc is not None else None)
+        log.info("%s: no fresh neighbour after the freeze: resumed where its vehicle is, gamma=%.3f at t=%.2f s",
+                 vid, core.state.gamma[0], t_s)
         return True
 
     def close(self) -> None:

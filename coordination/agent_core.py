@@ -139,6 +139,19 @@ class AgentCore:
                                self.state.is_leader)
         self.finish(state, (new_gd - gd) / dt)
 
+    def resume_at(self, vehicle_pos_enu_m=None) -> None:
+        """Rejoin without neighbours (after a freeze): its own rate, and gamma where its vehicle
+        really is on its path near its own last gamma; without a measured vehicle (the agent
+        moves its own model, which froze with it) gamma stays where it was."""
+        if vehicle_pos_enu_m is not None:
+            g, _ = gamma_from_position(self.spec.trajectory, vehicle_pos_enu_m, float(self.state.gamma[0]),
+                                       window_s=5.0, gamma_min_s=self.spec.gamma0_s)
+            self.state = law.CoordState(np.array([g]), self.state.gamma_dot.copy(), self.state.chi_i.copy(),
+                                        self.state.is_leader.copy())
+            self.pos = np.asarray(vehicle_pos_enu_m, dtype=float)[None, :].copy()
+            self.target = self.spec.trajectory.position_enu_m(g)
+        self.joined = True
+
     def carry_forward(self, seconds: float) -> None:
         """Move gamma on by ``seconds`` at the agent's own rate (a late start, a freeze)."""
         self.state.gamma = self.state.gamma + seconds * self.state.gamma_dot

@@ -89,27 +89,35 @@ def obstacle_s_bounds(s_est: float, pace_o: float, age_s: float, pace_ddot_max: 
     return low, high
 
 
-def hold_without_ground_station(path, gamma_s: float, obstacle_path, s_low: float, s_high: float, *,
-                                clearance_m: float, look_ahead_s: float, s_end: float,
-                                step_s: float = 0.1) -> tuple[bool, str]:
-    """A protected vehicle that has lost the ground station (nobody senses the obstacle now):
-    hold while the obstacle may still be on or ahead of the part of its path it has yet to fly
-    (``look_ahead_s`` of virtual time), provided where it stands is clear of every place the
-    obstacle can still be; go on otherwise (already in the crossing: stopping there is worse).
+def hold_without_ground_station(path, gamma_s: float, rate: float, obstacle_path, reach, *, clearance_m: float,
+                                look_ahead_s: float, step_s: float = 0.1, samples: int = 40) -> tuple[bool, str]:
+    """A protected vehicle that has lost the ground station (nobody senses the obstacle now).
 
-    Returns ``(hold, why)``. The obstacle is where it can be: anywhere from ``s_low`` on (it may
-    have stopped, or be anywhere ahead up to its path's end ``s_end``)."""
-    if s_low >= s_end:
-        return False, "the obstacle has left its path"
-    s = np.arange(s_low, s_end + 0.5 * step_s, step_s)
-    ob = obstacle_path.position_enu_m(s)
-    g = np.arange(gamma_s, gamma_s + look_ahead_s + 0.5 * step_s, step_s)
-    mine = path.position_enu_m(g)
-    # distance of every point the vehicle has yet to fly from every place the obstacle may be
-    d = np.linalg.norm(mine[:, None, :] - ob[None, :, :], axis=2)
-    if d.min() >= clearance_m:
-        return False, "no conflict left on its path"
-    here = d[0].min()
-    if here < clearance_m:
-        return False, f"already {here:.2f} m from the obstacle's path: going on through"
-    return True, f"the obstacle may still cross its path ahead (s >= {s_low:.1f}): holding {here:.2f} m clear"
+    ``reach(tau)`` gives ``(s_low, s_high)``: where the obstacle can be ``tau`` seconds from now
+    (``obstacle_s_bounds`` of the last estimate). Flying on at ``rate``, the vehicle is at
+    ``p_i(gamma + rate tau)``; if that comes within ``clearance_m`` of any place the obstacle can
+    be at the same ``tau`` (over ``look_ahead_s``), it holds, provided where it stands is clear of
+    every place the obstacle can be over that time; already in the crossing, it goes on through
+    (stopping there is worse). Returns ``(hold, why)``."""
+    d_on, d_here = flying_on_and_standing_m(path, gamma_s, rate, obstacle_path, reach, look_ahead_s=look_ahead_s,
+                                            step_s=step_s, samples=samples)
+    if d_on >= clearance_m:
+        return False, f"flying on keeps {d_on:.2f} m from wherever the obstacle can be"
+    if d_here < clearance_m:
+        return False, f"already {d_here:.2f} m from where the obstacle can be: going on through"
+    return True, f"flying on could come {d_on:.2f} m from the obstacle: holding {d_here:.2f} m clear"
+
+
+def flying_on_and_standing_m(path, gamma_s: float, rate: float, obstacle_path, reach, *, look_ahead_s: float,
+                             step_s: float = 0.1, samples: int = 40) -> tuple[float, float]:
+    """Closest the obstacle can come over ``look_ahead_s``: to the vehicle flying on at ``rate``,
+    and to the vehicle standing where it is."""
+    tau = np.arange(0.0, look_ahead_s + 0.5 * step_s, step_s)
+    lows, highs = np.array([reach(t) for t in tau]).T
+    frac = np.linspace(0.0, 1.0, samples)
+    s = lows[:, None] + (highs - lows)[:, None] * frac[None, :]  # (tau, samples)
+    ob = obstacle_path.position_enu_m(s.ravel()).reshape(tau.size, samples, 3)
+    mine = path.position_enu_m(gamma_s + rate * tau)  # (tau, 3)
+    here = path.position_enu_m(gamma_s)[0]
+    return (float(np.linalg.norm(ob - mine[:, None, :], axis=2).min()),
+            float(np.linalg.norm(ob - here[None, None, :], axis=2).min()))

@@ -341,7 +341,8 @@ def cmd_verify(args) -> int:
         dropped = (lo, hi)
     summary, problems = verify(args.run_dir, like=args.like, max_coordination_error_s=args.max_coordination_error,
                                rejoined=tuple(args.rejoined), dropped=dropped,
-                               max_tracking_error_m=args.max_tracking_error)
+                               max_tracking_error_m=args.max_tracking_error,
+                               final_coordination_error_s=args.max_final_coordination_error)
     for p in problems:
         print(f"FAIL {args.run_dir}: {p}")
     if not problems:
@@ -481,6 +482,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bound on the max coordination error after the first second (default 0.1 s)")
     p.add_argument("--rejoined", action="append", default=[], metavar="ID", help="this agent must have rejoined")
     p.add_argument("--dropped", metavar="LO:HI", help="the fraction of messages dropped by the link faults lies in [LO, HI]")
+    p.add_argument("--max-final-coordination-error", type=float, default=0.01, metavar="S",
+                   help="bound on the coordination error at the end (default 0.01 s)")
     p.add_argument("--max-tracking-error", type=float, default=1.0, metavar="M",
                    help="bound on each vehicle's distance from its planned p_i(gamma_i), on its true state (default 1 m)")
     p.set_defaults(func=cmd_verify)

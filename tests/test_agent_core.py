@@ -87,7 +87,9 @@ def test_agents_of_one_process_hand_their_states_over_with_the_same_checks_and_f
 def test_a_frozen_process_skips_ahead_instead_of_replaying_ticks():
     """A paused container hosting a whole neighbourhood wakes behind schedule: it jumps to the
     current tick, publishes nothing for the ticks it slept through, finds no fresh neighbour
-    (they were all frozen with it) and after freshness_s resumes its own states."""
+    (they were all frozen with it) and after freshness_s resumes where its vehicles are: here
+    its own models, which froze with it, so gamma goes on from where it stopped, not from where
+    its rate would have carried it (a target that far ahead is a chord through the fleet)."""
     from agent.process import AgentHost, frozen_s
     from fleetlink import wire
     from fleetlink.transport import MemoryBus, MemoryTransport
@@ -116,8 +118,12 @@ def test_a_frozen_process_skips_ahead_instead_of_replaying_ticks():
     gaps = np.diff(published)
     silent = (3.0 + mission.network.freshness_s) / dt  # asleep, then waiting for a neighbour
     assert gaps.max() == pytest.approx(silent, abs=2) and np.count_nonzero(gaps > 1) == 1  # one jump, no burst
-    for core in host.cores.values():  # pace 1 all along: gamma is mission time, freeze or not
-        assert core.state.gamma[0] == pytest.approx(mission.duration_s + dt, abs=0.01)
+    # pace 1 all along: gamma is mission time less the freeze and the wait for a neighbour, for
+    # both agents alike (they still agree)
+    for core in host.cores.values():
+        assert core.state.gamma[0] == pytest.approx(mission.duration_s + dt - silent * dt + dt, abs=0.05)
+    a, b = host.cores["a"], host.cores["b"]
+    assert a.state.gamma[0] == pytest.approx(b.state.gamma[0], abs=1e-9)
 
 
 def test_a_frozen_agent_takes_gamma_up_from_a_neighbour_that_kept_going():

@@ -89,9 +89,6 @@ def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
 @pytest.mark.timeout(240)
 def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data):
     mission = mission_from_dict(mission_72_data)
-    # robot3, not robot2: a rejoining vehicle drives a chord back to its target, which the
-    # avoidance law (it reasons on schedules) does not cover; robot2's chord crosses the
-    # obstacle's line (0.32-0.59 m seen against d_safe 0.4 m, docs/network.md), robot3's does not
     fault = ProcessFault.parse("kill:robot3@20:restart@30", mission)
     launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=[fault])
     net = launch.run()
@@ -100,18 +97,27 @@ def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data)
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
     assert net["failed_processes"] == []
-    assert net["collision_free"]
+    assert net["collision_free"] and net["record"]["complete"]  # on the vehicles' true states
     t, g = timeseries(tmp_path / "net")
     down = (t > 21) & (t < 29)
-    assert np.all(np.isnan(g["robot3"][down]))  # really gone
+    assert np.all(np.isnan(g["robot3"][down]))  # its agent really gone (its rover is in the record)
+    assert net["proxied_ticks"]["robot3"] > 0  # ... and in the fleet, through its proxy state
     others = np.array([g[v] for v in ("leader", "robot1", "robot2")])
-    # they carry on: no worse than the fault-free run's own transient here (0.048 s) plus margin
-    assert np.nanmax(others[:, down].max(axis=0) - others[:, down].min(axis=0)) < 0.08
+    assert np.all(np.isfinite(others[:, down]))  # the others carry on, slowed toward where robot3
+    # really is, but within eq. 5: at most gamma_dot_max per second apart
+    b = mission.bounds
+    assert np.nanmax(others[:, down].max(axis=0) - others[:, down].min(axis=0)) < b.gamma_dot_max * 10 + 0.1
+    back_at = rejoined_at(tmp_path)
+    last_before = g["robot3"][np.flatnonzero((t < 20.5) & np.isfinite(g["robot3"]))][-1]
+    first_after = g["robot3"][np.flatnonzero(np.isfinite(g["robot3"]) & (t >= back_at))][0]
+    # taken up from where its rover stopped (it flew its last setpoint for the failsafe's 1 s, then
+    # braked), not from where the fleet is, 8 s on
+    assert abs(first_after - last_before) < 1.5
     everyone = np.array(list(g.values()))
-    back = (t >= rejoined_at(tmp_path) + 1.0) & (t < 80)
+    back = (t >= back_at + 1.0) & (t < 80)
     assert np.all(np.isfinite(g["robot3"][back]))  # rejoined
     spread = np.nanmax(everyone[:, back], axis=0) - np.nanmin(everyone[:, back], axis=0)
-    assert spread.max() < 0.1 and spread[-1] < 0.01
+    assert spread[-1] < spread[0]  # the lag closes (at most gamma_dot_max per second)
     procs = json.loads((tmp_path / "net" / "messages.json").read_text())["processes"]
     rejoined = [p for p in procs if p.get("incarnation") == 1]
     # restart at 30 s; a new Python process needs a real second or two to import, connect and
@@ -154,6 +160,8 @@ def _lockstep(transport_factory, steps=250):
                 for vid, inbox in ((v, i) for h in hosts for v, i in h.inboxes.items()):
                     for name, c in inbox.counters().items():
                         src = name.split("->")[0]
+                        if ":" in src or "@" in src:  # the safe state and proxies: no ground station here
+                            continue
                         want = k + 1 if src == "ground_station" else k
                         if c["received"] < want:
                             return False

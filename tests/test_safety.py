@@ -68,3 +68,29 @@ def test_a_vehicle_a_few_cm_off_its_circle_is_placed_on_the_lap_nearest_the_gues
         assert g == pytest.approx(20.0, abs=0.2), (off, g)
         g, _ = gamma_from_position(tr, p, 32.0 + period - 5.0, window_s=60.0, ahead_s=60.0)
         assert g == pytest.approx(20.0 + period, abs=0.2), (off, g)
+
+
+def test_without_the_ground_station_a_vehicle_holds_only_if_flying_on_could_meet_the_obstacle():
+    from coordination.safety import hold_without_ground_station, obstacle_s_bounds
+    from coordination.trajectories import Line
+
+    # the vehicle flies +x along y = 0 at 1 m/s; the obstacle flies +y along x = 5 at 1 m/s
+    mine = Line([0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
+    ob = Line([5.0, -5.0, 0.0], [0.0, 1.0, 0.0])
+
+    def reach_from(s0, p0):
+        return lambda tau: obstacle_s_bounds(s0, p0, tau, 0.05, 1.2)
+
+    # both arrive at (5, 0) at t = 5: flying on meets it, standing at x = 0 is clear: hold
+    hold, why = hold_without_ground_station(mine, 0.0, 1.0, ob, reach_from(0.0, 1.0), clearance_m=0.5, look_ahead_s=10.0)
+    assert hold and "holding" in why
+    # the obstacle is already past the crossing (s = 8, moving away): fly on
+    hold, _ = hold_without_ground_station(mine, 0.0, 1.0, ob, reach_from(8.0, 1.0), clearance_m=0.5, look_ahead_s=10.0)
+    assert not hold
+    # the vehicle is in the crossing itself: stopping there is worse, go on through
+    hold, why = hold_without_ground_station(mine, 5.0, 1.0, ob, reach_from(4.8, 1.0), clearance_m=0.5, look_ahead_s=10.0)
+    assert not hold and "going on through" in why
+    # the obstacle's reach grows as a t^2 / 2 and stays within [0, pace_max]
+    low, high = obstacle_s_bounds(0.0, 1.0, 4.0, 0.05, 1.2)
+    assert low == pytest.approx(4.0 - 0.5 * 0.05 * 16) and high == pytest.approx(4.0 + 0.5 * 0.05 * 16)
+    assert obstacle_s_bounds(0.0, 1.0, 100.0, 0.05, 1.2)[0] == pytest.approx(1.0 / (2 * 0.05))  # it may have stopped

@@ -146,13 +146,15 @@ def compare(a: dict, b: dict, tol: Tolerances = Tolerances()) -> list[str]:
 
 def verify(run_dir: str | Path, *, like: str | Path | None = None, max_coordination_error_s: float = 0.1,
            rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None,
-           max_tracking_error_m: float = DEFAULT_MAX_TRACKING_ERROR_M) -> tuple[dict, list[str]]:
+           max_tracking_error_m: float = DEFAULT_MAX_TRACKING_ERROR_M,
+           final_coordination_error_s: float = 0.01) -> tuple[dict, list[str]]:
     summary = read_summary(run_dir)
     messages = Path(run_dir) / "messages.json"
     if rejoined and messages.exists():
         summary = {**summary, "processes": json.loads(messages.read_text()).get("processes")}
     problems = check_run(summary, max_coordination_error_s=max_coordination_error_s, rejoined=rejoined,
-                         dropped=dropped, max_tracking_error_m=max_tracking_error_m)
+                         dropped=dropped, max_tracking_error_m=max_tracking_error_m,
+                         final_coordination_error_s=final_coordination_error_s)
     if like is not None:
         problems += [f"vs {like}: {p}" for p in compare(summary, read_summary(like))]
     return summary, problems

@@ -1,0 +1,67 @@
+"""Safe when a process fails: the fault scenarios of pacekeeper.deploy.scenarios as real processes
+(router, ground station, obstacle, MAVLink vehicles, agents) on loopback, judged on the vehicles'
+true states: every record complete, no separation and no obstacle distance below d_safe.
+
+One seed per scenario here (each run is a whole mission in real time); bench/fault_scenarios.py
+runs every scenario over three seeds for the README's table."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+
+from coordination.mission import mission_from_dict
+from pacekeeper.deploy.launcher import Launch
+from pacekeeper.deploy.scenarios import SCENARIOS
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.mavlink, pytest.mark.slow]
+
+SPEEDUP = 6.0
+
+
+def judged_on_the_truth(s: dict) -> None:
+    assert s["record"]["complete"], s["record"]
+    assert set(s["record"]["truth"].values()) == {"vehicle"}  # the vehicles' own records, not the agents'
+    assert s["failed_processes"] == []
+    d_safe = s["d_safe_m"]
+    assert min(s["min_obstacle_distance_m"].values()) >= d_safe, s["min_obstacle_distance_m"]
+    assert s["min_separation_m"] >= d_safe, (s["min_separation_m"], s["min_separation_pair"])
+    assert s["collision_free"]
+
+
+@pytest.mark.timeout(200)
+@pytest.mark.parametrize("scenario", SCENARIOS, ids=[sc.name for sc in SCENARIOS])
+def test_the_fleet_keeps_d_safe_through_the_fault(tmp_path, mission_72_data, scenario):
+    seed = 1 + [sc.name for sc in SCENARIOS].index(scenario.name)
+    mission = scenario.mission(mission_72_data, seed)
+    s = Launch(mission, tmp_path / "run", speedup=SPEEDUP, faults=scenario.process_faults(mission)).run()
+    judged_on_the_truth(s)
+    events = [(e["event"], e["who"]) for e in s["fleet_events"]]
+    if scenario.name.startswith("kill-") and "for-good" not in scenario.name:
+        who = scenario.name.removeprefix("kill-")
+        assert ("left", who) in events and events.count(("joined", who)) >= 2  # down, and back
+    if scenario.name.startswith("stop-gs"):
+        assert ("stopped", "ground_station") in events
+
+
+@pytest.mark.timeout(300)
+def test_only_the_safe_state_keeps_d_safe_behind_a_parked_vehicle(tmp_path, mission_72_data):
+    """robot2's agent dies for good at 20 s and its rover parks on the circle the others fly:
+    no pace can stop them (eq. 5), so without the safe state someone drives into it; with it,
+    the vehicle closing in holds (an event, counted in the summary) and the fleet resumes."""
+    faults = ["kill:robot2@20"]
+    with_it = mission_from_dict(copy.deepcopy(mission_72_data))
+    from pacekeeper.deploy.launcher import ProcessFault
+
+    s = Launch(with_it, tmp_path / "with", speedup=SPEEDUP, faults=[ProcessFault.parse(f, with_it) for f in faults]).run()
+    judged_on_the_truth(s)
+    assert s["safe_state"]["engagements"] >= 1
+    kinds = [e["event"] for e in s["fleet_events"]]
+    assert "hold" in kinds and "release" in kinds  # it engaged, and the fleet went on
+    off = copy.deepcopy(mission_72_data)
+    off["safety"] = {"policy": "none"}
+    without = mission_from_dict(off)
+    w = Launch(without, tmp_path / "without", speedup=SPEEDUP, faults=[ProcessFault.parse(f, without) for f in faults]).run()
+    assert w["record"]["complete"] and w["safe_state"]["engagements"] == 0
+    assert not w["collision_free"] and w["min_separation_m"] < w["d_safe_m"]
