@@ -2,7 +2,7 @@
 (router, ground station, obstacle, MAVLink vehicles, agents) on loopback, judged on the vehicles'
 true states: every record complete, no separation and no obstacle distance below d_safe.
 
-One seed per scenario here (each run is a whole mission in real time); bench/fault_scenarios.py
+One seed per scenario here (each run is a whole mission in real time, 80 s at speed-up 4); bench/fault_scenarios.py
 runs every scenario over three seeds for the README's table."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pacekeeper.deploy.scenarios import SCENARIOS
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.mavlink, pytest.mark.slow]
 
-SPEEDUP = 6.0
+SPEEDUP = 4.0  # as the README and the benchmark; at 6 a loaded 2-core machine stalled the vehicles past the truth gap
 
 
 def judged_on_the_truth(s: dict) -> None:
@@ -41,27 +41,30 @@ def test_the_fleet_keeps_d_safe_through_the_fault(tmp_path, mission_72_data, sce
     if scenario.name.startswith("kill-") and "for-good" not in scenario.name:
         who = scenario.name.removeprefix("kill-")
         assert ("left", who) in events and events.count(("joined", who)) >= 2  # down, and back
+        # the conflict clears once it is back: every vehicle that held was released, the fleet resumed
+        for held in {w for kind, w in events if kind == "hold"}:
+            assert events.count(("release", held)) == events.count(("hold", held)), (held, events)
     if scenario.name.startswith("stop-gs"):
         assert ("stopped", "ground_station") in events
 
 
 @pytest.mark.timeout(300)
 def test_only_the_safe_state_keeps_d_safe_behind_a_parked_vehicle(tmp_path, mission_72_data):
-    """robot2's agent dies for good at 20 s and its rover parks on the circle the others fly:
-    no pace can stop them (eq. 5), so without the safe state someone drives into it; with it,
-    the vehicle closing in holds (an event, counted in the summary) and the fleet resumes."""
-    faults = ["kill:robot2@20"]
-    with_it = mission_from_dict(copy.deepcopy(mission_72_data))
+    """robot2's agent dies for good at 20 s and its rover parks on the circle the others fly: no
+    pace can stop them (eq. 5), so without the safe state someone drives into it; with it, the
+    vehicle closing in holds (an event, counted in the summary). That the fleet resumes once the
+    conflict clears is shown by the kill-and-restart scenarios above."""
     from pacekeeper.deploy.launcher import ProcessFault
 
-    s = Launch(with_it, tmp_path / "with", speedup=SPEEDUP, faults=[ProcessFault.parse(f, with_it) for f in faults]).run()
+    runs = {}
+    for policy in ("hold", "none"):
+        data = copy.deepcopy(mission_72_data)
+        data["safety"] = {"policy": policy}
+        m = mission_from_dict(data)
+        runs[policy] = Launch(m, tmp_path / policy, speedup=SPEEDUP, faults=[ProcessFault.parse("kill:robot2@20", m)]).run()
+    s, w = runs["hold"], runs["none"]
     judged_on_the_truth(s)
     assert s["safe_state"]["engagements"] >= 1
-    kinds = [e["event"] for e in s["fleet_events"]]
-    assert "hold" in kinds and "release" in kinds  # it engaged, and the fleet went on
-    off = copy.deepcopy(mission_72_data)
-    off["safety"] = {"policy": "none"}
-    without = mission_from_dict(off)
-    w = Launch(without, tmp_path / "without", speedup=SPEEDUP, faults=[ProcessFault.parse(f, without) for f in faults]).run()
+    assert "hold" in [e["event"] for e in s["fleet_events"]]
     assert w["record"]["complete"] and w["safe_state"]["engagements"] == 0
     assert not w["collision_free"] and w["min_separation_m"] < w["d_safe_m"]
