@@ -121,15 +121,14 @@ def agent_incarnations(parts: Path) -> dict[str, list[int]]:
     return out
 
 
-def clear_run_dir(run_dir: Path, mission_yaml: str, *, keep_since_unix_s: float | None = None) -> Path:
-    """A run directory for a new run: ``parts/`` emptied of an earlier run's records, the
-    resolved mission written beside it. Returns the mission file's path. ``keep_since_unix_s``:
-    keep records created since then (containers start in any order, and a vehicle may already be
-    recording this run's truth when the ground station clears the last run's)."""
+def clear_run_dir(run_dir: Path, mission_yaml: str, *, keep: tuple[str, ...] = ()) -> Path:
+    """A run directory for a new run: ``parts/`` emptied of an earlier run's records (but files
+    matching a ``keep`` pattern), the resolved mission written beside it. Returns the mission
+    file's path."""
     parts = Path(run_dir) / "parts"
     parts.mkdir(parents=True, exist_ok=True)
     for old in parts.glob("*"):
-        if keep_since_unix_s is not None and old.stat().st_mtime >= keep_since_unix_s:
+        if any(old.match(pattern) for pattern in keep):
             continue
         old.unlink()
     path = Path(run_dir) / "mission.yaml"

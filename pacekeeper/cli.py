@@ -18,9 +18,6 @@ from pacekeeper.deploy.launcher import LaunchError
 from pacekeeper.report.verify import VerifyError
 from pacekeeper.deploy.containers import ContainerError
 
-# A compose ground station clears the last run's records but keeps what was written since shortly
-# before it started: containers start in any order, and a vehicle may already record this run.
-PROCESS_STARTED_UNIX_S = time.time() - 30.0
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
 
 
@@ -181,7 +178,7 @@ def cmd_ground_station(args) -> int:
     if args.merge:
         if run_dir is None:
             raise MissionError("--merge", "--run-dir", "merging needs a run directory")
-        open_run_dir(run_dir, mission, started_unix_s=PROCESS_STARTED_UNIX_S)
+        open_run_dir(run_dir, mission)
     avoidance = False if args.no_avoidance else None
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         gs = GroundStation(mission, transport, _keys(args, mission), clock, run_dir, avoidance=avoidance,

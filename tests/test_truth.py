@@ -27,21 +27,27 @@ def write_truth(parts, vid, mono_s, xyz):
             w.writerow((f"{t:.6f}", p[0], p[1], p[2], 0, 0, 0, 1, "GUIDED"))
 
 
-def test_truth_is_interpolated_onto_the_ticks_and_gaps_are_missing(tmp_path):
+def test_truth_is_interpolated_onto_the_ticks_with_its_uncertainty_and_long_gaps_are_missing(tmp_path):
     parts = tmp_path / "parts"
     # a vehicle moving at 0.1 m/s along x, sampled every 0.01 s real (0.04 mission s) from
-    # mission time -1 to 10, with a 1.2 s mission-time hole from 4.0 to 5.2
-    t_mission = np.arange(-1.0, 10.0 + 1e-9, 0.04)
-    t_mission = t_mission[(t_mission < 4.0) | (t_mission > 5.2)]
+    # mission time -1 to 20, with a 1.2 s hole from 4.0 to 5.2 and a 6 s hole from 10 to 16
+    t_mission = np.arange(-1.0, 20.0 + 1e-9, 0.04)
+    t_mission = t_mission[((t_mission < 4.0) | (t_mission > 5.2)) & ((t_mission < 10.0) | (t_mission > 16.0))]
     mono = EPOCH["epoch_monotonic_s"] + t_mission / EPOCH["speedup"]
     write_truth(parts, "a", mono, [(0.1 * t, 0.0, 0.0) for t in t_mission])
-    grid = np.arange(0, 501) * 0.02
-    pos = truth_on_grid(parts, "a", EPOCH, grid)
+    grid = np.arange(0, 1001) * 0.02
+    pos, unc = truth_on_grid(parts, "a", EPOCH, grid, max_speed_mps=0.3)
     ok = np.all(np.isfinite(pos), axis=1)
     np.testing.assert_allclose(pos[ok, 0], 0.1 * grid[ok], atol=1e-9)  # linear motion: exact
-    hole = (grid > 4.0 - 0.04) & (grid < 5.2 + 0.04)
-    assert not ok[(grid > 4.0) & (grid < 5.2)].any() and ok[~hole].all()
-    assert worst_truth_gap_s(parts, "a", EPOCH, 10.0) > TRUTH_MAX_GAP_S
+    assert not ok[(grid > 10.0) & (grid < 16.0)].any() and ok[(grid < 9.9) | (grid > 16.1)].all()
+    # in the short hole the vehicle is known only to within 0.3 m/s times the time to the nearer
+    # sample: 0.3 * 0.6 = 0.18 m at its middle
+    mid = np.argmin(np.abs(grid - 4.6))
+    before, after = t_mission[t_mission < grid[mid]].max(), t_mission[t_mission > grid[mid]].min()
+    assert after - before > 1.1
+    assert unc[mid] == pytest.approx(0.3 * min(grid[mid] - before, after - grid[mid]), abs=1e-6)
+    assert unc[np.argmin(np.abs(grid - 2.0))] <= 0.3 * 0.04
+    assert worst_truth_gap_s(parts, "a", EPOCH, 20.0) > TRUTH_MAX_GAP_S
     assert truth_on_grid(parts, "nobody", EPOCH, grid) is None  # no record: the agent's model is the vehicle
 
 
@@ -49,7 +55,7 @@ def test_truth_that_stops_before_the_end_leaves_the_last_ticks_missing(tmp_path)
     parts = tmp_path / "parts"
     t_mission = np.arange(-0.5, 6.0, 0.04)
     write_truth(parts, "a", EPOCH["epoch_monotonic_s"] + t_mission / 4.0, [(0, 0, 0)] * t_mission.size)
-    pos = truth_on_grid(parts, "a", EPOCH, np.arange(0, 501) * 0.02)
+    pos, _ = truth_on_grid(parts, "a", EPOCH, np.arange(0, 501) * 0.02)
     assert np.isnan(pos[-1]).all() and np.isfinite(pos[0]).all()
 
 

@@ -250,9 +250,10 @@ class ComposeRun:
         return json.loads(summary_path.read_text())
 
 
-def open_run_dir(run_dir: Path, mission: Mission, started_unix_s: float) -> None:
+def open_run_dir(run_dir: Path, mission: Mission) -> None:
     """The ground station owns a run directory it will merge (a compose deployment): clear an
-    earlier run's records, but not what this run's processes (started in any order) have
-    already written since ``started_unix_s``; it writes its epoch note there when the mission
-    starts, for tools outside the fleet (container fault injection) that schedule by mission time."""
-    clear_run_dir(run_dir, dump_mission(mission), keep_since_unix_s=started_unix_s)
+    earlier run's records, but not the vehicles' truth records, which each vehicle starts afresh
+    itself (containers start in any order: a vehicle may already be recording this run); it
+    writes its epoch note there when the mission starts, for tools outside the fleet (container
+    fault injection) that schedule by mission time."""
+    clear_run_dir(run_dir, dump_mission(mission), keep=("vehicle-*.csv",))

@@ -36,11 +36,13 @@ def _f(x: str) -> float:
     return float(x) if x not in ("", None) else math.nan
 
 
-# Mission seconds between two of a vehicle's truth samples beyond which the ticks between them
-# count as missing. The vehicle steps at 100 Hz real (0.04 mission s at a speed-up of 4); a loaded
-# machine stalls it for a few hundred ms now and then, and a robot at 0.3 m/s is then within
-# 0.3 * gap / 2 of the interpolation (0.15 m at the limit), which the summary states per vehicle.
-TRUTH_MAX_GAP_S = 1.0
+# Between two of a vehicle's truth samples its position is interpolated, and it can be off the
+# interpolation by at most its top speed times the time to the nearer sample: distances are
+# judged on that lower bound, so a stalled vehicle process (a few hundred ms on a loaded
+# machine, 0.6 s seen while docker killed a container) makes a verdict more cautious, never
+# less. Beyond this many mission seconds between samples, the ticks between count as missing.
+TRUTH_MAX_GAP_S = 5.0
+DEFAULT_MAX_SPEED_MPS = 2.0  # for a vehicle model without a speed limit (the MAVLink vehicle's default)
 
 
 def read_epoch_note(parts: Path) -> dict | None:
@@ -50,24 +52,26 @@ def read_epoch_note(parts: Path) -> dict | None:
         return None
 
 
-def truth_on_grid(parts: Path, vid: str, epoch: dict, t_grid_s: np.ndarray) -> np.ndarray | None:
+def truth_on_grid(parts: Path, vid: str, epoch: dict, t_grid_s: np.ndarray,
+                  max_speed_mps: float = DEFAULT_MAX_SPEED_MPS) -> tuple[np.ndarray, np.ndarray] | None:
     """A vehicle's own truth record (``vehicle-<id>.csv``, monotonic stamps) on the mission's
-    tick grid, linearly interpolated; NaN rows where it does not cover a tick (before its first
-    sample, after its last, or inside a gap longer than ``TRUTH_MAX_GAP_S``). None if the vehicle
-    kept no truth record (a run without MAVLink vehicles: the agent's model is the vehicle)."""
+    tick grid: ``(pos, uncertainty_m)``, linearly interpolated, with how far the vehicle can be
+    from the interpolation (its top speed times the time to the nearer sample); NaN rows where
+    it does not cover a tick (before its first sample, after its last, or inside a gap longer
+    than ``TRUTH_MAX_GAP_S``). None if the vehicle kept no truth record (a run without MAVLink
+    vehicles: the agent's model is the vehicle)."""
     path = Path(parts) / f"vehicle-{vid}.csv"
     if not path.exists():
         return None
     rows = _read_csv(path)
     out = np.full((t_grid_s.size, 3), np.nan)
-    if not rows:
-        return out
+    unc = np.full(t_grid_s.size, np.nan)
+    if len(rows) < 2:
+        return out, unc
     t = (np.array([float(r["mono_s"]) for r in rows]) - epoch["epoch_monotonic_s"]) * epoch["speedup"]
     xyz = np.array([[_f(r["x_m"]), _f(r["y_m"]), _f(r["z_m"])] for r in rows])
     order = np.argsort(t, kind="stable")
     t, xyz = t[order], xyz[order]
-    if t.size < 2:
-        return out
     lo = np.clip(np.searchsorted(t, t_grid_s, side="right") - 1, 0, t.size - 2)
     hi = lo + 1
     gap = t[hi] - t[lo]
@@ -75,7 +79,8 @@ def truth_on_grid(parts: Path, vid: str, epoch: dict, t_grid_s: np.ndarray) -> n
     w = np.clip((t_grid_s - t[lo]) / np.where(gap > 0, gap, 1.0), 0.0, 1.0)
     interp = xyz[lo] + w[:, None] * (xyz[hi] - xyz[lo])
     out[ok] = interp[ok]
-    return out
+    unc[ok] = (max_speed_mps * np.minimum(t_grid_s - t[lo], t[hi] - t_grid_s).clip(min=0.0))[ok]
+    return out, unc
 
 
 def worst_truth_gap_s(parts: Path, vid: str, epoch: dict, end_s: float) -> float | None:
@@ -156,12 +161,15 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     # The truth is the vehicles' real state, whatever their agents do or say: every vehicle that
     # kept its own record is judged on it; the agents' rows are only what they believed.
     truth_source, truth_gap = {}, {}
+    uncertainty = np.zeros(shape)  # how far each vehicle can be from its recorded position [m]
     epoch = read_epoch_note(parts)
     for i in real:
         vid = ids[i]
-        truth = truth_on_grid(parts, vid, epoch, t_grid) if epoch is not None else None
+        vmax = mission.vehicle(vid).model.max_speed_mps
+        truth = truth_on_grid(parts, vid, epoch, t_grid, vmax if math.isfinite(vmax) else DEFAULT_MAX_SPEED_MPS) \
+            if epoch is not None else None
         if truth is not None:
-            pos[:, i] = truth
+            pos[:, i], uncertainty[:, i] = truth
             truth_source[vid] = "vehicle"
             truth_gap[vid] = worst_truth_gap_s(parts, vid, epoch, mission.duration_s)
         else:
@@ -171,7 +179,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         missing_ticks["obstacle"] = int(np.count_nonzero(~np.all(np.isfinite(ob_pos), axis=1)))
     missing_ticks = {who: c for who, c in missing_ticks.items() if c}
     tracking = _tracking_error(mission, gamma, pos, target, real)
-    ob_dist = np.linalg.norm(pos - ob_pos[:, None, :], axis=2)
+    ob_dist = np.linalg.norm(pos - ob_pos[:, None, :], axis=2) - uncertainty  # the closest it can have been
     ob_dist[:, virtual] = np.nan
     t = np.arange(K) * dt
     b = mission.bounds
@@ -190,7 +198,8 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     min_sep, pair = math.inf, None
     for a in range(len(real)):
         for c in range(a + 1, len(real)):
-            d = np.linalg.norm(pos[:, real[a]] - pos[:, real[c]], axis=1)
+            d = (np.linalg.norm(pos[:, real[a]] - pos[:, real[c]], axis=1)
+                 - uncertainty[:, real[a]] - uncertainty[:, real[c]])
             if np.any(np.isfinite(d)) and np.nanmin(d) < min_sep:
                 min_sep, pair = float(np.nanmin(d)), [ids[real[a]], ids[real[c]]]
     final_row = np.flatnonzero(np.isfinite(spread))
