@@ -95,14 +95,14 @@ class Inbox:
         self._subs += [transport.subscribe(keys.proxy(nb), self._state_handler(nb, proxy=True)) for nb in neighbours]
         self.proxied_ticks = 0  # ticks on which a proxy stood in for a neighbour
         if pace:
-            self._subs.append(transport.subscribe(keys.pace, self._on_pace))
+            self._subs.append(transport.subscribe(keys.pace, self._gs_handler(self.pace_channel, keys.pace, decode_pace)))
         # Further ground-station messages this receiver reads (name -> (key, decoder)): the same
         # checks, seq rule and fault model of the ground station -> receiver link as the pace,
         # so a partition that cuts the pace cuts them too.
         self.gs_channels = {}
         for name, (key, decode) in (from_ground_station or {}).items():
             self.gs_channels[name] = _Channel(GROUND_STATION, receiver, faults, seed)
-            self._subs.append(transport.subscribe(key, self._gs_handler(name, key, decode)))
+            self._subs.append(transport.subscribe(key, self._gs_handler(self.gs_channels[name], key, decode)))
 
     def close(self) -> None:
         for s in self._subs:
@@ -122,41 +122,19 @@ class Inbox:
             log.warning("%s: dropped a message from %s: %s %s", self.receiver, ch.src, reason, detail)
 
     def _state_handler(self, nb: str, *, proxy: bool = False):
-        expected_key = self.keys.proxy(nb) if proxy else self.keys.state(nb)
+        """Neighbour ``nb``'s state on its own key, or the ground station's proxy of it."""
+        return self._handler(self.proxies[nb] if proxy else self.channels[nb],
+                             self.keys.proxy(nb) if proxy else self.keys.state(nb), decode_state, sender=nb)
+
+    def _gs_handler(self, ch: _Channel, expected_key: str, decode):
+        """One of the ground station's messages (the pace, the safe state, the obstacle estimate)."""
+        return self._handler(ch, expected_key, decode)
+
+    def _handler(self, ch: _Channel, expected_key: str, decode, sender: str | None = None):
+        """Exact key, decodes, names the sender its key names (states), newer seq: or it is dropped."""
 
         def handler(key: str, payload: bytes) -> None:
             with self._lock:
-                ch = self.proxies[nb] if proxy else self.channels[nb]
-                ch.counters.received += 1
-                if key != expected_key:
-                    return self._reject(ch, "wrong_key", key)
-                try:
-                    msg = decode_state(payload)
-                except WireError as exc:
-                    return self._reject(ch, exc.reason, str(exc))
-                if msg.id != nb:
-                    reason = "not_neighbour" if msg.id in self.known else "unknown_sender"
-                    return self._reject(ch, reason, f"id {msg.id!r} on {nb}'s key")
-                self._accept(ch, msg)
-
-        return handler
-
-    def _on_pace(self, key: str, payload: bytes) -> None:
-        with self._lock:
-            ch = self.pace_channel
-            ch.counters.received += 1
-            if key != self.keys.pace:
-                return self._reject(ch, "wrong_key", key)
-            try:
-                msg = decode_pace(payload)
-            except WireError as exc:
-                return self._reject(ch, exc.reason, str(exc))
-            self._accept(ch, msg)
-
-    def _gs_handler(self, name: str, expected_key: str, decode):
-        def handler(key: str, payload: bytes) -> None:
-            with self._lock:
-                ch = self.gs_channels[name]
                 ch.counters.received += 1
                 if key != expected_key:
                     return self._reject(ch, "wrong_key", key)
@@ -164,6 +142,9 @@ class Inbox:
                     msg = decode(payload)
                 except WireError as exc:
                     return self._reject(ch, exc.reason, str(exc))
+                if sender is not None and msg.id != sender:
+                    reason = "not_neighbour" if msg.id in self.known else "unknown_sender"
+                    return self._reject(ch, reason, f"id {msg.id!r} on {sender}'s key")
                 self._accept(ch, msg)
 
         return handler
