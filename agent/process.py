@@ -13,7 +13,7 @@ from fleetlink.inbox import Inbox, LatestValue
 from fleetlink.transport import Transport
 from coordination.agent_core import AgentCore, step_agents
 from coordination.conflicts import conflicts_for
-from coordination.safety import flying_on_and_standing_m, obstacle_s_bounds
+from coordination.safety import hold_without_ground_station, obstacle_s_bounds
 from fleetlink.runtime import (AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_incarnations,
                                agent_record_path, first_tick, record_row, wait_for)
 from fleetlink.wire import Keys, StateMsg, decode_epoch, decode_obstacle, decode_safe, encode_map, encode_state
@@ -151,14 +151,12 @@ class AgentHost:
                 rate = max(float(core.state.gamma_dot[0]), m.bounds.gamma_dot_low)  # held: as it would resume
                 was = self._gs_loss_hold.get(vid, False)
                 clearance = m.d_safe_m + m.safety.margin_m * (2.0 if was else 1.0)  # no chatter at the edge
-                d_on, d_here = flying_on_and_standing_m(core.spec.trajectory, float(core.state.gamma[0]), rate,
-                                                        ob.trajectory, reach, look_ahead_s=GS_LOSS_LOOK_AHEAD_S)
-                verdict = d_on < clearance and d_here >= clearance
+                verdict, d_here, why = hold_without_ground_station(
+                    core.spec.trajectory, float(core.state.gamma[0]), rate, ob.trajectory, reach,
+                    clearance_m=clearance, look_ahead_s=GS_LOSS_LOOK_AHEAD_S)
                 self._standing_clear[vid] = d_here >= m.d_safe_m + m.safety.margin_m
                 if verdict != was:
-                    log.warning("%s: ground station lost at t=%.2f s: %s (flying on %.2f m, standing %.2f m from "
-                                "wherever the obstacle can be)", vid, t_s, "holding" if verdict else "flying on",
-                                d_on, d_here)
+                    log.warning("%s: ground station lost at t=%.2f s: %s", vid, t_s, why)
                 self._gs_loss_hold[vid] = verdict
         if self._gs_loss_hold.get(vid, False):
             return True

@@ -82,14 +82,14 @@ def test_without_the_ground_station_a_vehicle_holds_only_if_flying_on_could_meet
         return lambda tau: obstacle_s_bounds(s0, p0, tau, 0.05, 1.2)
 
     # both arrive at (5, 0) at t = 5: flying on meets it, standing at x = 0 is clear: hold
-    hold, why = hold_without_ground_station(mine, 0.0, 1.0, ob, reach_from(0.0, 1.0), clearance_m=0.5, look_ahead_s=10.0)
+    hold, _, why = hold_without_ground_station(mine, 0.0, 1.0, ob, reach_from(0.0, 1.0), clearance_m=0.5, look_ahead_s=10.0)
     assert hold and "holding" in why
     # the obstacle is already past the crossing (s = 8, moving away): fly on
-    hold, _ = hold_without_ground_station(mine, 0.0, 1.0, ob, reach_from(8.0, 1.0), clearance_m=0.5, look_ahead_s=10.0)
+    hold, _, _ = hold_without_ground_station(mine, 0.0, 1.0, ob, reach_from(8.0, 1.0), clearance_m=0.5, look_ahead_s=10.0)
     assert not hold
     # the vehicle is in the crossing itself: stopping there is worse, go on through
-    hold, why = hold_without_ground_station(mine, 5.0, 1.0, ob, reach_from(4.8, 1.0), clearance_m=0.5, look_ahead_s=10.0)
-    assert not hold and "going on through" in why
+    hold, standing, why = hold_without_ground_station(mine, 5.0, 1.0, ob, reach_from(4.8, 1.0), clearance_m=0.5, look_ahead_s=10.0)
+    assert not hold and "going on through" in why and standing < 0.5
     # the obstacle's reach grows as a t^2 / 2 and stays within [0, pace_max]
     low, high = obstacle_s_bounds(0.0, 1.0, 4.0, 0.05, 1.2)
     assert low == pytest.approx(4.0 - 0.5 * 0.05 * 16) and high == pytest.approx(4.0 + 0.5 * 0.05 * 16)

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from pacekeeper.report.merge import TRUTH_MAX_GAP_S, truth_on_grid, worst_truth_gap_s
+from pacekeeper.report.merge import TRUTH_MAX_GAP_S, read_truth, truth_on_grid, worst_truth_gap_s
 from pacekeeper.report.verify import (EXIT_FAILED_PROCESS, EXIT_INCOMPLETE, EXIT_OK, EXIT_UNSAFE, check_run,
                                       verdict)
 
@@ -36,7 +36,7 @@ def test_truth_is_interpolated_onto_the_ticks_with_its_uncertainty_and_long_gaps
     mono = EPOCH["epoch_monotonic_s"] + t_mission / EPOCH["speedup"]
     write_truth(parts, "a", mono, [(0.1 * t, 0.0, 0.0) for t in t_mission])
     grid = np.arange(0, 1001) * 0.02
-    pos, unc = truth_on_grid(parts, "a", EPOCH, grid, max_speed_mps=0.3)
+    pos, unc = truth_on_grid(read_truth(parts, "a", EPOCH), grid, max_speed_mps=0.3)
     ok = np.all(np.isfinite(pos), axis=1)
     np.testing.assert_allclose(pos[ok, 0], 0.1 * grid[ok], atol=1e-9)  # linear motion: exact
     assert not ok[(grid > 10.0) & (grid < 16.0)].any() and ok[(grid < 9.9) | (grid > 16.1)].all()
@@ -47,15 +47,15 @@ def test_truth_is_interpolated_onto_the_ticks_with_its_uncertainty_and_long_gaps
     assert after - before > 1.1
     assert unc[mid] == pytest.approx(0.3 * min(grid[mid] - before, after - grid[mid]), abs=1e-6)
     assert unc[np.argmin(np.abs(grid - 2.0))] <= 0.3 * 0.04
-    assert worst_truth_gap_s(parts, "a", EPOCH, 20.0) > TRUTH_MAX_GAP_S
-    assert truth_on_grid(parts, "nobody", EPOCH, grid) is None  # no record: the agent's model is the vehicle
+    assert worst_truth_gap_s(read_truth(parts, "a", EPOCH)[0], 20.0) > TRUTH_MAX_GAP_S
+    assert read_truth(parts, "nobody", EPOCH) is None  # no record: the agent's model is the vehicle
 
 
 def test_truth_that_stops_before_the_end_leaves_the_last_ticks_missing(tmp_path):
     parts = tmp_path / "parts"
     t_mission = np.arange(-0.5, 6.0, 0.04)
     write_truth(parts, "a", EPOCH["epoch_monotonic_s"] + t_mission / 4.0, [(0, 0, 0)] * t_mission.size)
-    pos, _ = truth_on_grid(parts, "a", EPOCH, np.arange(0, 501) * 0.02)
+    pos, _ = truth_on_grid(read_truth(parts, "a", EPOCH), np.arange(0, 501) * 0.02)
     assert np.isnan(pos[-1]).all() and np.isfinite(pos[0]).all()
 
 

@@ -209,11 +209,10 @@ class Launch:
             for a in agents:
                 a.start()
                 children.append(a)
-            by_id = {vid: a for a in agents for vid in a.argv[a.argv.index("--id") + 1].split(",")}
-            if mission.obstacle is not None:
-                by_id[mission.obstacle.id] = obstacle
-            epoch = self._wait_for_start(out, children, gs, by_id)
-            self._supervise(children, agents, epoch)
+            by_id = {vid: a for a in agents for vid in a.argv[a.argv.index("--id") + 1].split(",")}  # the agents
+            epoch = self._wait_for_start(out, children, gs,
+                                         {**by_id, **({mission.obstacle.id: obstacle} if mission.obstacle else {})})
+            self._supervise(children, by_id, epoch)
         except KeyboardInterrupt:
             for c in children:
                 c.signal(signal.SIGINT)
@@ -257,9 +256,8 @@ class Launch:
                                   f"{_last_line(gs.log_path)}")
             time.sleep(0.05)
 
-    def _supervise(self, children: list, agents: list, epoch: float) -> None:
+    def _supervise(self, children: list, by_vehicle: dict, epoch: float) -> None:
         mission = self.mission
-        by_vehicle = {vid: a for a in agents for vid in a.argv[a.argv.index("--id") + 1].split(",")}
         pending = sorted((f for f in self.faults if f.action in ("kill", "pause")), key=lambda f: f.at_s)
         restarts: list = []
         end_real = epoch + mission.duration_s / self.speedup

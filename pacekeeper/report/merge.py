@@ -52,26 +52,31 @@ def read_epoch_note(parts: Path) -> dict | None:
         return None
 
 
-def truth_on_grid(parts: Path, vid: str, epoch: dict, t_grid_s: np.ndarray,
-                  max_speed_mps: float = DEFAULT_MAX_SPEED_MPS) -> tuple[np.ndarray, np.ndarray] | None:
-    """A vehicle's own truth record (``vehicle-<id>.csv``, monotonic stamps) on the mission's
-    tick grid: ``(pos, uncertainty_m)``, linearly interpolated, with how far the vehicle can be
-    from the interpolation (its top speed times the time to the nearer sample); NaN rows where
-    it does not cover a tick (before its first sample, after its last, or inside a gap longer
-    than ``TRUTH_MAX_GAP_S``). None if the vehicle kept no truth record (a run without MAVLink
-    vehicles: the agent's model is the vehicle)."""
+def read_truth(parts: Path, vid: str, epoch: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """A vehicle's own truth record (``vehicle-<id>.csv``, monotonic stamps) as ``(t, pos)`` in
+    mission time, sorted; None if the vehicle kept none (a run without MAVLink vehicles: the
+    agent's model is the vehicle)."""
     path = Path(parts) / f"vehicle-{vid}.csv"
     if not path.exists():
         return None
     rows = _read_csv(path)
+    t = (np.array([float(r["mono_s"]) for r in rows]) - epoch["epoch_monotonic_s"]) * epoch["speedup"]
+    xyz = np.array([[_f(r["x_m"]), _f(r["y_m"]), _f(r["z_m"])] for r in rows]).reshape(-1, 3)
+    order = np.argsort(t, kind="stable")
+    return t[order], xyz[order]
+
+
+def truth_on_grid(truth: tuple[np.ndarray, np.ndarray], t_grid_s: np.ndarray,
+                  max_speed_mps: float = DEFAULT_MAX_SPEED_MPS) -> tuple[np.ndarray, np.ndarray]:
+    """A truth record (``read_truth``) on the mission's tick grid: ``(pos, uncertainty_m)``,
+    linearly interpolated, with how far the vehicle can be from the interpolation (its top speed
+    times the time to the nearer sample); NaN rows where it does not cover a tick (before its
+    first sample, after its last, or inside a gap longer than ``TRUTH_MAX_GAP_S``)."""
+    t, xyz = truth
     out = np.full((t_grid_s.size, 3), np.nan)
     unc = np.full(t_grid_s.size, np.nan)
-    if len(rows) < 2:
+    if t.size < 2:
         return out, unc
-    t = (np.array([float(r["mono_s"]) for r in rows]) - epoch["epoch_monotonic_s"]) * epoch["speedup"]
-    xyz = np.array([[_f(r["x_m"]), _f(r["y_m"]), _f(r["z_m"])] for r in rows])
-    order = np.argsort(t, kind="stable")
-    t, xyz = t[order], xyz[order]
     lo = np.clip(np.searchsorted(t, t_grid_s, side="right") - 1, 0, t.size - 2)
     hi = lo + 1
     gap = t[hi] - t[lo]
@@ -83,12 +88,8 @@ def truth_on_grid(parts: Path, vid: str, epoch: dict, t_grid_s: np.ndarray,
     return out, unc
 
 
-def worst_truth_gap_s(parts: Path, vid: str, epoch: dict, end_s: float) -> float | None:
-    """The longest stretch of mission time [0, end] between two of a vehicle's truth samples."""
-    path = Path(parts) / f"vehicle-{vid}.csv"
-    if not path.exists():
-        return None
-    t = np.sort((np.array([float(r["mono_s"]) for r in _read_csv(path)]) - epoch["epoch_monotonic_s"]) * epoch["speedup"])
+def worst_truth_gap_s(t: np.ndarray, end_s: float) -> float:
+    """The longest stretch of mission time [0, end] between two of a vehicle's (sorted) truth samples."""
     inside = t[(t >= 0.0) & (t <= end_s)]
     if inside.size == 0:
         return end_s
@@ -166,12 +167,12 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     for i in real:
         vid = ids[i]
         vmax = mission.vehicle(vid).model.max_speed_mps
-        truth = truth_on_grid(parts, vid, epoch, t_grid, vmax if math.isfinite(vmax) else DEFAULT_MAX_SPEED_MPS) \
-            if epoch is not None else None
+        truth = read_truth(parts, vid, epoch) if epoch is not None else None
         if truth is not None:
-            pos[:, i], uncertainty[:, i] = truth
+            pos[:, i], uncertainty[:, i] = truth_on_grid(truth, t_grid,
+                                                         vmax if math.isfinite(vmax) else DEFAULT_MAX_SPEED_MPS)
             truth_source[vid] = "vehicle"
-            truth_gap[vid] = worst_truth_gap_s(parts, vid, epoch, mission.duration_s)
+            truth_gap[vid] = worst_truth_gap_s(truth[0], mission.duration_s)
         else:
             truth_source[vid] = "agent"
     missing_ticks = {ids[i]: int(np.count_nonzero(~np.all(np.isfinite(pos[:, i]), axis=1))) for i in real}
