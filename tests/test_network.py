@@ -72,6 +72,10 @@ def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
         "default": {"loss": {"model": "bernoulli", "p": 0.3}, "delay": {"mean_s": 0.1, "jitter_s": 0.02}},
         "partitions": [{"start_s": 20, "end_s": 25, "groups": [["robot2"]]}],
     }
+    # Link faults alone, and how the law recovers from them: the partitioned robot2 may hold as a
+    # protected vehicle cut off from the ground station (tests/test_fault_safety.py covers that;
+    # its ramp out takes 8 s), which would be measured here instead of the law's recovery.
+    data["safety"] = {"policy": "none"}
     mission = mission_from_dict(data)
     net = Launch(mission, tmp_path / "net", speedup=SPEEDUP).run()
     assert net["failed_processes"] == []
