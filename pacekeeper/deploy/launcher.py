@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -88,10 +89,37 @@ def _ready_missing(out: Path) -> list[str]:
         return []
 
 
+_PORTS_GIVEN: set[int] = set()
+
+
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port free for both TCP and UDP, below the kernel's ephemeral range.
+
+    A port the kernel hands out as ephemeral (bind to 0) can be taken again, between our probe and
+    the child's bind, by any socket that connects or sends from an unbound address (our own agents
+    and ground station do that); below the range only an explicit bind can take it."""
+    low, high = 10000, _ephemeral_low() - 1
+    rng = random.SystemRandom()
+    for _ in range(1000):
+        port = rng.randrange(low, high)
+        if port in _PORTS_GIVEN:
+            continue
+        try:
+            for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+                with socket.socket(socket.AF_INET, kind) as s:
+                    s.bind(("127.0.0.1", port))
+        except OSError:
+            continue
+        _PORTS_GIVEN.add(port)
+        return port
+    raise LaunchError("no free loopback port below the ephemeral range")
 
 
 def _port_open(port: int) -> bool:
