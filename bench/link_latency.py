@@ -57,7 +57,7 @@ def drive(send, received: dict, n: int, rate_hz: float, warmup: int) -> np.ndarr
 
 def bench_project(endpoint: str, n: int, rate: float, warmup: int) -> np.ndarray:
     received = {}
-    with ZenohTransport(ZenohOptions(connect=(endpoint,))) as rx, ZenohTransport(ZenohOptions(connect=(endpoint,))) as tx:
+    with ZenohTransport(ZenohOptions(connect=(endpoint,), insecure=True)) as rx, ZenohTransport(ZenohOptions(connect=(endpoint,), insecure=True)) as tx:
         inbox = Inbox.__new__(Inbox)  # the inbox's receive path, without its own subscription
         Inbox.__init__(inbox, rx, KEYS, "b", [], ["a", "b"], FaultSpec(), 0, lambda: 0.0)
         from fleetlink.inbox import _Channel
@@ -80,7 +80,7 @@ def bench_zenoh(endpoint: str, n: int, rate: float, warmup: int) -> np.ndarray:
     import zenoh
 
     received = {}
-    conf = ZenohOptions(connect=(endpoint,)).to_config
+    conf = ZenohOptions(connect=(endpoint,), insecure=True).to_config
     with zenoh.open(conf()) as rx, zenoh.open(conf()) as tx:
         def on(sample):
             data = sample.payload.to_bytes()
@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     warmup = 200
     pooled = {"project_link": [], "bare_zenoh": [], "raw_udp": []}
     per_round = max(1, args.messages // args.rounds)
-    with ZenohTransport(ZenohOptions(listen=(endpoint,), mode="router")):
+    with ZenohTransport(ZenohOptions(listen=(endpoint,), mode="router", insecure=True)):
         # rounds in alternating order, pooled: neither path always gets the warm router
         for r in range(args.rounds):
             order = ["project_link", "bare_zenoh"] if r % 2 == 0 else ["bare_zenoh", "project_link"]

@@ -9,9 +9,12 @@ every state subscriber. ``fleetlink.inbox`` rejects such samples.
 from __future__ import annotations
 
 import json
+import sys
 import threading
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
+
+from .security import INSECURE_WARNING, insecurity, listen_endpoints
 
 Callback = Callable[[str, bytes], None]
 AliveCallback = Callable[[str, bool], None]
@@ -178,6 +181,7 @@ class ZenohOptions:
     multicast_scouting: bool = False  # off unless asked: tests and containers must not scout
     connect_timeout_s: float | None = None  # keep retrying the connect endpoints this long (containers
     # start in any order); None: zenoh's default, which for a client is to fail at once
+    insecure: bool = False  # allow plain TCP and no access control (the user's explicit choice)
 
     def to_config(self):
         import zenoh
@@ -199,6 +203,12 @@ class ZenohOptions:
             conf.insert_json5("connect/timeout_ms", str(int(self.connect_timeout_s * 1000)))
             conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
                                                            "period_increase_factor": 2}))
+        if not self.insecure:
+            why = insecurity(conf)
+            if why:
+                where = f"zenoh config {self.config_file}" if self.config_file else "the zenoh options"
+                raise LinkError(f"refusing {where}: " + "; ".join(why)
+                                + " (give a TLS config, see docs/security.md, or --insecure)")
         return conf
 
 
@@ -209,8 +219,12 @@ class ZenohTransport:
         import zenoh
 
         self._zenoh = zenoh
+        conf = options.to_config()
+        self._listen = listen_endpoints(conf)
+        if options.insecure:  # said on every start, so nobody runs it by accident
+            print(INSECURE_WARNING, file=sys.stderr, flush=True)
         try:
-            self.session = zenoh.open(options.to_config())
+            self.session = zenoh.open(conf)
         except Exception as exc:
             raise LinkError(f"cannot open a zenoh session: {exc}") from None
         self._publishers: dict[str, object] = {}
@@ -224,6 +238,10 @@ class ZenohTransport:
                 pub = self.session.declare_publisher(key)
                 self._publishers[key] = pub
         pub.put(payload)
+
+    def listening(self) -> list[str]:
+        """The endpoints this session was configured to listen on (a router's, say)."""
+        return list(self._listen)
 
     def put(self, key: str, payload: bytes) -> None:
         """A one-off put without a declared publisher (used by tests to inject bad traffic)."""
@@ -285,8 +303,10 @@ def add_zenoh_arguments(parser) -> None:
     parser.add_argument("--mode", choices=("peer", "client", "router"), help="zenoh session mode")
     parser.add_argument("--connect-timeout", type=float, metavar="S",
                         help="keep retrying the connect endpoints for S seconds (default: fail at once)")
+    parser.add_argument("--insecure", action="store_true",
+                        help="allow plain TCP, no client certificates and no access control (says so on start)")
 
 
 def zenoh_options_from_args(args) -> ZenohOptions:
     return ZenohOptions(args.zenoh_config, tuple(args.connect), tuple(args.listen), args.mode,
-                        connect_timeout_s=args.connect_timeout)
+                        connect_timeout_s=args.connect_timeout, insecure=args.insecure)

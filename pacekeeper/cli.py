@@ -109,9 +109,10 @@ def cmd_router(args) -> int:
     from fleetlink.runtime import install_stop_signals
 
     install_stop_signals()
-    opts = ZenohOptions(args.zenoh_config, tuple(args.connect), tuple(args.listen or ["tcp/127.0.0.1:7447"]), "router")
-    with ZenohTransport(opts):
-        print(f"zenoh router listening on {', '.join(opts.listen)}", flush=True)
+    listen = args.listen or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+    opts = ZenohOptions(args.zenoh_config, tuple(args.connect), tuple(listen), "router", insecure=args.insecure)
+    with ZenohTransport(opts) as router:
+        print(f"zenoh router listening on {', '.join(router.listening())}", flush=True)
         try:
             threading.Event().wait()
         except KeyboardInterrupt:
@@ -277,7 +278,8 @@ def cmd_run(args) -> int:
     progress = None if args.quiet else Progress(f"run {mission.name} x{args.speedup:g}")
     summary = Launch(mission, out, speedup=args.speedup, faults=faults, agents_per_process=args.agents_per_process,
                      avoidance=False if args.no_avoidance else None, progress=progress,
-                     mavlink=not getattr(args, "no_mavlink", False)).run()
+                     mavlink=not getattr(args, "no_mavlink", False), insecure=args.insecure,
+                     pki_dir=Path(args.pki) if args.pki else None).run()
     print(format_summary(summary))
     print(f"run directory: {out}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/)")
     return _exit_with_verdict(summary)
@@ -374,6 +376,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_check)
 
+    def security_args(p):
+        p.add_argument("--pki", metavar="DIR",
+                       help="your fleet CA (ca.pem) and one certificate and key per process (NAME.pem, NAME.key); "
+                            "default: a fresh CA per run under RUN_DIR/secrets (docs/security.md)")
+        p.add_argument("--insecure", action="store_true",
+                       help="plain TCP, no certificates, no access control, unsigned MAVLink (says so on every start)")
+
     def process_args(p):
         from fleetlink.transport import add_zenoh_arguments
 
@@ -453,6 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-avoidance", action="store_true")
     p.add_argument("--seed", type=int)
     p.add_argument("--quiet", action="store_true")
+    security_args(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("compose", help="write the docker-compose deployment of a mission")
@@ -489,6 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default: runs/demo)")
     p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
     p.add_argument("--quiet", action="store_true")
+    security_args(p)
     p.set_defaults(func=cmd_demo)
     return parser
 

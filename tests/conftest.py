@@ -52,7 +52,7 @@ def zenoh_endpoint():
     from pacekeeper.deploy.launcher import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = ZenohTransport(ZenohOptions(listen=(endpoint,), mode="router"))
+    router = ZenohTransport(ZenohOptions(listen=(endpoint,), mode="router", insecure=True))
     try:
         yield endpoint
     finally:

@@ -80,7 +80,7 @@ def test_memory_inbox_rejects_bad_traffic():
 @pytest.mark.timeout(60)
 def test_zenoh_inbox_rejects_bad_traffic(zenoh_endpoint):
     mission = three_vehicle_mission()
-    opts = ZenohOptions(connect=(zenoh_endpoint,))
+    opts = ZenohOptions(connect=(zenoh_endpoint,), insecure=True)
     with ZenohTransport(opts) as tb, ZenohTransport(opts) as ta:
         inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 0.0)
         core = AgentCore(mission, "b")
@@ -167,7 +167,8 @@ def test_zenoh_config_file_is_honoured(tmp_path, zenoh_endpoint):
     conf.write_text('{ mode: "client", connect: { endpoints: ["%s"] }, scouting: { multicast: { enabled: false } } }'
                     % zenoh_endpoint)
     got = []
-    with ZenohTransport(ZenohOptions(config_file=str(conf))) as a, ZenohTransport(ZenohOptions(config_file=str(conf))) as b:
+    with ZenohTransport(ZenohOptions(config_file=str(conf), insecure=True)) as a, \
+            ZenohTransport(ZenohOptions(config_file=str(conf), insecure=True)) as b:
         b.subscribe("pk/t/x", lambda key, data: got.append(data))
         alive = []
         b.watch_alive("pk/t/alive/*", lambda key, ok: alive.append(ok))

@@ -112,7 +112,7 @@ def test_a_ground_station_alone_exits_non_zero_naming_the_missing_processes(tmp_
     path = tmp_path / "m.yaml"
     path.write_text(dump_mission(mission))
     res = subprocess.run([sys.executable, "-m", "pacekeeper.cli", "ground-station", "--mission", str(path),
-                          "--connect", zenoh_endpoint, "--ready-timeout", "2", "--run-dir", str(tmp_path)],
+                          "--connect", zenoh_endpoint, "--insecure", "--ready-timeout", "2", "--run-dir", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 3
     assert "the mission did not start: not ready after 2 s: a, b" in res.stderr

@@ -184,7 +184,7 @@ def _lockstep(transport_factory, steps=250):
 def test_memory_and_zenoh_links_give_the_same_result(zenoh_endpoint):
     bus = MemoryBus()
     mem = _lockstep(lambda: MemoryTransport(bus))
-    zen = _lockstep(lambda: ZenohTransport(ZenohOptions(connect=(zenoh_endpoint,))))
+    zen = _lockstep(lambda: ZenohTransport(ZenohOptions(connect=(zenoh_endpoint,), insecure=True)))
     assert np.array_equal(mem, zen)
     # not a trivial run: the leader slowed with the pace and the followers are catching up through chi_I
     assert mem[-1, 0] < 0.98 * 250 * 0.02 and np.ptp(mem[-1]) > 1e-3

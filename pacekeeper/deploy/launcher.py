@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
@@ -26,6 +27,8 @@ from coordination.mission import Mission, MissionError
 from pacekeeper.report.merge import baseline_for, merge_run
 from pacekeeper.missionfile import dump_mission
 from fleetlink.runtime import clear_run_dir
+from fleetlink.security import FleetPki, client_config, fleet_grants, router_acl, router_config, write_config
+from fleetlink.wire import DEFAULT_PREFIX, Keys
 
 GROUND_STATION = "ground_station"
 
@@ -87,6 +90,11 @@ def _ready_missing(out: Path) -> list[str]:
         return list(json.loads((out / "parts" / "ready.json").read_text()).get("missing") or [])
     except (OSError, ValueError):
         return []
+
+
+def identities(pki_dir: Path, names: list[str]) -> dict:
+    """TLS identities for ``names`` from ``pki_dir``: made there (a fresh CA) if it is empty."""
+    return FleetPki(Path(pki_dir)).ensure(names)
 
 
 _PORTS_GIVEN: set[int] = set()
@@ -178,18 +186,43 @@ class Launch:
     progress: Callable[[float], None] | None = None
     ready_timeout_s: float = 120.0  # real seconds for every process to come up before the launch fails
     mavlink: bool = True  # simulated MAVLink vehicles, commanded by the agents over MAVLink 2
+    insecure: bool = False  # plain TCP, no certificates, no access control (said on every start)
+    pki_dir: Path | None = None  # the user's fleet CA and certificates; default: a fresh CA per run
+
+    def _zenoh_args(self, out: Path, port: int, groups: list[list[str]]) -> dict[str, list[str]]:
+        """Each process's Zenoh arguments by certificate name: mutual TLS to the router, which
+        lets each put only its own keys (fleetlink.security); or plain TCP with ``--insecure``."""
+        mission = self.mission
+        agents = {"agent-" + process_name(g): g for g in groups}
+        names = ["router", GROUND_STATION] + (["obstacle"] if mission.obstacle is not None else []) + list(agents)
+        if self.insecure:
+            endpoint = f"tcp/127.0.0.1:{port}"
+            return {n: (["--listen", endpoint] if n == "router" else ["--connect", endpoint]) + ["--insecure"]
+                    for n in names}
+        secrets = out / "secrets"
+        if self.pki_dir is None:  # a fresh CA per run; the last run's certificates go
+            shutil.rmtree(secrets, ignore_errors=True)
+        ids = identities(self.pki_dir or secrets, names)
+        keys = Keys(DEFAULT_PREFIX, mission.name)
+        grants = fleet_grants(keys, agents=agents, virtual=[v.id for v in mission.vehicles if v.virtual],
+                              real=[v.id for v in mission.vehicles if not v.virtual],
+                              obstacle=mission.obstacle.id if mission.obstacle else None)
+        endpoint = f"tls/127.0.0.1:{port}"
+        configs = {"router": router_config(ids["router"], [endpoint], router_acl(keys, grants))}
+        configs.update({n: client_config(ids[n], [endpoint]) for n in names if n != "router"})
+        return {n: ["--zenoh-config", str(write_config(secrets / f"zenoh-{n}.json5", c))] for n, c in configs.items()}
 
     def run(self) -> dict:
         mission, out = self.mission, Path(self.out_dir)
         mission_path = clear_run_dir(out, dump_mission(mission))
         port = free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
         py = [sys.executable, "-m", "pacekeeper.cli"]
-        common = ["--mission", str(mission_path), "--connect", endpoint, "--run-dir", str(out)]
-        logs = out / "logs"
-        router = Child("router", py + ["router", "--listen", endpoint], logs / "router.log")
         agents_ids = [v.id for v in mission.vehicles if not v.virtual]
         groups = [agents_ids[i:i + self.agents_per_process] for i in range(0, len(agents_ids), self.agents_per_process)]
+        zargs = self._zenoh_args(out, port, groups)
+        common = ["--mission", str(mission_path), "--run-dir", str(out)]
+        logs = out / "logs"
+        router = Child("router", py + ["router"] + zargs["router"], logs / "router.log")
         vehicles, vehicle_args, gcs_args = [], {}, []
         if self.mavlink:
             for vid in agents_ids:
@@ -201,6 +234,7 @@ class Launch:
                 vehicle_args[vid] = ["--vehicle", f"{vid}=127.0.0.1:{v_port}"]
                 gcs_args += ["--vehicle-gcs", f"{vid}=127.0.0.1:{gcs}"]
         agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common
+                        + zargs["agent-" + process_name(g)]
                         + [a for vid in g for a in vehicle_args.get(vid, [])],
                         logs / f"agent-{process_name(g)}.log") for g in groups]
         children = [router]
@@ -213,7 +247,7 @@ class Launch:
                 time.sleep(0.05)
             # the ground station starts the mission when every agent and the obstacle are ready
             gs_argv = py + ["ground-station", "--speedup", repr(self.speedup),
-                            "--ready-timeout", repr(self.ready_timeout_s)] + common + gcs_args
+                            "--ready-timeout", repr(self.ready_timeout_s)] + common + zargs[GROUND_STATION] + gcs_args
             traffic_port = free_port() if (self.mavlink and mission.obstacle is not None) else None
             if traffic_port is not None:
                 gs_argv += ["--traffic-port", str(traffic_port)]
@@ -226,7 +260,7 @@ class Launch:
             gs.start()
             children.append(gs)
             if mission.obstacle is not None:
-                obstacle = Child("obstacle", py + ["obstacle"] + common
+                obstacle = Child("obstacle", py + ["obstacle"] + common + zargs["obstacle"]
                                  + (["--traffic", f"127.0.0.1:{traffic_port}"] if traffic_port else []),
                                  logs / "obstacle.log")
                 obstacle.start()
