@@ -51,7 +51,8 @@ class AgentHost:
             vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
                        mission.seed, clock.now_s, pace=self.cores[vid].is_leader, local_senders=hosted,
                        from_ground_station={**extra, **({"obstacle": (keys.obstacle(ob.id), decode_obstacle)}
-                                                        if vid in self.conflicts else {})})
+                                                        if vid in self.conflicts else {})},
+                       dt_s=mission.dt_s)
             for vid in ids
         }
         self._gs_loss_hold: dict[str, bool] = {}

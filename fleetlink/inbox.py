@@ -11,6 +11,7 @@ state the law reads.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import zlib
 from collections import defaultdict
@@ -57,6 +58,17 @@ class _Channel:
         self.last_seq = -1
         self.pending: list = []  # (due mission time, msg)
         self.held = None  # newest delivered message
+        self.bucket = RATE_BURST  # messages this sender may still send now (token bucket)
+        self.bucket_t_s = -math.inf
+
+
+# A sender ticks at the mission rate; a burst of this many, refilled at RATE_FACTOR times that
+# rate, covers a backlog after a stall; beyond it a flood is dropped before it is decoded.
+RATE_BURST = 50.0
+RATE_FACTOR = 4.0
+# A message stamped further ahead of the receiver's own clock than this is refused: a forged far-
+# future seq or time would otherwise lock the real sender out (old_seq) or look fresh for ever.
+AHEAD_S = 1.0
 
 
 class Inbox:
@@ -76,11 +88,14 @@ class Inbox:
         pace: bool = False,
         local_senders: frozenset = frozenset(),
         from_ground_station: dict | None = None,
+        dt_s: float | None = None,
     ):
         """``local_senders``: neighbours hosted by the same process, whose states the host hands
         over with ``deliver`` instead of through a subscription (the same checks and faults
-        apply; it spares zenoh a local subscription, whose cost per put grows with their number)."""
-        self.keys, self.receiver, self.now_s = keys, receiver, now_s
+        apply; it spares zenoh a local subscription, whose cost per put grows with their number).
+        ``dt_s``: the mission's tick, which every sender's ``seq`` counts; with it, a ``seq``
+        ahead of the receiver's own tick is refused and each sender's rate is accounted."""
+        self.keys, self.receiver, self.now_s, self.dt_s = keys, receiver, now_s, dt_s
         self.known = set(known_ids)
         self._lock = threading.Lock()
         self.channels = {nb: _Channel(nb, receiver, faults, seed) for nb in neighbours}
@@ -138,6 +153,8 @@ class Inbox:
                 ch.counters.received += 1
                 if key != expected_key:
                     return self._reject(ch, "wrong_key", key)
+                if self.dt_s is not None and not self._within_rate(ch):
+                    return self._reject(ch, "rate", f"over {RATE_FACTOR:g}x the tick rate")
                 try:
                     msg = decode(payload)
                 except WireError as exc:
@@ -156,7 +173,22 @@ class Inbox:
             self._release(ch, t_s)
             return ch.held
 
+    def _within_rate(self, ch: _Channel) -> bool:
+        now = self.now_s()
+        if math.isfinite(ch.bucket_t_s) and now > ch.bucket_t_s:
+            ch.bucket = min(RATE_BURST, ch.bucket + (now - ch.bucket_t_s) * RATE_FACTOR / self.dt_s)
+        ch.bucket_t_s = now
+        if ch.bucket < 1.0:
+            return False
+        ch.bucket -= 1.0
+        return True
+
     def _accept(self, ch: _Channel, msg) -> None:
+        now = self.now_s()
+        if msg.t_s > now + AHEAD_S:
+            return self._reject(ch, "future", f"t {msg.t_s:.3f} s at {now:.3f} s")
+        if self.dt_s is not None and msg.seq * self.dt_s > now + AHEAD_S + self.dt_s:
+            return self._reject(ch, "seq_ahead", f"seq {msg.seq} at {now:.3f} s")
         if msg.seq <= ch.last_seq:
             return self._reject(ch, "old_seq", f"{msg.seq} <= {ch.last_seq}")
         ch.last_seq = msg.seq

@@ -20,6 +20,9 @@ GAMMA_RANGE_S = (-1e6, 1e6)
 RATE_RANGE = (0.0, 3.0)
 TIME_RANGE_S = (-1e3, 1e7)
 POS_RANGE_M = 1e7
+# The largest payload any message of ours needs (a safe state naming a few hundred vehicles is a
+# few kB); anything bigger is dropped undecoded. The Zenoh transport caps a message at 64 KiB too.
+MAX_PAYLOAD_BYTES = 16 * 1024
 
 
 class WireError(ValueError):
@@ -150,6 +153,8 @@ def encode_map(kind: str, fields: dict) -> bytes:
 
 
 def _unpack(payload: bytes, kind: str) -> dict:
+    if len(payload) > MAX_PAYLOAD_BYTES:  # before msgpack sees it: no time or memory spent on it
+        raise WireError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
         data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types on garbage

@@ -69,7 +69,7 @@ class GroundStation:
         self.virtual = [v.id for v in mission.vehicles if v.virtual]
         self.cores = {vid: AgentCore(mission, vid) for vid in self.virtual}
         self.inboxes = {vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
-                                   mission.seed, clock.now_s) for vid in self.virtual}
+                                   mission.seed, clock.now_s, dt_s=mission.dt_s) for vid in self.virtual}
         remote = [v for v in mission.ids if v not in self.cores]
         self.leader = next(v.id for v in mission.vehicles if v.role == "leader")
         # The leader's state, if it is a remote agent (no fault injection: the ground station is
@@ -78,7 +78,7 @@ class GroundStation:
         # Every remote agent's state (no fault injection: the ground station is an observer here,
         # not a link of the law): the leader's gamma, and where a proxied vehicle was.
         self.watch = Inbox(transport, keys, GROUND_STATION, remote, mission.ids, FaultSpec(), mission.seed,
-                           clock.now_s)
+                           clock.now_s, dt_s=mission.dt_s)
         # The vehicles' own telemetry over MAVLink (their GCS endpoints): the truth for proxies
         # and for the safe state.
         keys_hex = {v["id"]: (v.get("mavlink") or {}).get("signing_key_hex") for v in mission.resolved["vehicles"]}
@@ -107,6 +107,8 @@ class GroundStation:
         self._stale: set[str] = set()
         self.tokens = [transport.declare_token(keys.alive(GROUND_STATION))]
         self.tokens += [transport.declare_token(keys.alive(v)) for v in self.virtual]
+        self._known_alive = set(mission.ids) | {GROUND_STATION} | ({mission.obstacle.id} if mission.obstacle else set())
+        self.unknown_alive = 0
         self._alive_sub = transport.watch_alive(keys.alive_all, self._on_alive)
         self._epoch_seq = 0
         self._last_epoch_real = -math.inf
@@ -140,6 +142,12 @@ class GroundStation:
 
     def _on_alive(self, key: str, alive: bool) -> None:
         who = key.rsplit("/", 1)[-1]
+        if who not in self._known_alive or key != self.keys.alive(who):
+            # a token nobody in the mission declares: counted, never an event or a ready process
+            self.unknown_alive += 1
+            if self.unknown_alive <= 5:
+                log.warning("ignored a liveliness token of an unknown process: %s", key)
+            return
         if self._alive_state.get(who) != alive:
             self._alive_state[who] = alive
             self._event("joined" if alive else "left", who)

@@ -70,7 +70,7 @@ def test_memory_inbox_rejects_bad_traffic():
     mission = three_vehicle_mission()
     bus = MemoryBus()
     with MemoryTransport(bus) as tb, MemoryTransport(bus) as ta:
-        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 0.0)
+        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 1e4)
         core = AgentCore(mission, "b")
         _exercise(ta, inbox, core, lambda pred: pred())
         inbox.close()
@@ -82,7 +82,7 @@ def test_zenoh_inbox_rejects_bad_traffic(zenoh_endpoint):
     mission = three_vehicle_mission()
     opts = ZenohOptions(connect=(zenoh_endpoint,), insecure=True)
     with ZenohTransport(opts) as tb, ZenohTransport(opts) as ta:
-        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 0.0)
+        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 1e4)
         core = AgentCore(mission, "b")
         import time
 
@@ -98,7 +98,7 @@ def test_fault_injection_on_receive_is_seeded_per_link():
     for _ in range(2):
         bus = MemoryBus()
         with MemoryTransport(bus) as tb:
-            inbox = Inbox(tb, KEYS, "b", ["a", "c"], mission.ids, spec, 7, lambda: 0.0)
+            inbox = Inbox(tb, KEYS, "b", ["a", "c"], mission.ids, spec, 7, lambda: 1e4)
             for seq in range(400):
                 for src in ("a", "c"):
                     tb.publish(KEYS.state(src), wire.encode_state(wire.StateMsg(src, seq, seq * 0.02, 0.0, 1.0, "follower")))
@@ -121,7 +121,7 @@ def test_delay_holds_messages_back():
     spec = FaultSpec(LinkFault(delay=DelaySpec(0.1, 0.0)))
     bus = MemoryBus()
     with MemoryTransport(bus) as tb:
-        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, spec, 0, lambda: 0.0)
+        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, spec, 0, lambda: 1e4)
         tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 1, 1.0, 3.0, 1.0, "leader")))
         assert inbox.neighbours(1.05, 1.0) == {}
         assert inbox.neighbours(1.1, 1.0)["a"].gamma == 3.0
@@ -139,7 +139,7 @@ def test_stale_neighbours_leave_the_sum():
     mission = three_vehicle_mission()
     bus = MemoryBus()
     with MemoryTransport(bus) as tb:
-        inbox = Inbox(tb, KEYS, "b", ["a", "c"], mission.ids, FaultSpec(), 0, lambda: 0.0)
+        inbox = Inbox(tb, KEYS, "b", ["a", "c"], mission.ids, FaultSpec(), 0, lambda: 1e4)
         tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 1, 1.0, 1.0, 1.0, "leader")))
         tb.publish(KEYS.state("c"), wire.encode_state(wire.StateMsg("c", 1, 1.4, 1.4, 1.0, "follower")))
         assert set(inbox.neighbours(1.5, 0.5)) == {"a", "c"}
