@@ -217,15 +217,11 @@ def router_acl(keys: Keys, grants: dict[str, Grant], *, by: str = "cert_common_n
 
 # --- configs ------------------------------------------------------------------------------------
 
-MAX_MESSAGE_BYTES = 64 * 1024  # the transport drops a (defragmented) message above this
-
-
 def client_config(ident: Identity, connect: list[str]) -> dict:
     """A fleet process's Zenoh config: a client of the router over mutual TLS."""
     return {"mode": "client", "connect": {"endpoints": connect},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES},
-                                   "tls": {"root_ca_certificate": str(ident.ca), "enable_mtls": True,
+            "transport": {"link": {"tls": {"root_ca_certificate": str(ident.ca), "enable_mtls": True,
                                            "connect_certificate": str(ident.cert),
                                            "connect_private_key": str(ident.key),
                                            "verify_name_on_connect": True}}}}
@@ -235,8 +231,7 @@ def router_config(ident: Identity, listen: list[str], acl: dict) -> dict:
     """The router's Zenoh config: listens on TLS only, requires client certificates, enforces ``acl``."""
     return {"mode": "router", "listen": {"endpoints": listen},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES},
-                                   "tls": {"root_ca_certificate": str(ident.ca), "enable_mtls": True,
+            "transport": {"link": {"tls": {"root_ca_certificate": str(ident.ca), "enable_mtls": True,
                                            "listen_certificate": str(ident.cert),
                                            "listen_private_key": str(ident.key)}}},
             "access_control": acl}

@@ -21,7 +21,8 @@ RATE_RANGE = (0.0, 3.0)
 TIME_RANGE_S = (-1e3, 1e7)
 POS_RANGE_M = 1e7
 # The largest payload any message of ours needs (a safe state naming a few hundred vehicles is a
-# few kB); anything bigger is dropped undecoded. The Zenoh transport caps a message at 64 KiB too.
+# few kB); anything bigger is dropped undecoded. (zenoh 1.10's transport/link/rx/max_message_size
+# did not stop a 10 MB put reaching a subscriber here, so this check is the cap.)
 MAX_PAYLOAD_BYTES = 16 * 1024
 
 

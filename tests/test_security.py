@@ -296,8 +296,40 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     links = json.loads((out / "messages.json").read_text())["links"]
     r21 = links["robot2->robot1"]
     assert r21["delivered"] > 0.8 * r21["sent"]
-    assert r21["rejected_by_reason"].get("seq_ahead", 0) > 0
+    assert r21["rejected_by_reason"].get("future", 0) + r21["rejected_by_reason"].get("seq_ahead", 0) >= 20
+    assert r21["rejected_by_reason"].get("oversized", 0) >= 10  # dropped undecoded
+    assert r21["rejected_by_reason"].get("rate", 0) > 0  # the flood, accounted before decoding
     assert abs(net["max_coordination_error_s"] - sim["max_coordination_error_s"]) < 0.1
     for vid, d in sim["min_obstacle_distance_m"].items():
         assert net["min_obstacle_distance_m"][vid] == pytest.approx(d, abs=0.05)
     assert net["min_obstacle_distance_m"] and min(net["min_obstacle_distance_m"].values()) > mission.d_safe_m
+
+
+def test_no_single_message_locks_a_sender_out_or_stalls_the_receiver():
+    """A far-future seq or time, a 10 MB payload and a flood, on the sender's own key."""
+    from coordination.faults import FaultSpec
+    from fleetlink.inbox import RATE_BURST, Inbox
+    from fleetlink.transport import MemoryBus, MemoryTransport
+
+    bus = MemoryBus()
+    tx, rx = MemoryTransport(bus), MemoryTransport(bus)
+    now = [10.0]
+    inbox = Inbox(rx, KEYS, "b", ["a"], ["a", "b"], FaultSpec(), 0, lambda: now[0], dt_s=0.02)
+    state = lambda seq, t, g=1.0: wire.encode_state(wire.StateMsg("a", seq, t, g, 1.0, "follower"))  # noqa: E731
+    tx.publish(KEYS.state("a"), state(2**62, 10.0, 99.0))  # far-future seq
+    tx.publish(KEYS.state("a"), state(501, 1e6, 99.0))  # far-future time: would look fresh for ever
+    start = time.perf_counter()
+    tx.publish(KEYS.state("a"), b"\xc4" + b"x" * (10 * 1024 * 1024))
+    assert time.perf_counter() - start < 0.05  # not decoded
+    tx.publish(KEYS.state("a"), state(500, 10.0))  # the real sender, at the receiver's tick
+    assert inbox.neighbours(10.0, 0.5)["a"].gamma == 1.0
+    c = inbox.counters()["a->b"]["rejected"]
+    assert c == {"seq_ahead": 1, "future": 1, "oversized": 1}
+    for i in range(10_000):  # a flood at one instant: the burst is decoded, the rest counted only
+        tx.publish(KEYS.state("a"), state(1000 + i, 10.0, 7.0))
+    c = inbox.counters()["a->b"]
+    assert c["rejected"]["rate"] >= 10_000 - RATE_BURST
+    now[0] = 11.0  # a second later the real sender gets through again
+    tx.publish(KEYS.state("a"), state(550, 11.0, 2.0))
+    held = inbox.neighbours(11.0, 0.5)["a"]
+    assert (held.seq, held.gamma) == (550, 2.0)
