@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from coordination.mission import Mission
+from mavlinkio.signing import mission_signing_keys
 from fleetlink.inbox import Inbox, LatestValue
 from fleetlink.transport import Transport
 from coordination.agent_core import AgentCore, step_agents
@@ -296,15 +297,14 @@ def wait_for_epoch(transport: Transport, keys: Keys, timeout_s: float = EPOCH_TI
         epoch.close()
 
 
-def connect_vehicles(mission: Mission, endpoints: dict) -> dict:
-    """Connect to and prepare each vehicle (mode, arm, take-off) before the mission starts."""
+def connect_vehicles(mission: Mission, endpoints: dict, signing_keys: dict | None = None) -> dict:
+    """Connect to and prepare each vehicle (mode, arm, take-off) before the mission starts.
+    ``signing_keys``: each vehicle's MAVLink 2 signing secret (none: unsigned)."""
     from .vehicle_client import VehicleClient
 
     clients = {}
     for vid, (host, port) in endpoints.items():
-        cfg = mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {}
-        key_hex = cfg.get("signing_key_hex")
-        vc = VehicleClient(host, port, signing_key=bytes.fromhex(key_hex) if key_hex else None)
+        vc = VehicleClient(host, port, signing_key=(signing_keys or {}).get(vid))
         info = vc.connect()
         start = mission.vehicle(vid).trajectory.position_enu_m(mission.vehicle(vid).gamma0_s)[0]
         vc.prepare(start, take_off_alt_m=float(start[2]))
@@ -314,10 +314,12 @@ def connect_vehicles(mission: Mission, endpoints: dict) -> dict:
 
 
 def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Keys, run_dir: Path | None,
-               *, rejoin: bool = False, incarnation: int | None = None, vehicle_endpoints: dict | None = None) -> dict:
+               *, rejoin: bool = False, incarnation: int | None = None, vehicle_endpoints: dict | None = None,
+               signing_keys: dict | None = None) -> dict:
     # Ready first, then the epoch: the ground station starts the mission once every agent holds
     # its vehicle (armed, in the mode that takes setpoints) and has said so with its token.
-    vehicles = connect_vehicles(mission, vehicle_endpoints or {})
+    vehicles = connect_vehicles(mission, vehicle_endpoints or {},
+                                mission_signing_keys(mission) if signing_keys is None else signing_keys)
     tokens = [transport.declare_token(keys.alive(vid)) for vid in ids]
     try:
         # from arming on, a vehicle needs a setpoint stream, or its failsafe brakes it

@@ -26,6 +26,7 @@ from coordination.obstacle import ObstacleEstimate, estimate_obstacle
 from coordination.progress import gamma_from_position
 from coordination.safety import vehicles_to_hold, vehicles_to_hold_for_obstacle
 from fleetlink.inbox import GROUND_STATION, Inbox, LatestValue
+from mavlinkio.signing import mission_signing_keys
 from fleetlink.transport import Transport
 from fleetlink.runtime import AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_record_path, first_tick, fmt, record_row
 from fleetlink.wire import (EpochMsg, Keys, PaceMsg, SafeMsg, StateMsg, decode_sensor, encode_epoch, encode_map,
@@ -60,8 +61,10 @@ def epoch_note_path(run_dir: Path) -> Path:
 class GroundStation:
     def __init__(self, mission: Mission, transport: Transport, keys: Keys, clock: MissionClock,
                  run_dir: Path | None, *, avoidance: bool | None = None, traffic_port: int | None = None,
-                 traffic_host: str = "127.0.0.1", vehicle_gcs: dict | None = None):
+                 traffic_host: str = "127.0.0.1", vehicle_gcs: dict | None = None,
+                 signing_keys: dict | None = None):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
+        signing_keys = mission_signing_keys(mission) if signing_keys is None else signing_keys
         self.run_dir = Path(run_dir) if run_dir else None
         self.avoidance_on = mission.avoidance.enabled if avoidance is None else avoidance
         self.conflicts = conflicts_for(mission) if mission.obstacle is not None else {}
@@ -81,9 +84,7 @@ class GroundStation:
                            clock.now_s, dt_s=mission.dt_s)
         # The vehicles' own telemetry over MAVLink (their GCS endpoints): the truth for proxies
         # and for the safe state.
-        keys_hex = {v["id"]: (v.get("mavlink") or {}).get("signing_key_hex") for v in mission.resolved["vehicles"]}
-        self.vehicles = VehicleWatch(vehicle_gcs, clock.now_s, signing_keys={
-            v: bytes.fromhex(h) for v, h in keys_hex.items() if h}) if vehicle_gcs else None
+        self.vehicles = VehicleWatch(vehicle_gcs, clock.now_s, signing_keys=signing_keys) if vehicle_gcs else None
         self.hold: dict[str, float] = {}  # vehicle -> mission time it last needed to hold
         self.safe_engagements = 0
         self.held_ticks = {v: 0 for v in remote}

@@ -13,7 +13,7 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .codec import new_codec
+from .signing import signed_codec, stamp
 
 
 class MavPeer:
@@ -24,16 +24,13 @@ class MavPeer:
         # a loopback socket cannot reach another host (a container): bind wide only when needed
         self.sock.bind(("127.0.0.1" if ipaddress.ip_address(self.addr[0]).is_loopback else "0.0.0.0", 0))
         self.sock.setblocking(False)
-        self.mav = new_codec(sysid, compid)
-        if signing_key is not None:
-            self.mav.signing.secret_key = signing_key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.timestamp = int((time.time() - 1420070400) * 100000)
+        self.mav = signed_codec(sysid, compid, signing_key)  # with a key: nothing unsigned, forgeries move nothing
         self.inbox: list = []
         self.send_errors = 0
         self.last_send_error: str | None = None
 
     def send(self, msg) -> None:
+        stamp(self.mav)
         self.send_raw(msg.pack(self.mav))
 
     def send_raw(self, data: bytes) -> None:

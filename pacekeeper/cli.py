@@ -137,7 +137,8 @@ def cmd_agent(args) -> int:
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         try:
             stats = run_agents(mission, ids, transport, _keys(args, mission), Path(args.run_dir) if args.run_dir else None,
-                               rejoin=args.rejoin, incarnation=args.incarnation, vehicle_endpoints=endpoints)
+                               rejoin=args.rejoin, incarnation=args.incarnation, vehicle_endpoints=endpoints,
+                               signing_keys=_signing_keys(args, mission))
         except KeyboardInterrupt:
             return 130
     print(f"agents {','.join(ids)} done: {stats}", flush=True)
@@ -184,7 +185,8 @@ def cmd_ground_station(args) -> int:
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         gs = GroundStation(mission, transport, _keys(args, mission), clock, run_dir, avoidance=avoidance,
                            traffic_port=args.traffic_port, traffic_host=args.traffic_bind,
-                           vehicle_gcs=_endpoints(args.vehicle_gcs, mission.ids, "--vehicle-gcs"))
+                           vehicle_gcs=_endpoints(args.vehicle_gcs, mission.ids, "--vehicle-gcs"),
+                           signing_keys=_signing_keys(args, mission))
         try:
             if when_ready:
                 gs.wait_for_fleet(args.ready_timeout, args.start_lead)
@@ -251,10 +253,17 @@ def cmd_vehicle(args) -> int:
     if args.id not in mission.ids:
         raise MissionError(args.mission, "--id", f"unknown vehicle {args.id!r}")
     index = mission.ids.index(args.id)
+    from mavlinkio.signing import SigningError, read_key
+
+    try:
+        key = read_key(args.signing_key) if args.signing_key else None
+    except SigningError as exc:
+        raise MissionError(args.mission, "--signing-key", str(exc)) from None
     server = vehicle_from_mission(mission, args.id, args.port if args.port is not None else port_for(index),
                                   args.gcs_port if args.gcs_port is not None else port_for(index, gcs=True),
                                   speedup=args.speedup, host=args.host,
-                                  run_dir=Path(args.run_dir) if args.run_dir else None)
+                                  run_dir=Path(args.run_dir) if args.run_dir else None, signing_key=key,
+                                  signing_state_path=Path(args.signing_state) if args.signing_state else None)
     print(f"vehicle {args.id}: sysid {server.ap.sysid}, {server.ap.model}, UDP {server.port} (companion), "
           f"{server.gcs_port} (GCS)", flush=True)
     try:
@@ -264,6 +273,22 @@ def cmd_vehicle(args) -> int:
     finally:
         server.close()
     return 0
+
+
+def _signing_keys(args, mission) -> dict:
+    """--signing-key ID=FILE (repeatable) over the mission's own signing_key_hex."""
+    from mavlinkio.signing import SigningError, mission_signing_keys
+
+    files = {}
+    for spec in args.signing_key:
+        vid, sep, path = spec.partition("=")
+        if not sep or vid not in mission.ids:
+            raise MissionError(args.mission, "--signing-key", f"{spec!r}: expected ID=FILE with a vehicle id")
+        files[vid] = path
+    try:
+        return mission_signing_keys(mission, files)
+    except SigningError as exc:
+        raise MissionError(args.mission, "--signing-key", str(exc)) from None
 
 
 def cmd_run(args) -> int:
@@ -400,6 +425,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--incarnation", type=int, help=argparse.SUPPRESS)  # default: the next free one in the run dir
     p.add_argument("--vehicle", action="append", default=[], metavar="ID=HOST:PORT",
                    help="command this vehicle over MAVLink 2 (UDP), e.g. robot1=127.0.0.1:14560")
+    p.add_argument("--signing-key", action="append", default=[], metavar="ID=FILE",
+                   help="vehicle ID's MAVLink 2 signing secret (64 hex digits in FILE, mode 0600)")
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("vehicle", help="a simulated MAVLink 2 vehicle (SITL-like) for one mission vehicle")
@@ -412,6 +439,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speedup", type=float, default=1.0, help="vehicle seconds per real second")
     p.add_argument("--run-dir", help="record the vehicle's true state after every physics step in "
                                      "RUN_DIR/parts/vehicle-ID.csv (what the summary judges safety on)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="sign both ports with this MAVLink 2 secret (64 hex digits); nothing unsigned is accepted")
+    p.add_argument("--signing-state", metavar="FILE",
+                   help="keep the signing timestamps here across restarts, so a replay after one is refused")
     p.set_defaults(func=cmd_vehicle)
 
     p = sub.add_parser("ground-station", help="the virtual leader: epoch, obstacle sensing, avoidance, pace")
@@ -432,6 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="address the traffic port binds (0.0.0.0 in a container)")
     p.add_argument("--vehicle-gcs", action="append", default=[], metavar="ID=HOST:PORT",
                    help="a vehicle's GCS MAVLink endpoint: its own telemetry, for proxy states and the safe state")
+    p.add_argument("--signing-key", action="append", default=[], metavar="ID=FILE",
+                   help="vehicle ID's MAVLink 2 signing secret (64 hex digits in FILE, mode 0600)")
     p.add_argument("--merge", action="store_true",
                    help="own the run directory: clear it at the start, merge every process's records at the end "
                         "(a deployment without the launcher, such as docker-compose)")

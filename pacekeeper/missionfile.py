@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import math
 from pathlib import Path
 
@@ -123,5 +125,15 @@ def load_mission(path: str | Path, overrides: list[str] | None = None, *, seed: 
     return mission_from_dict(data, source=str(path))
 
 
-def dump_mission(mission: Mission) -> str:
-    return yaml.safe_dump(mission.resolved, sort_keys=False, default_flow_style=None)
+SECRET_FIELDS = ("signing_key_hex",)  # under a vehicle's mavlink section
+
+
+def dump_mission(mission: Mission, *, redact: bool = False) -> str:
+    """The resolved mission as YAML; ``redact`` leaves out every secret (the MAVLink signing keys),
+    for a copy others may read (the run directory's mission.yaml)."""
+    data = copy.deepcopy(mission.resolved)
+    if redact:
+        for v in data.get("vehicles") or []:
+            for f in SECRET_FIELDS:
+                (v.get("mavlink") or {}).pop(f, None)
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=None)

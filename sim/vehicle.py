@@ -31,7 +31,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # the MAVLink 2 cod
 from coordination.geo import DEFAULT_HOME  # noqa: F401  (re-exported for callers)
 from coordination.tracking import Dynamics, Limits, Setpoint, _wrap  # noqa: F401  (Limits: re-exported for callers)
 from fleetlink.runtime import CsvRecorder, fmt
-from mavlinkio.codec import drop_partial_frame, new_codec
+from mavlinkio.codec import drop_partial_frame
+from mavlinkio.signing import SigningState, signed_codec, stamp
 
 PORT_BASE = 14560
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
@@ -351,6 +352,7 @@ class VehicleServer:
 
     def __init__(self, autopilot: Autopilot, port: int, gcs_port: int | None = None, host: str = "127.0.0.1",
                  *, speedup: float = 1.0, rate_hz: float = 100.0, signing_key: bytes | None = None,
+                 signing_state_path: Path | None = None,
                  monotonic: Callable[[], float] = time.monotonic, truth: "TruthLog | None" = None):
         self.ap = autopilot
         self.truth = truth
@@ -360,17 +362,12 @@ class VehicleServer:
             self.endpoints.append(Endpoint(self._bind(host, gcs_port)))
         self.port = self.endpoints[0].sock.getsockname()[1]
         self.gcs_port = self.endpoints[1].sock.getsockname()[1] if gcs_port is not None else None
-        self.mav = new_codec(autopilot.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1)
-        self.rx = {id(ep): self._parser() for ep in self.endpoints}
         self.signing_key = signing_key
-        if signing_key is not None:
-            self.mav.signing.secret_key = signing_key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.timestamp = int((time.time() - 1420070400) * 100000)
-            for p in self.rx.values():
-                p.signing.secret_key = signing_key
-                p.signing.allow_unsigned_callback = lambda mav, msg_id: False  # nothing unsigned
-                p.signing.timestamp = self.mav.signing.timestamp
+        self.signing_state = SigningState(signing_state_path)
+        floor = self.signing_state.floor_ticks() if signing_key is not None else 0
+        self.mav = signed_codec(autopilot.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, signing_key)
+        self.rx = {id(ep): signed_codec(autopilot.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, signing_key, floor_ticks=floor)
+                   for ep in self.endpoints}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = monotonic()
@@ -384,15 +381,13 @@ class VehicleServer:
         s.setblocking(False)
         return s
 
-    def _parser(self):
-        return new_codec(self.ap.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1)
-
     def vehicle_time(self) -> float:
         return (self.monotonic() - self._t0) * self.speedup
 
     # --- sending ------------------------------------------------------------------------------
 
     def _send(self, msg, ep: Endpoint | None = None) -> None:
+        stamp(self.mav)
         data = msg.pack(self.mav)
         for e in ([ep] if ep is not None else self.endpoints):
             if e.peer is not None:
@@ -500,12 +495,7 @@ class VehicleServer:
                 return
             except OSError:
                 return
-            ep.peer = addr
             self.ap.counters.received += 1
-            # pymavlink records a stream's timestamp before it checks the signature, so one forged
-            # packet with a far-future timestamp would lock out every later genuine one: restore
-            # the timestamps whenever a packet fails.
-            saved = dict(parser.signing.stream_timestamps) if self.signing_key is not None else None
             try:
                 msgs = parser.parse_buffer(data) or []
             except Exception:  # pymavlink raises on some malformed input even in robust mode
@@ -514,8 +504,10 @@ class VehicleServer:
             if drop_partial_frame(parser):
                 self.ap.counters.bad_data += 1
             for msg in msgs:
-                if saved is not None and msg.get_type() == "BAD_DATA":
-                    parser.signing.stream_timestamps = saved
+                if msg.get_type() != "BAD_DATA":
+                    # telemetry goes only where a valid (with signing: a genuinely signed) packet
+                    # came from; a stray datagram cannot redirect it
+                    ep.peer = addr
                 self._handle(msg, ep)
 
     def _flush_status(self) -> None:
@@ -542,6 +534,11 @@ class VehicleServer:
             self._flush_status()
         for mid in self.ap.due_streams(now):
             self._stream(mid)
+        if self.signing_key is not None:
+            self.signing_state.save(self._codecs())
+
+    def _codecs(self) -> list:
+        return [self.mav, *self.rx.values()]
 
     def serve(self, until: Callable[[], bool] | None = None) -> None:
         period = 1.0 / self.rate_hz
@@ -577,6 +574,8 @@ class VehicleServer:
     def close(self) -> None:
         for ep in self.endpoints:
             ep.sock.close()
+        if self.signing_key is not None:
+            self.signing_state.save(self._codecs(), force=True)
         if self.truth is not None:
             self.truth.close()
 
@@ -589,8 +588,11 @@ class VehicleServer:
 
 
 def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, speedup: float = 1.0,
-                         host: str = "127.0.0.1", run_dir: Path | None = None) -> VehicleServer:
-    """A vehicle server for mission vehicle ``vid``: its ``mavlink`` section, model limits, start."""
+                         host: str = "127.0.0.1", run_dir: Path | None = None, signing_key: bytes | None = None,
+                         signing_state_path: Path | None = None) -> VehicleServer:
+    """A vehicle server for mission vehicle ``vid``: its ``mavlink`` section, model limits, start.
+    ``signing_key`` (else the mission's ``signing_key_hex``) signs both ports; its timestamps
+    persist in ``signing_state_path`` across restarts."""
     spec = mission.vehicle(vid)
     cfg = dict(mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {})
     model = cfg.get("model") or "multirotor"
@@ -612,5 +614,6 @@ def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, 
         if np.linalg.norm(v[:2]) > 0:
             ap.dyn.yaw = math.atan2(v[0], v[1])  # NED heading from north: atan2(east, north)
     return VehicleServer(ap, port, gcs_port, host, speedup=speedup,
-                         signing_key=bytes.fromhex(key_hex) if key_hex else None,
+                         signing_key=signing_key or (bytes.fromhex(key_hex) if key_hex else None),
+                         signing_state_path=signing_state_path,
                          truth=TruthLog(truth_path(Path(run_dir) / "parts", vid)) if run_dir is not None else None)

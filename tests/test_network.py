@@ -78,6 +78,13 @@ def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
     data["safety"] = {"policy": "none"}
     mission = mission_from_dict(data)
     net = Launch(mission, tmp_path / "net", speedup=SPEEDUP).run()
+    # signed MAVLink and mutual TLS by default, and nothing secret readable by other users
+    from .test_security import secrets_readable_by_others
+
+    assert sorted(p.name for p in (tmp_path / "net" / "secrets").glob("mavlink-*.key")) == [
+        "mavlink-robot1.key", "mavlink-robot2.key", "mavlink-robot3.key"]
+    assert "signing_key_hex" not in (tmp_path / "net" / "mission.yaml").read_text()
+    assert secrets_readable_by_others(tmp_path / "net") == []
     assert net["failed_processes"] == []
     for vid, d in net["min_obstacle_distance_m"].items():
         assert d >= mission.d_safe_m, vid

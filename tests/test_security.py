@@ -8,6 +8,7 @@ not theirs, by exact key and by wildcard.
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import pytest
@@ -303,6 +304,7 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     for vid, d in sim["min_obstacle_distance_m"].items():
         assert net["min_obstacle_distance_m"][vid] == pytest.approx(d, abs=0.05)
     assert net["min_obstacle_distance_m"] and min(net["min_obstacle_distance_m"].values()) > mission.d_safe_m
+    assert secrets_readable_by_others(out) == []
 
 
 def test_no_single_message_locks_a_sender_out_or_stalls_the_receiver():
@@ -333,3 +335,200 @@ def test_no_single_message_locks_a_sender_out_or_stalls_the_receiver():
     tx.publish(KEYS.state("a"), state(550, 11.0, 2.0))
     held = inbox.neighbours(11.0, 0.5)["a"]
     assert (held.seq, held.gamma) == (550, 2.0)
+
+
+# --- MAVLink 2 signing ------------------------------------------------------------------------------
+
+
+SYSID = 7
+
+
+def _vehicle(key, port=0, gcs_port=0, state=None):
+    from sim.vehicle import Autopilot, Limits, VehicleServer
+
+    ap = Autopilot(SYSID, "multirotor", Limits(2.0, 2.0, 2.84), 47.397742, 8.545594, 488.0)
+    return VehicleServer(ap, port, gcs_port, signing_key=key, signing_state_path=state).start()
+
+
+def _answers(peer, timeout_s: float = 0.5) -> int:
+    """How many PARAM_VALUE answers ``peer`` got since last asked: each accepted request earns one."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        peer.poll(0.05)
+    n = sum(1 for m in peer.inbox if m.get_type() == "PARAM_VALUE")
+    peer.inbox = [m for m in peer.inbox if m.get_type() != "PARAM_VALUE"]
+    return n
+
+
+def _read_request(peer) -> bytes:
+    """A signed PARAM_REQUEST_READ as it goes on the wire (what an eavesdropper captures)."""
+    from mavlinkio.signing import stamp
+
+    stamp(peer.mav)
+    return peer.mav.param_request_read_encode(SYSID, 1, b"", 0).pack(peer.mav)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("gcs", [False, True], ids=["companion-port", "gcs-port"])
+def test_only_genuinely_signed_mavlink_moves_a_vehicle(tmp_path, gcs):
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from mavlinkio.peer import MavPeer
+
+    key = bytes(range(32))
+    v = _vehicle(key, state=tmp_path / "signing.state")
+    port = v.gcs_port if gcs else v.port
+    try:
+        with MavPeer("127.0.0.1", port) as unsigned, MavPeer("127.0.0.1", port, signing_key=b"\x01" * 32) as wrong, \
+                MavPeer("127.0.0.1", port, signing_key=key) as good, MavPeer("127.0.0.1", port) as eve:
+            arm = (SYSID, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            assert unsigned.command(*arm, timeout_s=0.7) is None
+            assert wrong.command(*arm, timeout_s=0.7) is None
+            assert not v.ap.armed
+            # a forged packet with a far-future timestamp moves no stream's timestamp
+            wrong.mav.signing.timestamp = 2**47
+            wrong.mav.signing.link_id = good.mav.signing.link_id
+            wrong.mav.srcSystem, wrong.mav.srcComponent = good.mav.srcSystem, good.mav.srcComponent
+            wrong.send(wrong.mav.command_long_encode(SYSID, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+            captured = _read_request(good)
+            good.send_raw(captured)
+            assert _answers(good) == 1
+            eve.send_raw(captured)  # replayed from elsewhere
+            good.send_raw(captured)  # or from the same address
+            assert _answers(good) == 0
+            # a stray datagram does not take the telemetry: good still hears the vehicle, eve never
+            for junk in (b"\x00", b"\xfd", bytes(300)):
+                eve.send_raw(junk)
+            eve.poll(0.3, full=True)
+            good.inbox.clear()
+            assert good.wait_for("HEARTBEAT", 2.0) is not None
+            assert not [m for m in eve.inbox if m.get_type() == "HEARTBEAT"]
+            ack = good.command(*arm)
+            assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED and v.ap.armed
+            assert v.ap.counters.bad_signature >= 5
+    finally:
+        v.stop()
+        v.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_replay_after_the_vehicle_restarts_is_refused(tmp_path):
+    from mavlinkio.peer import MavPeer
+
+    key = bytes(range(32))
+    state = tmp_path / "signing.state"
+    v = _vehicle(key, state=state)
+    port, gcs_port = v.port, v.gcs_port
+    with MavPeer("127.0.0.1", port, signing_key=key) as good:
+        captured = [_read_request(good) for _ in range(3)]
+        good.send_raw(captured[0])  # the vehicle sees one; two stay unseen
+        assert _answers(good) == 1
+        v.stop()
+        v.close()
+        assert state.stat().st_mode & 0o777 == 0o600
+        time.sleep(0.6)  # a restart takes a moment
+        v = _vehicle(key, port, gcs_port, state=state)
+        try:
+            for pkt in captured:  # all captured before the restart: the seen one and the unseen ones
+                good.send_raw(pkt)
+            assert _answers(good) == 0
+            good.send_raw(_read_request(good))  # the genuine sender, stamped now, gets through
+            assert _answers(good) == 1
+        finally:
+            v.stop()
+            v.close()
+
+
+@pytest.mark.timeout(60)
+def test_the_agents_client_ignores_forged_vehicle_packets():
+    """The companion side has the vehicle's protection: a forged far-future packet claiming to be
+    the vehicle does not cut the agent off from the real one."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from agent.vehicle_client import VehicleClient
+    from mavlinkio.signing import signed_codec, stamp
+
+    key = bytes(range(32))
+    v = _vehicle(key)
+    client = VehicleClient("127.0.0.1", v.port, signing_key=key)
+    try:
+        client.connect()
+        local = client.peer.sock.getsockname()
+        forger = signed_codec(SYSID, mavlink.MAV_COMP_ID_AUTOPILOT1, b"\x02" * 32)
+        forger.signing.timestamp = 2**47
+        stamp(forger)
+        import socket
+
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.sendto(forger.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                             0, 0, 0).pack(forger), local)
+            unsigned = signed_codec(SYSID, mavlink.MAV_COMP_ID_AUTOPILOT1, None)
+            s.sendto(unsigned.local_position_ned_encode(0, 99.0, 99.0, -99.0, 0, 0, 0).pack(unsigned), local)
+        time.sleep(0.3)
+        client.peer.inbox.clear()
+        client.poll()
+        assert client.peer.wait_for("HEARTBEAT", 2.0) is not None  # the real vehicle, still heard
+        client.poll()
+        assert client.pos_enu_m is None or abs(client.pos_enu_m[0]) < 50  # the unsigned position ignored
+    finally:
+        client.close()
+        v.stop()
+        v.close()
+
+
+def test_the_saved_signing_floor_survives_a_clock_set_back(tmp_path, monkeypatch):
+    """ArduPilot keeps its signing timestamp in storage; so does our vehicle: a wall clock set
+    back after a restart (no RTC, say) does not reopen the replay window."""
+    from mavlinkio import signing
+
+    key = bytes(range(32))
+    mav = signing.signed_codec(1, 1, key)
+    seen = signing.wall_ticks() + 10**6
+    mav.signing.stream_timestamps[(0, 250, 191)] = seen
+    signing.SigningState(tmp_path / "s.state").save([mav], force=True)
+    assert (tmp_path / "s.state").stat().st_mode & 0o777 == 0o600
+    monkeypatch.setattr(signing, "wall_ticks", lambda now=None: seen - 10**9)
+    floor = signing.SigningState(tmp_path / "s.state").floor_ticks()
+    assert floor >= seen
+    rx = signing.signed_codec(1, 1, key, floor_ticks=floor)
+    tx = signing.signed_codec(250, 191, key)
+    tx.signing.timestamp = seen  # a packet captured at the last saved timestamp
+    msgs = rx.parse_buffer(tx.heartbeat_encode(6, 8, 0, 0, 0).pack(tx)) or []
+    assert [m.get_type() for m in msgs] == ["BAD_DATA"]
+    tx.signing.timestamp = seen + 10
+    msgs = rx.parse_buffer(tx.heartbeat_encode(6, 8, 0, 0, 0).pack(tx)) or []
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT"]
+
+
+def secrets_readable_by_others(run_dir) -> list[str]:
+    """Files under ``run_dir`` another user could read that hold a private key or a signing secret
+    (readable by others, and every directory down to them searchable by others)."""
+    keys = [p.read_text().strip().encode() for p in (run_dir / "secrets").glob("mavlink-*.key")]
+    bad = []
+    for p in run_dir.rglob("*"):
+        if not p.is_file() or not p.stat().st_mode & 0o004:
+            continue
+        dirs = [run_dir, *[run_dir / q for q in reversed(p.relative_to(run_dir).parents) if str(q) != "."]]
+        if not all(d.stat().st_mode & 0o001 for d in dirs):
+            continue
+        text = p.read_bytes()
+        if b"PRIVATE KEY" in text or any(k in text for k in keys):
+            bad.append(str(p))
+    return bad
+
+
+def test_the_secret_finder_finds_a_readable_secret(tmp_path):
+    """The check the launched runs use, shown to fail when it should."""
+    (tmp_path / "secrets").mkdir(mode=0o700)
+    (tmp_path / "secrets" / "mavlink-a.key").write_text("ab" * 32 + "\n")
+    os.chmod(tmp_path / "secrets" / "mavlink-a.key", 0o600)
+    os.chmod(tmp_path, 0o755)
+    (tmp_path / "mission.yaml").write_text("signing_key_hex: " + "ab" * 32)
+    os.chmod(tmp_path / "mission.yaml", 0o644)
+    (tmp_path / "logs").mkdir(mode=0o755)
+    (tmp_path / "logs" / "x.pem").write_text("-----BEGIN PRIVATE KEY-----")
+    os.chmod(tmp_path / "logs" / "x.pem", 0o644)
+    assert sorted(secrets_readable_by_others(tmp_path)) == [str(tmp_path / "logs" / "x.pem"),
+                                                          str(tmp_path / "mission.yaml")]
+    os.chmod(tmp_path / "logs", 0o700)
+    assert secrets_readable_by_others(tmp_path) == [str(tmp_path / "mission.yaml")]

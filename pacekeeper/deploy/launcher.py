@@ -27,7 +27,9 @@ from coordination.mission import Mission, MissionError
 from pacekeeper.report.merge import baseline_for, merge_run
 from pacekeeper.missionfile import dump_mission
 from fleetlink.runtime import clear_run_dir
-from fleetlink.security import FleetPki, client_config, fleet_grants, router_acl, router_config, write_config
+from fleetlink.security import (FleetPki, client_config, fleet_grants, router_acl, router_config, write_config,
+                                write_secret)
+from mavlinkio.signing import mission_signing_keys, new_key
 from fleetlink.wire import DEFAULT_PREFIX, Keys
 
 GROUND_STATION = "ground_station"
@@ -200,8 +202,6 @@ class Launch:
             return {n: (["--listen", endpoint] if n == "router" else ["--connect", endpoint]) + ["--insecure"]
                     for n in names}
         secrets = out / "secrets"
-        if self.pki_dir is None:  # a fresh CA per run; the last run's certificates go
-            shutil.rmtree(secrets, ignore_errors=True)
         ids = identities(self.pki_dir or secrets, names)
         keys = Keys(DEFAULT_PREFIX, mission.name)
         grants = fleet_grants(keys, agents=agents, virtual=[v.id for v in mission.vehicles if v.virtual],
@@ -212,14 +212,26 @@ class Launch:
         configs.update({n: client_config(ids[n], [endpoint]) for n in names if n != "router"})
         return {n: ["--zenoh-config", str(write_config(secrets / f"zenoh-{n}.json5", c))] for n, c in configs.items()}
 
+    def _signing_key_files(self, secrets: Path, ids: list[str]) -> dict[str, Path]:
+        """One MAVLink 2 signing secret per vehicle, each in its own owner-only file: the
+        mission's own key where it names one, else (unless insecure) a fresh random one."""
+        keys = mission_signing_keys(self.mission)
+        if not self.insecure:
+            keys = {vid: keys.get(vid) or new_key() for vid in ids}
+        return {vid: write_secret(secrets / f"mavlink-{vid}.key", (key.hex() + "\n").encode())
+                for vid, key in keys.items() if vid in ids}
+
     def run(self) -> dict:
         mission, out = self.mission, Path(self.out_dir)
-        mission_path = clear_run_dir(out, dump_mission(mission))
+        mission_path = clear_run_dir(out, dump_mission(mission, redact=True))  # no secret in the record
+        # fresh secrets per run (a new CA, new signing keys); the user's own PKI is elsewhere
+        shutil.rmtree(out / "secrets", ignore_errors=True)
         port = free_port()
         py = [sys.executable, "-m", "pacekeeper.cli"]
         agents_ids = [v.id for v in mission.vehicles if not v.virtual]
         groups = [agents_ids[i:i + self.agents_per_process] for i in range(0, len(agents_ids), self.agents_per_process)]
         zargs = self._zenoh_args(out, port, groups)
+        key_files = self._signing_key_files(out / "secrets", agents_ids) if self.mavlink else {}
         common = ["--mission", str(mission_path), "--run-dir", str(out)]
         logs = out / "logs"
         router = Child("router", py + ["router"] + zargs["router"], logs / "router.log")
@@ -227,12 +239,15 @@ class Launch:
         if self.mavlink:
             for vid in agents_ids:
                 v_port, gcs = free_port(), free_port()
+                signing = (["--signing-key", str(key_files[vid]),
+                            "--signing-state", str(out / "secrets" / f"mavlink-{vid}.state")] if vid in key_files else [])
                 vehicles.append(Child(f"vehicle-{vid}", py + ["vehicle", "--mission", str(mission_path), "--id", vid,
                                                               "--port", str(v_port), "--gcs-port", str(gcs),
-                                                              "--speedup", repr(self.speedup), "--run-dir", str(out)],
-                                      logs / f"vehicle-{vid}.log"))
-                vehicle_args[vid] = ["--vehicle", f"{vid}=127.0.0.1:{v_port}"]
-                gcs_args += ["--vehicle-gcs", f"{vid}=127.0.0.1:{gcs}"]
+                                                              "--speedup", repr(self.speedup), "--run-dir", str(out)]
+                                      + signing, logs / f"vehicle-{vid}.log"))
+                key_arg = ["--signing-key", f"{vid}={key_files[vid]}"] if vid in key_files else []
+                vehicle_args[vid] = ["--vehicle", f"{vid}=127.0.0.1:{v_port}"] + key_arg
+                gcs_args += ["--vehicle-gcs", f"{vid}=127.0.0.1:{gcs}"] + key_arg
         agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common
                         + zargs["agent-" + process_name(g)]
                         + [a for vid in g for a in vehicle_args.get(vid, [])],
