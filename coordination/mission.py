@@ -183,6 +183,8 @@ class ObstacleSpec:
     pace_ddot_max: float  # how fast the obstacle changes pace (eq. 15)
     pace_dev_max: float  # declared bound of eq. 15 on |pace_o - 1|
     horizon_s: float  # nominal time span searched for conflicts
+    icao_address: int = 0x50_4B_01  # the only ADS-B transponder the ground station believes
+    sensor_tolerance_m: float = 0.25  # a report further than this from the declared path is refused
 
 
 @dataclass(frozen=True)
@@ -401,6 +403,18 @@ def _network(r: _Reader, ids: list[str], seed: int, leaders: list[str]) -> Netwo
     return NetworkSpec(topology, tuple(edges), freshness, compensation, spec)
 
 
+def _icao(o) -> int:
+    """A 24-bit ICAO address, as a number or a hex string ("504B01")."""
+    raw = o.raw("icao_address", 0x50_4B_01)
+    try:
+        value = int(raw, 16) if isinstance(raw, str) else int(raw)
+    except (TypeError, ValueError):
+        o.fail("icao_address", f"{raw!r} is not a 24-bit ICAO address")
+    if isinstance(raw, bool) or not 0 < value < 2**24:
+        o.fail("icao_address", f"{raw!r} is not a 24-bit ICAO address")
+    return value
+
+
 def _connected(ids: list[str], edges) -> bool:
     adj = {v: set() for v in ids}
     for a, b in edges:
@@ -554,6 +568,7 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
             o.string("id", "obstacle"), otraj,
             _schedule(o, "pace_profile", [{"t_s": 0.0, "pace": 1.0}], 1 - dev, 1 + dev),
             o.number("pace_ddot_max", 0.1, gt=0), dev, o.number("horizon_s", duration, gt=0),
+            _icao(o), o.number("sensor_tolerance_m", 0.25, gt=0),
         )
         o.done()
 

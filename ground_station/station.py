@@ -10,6 +10,7 @@ import logging
 import math
 import threading
 import time
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,9 @@ from coordination.mission import Mission
 from coordination.mission_pace import decide_pace, next_pace
 from coordination.obstacle import ObstacleEstimate, estimate_obstacle
 from coordination.progress import gamma_from_position
-from coordination.safety import vehicles_to_hold, vehicles_to_hold_for_obstacle
+from coordination.safety import (hold_without_ground_station, obstacle_s_bounds, vehicles_to_hold,
+                                 vehicles_to_hold_for_obstacle)
+from coordination.sensing import check_report
 from fleetlink.inbox import GROUND_STATION, Inbox, LatestValue
 from mavlinkio.signing import mission_signing_keys
 from fleetlink.transport import Transport
@@ -39,6 +42,8 @@ log = logging.getLogger("pacekeeper.ground_station")
 
 EPOCH_PERIOD_S = 0.2  # real seconds between epoch announcements (late joiners learn it quickly)
 SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
+SUSPECT_S = 10.0  # mission seconds of caution after an implausible obstacle report
+SUSPECT_LOOK_AHEAD_S = 20.0  # virtual seconds of its path a protected vehicle checks then
 OFF_SCHEDULE_S = 0.5  # virtual seconds off the leader's gamma before a vehicle's own gamma decides its conflict
 SAFE_RELEASE_S = 0.5  # mission seconds a hold stays after it was last needed (no chatter at the edge)
 
@@ -96,10 +101,18 @@ class GroundStation:
         if mission.obstacle is None:
             self.sensor = None
         elif traffic_port is not None:  # the obstacle as MAVLink traffic (ADSB_VEHICLE over UDP)
-            self.sensor = TrafficReceiver(traffic_port, DEFAULT_HOME, clock.now_s, traffic_host)
+            self.sensor = TrafficReceiver(traffic_port, DEFAULT_HOME, clock.now_s, traffic_host,
+                                          mission.obstacle.icao_address)
         else:
             self.sensor = LatestValue(transport, keys.sensor(mission.obstacle.id), decode_sensor, "sensor")
         self.estimate: ObstacleEstimate | None = None
+        self._gated_seq = None
+        self._plausible = None  # the newest plausible obstacle measurement
+        self._plausible_report = None
+        self._suspect_until_s = -math.inf
+        self._last_report = None  # the newest report that passed (for the conflict check)
+        self._candidate = None  # what trust resumes from
+        self.implausible: dict = defaultdict(int)  # obstacle reports refused, by reason
         self.pace = PaceState(mission.pace.target(0.0), 0.0)
         self.stats = TickStats()
         self.events: list[dict] = []
@@ -225,7 +238,7 @@ class GroundStation:
             m = states.get(self.leader)
             gamma_leader = m.gamma + m.gamma_dot * (t_s - m.t_s) if m is not None else math.nan
         if self.sensor is not None:
-            meas = self.sensor.get()
+            meas = self._plausible_measurement(t_s)
             if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
                 if self.estimate is None:
                     self.estimate = ObstacleEstimate(0.0, 1.0)
@@ -331,6 +344,90 @@ class GroundStation:
             self.proxied_ticks[vid] += 1
             self.transport.publish(self.keys.proxy(vid), encode_state(StateMsg(vid, k, t_s + dt, g, rate, spec.role)))
 
+    def _plausible_measurement(self, t_s: float):
+        """The newest obstacle report the ground station trusts (coordination.sensing).
+
+        Trusted, each report must be one the declared obstacle could produce after the last. The
+        first that is not makes the sensor *suspect*: from then on the estimate is not moved, and
+        the obstacle is taken to be anywhere the last trusted report lets it be by now (see
+        ``_cautious_holds``). Trust returns only after SUSPECT_S without a report that is
+        implausible from there or conflicts with the one before it (two streams, one spoofed, take
+        turns), and then from the newest report."""
+        if isinstance(self.sensor, TrafficReceiver):
+            reports = self.sensor.new_reports()
+        else:  # the obstacle simulator's own key, which only it may put: its newest value
+            meas = self.sensor.get()
+            reports = [meas] if meas is not None and meas.seq != self._gated_seq else []
+        ob = self.mission.obstacle
+        if not self._suspect(t_s) and self._candidate is not None:
+            self._plausible, self._plausible_report = self._candidate
+            self._candidate = None
+            self._event("sensor_trusted", ob.id, f"no implausible report for {SUSPECT_S:g} s")
+
+        def check(meas, after):
+            return check_report(ob, meas.t_s, meas.pos_enu_m, meas.vel_enu_mps, after,
+                                tolerance_m=ob.sensor_tolerance_m)
+
+        for meas in reports:
+            self._gated_seq = meas.seq
+            report, why = check(meas, self._plausible_report)
+            if not self._suspect(t_s):
+                if report is not None:
+                    self._plausible, self._plausible_report = meas, report
+                    self._last_report = report
+                    continue
+                self._doubt(t_s, why)
+                self._last_report = self._plausible_report
+                continue
+            if report is None:
+                self._doubt(t_s, why)
+                continue
+            _, conflict = check(meas, self._last_report)
+            self._last_report = report
+            if conflict is not None:
+                self._doubt(t_s, "conflicting")
+                continue
+            self._candidate = (meas, report)
+        return self._plausible
+
+    def _doubt(self, t_s: float, why: str) -> None:
+        self.implausible[why] += 1
+        if not self._suspect(t_s):
+            self._event("sensor_suspect", self.mission.obstacle.id,
+                        f"an implausible obstacle report ({why}): the estimate stays, the obstacle is uncertain")
+        self._suspect_until_s = t_s + SUSPECT_S
+        self._candidate = None
+
+    def _suspect(self, t_s: float) -> bool:
+        return t_s < self._suspect_until_s
+
+    def _cautious_holds(self, t_s: float, states: dict) -> dict:
+        """While the sensor is suspect, the obstacle is where the last plausible report says it can
+        be by now (its uncertainty growing with age), not where the newest report claims: a
+        protected vehicle whose path could meet it there holds, as when the ground station is lost."""
+        rep, ob, m = self._plausible_report, self.mission.obstacle, self.mission
+        if rep is None:
+            return {}
+        age = t_s - rep.t_s
+        pace_max = 1.0 + ob.pace_dev_max
+
+        def reach(tau):
+            return obstacle_s_bounds(rep.s_s, rep.pace_o, age + tau, ob.pace_ddot_max, pace_max)
+
+        out = {}
+        for vid in self.conflict_ids:
+            msg = states.get(vid)
+            if vid not in self.remote or msg is None:
+                continue
+            g = self._proxy_gamma.get(vid, msg.gamma + msg.gamma_dot * (t_s - msg.t_s))
+            rate = max(msg.gamma_dot, m.bounds.gamma_dot_low)
+            clearance = m.d_safe_m + m.safety.margin_m * (2.0 if vid in self.hold else 1.0)
+            hold, _, why = hold_without_ground_station(m.vehicle(vid).trajectory, g, rate, ob.trajectory, reach,
+                                                       clearance_m=clearance, look_ahead_s=SUSPECT_LOOK_AHEAD_S)
+            if hold:
+                out[vid] = "obstacle sensor suspect: " + why
+        return out
+
     def _safe_state(self, k: int, t_s: float, states: dict) -> None:
         """The last resort: vehicles whose measured motion closes on another within the horizon
         hold until resuming is predicted safe (coordination.safety; docs/law.md)."""
@@ -349,7 +446,10 @@ class GroundStation:
                 if g is not None:
                     vel[i] = mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * mission.bounds.gamma_dot_low
         need = vehicles_to_hold(self.remote, pos, vel, horizon_s=sf.horizon_s, threshold_m=mission.d_safe_m + sf.margin_m)
-        meas = self.sensor.get() if self.sensor is not None else None
+        meas = self._plausible if self.sensor is not None else None
+        if self._suspect(t_s):
+            for vid, why in self._cautious_holds(t_s, states).items():
+                need.setdefault(vid, why)
         if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
             age = t_s - meas.t_s
             ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age
@@ -412,7 +512,8 @@ class GroundStation:
                    "safe_state": {"policy": self.mission.safety.policy, "engagements": self.safe_engagements,
                                   "held_ticks": self.held_ticks},
                    "proxied_ticks": self.proxied_ticks,
-                   "sensor": {"received": self.sensor.received, "rejected": dict(self.sensor.rejected)}
+                   "sensor": {"received": self.sensor.received, "rejected": dict(self.sensor.rejected),
+                              "implausible": dict(self.implausible)}
                    if self.sensor is not None else None,
                    "conflicts": {v: c.__dict__ for v, c in self.conflicts.items()}}
             (self.run_dir / "parts" / "counters-ground_station.json").write_text(json.dumps(out, indent=1, default=float))

@@ -14,7 +14,9 @@ from mavlinkio.codec import drop_partial_frame, new_codec
 
 
 class TrafficReceiver:
-    def __init__(self, port: int, home: tuple[float, float, float], now_s, host: str = "127.0.0.1"):
+    def __init__(self, port: int, home: tuple[float, float, float], now_s, host: str = "127.0.0.1",
+                 icao_address: int = ICAO_ADDRESS):
+        self.icao_address = icao_address
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.setblocking(False)
@@ -29,6 +31,13 @@ class TrafficReceiver:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
     def get(self) -> SensorMsg | None:
+        self.new_reports()
+        return self.value
+
+    def new_reports(self) -> list[SensorMsg]:
+        """Every valid report since the last call, oldest first: each can be judged on its own, so a
+        flood of spoofed reports cannot hide the genuine ones between two looks."""
+        fresh = []
         while True:
             try:
                 data = self.sock.recv(65535)
@@ -42,7 +51,7 @@ class TrafficReceiver:
                 if m.get_type() != "ADSB_VEHICLE":
                     self._reject("bad_data" if m.get_type() == "BAD_DATA" else "other_message")
                     continue
-                if m.ICAO_address != ICAO_ADDRESS or (m.flags & FLAGS) != FLAGS:
+                if m.ICAO_address != self.icao_address or (m.flags & FLAGS) != FLAGS:
                     self._reject("unknown_or_incomplete")
                     continue
                 pos, vel = decode_adsb(m, self.home)
@@ -51,7 +60,8 @@ class TrafficReceiver:
                     continue
                 self._seq += 1
                 self.value = SensorMsg(self._seq, self.now_s(), pos, vel)
-        return self.value
+                fresh.append(self.value)
+        return fresh
 
     def close(self) -> None:
         self.sock.close()

@@ -10,18 +10,18 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from coordination.geo import enu_to_geodetic, geodetic_to_enu
 
 TRAFFIC_SYSID = 200
-ICAO_ADDRESS = 0x50_4B_01  # a fixed, made-up address for the simulated intruder
+ICAO_ADDRESS = 0x50_4B_01  # the simulated intruder's default (a mission's obstacle.icao_address)
 FLAGS = (mavlink.ADSB_FLAGS_VALID_COORDS | mavlink.ADSB_FLAGS_VALID_ALTITUDE | mavlink.ADSB_FLAGS_VALID_HEADING
          | mavlink.ADSB_FLAGS_VALID_VELOCITY | mavlink.ADSB_FLAGS_VALID_CALLSIGN)
 
 
 def encode_adsb(mav: mavlink.MAVLink, pos_enu_m, vel_enu_mps, home: tuple[float, float, float],
-                callsign: bytes) -> mavlink.MAVLink_adsb_vehicle_message:
+                callsign: bytes, icao_address: int = ICAO_ADDRESS) -> mavlink.MAVLink_adsb_vehicle_message:
     lat, lon, alt = enu_to_geodetic(pos_enu_m[0], pos_enu_m[1], pos_enu_m[2], home)
     ve, vn, vu = vel_enu_mps
     heading_cdeg = int(round(math.degrees(math.atan2(ve, vn)) % 360 * 100)) % 36000
     return mav.adsb_vehicle_encode(
-        ICAO_ADDRESS, int(round(lat * 1e7)), int(round(lon * 1e7)), mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC,
+        icao_address, int(round(lat * 1e7)), int(round(lon * 1e7)), mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC,
         int(round(alt * 1000)), heading_cdeg, int(round(math.hypot(ve, vn) * 100)), int(round(vu * 100)),
         callsign, mavlink.ADSB_EMITTER_TYPE_UAV, 0, FLAGS, 0)
 

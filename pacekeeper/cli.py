@@ -230,7 +230,8 @@ def cmd_obstacle(args) -> int:
             from sim.vehicle import DEFAULT_HOME
 
             host, _, port = args.traffic.rpartition(":")
-            traffic = TrafficSender(host or "127.0.0.1", int(port), DEFAULT_HOME)
+            traffic = TrafficSender(host or "127.0.0.1", int(port), DEFAULT_HOME,
+                                    icao_address=mission.obstacle.icao_address)
         try:
             run_obstacle(mission, transport, keys, MissionClock(ep.epoch_monotonic_s, ep.speedup),
                          Path(args.run_dir) if args.run_dir else None, traffic)

@@ -7,19 +7,21 @@ import socket
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from mavlinkio.adsb import TRAFFIC_SYSID, encode_adsb
+from mavlinkio.adsb import ICAO_ADDRESS, TRAFFIC_SYSID, encode_adsb
 
 
 class TrafficSender:
-    def __init__(self, host: str, port: int, home: tuple[float, float, float], callsign: str = "INTRUDER"):
+    def __init__(self, host: str, port: int, home: tuple[float, float, float], callsign: str = "INTRUDER",
+                 icao_address: int = ICAO_ADDRESS):
         self.addr = (host, port)
+        self.icao_address = icao_address
         self.home = home
         self.callsign = callsign.encode()[:9]
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.mav = mavlink.MAVLink(None, srcSystem=TRAFFIC_SYSID, srcComponent=mavlink.MAV_COMP_ID_ADSB)
 
     def send(self, pos_enu_m, vel_enu_mps) -> None:
-        msg = encode_adsb(self.mav, pos_enu_m, vel_enu_mps, self.home, self.callsign)
+        msg = encode_adsb(self.mav, pos_enu_m, vel_enu_mps, self.home, self.callsign, self.icao_address)
         try:
             self.sock.sendto(msg.pack(self.mav), self.addr)
         except OSError:

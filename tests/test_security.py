@@ -532,3 +532,159 @@ def test_the_secret_finder_finds_a_readable_secret(tmp_path):
                                                           str(tmp_path / "mission.yaml")]
     os.chmod(tmp_path / "logs", 0o700)
     assert secrets_readable_by_others(tmp_path) == [str(tmp_path / "mission.yaml")]
+
+
+# --- obstacle sensing ---------------------------------------------------------------------------------
+
+
+def _obstacle_reports(mission):
+    """The genuine obstacle's measurements, tick by tick, as the obstacle simulator makes them."""
+    from sim.obstacle_process import ObstacleSim
+
+    sim = ObstacleSim(mission)
+    dt = mission.dt_s
+    for k in range(int(round(mission.duration_s / dt)) + 1):
+        pos, vel = sim.measure()
+        yield k * dt, sim.s, pos, vel
+        sim.advance(k * dt)
+
+
+def test_the_genuine_obstacle_is_always_plausible_and_spoofs_are_not(mission_72_data):
+    import numpy as np
+
+    from coordination.mission import mission_from_dict
+    from coordination.sensing import check_report
+
+    mission = mission_from_dict(mission_72_data)
+    ob = mission.obstacle
+    last, worst = None, 0.0
+    for t, s_true, pos, vel in _obstacle_reports(mission):
+        rep, why = check_report(ob, t, pos, vel, last, tolerance_m=ob.sensor_tolerance_m)
+        assert why is None, (t, why)
+        worst = max(worst, abs(rep.s_s - s_true))
+        last = rep
+    assert worst < 0.02  # the estimate it feeds is where the obstacle is
+    # spoofs, each against a genuine report at t = 30 s
+    reports = {round(t, 6): (s, p, v) for t, s, p, v in _obstacle_reports(mission)}
+    s30, p30, v30 = reports[30.0]
+    here, _ = check_report(ob, 30.0, p30, v30, None, tolerance_m=ob.sensor_tolerance_m)
+    assert here is not None
+    t = 30.1
+    path = ob.trajectory
+    tangent = path.velocity_enu_mps(here.s_s + 0.1)[0]
+    normal = np.array([-tangent[1], tangent[0], 0.0]) / np.linalg.norm(tangent[:2])
+    spoofs = {
+        "off_path": (path.position_enu_m(here.s_s + 0.1)[0] + 0.6 * normal, v30),
+        "unreachable": (path.position_enu_m(here.s_s + 3.0)[0], path.velocity_enu_mps(here.s_s + 3.0)[0]),
+        "too_fast": (path.position_enu_m(here.s_s + 0.1)[0], 3.0 * tangent),
+        "off_tangent": (path.position_enu_m(here.s_s + 0.1)[0], np.linalg.norm(v30) * normal),
+        "pace_jump": (path.position_enu_m(here.s_s + 0.1)[0], 1.4 * here.pace_o * tangent),
+        "non_finite": ((float("nan"), 0.0, 0.0), v30),
+    }
+    for reason, (pos, vel) in spoofs.items():
+        rep, why = check_report(ob, t, pos, vel, here, tolerance_m=ob.sensor_tolerance_m)
+        assert (rep, why) == (None, reason), reason
+
+
+@pytest.mark.timeout(30)
+def test_only_the_missions_transponder_is_read(mission_72_data):
+    from coordination.geo import DEFAULT_HOME
+    from coordination.mission import mission_from_dict
+    from ground_station.traffic import TrafficReceiver
+    from sim.traffic import TrafficSender
+
+    mission_72_data["obstacle"]["icao_address"] = "A1B2C3"
+    ob = mission_from_dict(mission_72_data).obstacle
+    assert ob.icao_address == 0xA1B2C3
+    port = free_port()
+    rx = TrafficReceiver(port, DEFAULT_HOME, lambda: 1.0, icao_address=ob.icao_address)
+    other, genuine = TrafficSender("127.0.0.1", port, DEFAULT_HOME), \
+        TrafficSender("127.0.0.1", port, DEFAULT_HOME, icao_address=ob.icao_address)
+    try:
+        other.send((5.0, 5.0, 0.0), (0.0, 0.0, 0.0))
+        _settle(lambda: rx.get() is not None or rx.rejected, 1.0)
+        assert rx.get() is None and rx.rejected == {"unknown_or_incomplete": 1}
+        genuine.send((1.0, 2.0, 0.0), (0.1, 0.0, 0.0))
+        _settle(lambda: rx.get() is not None, 2.0)
+        assert rx.get().pos_enu_m == pytest.approx((1.0, 2.0, 0.0), abs=0.02)
+    finally:
+        other.close()
+        genuine.close()
+        rx.close()
+
+
+def _spoof_adsb(launch, run_dir, stop, report, mission, speedup):
+    """Once the mission runs: ADS-B reports with the obstacle's own ICAO address on the ground
+    station's traffic port, putting it 4 s further along its path, or 1 m off it."""
+    import numpy as np
+
+    from coordination.geo import DEFAULT_HOME
+    from sim.traffic import TrafficSender
+
+    note = run_dir / "parts" / "epoch.json"
+    while not (note.exists() and "traffic" in launch.endpoints) and not stop.is_set():
+        time.sleep(0.05)
+    if stop.is_set():
+        return
+    epoch = json.loads(note.read_text())["epoch_monotonic_s"]
+    time.sleep(2.0)
+    host, port = launch.endpoints["traffic"]
+    path = mission.obstacle.trajectory
+    tx = TrafficSender(host, port, DEFAULT_HOME, icao_address=mission.obstacle.icao_address)
+    n = 0
+    try:
+        end = time.monotonic() + 8.0
+        while time.monotonic() < end and not stop.is_set():
+            t = (time.monotonic() - epoch) * speedup
+            s = t + 4.0
+            pos, vel = path.position_enu_m(s)[0], path.velocity_enu_mps(s)[0]
+            if n % 2:
+                pos = pos + np.array([1.0, 0.0, 0.0])
+            tx.send(pos, vel)
+            n += 1
+            time.sleep(0.02)
+    finally:
+        tx.close()
+        report["spoofed"] = n
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_spoofed_adsb_does_not_move_the_obstacle_estimate(tmp_path, mission_72_data):
+    import csv
+    import threading
+
+    from coordination.mission import mission_from_dict
+    from pacekeeper.deploy.launcher import Launch
+
+    mission = mission_from_dict(mission_72_data)
+    out = tmp_path / "run"
+    launch = Launch(mission, out, speedup=4.0)  # MAVLink vehicles and ADS-B sensing, the default
+    report, stop = {}, threading.Event()
+    spoofer = threading.Thread(target=_spoof_adsb, args=(launch, out, stop, report, mission, 4.0), daemon=True)
+    spoofer.start()
+    try:
+        net = launch.run()
+    finally:
+        stop.set()
+        spoofer.join(timeout=30)
+    assert report.get("spoofed", 0) > 100
+    assert net["failed_processes"] == [] and net["record"]["complete"]
+    assert net["collision_free"] and min(net["min_obstacle_distance_m"].values()) > mission.d_safe_m
+    # the estimate followed the real obstacle throughout
+    with (out / "parts" / "obstacle.csv").open() as fh:
+        truth = {int(r["k"]): float(r["s_s"]) for r in csv.DictReader(fh)}
+    with (out / "parts" / "ground_station.csv").open() as fh:
+        est = {int(r["k"]): float(r["s_obstacle_s"]) for r in csv.DictReader(fh) if r["s_obstacle_s"]}
+    common = sorted(set(truth) & set(est))
+    assert len(common) > 0.9 * len(truth)
+    # never moved towards the spoofs (2 s and more ahead of the obstacle): held back while in
+    # doubt, it may lag, never lead; trusted again after the attack, it is where the obstacle is
+    assert max(est[k] - truth[k] for k in common) < 0.3
+    late = [k for k in common if k * mission.dt_s > 65.0]
+    assert late and max(abs(est[k] - truth[k]) for k in late) < 0.3
+    gs = json.loads((out / "parts" / "counters-ground_station.json").read_text())
+    assert sum(gs["sensor"]["implausible"].values()) > 50
+    events = [e["event"] for e in net["fleet_events"]]
+    assert "sensor_suspect" in events and "sensor_trusted" in events

@@ -190,6 +190,9 @@ class Launch:
     mavlink: bool = True  # simulated MAVLink vehicles, commanded by the agents over MAVLink 2
     insecure: bool = False  # plain TCP, no certificates, no access control (said on every start)
     pki_dir: Path | None = None  # the user's fleet CA and certificates; default: a fresh CA per run
+    # where each process listens, once ``run`` has chosen: "router", "traffic" (the ground station's
+    # ADS-B port), "vehicle-ID" and "gcs-ID" -> (host, port); for tools and tests that look in
+    endpoints: dict = field(default_factory=dict, init=False, repr=False)
 
     def _zenoh_args(self, out: Path, port: int, groups: list[list[str]]) -> dict[str, list[str]]:
         """Each process's Zenoh arguments by certificate name: mutual TLS to the router, which
@@ -231,6 +234,7 @@ class Launch:
         agents_ids = [v.id for v in mission.vehicles if not v.virtual]
         groups = [agents_ids[i:i + self.agents_per_process] for i in range(0, len(agents_ids), self.agents_per_process)]
         zargs = self._zenoh_args(out, port, groups)
+        self.endpoints["router"] = ("127.0.0.1", port)
         key_files = self._signing_key_files(out / "secrets", agents_ids) if self.mavlink else {}
         common = ["--mission", str(mission_path), "--run-dir", str(out)]
         logs = out / "logs"
@@ -247,6 +251,7 @@ class Launch:
                                       + signing, logs / f"vehicle-{vid}.log"))
                 key_arg = ["--signing-key", f"{vid}={key_files[vid]}"] if vid in key_files else []
                 vehicle_args[vid] = ["--vehicle", f"{vid}=127.0.0.1:{v_port}"] + key_arg
+                self.endpoints[f"vehicle-{vid}"], self.endpoints[f"gcs-{vid}"] = ("127.0.0.1", v_port), ("127.0.0.1", gcs)
                 gcs_args += ["--vehicle-gcs", f"{vid}=127.0.0.1:{gcs}"] + key_arg
         agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common
                         + zargs["agent-" + process_name(g)]
@@ -266,6 +271,7 @@ class Launch:
             traffic_port = free_port() if (self.mavlink and mission.obstacle is not None) else None
             if traffic_port is not None:
                 gs_argv += ["--traffic-port", str(traffic_port)]
+                self.endpoints["traffic"] = ("127.0.0.1", traffic_port)
             if self.avoidance is False:
                 gs_argv.append("--no-avoidance")
             stop_gs = [f for f in self.faults if f.action == "stop"]

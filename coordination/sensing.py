@@ -1,0 +1,66 @@
+"""Obstacle reports a spoofer cannot use: each report is checked against what the mission
+declares about the obstacle before it may move the estimate (docs/security.md, sensing).
+
+The obstacle is non-cooperative but not arbitrary (eq. 15): it keeps to its path ``p_hat_o(s)``
+and its pace stays within ``1 +- pace_dev_max``, changing by at most ``pace_ddot_max`` per
+second. So from the last plausible report ``(t, s, pace)`` the obstacle can be only between the
+bounds of ``obstacle_s_bounds`` on its path, moving along the path's tangent. A report elsewhere,
+faster, turning or jumping in pace is refused with a reason, and the estimate is not moved.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .obstacle import project_on_path
+from .safety import obstacle_s_bounds
+
+PACE_TOLERANCE = 0.1  # measurement quantisation (ADS-B velocities are in cm/s)
+
+
+@dataclass(frozen=True)
+class PlausibleReport:
+    t_s: float
+    s_s: float  # where on its path the report puts the obstacle (nominal time)
+    pace_o: float
+
+
+def check_report(obstacle, t_s: float, pos_enu_m, vel_enu_mps, last: PlausibleReport | None, *,
+                 tolerance_m: float) -> tuple[PlausibleReport | None, str | None]:
+    """``(report, None)`` if the measurement is one the declared obstacle could produce after
+    ``last`` (none yet: the mission's start, ``s = 0`` at a pace within eq. 15's band), else
+    ``(None, reason)``."""
+    pos = np.asarray(pos_enu_m, dtype=float)
+    vel = np.asarray(vel_enu_mps, dtype=float)
+    if pos.shape != (3,) or vel.shape != (3,) or not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+        return None, "non_finite"
+    ref = last or PlausibleReport(0.0, 0.0, 1.0)
+    dt = t_s - ref.t_s
+    if dt < 0:
+        return None, "out_of_order"
+    pace_max = 1.0 + obstacle.pace_dev_max
+    if last is None:  # at the start its pace is anywhere within eq. 15's band
+        low = obstacle_s_bounds(0.0, 1.0 - obstacle.pace_dev_max, dt, obstacle.pace_ddot_max, pace_max)[0]
+        high = obstacle_s_bounds(0.0, pace_max, dt, obstacle.pace_ddot_max, pace_max)[1]
+    else:
+        low, high = obstacle_s_bounds(ref.s_s, ref.pace_o, dt, obstacle.pace_ddot_max, pace_max)
+    path = obstacle.trajectory
+    speed_ref = float(np.linalg.norm(path.velocity_enu_mps(ref.s_s)[0]))
+    tol_s = tolerance_m / max(speed_ref, 1e-3)
+    s = project_on_path(path, pos, 0.5 * (low + high), window_s=0.5 * (high - low) + tol_s + 5.0)
+    if float(np.linalg.norm(path.position_enu_m(s)[0] - pos)) > tolerance_m:
+        return None, "off_path"
+    if not (low - tol_s <= s <= high + tol_s):
+        return None, "unreachable"
+    tangent = path.velocity_enu_mps(s)[0]
+    nominal = float(np.linalg.norm(tangent))
+    pace = float(np.linalg.norm(vel)) / nominal if nominal > 0 else 0.0
+    if pace > pace_max + PACE_TOLERANCE:
+        return None, "too_fast"
+    if float(np.linalg.norm(vel - pace * tangent)) > PACE_TOLERANCE * max(nominal, 1e-3):
+        return None, "off_tangent"  # not moving along its path
+    if last is not None and abs(pace - ref.pace_o) > obstacle.pace_ddot_max * dt + PACE_TOLERANCE:
+        return None, "pace_jump"
+    return PlausibleReport(t_s, s, pace), None
