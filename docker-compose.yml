@@ -4,27 +4,31 @@
 #   LOSS=0.3 DELAY_MS=100 JITTER_MS=20 SPEEDUP=4 docker-compose up
 # The ground station prints the summary and writes ./runs/compose/ when the mission ends; the
 # router and the vehicles keep serving until `docker-compose down -v`.
+# Secure by default: each service mounts its own ./secrets/<service> (certificates, Zenoh config,
+# MAVLink signing keys), which `pacekeeper compose -o FILE` and `pacekeeper compose-run` make
+# when missing; never commit it (docs/security.md).
 version: '2.4'
 services:
   router:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
-    command: [pacekeeper, router, --listen, 'tcp/0.0.0.0:7447']
+    command: [pacekeeper, router, --zenoh-config, /secrets/zenoh.json5]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/router:/secrets:ro']
     networks: [fleet]
     init: true
     stop_grace_period: 10s
     restart: 'no'
   ground-station:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
-    command: [pacekeeper, ground-station, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout,
+    command: [pacekeeper, ground-station, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,
       '30', --run-dir, /data/run, --speedup, '${SPEEDUP:-4}', --ready-timeout, '180', --merge, --traffic-port, '14550', --traffic-bind,
       0.0.0.0, --vehicle-gcs, 'robot1=vehicle-robot1:14561', --vehicle-gcs, 'robot2=vehicle-robot2:14561', --vehicle-gcs,
-      'robot3=vehicle-robot3:14561']
+      'robot3=vehicle-robot3:14561', --signing-key, robot1=/secrets/mavlink-robot1.key, --signing-key, robot2=/secrets/mavlink-robot2.key,
+      --signing-key, robot3=/secrets/mavlink-robot3.key]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/ground-station:/secrets:ro']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s
@@ -32,11 +36,11 @@ services:
     depends_on: [router]
   obstacle:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
-    command: [pacekeeper, obstacle, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout, '30',
-      --run-dir, /data/run, --traffic, 'ground-station:14550']
+    command: [pacekeeper, obstacle, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,
+      '30', --run-dir, /data/run, --traffic, 'ground-station:14550']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/obstacle:/secrets:ro']
     networks: [fleet]
     init: true
     stop_grace_period: 10s
@@ -45,10 +49,10 @@ services:
   vehicle-robot1:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, vehicle, --mission, /mission/mission.yaml, --id, robot1, --host, 0.0.0.0, --port, '14560', --gcs-port,
-      '14561', --speedup, '${SPEEDUP:-4}', --run-dir, /data/run]
+      '14561', --speedup, '${SPEEDUP:-4}', --run-dir, /data/run, --signing-key, /secrets/mavlink.key, --signing-state, /data/run/signing-robot1.json]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/vehicle-robot1:/secrets:ro']
     networks: [vehicles]
     init: true
     stop_grace_period: 10s
@@ -56,11 +60,11 @@ services:
     ports: ['127.0.0.1:14571:14561/udp']
   agent-robot1:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
-    command: [pacekeeper, agent, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout, '30',
-      --run-dir, /data/run, --id, robot1, --vehicle, 'robot1=vehicle-robot1:14560']
+    command: [pacekeeper, agent, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,
+      '30', --run-dir, /data/run, --id, robot1, --vehicle, 'robot1=vehicle-robot1:14560', --signing-key, robot1=/secrets/mavlink.key]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/agent-robot1:/secrets:ro']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s
@@ -69,10 +73,10 @@ services:
   vehicle-robot2:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, vehicle, --mission, /mission/mission.yaml, --id, robot2, --host, 0.0.0.0, --port, '14560', --gcs-port,
-      '14561', --speedup, '${SPEEDUP:-4}', --run-dir, /data/run]
+      '14561', --speedup, '${SPEEDUP:-4}', --run-dir, /data/run, --signing-key, /secrets/mavlink.key, --signing-state, /data/run/signing-robot2.json]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/vehicle-robot2:/secrets:ro']
     networks: [vehicles]
     init: true
     stop_grace_period: 10s
@@ -80,11 +84,11 @@ services:
     ports: ['127.0.0.1:14581:14561/udp']
   agent-robot2:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
-    command: [pacekeeper, agent, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout, '30',
-      --run-dir, /data/run, --id, robot2, --vehicle, 'robot2=vehicle-robot2:14560']
+    command: [pacekeeper, agent, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,
+      '30', --run-dir, /data/run, --id, robot2, --vehicle, 'robot2=vehicle-robot2:14560', --signing-key, robot2=/secrets/mavlink.key]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/agent-robot2:/secrets:ro']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s
@@ -93,10 +97,10 @@ services:
   vehicle-robot3:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, vehicle, --mission, /mission/mission.yaml, --id, robot3, --host, 0.0.0.0, --port, '14560', --gcs-port,
-      '14561', --speedup, '${SPEEDUP:-4}', --run-dir, /data/run]
+      '14561', --speedup, '${SPEEDUP:-4}', --run-dir, /data/run, --signing-key, /secrets/mavlink.key, --signing-state, /data/run/signing-robot3.json]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/vehicle-robot3:/secrets:ro']
     networks: [vehicles]
     init: true
     stop_grace_period: 10s
@@ -104,11 +108,11 @@ services:
     ports: ['127.0.0.1:14591:14561/udp']
   agent-robot3:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
-    command: [pacekeeper, agent, --mission, /mission/mission.yaml, --connect, 'tcp/router:7447', --connect-timeout, '30',
-      --run-dir, /data/run, --id, robot3, --vehicle, 'robot3=vehicle-robot3:14560']
+    command: [pacekeeper, agent, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,
+      '30', --run-dir, /data/run, --id, robot3, --vehicle, 'robot3=vehicle-robot3:14560', --signing-key, robot3=/secrets/mavlink.key]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/agent-robot3:/secrets:ro']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s

@@ -325,16 +325,20 @@ def cmd_compose(args) -> int:
     from pacekeeper.deploy.compose import relative_mission_path, render
     from pacekeeper.missionfile import load_mission
 
+    from pacekeeper.deploy.compose import SECRETS_DIR, write_secrets
+
     mission = load_mission(args.mission)
     out = Path(args.output) if args.output else Path("docker-compose.yml")
-    text = render(mission, relative_mission_path(args.mission, out), args.run_dir)
+    text = render(mission, relative_mission_path(args.mission, out), args.run_dir, insecure=args.insecure)
     if args.output == "-":
         sys.stdout.write(text)
     else:
         out.write_text(text, encoding="utf-8")
         real = sum(not v.virtual for v in mission.vehicles)
-        print(f"wrote {out}: {real} vehicles and agents, router, ground station{', obstacle' if mission.obstacle else ''}; "
-              f"build the image, then docker-compose -f {out} up", file=sys.stderr)
+        secrets = "" if args.insecure else \
+            f"; secrets in {write_secrets(mission, out.resolve().parent / SECRETS_DIR)} (never commit them)"
+        print(f"wrote {out}: {real} vehicles and agents, router, ground station{', obstacle' if mission.obstacle else ''}"
+              f"{secrets}; build the image, then docker-compose -f {out} up", file=sys.stderr)
     return 0
 
 
@@ -342,6 +346,11 @@ def cmd_compose_run(args) -> int:
     from pacekeeper.deploy.containers import ComposeProject, ComposeRun, ContainerFault, host_run_dir
     from pacekeeper.report.output import format_summary
 
+    from pacekeeper.deploy.containers import ensure_secrets
+
+    made = ensure_secrets(args.file)
+    if made:
+        print(f"compose-run: made the deployment's secrets in {made}", file=sys.stderr)
     env = {**os.environ, "SPEEDUP": repr(args.speedup)}
     project = ComposeProject(args.file, args.project_name, env=env)
     faults = [ContainerFault.parse(f, project.services()) for f in args.fault]
@@ -503,6 +512,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("mission", help="mission file (YAML)")
     p.add_argument("-o", "--output", help="compose file to write (default docker-compose.yml; - for stdout)")
     p.add_argument("--run-dir", default="./runs/compose", help="host run directory, relative to the compose file")
+    p.add_argument("--insecure", action="store_true",
+                   help="plain TCP, no certificates, no access control, unsigned MAVLink (says so on every start)")
     p.set_defaults(func=cmd_compose)
 
     p = sub.add_parser("compose-run", help="run a compose deployment to its end, with container-level faults")

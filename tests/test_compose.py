@@ -49,7 +49,11 @@ def test_one_container_per_process_wired_by_service_name():
         agent, vehicle = services[f"agent-{vid}"], services[f"vehicle-{vid}"]
         cmd = agent["command"]
         assert cmd[cmd.index("--vehicle") + 1] == f"{vid}=vehicle-{vid}:14560"
-        assert cmd[cmd.index("--connect") + 1] == "tcp/router:7447"
+        assert cmd[cmd.index("--zenoh-config") + 1] == "/secrets/zenoh.json5"  # mutual TLS by default
+        assert cmd[cmd.index("--signing-key") + 1] == f"{vid}=/secrets/mavlink.key"
+        assert f"./secrets/agent-{vid}:/secrets:ro" in agent["volumes"]  # its own secrets, nobody else's
+        assert f"./secrets/vehicle-{vid}:/secrets:ro" in vehicle["volumes"]
+        assert "--signing-state" in vehicle["command"]
         assert set(agent["networks"]) == {"fleet", "vehicles"}  # radio and autopilot wire
         assert vehicle["networks"] == ["vehicles"]  # an autopilot is not on the radio
         assert vehicle["ports"][0].startswith("127.0.0.1:")  # the GCS endpoint only on the host's loopback
@@ -281,3 +285,58 @@ def test_compose_file_yaml_is_plain(tmp_path):
     text = (ROOT / "docker-compose.yml").read_text()
     assert "!!python" not in text
     assert yaml.safe_load(text)["version"] == "2.4"
+
+
+def test_insecure_compose_says_so_and_mounts_no_secrets():
+    spec = compose_spec(load_mission(DEFAULT), "./m.yaml", insecure=True)
+    for name, svc in spec["services"].items():
+        cmd = svc["command"]
+        assert not any(":/secrets" in v for v in svc["volumes"]), name
+        if name.startswith("vehicle-"):
+            assert "--signing-key" not in cmd
+        else:
+            assert "--insecure" in cmd, name
+    assert spec["services"]["agent-robot1"]["command"][spec["services"]["agent-robot1"]["command"].index("--connect") + 1] \
+        == "tcp/router:7447"
+
+
+def test_the_deployments_secrets_one_directory_per_service(tmp_path):
+    """What `pacekeeper compose -o FILE` and `compose-run` make: each service's own, owner-only;
+    the router's config carries the fleet ACL; the CA's key is nowhere."""
+    import json
+
+    from pacekeeper.deploy.compose import write_secrets
+    from pacekeeper.deploy.containers import ensure_secrets
+
+    mission = load_mission(DEFAULT)
+    compose_file = tmp_path / "docker-compose.yml"
+    compose_file.write_text(render(mission, relative_mission_path(DEFAULT, compose_file)), encoding="utf-8")
+    made = ensure_secrets(compose_file)
+    assert made == tmp_path / "secrets"
+    assert ensure_secrets(compose_file) is None  # there now: kept
+    dirs = {p.name: p for p in made.iterdir()}
+    real = [v.id for v in mission.vehicles if not v.virtual]
+    assert set(dirs) == {"router", "ground-station", "obstacle", *(f"agent-{v}" for v in real),
+                         *(f"vehicle-{v}" for v in real)}
+    for d in dirs.values():
+        assert d.stat().st_mode & 0o777 == 0o700
+        for f in d.iterdir():
+            if f.suffix in (".key", ".json5") or f.name == "key.pem":
+                assert f.stat().st_mode & 0o777 == 0o600, f
+    assert not list(made.rglob("ca.key")) and not list(made.rglob(".pki"))
+    router = json.loads((dirs["router"] / "zenoh.json5").read_text())
+    assert router["access_control"]["default_permission"] == "deny"
+    assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    agent = json.loads((dirs["agent-robot1"] / "zenoh.json5").read_text())
+    assert agent["connect"]["endpoints"] == ["tls/router:7447"] and agent["mode"] == "client"
+    key = (dirs["agent-robot1"] / "mavlink.key").read_text()
+    assert key == (dirs["vehicle-robot1"] / "mavlink.key").read_text() == \
+        (dirs["ground-station"] / "mavlink-robot1.key").read_text()
+    assert key != (dirs["agent-robot2"] / "mavlink.key").read_text()
+    assert not (dirs["agent-robot1"] / "mavlink-robot2.key").exists()
+    # the certificate names are the ACL's subjects
+    from cryptography import x509
+
+    cn = x509.load_pem_x509_certificate((dirs["ground-station"] / "cert.pem").read_bytes()).subject.rfc4514_string()
+    assert cn == "CN=ground_station"
+    assert write_secrets(mission, tmp_path / "again") == tmp_path / "again"

@@ -23,6 +23,8 @@ TRAFFIC_PORT = 14550  # the ground station's MAVLink traffic (ADSB_VEHICLE) endp
 VEHICLE_PORT, VEHICLE_GCS_PORT = 14560, 14561  # each vehicle is its own host: the SITL default ports
 MISSION_IN_CONTAINER = "/mission/mission.yaml"
 RUN_DIR_IN_CONTAINER = "/data/run"
+SECRETS_IN_CONTAINER = "/secrets"
+SECRETS_DIR = "./secrets"  # beside the compose file; `pacekeeper compose` and `compose-run` fill it
 READY_TIMEOUT_S = 180  # real seconds for every container to be up, connected and its vehicle armed
 # (about 8 s seen on 2 cores); the ground station starts the mission as soon as all are
 CONNECT_TIMEOUT_S = 30  # containers start in any order: wait this long for the router
@@ -35,6 +37,9 @@ HEADER = """\
 #   LOSS=0.3 DELAY_MS=100 JITTER_MS=20 SPEEDUP=4 docker-compose up
 # The ground station prints the summary and writes {run_dir}/ when the mission ends; the
 # router and the vehicles keep serving until `docker-compose down -v`.
+# Secure by default: each service mounts its own ./secrets/<service> (certificates, Zenoh config,
+# MAVLink signing keys), which `pacekeeper compose -o FILE` and `pacekeeper compose-run` make
+# when missing; never commit it (docs/security.md).
 """
 
 
@@ -46,9 +51,68 @@ def vehicle_service(vid: str) -> str:
     return f"vehicle-{vid}"
 
 
+def cert_name(service: str) -> str:
+    """The certificate common name (the ACL subject) of a service: the launcher's process names."""
+    return {"ground-station": "ground_station"}.get(service, service)
+
+
+def zenoh_services(mission: Mission) -> list[str]:
+    real = [v.id for v in mission.vehicles if not v.virtual]
+    return ["router", "ground-station"] + (["obstacle"] if mission.obstacle is not None else []) \
+        + [agent_service(v) for v in real]
+
+
+def write_secrets(mission: Mission, secrets_dir: Path) -> Path:
+    """Each service's secrets in its own owner-only directory ``secrets_dir/<service>/``, mounted
+    read-only at /secrets in that container alone: the fleet CA's certificate, the service's own
+    certificate and key, its Zenoh config (the router's with the fleet ACL) and the MAVLink
+    signing keys it needs. A fresh CA and fresh keys each time; the CA's key is never written."""
+    import shutil
+
+    from fleetlink.security import (FleetPki, Identity, client_config, fleet_grants, router_acl, router_config,
+                                    write_config, write_secret)
+    from fleetlink.wire import DEFAULT_PREFIX, Keys
+    from mavlinkio.signing import mission_signing_keys, new_key
+
+    secrets_dir = Path(secrets_dir)
+    shutil.rmtree(secrets_dir, ignore_errors=True)
+    real = [v.id for v in mission.vehicles if not v.virtual]
+    services = zenoh_services(mission)
+    pki = FleetPki(secrets_dir / ".pki", hosts=("router", "localhost"))
+    ids = pki.ensure([cert_name(s) for s in services])
+    inside = Identity(Path(SECRETS_IN_CONTAINER) / "ca.pem", Path(SECRETS_IN_CONTAINER) / "cert.pem",
+                      Path(SECRETS_IN_CONTAINER) / "key.pem")
+    keys = Keys(DEFAULT_PREFIX, mission.name)
+    grants = fleet_grants(keys, agents={agent_service(v): [v] for v in real},
+                          virtual=[v.id for v in mission.vehicles if v.virtual], real=real,
+                          obstacle=mission.obstacle.id if mission.obstacle else None)
+    signing = mission_signing_keys(mission)
+    signing = {v: signing.get(v) or new_key() for v in real}
+    for service in services:
+        d = secrets_dir / service
+        ident = ids[cert_name(service)]
+        (d / "ca.pem").parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(ident.ca, d / "ca.pem")
+        shutil.copyfile(ident.cert, d / "cert.pem")
+        write_secret(d / "key.pem", ident.key.read_bytes())
+        conf = (router_config(inside, [f"tls/0.0.0.0:{ROUTER_PORT}"], router_acl(keys, grants)) if service == "router"
+                else client_config(inside, [f"tls/router:{ROUTER_PORT}"]))
+        write_config(d / "zenoh.json5", conf)
+    for vid in real:
+        line = (signing[vid].hex() + "\n").encode()
+        write_secret(secrets_dir / vehicle_service(vid) / "mavlink.key", line)
+        write_secret(secrets_dir / agent_service(vid) / "mavlink.key", line)
+        write_secret(secrets_dir / "ground-station" / f"mavlink-{vid}.key", line)
+    shutil.rmtree(secrets_dir / ".pki")  # each service has its copy; nothing else needs the originals
+    return secrets_dir
+
+
 def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/compose",
-                 image: str = "${PACEKEEPER_IMAGE:-pacekeeper:latest}") -> dict:
-    """The compose document (a dict) for ``mission``; paths are relative to the compose file."""
+                 image: str = "${PACEKEEPER_IMAGE:-pacekeeper:latest}", *, insecure: bool = False,
+                 secrets_dir: str = SECRETS_DIR) -> dict:
+    """The compose document (a dict) for ``mission``; paths are relative to the compose file.
+    Secure unless ``insecure``: mutual TLS with the fleet ACL and signed MAVLink, each service
+    mounting its own ``secrets_dir/<service>`` (``write_secrets``)."""
     real = [v.id for v in mission.vehicles if not v.virtual]
     for vid in real:
         if not SERVICE_NAME.match(agent_service(vid)):
@@ -59,39 +123,56 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
            "PACEKEEPER_RUN_DIR_ON_HOST": run_dir}  # so the summary names the directory the user sees
     volumes = [f"{mission_path}:{MISSION_IN_CONTAINER}:ro", f"{run_dir}:{RUN_DIR_IN_CONTAINER}"]
     speedup = "${SPEEDUP:-4}"
-    fleet = ["--mission", MISSION_IN_CONTAINER, "--connect", f"tcp/router:{ROUTER_PORT}", "--connect-timeout",
-             str(CONNECT_TIMEOUT_S), "--run-dir", RUN_DIR_IN_CONTAINER]
+    if insecure:
+        link = ["--connect", f"tcp/router:{ROUTER_PORT}", "--insecure"]
+    else:
+        link = ["--zenoh-config", f"{SECRETS_IN_CONTAINER}/zenoh.json5"]
+    fleet = ["--mission", MISSION_IN_CONTAINER, *link, "--connect-timeout", str(CONNECT_TIMEOUT_S),
+             "--run-dir", RUN_DIR_IN_CONTAINER]
 
-    def service(command: list, depends: list | None = None, networks=("fleet",), **more) -> dict:
-        out = {"image": image, "command": ["pacekeeper", *command], "environment": dict(env), "volumes": list(volumes),
+    def service(name: str, command: list, depends: list | None = None, networks=("fleet",), **more) -> dict:
+        mounts = list(volumes) + ([] if insecure else [f"{secrets_dir}/{name}:{SECRETS_IN_CONTAINER}:ro"])
+        out = {"image": image, "command": ["pacekeeper", *command], "environment": dict(env), "volumes": mounts,
                "networks": list(networks), "init": True, "stop_grace_period": "10s", "restart": "no"}
         if depends:
             out["depends_on"] = depends
         out.update(more)
         return out
 
+    def signed(*args: str) -> list:
+        return [] if insecure else list(args)
+
     services = {
-        "router": service(["router", "--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"]),
-        "ground-station": service(["ground-station", *fleet, "--speedup", speedup, "--ready-timeout",
-                                   str(READY_TIMEOUT_S), "--merge"]
+        "router": service("router", ["router", *(["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--insecure"] if insecure
+                                                 else ["--zenoh-config", f"{SECRETS_IN_CONTAINER}/zenoh.json5"])]),
+        "ground-station": service("ground-station", ["ground-station", *fleet, "--speedup", speedup, "--ready-timeout",
+                                                     str(READY_TIMEOUT_S), "--merge"]
                                   + (["--traffic-port", str(TRAFFIC_PORT), "--traffic-bind", "0.0.0.0"]
                                      if mission.obstacle is not None else [])
-                                  + [a for vid in real for a in ("--vehicle-gcs", f"{vid}={vehicle_service(vid)}:{VEHICLE_GCS_PORT}")],
+                                  + [a for vid in real for a in ("--vehicle-gcs", f"{vid}={vehicle_service(vid)}:{VEHICLE_GCS_PORT}")]
+                                  + [a for vid in real
+                                     for a in signed("--signing-key", f"{vid}={SECRETS_IN_CONTAINER}/mavlink-{vid}.key")],
                                   ["router"], networks=("fleet", "vehicles")),
     }
     if mission.obstacle is not None:
-        services["obstacle"] = service(["obstacle", *fleet, "--traffic", f"ground-station:{TRAFFIC_PORT}"],
+        services["obstacle"] = service("obstacle", ["obstacle", *fleet, "--traffic", f"ground-station:{TRAFFIC_PORT}"],
                                        ["router", "ground-station"])
     for vid in real:
         index = mission.ids.index(vid)
         services[vehicle_service(vid)] = service(
+            vehicle_service(vid),
             ["vehicle", "--mission", MISSION_IN_CONTAINER, "--id", vid, "--host", "0.0.0.0", "--port",
              str(VEHICLE_PORT), "--gcs-port", str(VEHICLE_GCS_PORT), "--speedup", speedup,
-             "--run-dir", RUN_DIR_IN_CONTAINER],
+             "--run-dir", RUN_DIR_IN_CONTAINER]
+            # its signing timestamps outlive the container (a replay after a restart is refused)
+            + signed("--signing-key", f"{SECRETS_IN_CONTAINER}/mavlink.key",
+                     "--signing-state", f"{RUN_DIR_IN_CONTAINER}/signing-{vid}.json"),
             # the GCS endpoint on the host's loopback, where a local SITL's would be: MAVProxy attaches as usual
             networks=("vehicles",), ports=[f"127.0.0.1:{port_for(index, gcs=True)}:{VEHICLE_GCS_PORT}/udp"])
         services[agent_service(vid)] = service(
-            ["agent", *fleet, "--id", vid, "--vehicle", f"{vid}={vehicle_service(vid)}:{VEHICLE_PORT}"],
+            agent_service(vid),
+            ["agent", *fleet, "--id", vid, "--vehicle", f"{vid}={vehicle_service(vid)}:{VEHICLE_PORT}"]
+            + signed("--signing-key", f"{vid}={SECRETS_IN_CONTAINER}/mavlink.key"),
             ["router", vehicle_service(vid)], networks=("fleet", "vehicles"))
     # Two networks: "fleet" is the radio (Zenoh, the obstacle's traffic), "vehicles" the
     # companion-to-autopilot wire; cutting an agent off "fleet" is a partition that leaves it
@@ -100,8 +181,9 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
             "networks": {"fleet": {"driver": "bridge"}, "vehicles": {"driver": "bridge"}}}
 
 
-def render(mission: Mission, mission_path: str, run_dir: str = "./runs/compose", label: str | None = None) -> str:
-    spec = compose_spec(mission, mission_path, run_dir)
+def render(mission: Mission, mission_path: str, run_dir: str = "./runs/compose", label: str | None = None,
+           *, insecure: bool = False) -> str:
+    spec = compose_spec(mission, mission_path, run_dir, insecure=insecure)
     text = yaml.safe_dump(spec, sort_keys=False, default_flow_style=None, width=120)
     return HEADER.format(mission=label or mission_path, run_dir=run_dir) + text
 

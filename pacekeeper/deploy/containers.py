@@ -20,7 +20,7 @@ from typing import Callable
 
 from coordination.mission import Mission
 from fleetlink.runtime import clear_run_dir
-from pacekeeper.missionfile import dump_mission
+from pacekeeper.missionfile import dump_mission, load_mission
 
 from .compose import agent_service
 
@@ -168,6 +168,39 @@ def host_run_dir(compose_file: str | Path) -> Path:
     raise ContainerError(f"{path}: the ground station mounts no {RUN_DIR_IN_CONTAINER}")
 
 
+def ensure_secrets(compose_file: str | Path) -> Path | None:
+    """Make the deployment's secrets (``compose.write_secrets``) if a service mounts its
+    ``secrets/<service>`` directory and one is missing; returns the directory made, if any."""
+    import yaml
+
+    from .compose import MISSION_IN_CONTAINER, SECRETS_IN_CONTAINER, write_secrets
+
+    path = Path(compose_file)
+    try:
+        spec = yaml.safe_load(path.read_text(encoding="utf-8"))
+        services = spec["services"]
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as exc:
+        raise ContainerError(f"{path}: not a compose file with services ({exc})") from None
+    base = path.resolve().parent
+    mounts, mission_file = [], None
+    for svc in services.values():
+        for v in svc.get("volumes") or []:
+            host, _, inside = str(v).partition(":")
+            target = inside.split(":")[0]
+            if target == SECRETS_IN_CONTAINER:
+                mounts.append((base / host).resolve())
+            elif target == MISSION_IN_CONTAINER:
+                mission_file = (base / host).resolve()
+    if not mounts or all(m.is_dir() for m in mounts):
+        return None
+    if mission_file is None:
+        raise ContainerError(f"{path}: services mount secrets but no mission file to make them from")
+    parents = {m.parent for m in mounts}
+    if len(parents) != 1:
+        raise ContainerError(f"{path}: the services' secrets are not in one directory: {sorted(map(str, parents))}")
+    return write_secrets(load_mission(str(mission_file)), parents.pop())
+
+
 def epoch_path(run_dir: Path) -> Path:
     return Path(run_dir) / "parts" / "epoch.json"
 
@@ -256,4 +289,4 @@ def open_run_dir(run_dir: Path, mission: Mission) -> None:
     itself (containers start in any order: a vehicle may already be recording this run); it
     writes its epoch note there when the mission starts, for tools outside the fleet (container
     fault injection) that schedule by mission time."""
-    clear_run_dir(run_dir, dump_mission(mission), keep=("vehicle-*.csv",))
+    clear_run_dir(run_dir, dump_mission(mission, redact=True), keep=("vehicle-*.csv",))
