@@ -3,7 +3,8 @@ than 2 ms, as real processes over Zenoh on this machine.
 
 Two layouts: one agent per process, and the agents split over as many processes as cores.
 Each trial is a ring of N agents (one leader), ideal vehicles, 10 mission seconds at speed-up 1,
-through ``pacekeeper run``'s launcher (router, ground station, agents). Prints a table and
+through ``pacekeeper run``'s launcher (router, ground station, agents), with the default secure
+link (mutual TLS, the router's ACL) and with ``--insecure``, side by side. Prints a table and
 writes bench/results/fleet_capacity.json.
 
     python3 bench/fleet_capacity.py [--per-process 10,25,50,100] [--packed 25,50,100,200,400]
@@ -39,11 +40,12 @@ def mission(n: int, duration_s: float) -> dict:
     }
 
 
-def trial(n: int, per_process: int, duration_s: float) -> dict:
+def trial(n: int, per_process: int, duration_s: float, insecure: bool) -> dict:
     m = mission_from_dict(mission(n, duration_s), source="bench")
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.monotonic()
-        summary = Launch(m, Path(tmp), speedup=1.0, agents_per_process=per_process, mavlink=False).run()
+        summary = Launch(m, Path(tmp), speedup=1.0, agents_per_process=per_process, mavlink=False,
+                         insecure=insecure).run()
         wall = time.monotonic() - t0
         procs = json.loads((Path(tmp) / "messages.json").read_text())["processes"]
     agent_procs = [p for p in procs if p["process"] == "agent"]
@@ -62,22 +64,25 @@ def main(argv=None) -> int:
     parser.add_argument("--per-process", default="10,25,50,100", help="fleet sizes, one agent per process")
     parser.add_argument("--packed", default="25,50,100,200,400", help="fleet sizes, agents split over the cores")
     parser.add_argument("--duration", type=float, default=10.0)
+    parser.add_argument("--security", default="secure,insecure",
+                        help="links to measure: secure (mutual TLS, ACL; the default), insecure, or both")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "fleet_capacity.json"))
     args = parser.parse_args(argv)
     cores = os.cpu_count() or 1
     rows, best = [], {}
-    print(f"{'layout':>18} {'N':>5} {'procs':>5} {'late %':>7} {'worst ms':>9} {'ok':>3}")
-    for layout, sizes in (("one-per-process", args.per_process), ("packed", args.packed)):
-        for n in [int(x) for x in sizes.split(",") if x]:
-            per = 1 if layout == "one-per-process" else -(-n // cores)
-            r = trial(n, per, args.duration)
-            r["layout"] = layout
-            rows.append(r)
-            print(f"{layout:>18} {n:>5} {r['processes']:>5} {100 * r['late_fraction']:>7.2f} {r['worst_late_ms']:>9.1f} "
-                  f"{'yes' if r['ok'] else 'no':>3}", flush=True)
-            if not r["ok"]:
-                break
-            best[layout] = n
+    print(f"{'link':>8} {'layout':>16} {'N':>5} {'procs':>5} {'late %':>7} {'worst ms':>9} {'ok':>3}")
+    for link in [x for x in args.security.split(",") if x]:
+        for layout, sizes in (("one-per-process", args.per_process), ("packed", args.packed)):
+            for n in [int(x) for x in sizes.split(",") if x]:
+                per = 1 if layout == "one-per-process" else -(-n // cores)
+                r = trial(n, per, args.duration, insecure=(link == "insecure"))
+                r["layout"], r["link"] = layout, link
+                rows.append(r)
+                print(f"{link:>8} {layout:>16} {n:>5} {r['processes']:>5} {100 * r['late_fraction']:>7.2f} "
+                      f"{r['worst_late_ms']:>9.1f} {'yes' if r['ok'] else 'no':>3}", flush=True)
+                if not r["ok"]:
+                    break
+                best[f"{link} {layout}"] = n
     print("largest fleet at 50 Hz with < 1 % of ticks late by > 2 ms: "
           + ", ".join(f"{k}: {v}" for k, v in best.items()))
     out = Path(args.out)

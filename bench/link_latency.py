@@ -5,6 +5,8 @@ All three in one process on loopback, so send and receive share one clock:
   the inbox's handler (key check, decode, validation, seq, fault model);
 - zenoh: a bare zenoh-python publisher and subscriber exchanging the same bytes via the router;
 - udp: a datagram socket pair.
+The two Zenoh paths run twice: over plain TCP (``--insecure``) and over the default secure link
+(mutual TLS to a router enforcing the fleet ACL), side by side in one run: what security costs.
 Prints median and p99 and writes bench/results/link_latency.json.
 
     python3 bench/link_latency.py [--messages 3000] [--rate-hz 500]
@@ -16,6 +18,7 @@ import argparse
 import json
 import socket
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -55,11 +58,40 @@ def drive(send, received: dict, n: int, rate_hz: float, warmup: int) -> np.ndarr
     return np.array(lat) * 1e6
 
 
-def bench_project(endpoint: str, n: int, rate: float, warmup: int) -> np.ndarray:
+class Link:
+    """How the bench's clients reach the router: plain TCP, or mutual TLS with the fleet ACL
+    (the sender is agent ``a``'s process, the receiver the ground station)."""
+
+    def __init__(self, tmp: Path | None):
+        port = free_port()
+        self.secure = tmp is not None
+        if not self.secure:
+            endpoint = f"tcp/127.0.0.1:{port}"
+            self.router = ZenohOptions(listen=(endpoint,), mode="router", insecure=True)
+            self.tx = self.rx = ZenohOptions(connect=(endpoint,), insecure=True)
+            return
+        from fleetlink.security import (FleetPki, client_config, fleet_grants, router_acl, router_config,
+                                        write_config)
+
+        ids = FleetPki(tmp / "pki").ensure(["router", "agent-a", "ground_station"])
+        endpoint = f"tls/127.0.0.1:{port}"
+        grants = fleet_grants(KEYS, agents={"agent-a": ["a"]}, virtual=[], real=["a"], obstacle=None)
+        cfg = {"router": router_config(ids["router"], [endpoint], router_acl(KEYS, grants)),
+               "tx": client_config(ids["agent-a"], [endpoint]), "rx": client_config(ids["ground_station"], [endpoint])}
+        paths = {k: str(write_config(tmp / f"{k}.json5", c)) for k, c in cfg.items()}
+        self.router = ZenohOptions(config_file=paths["router"])
+        self.tx, self.rx = ZenohOptions(config_file=paths["tx"]), ZenohOptions(config_file=paths["rx"])
+
+
+RAW_KEY = KEYS.telemetry("a")  # a key agent a may put: the bare path passes the same ACL
+
+
+def bench_project(link: Link, n: int, rate: float, warmup: int) -> np.ndarray:
     received = {}
-    with ZenohTransport(ZenohOptions(connect=(endpoint,), insecure=True)) as rx, ZenohTransport(ZenohOptions(connect=(endpoint,), insecure=True)) as tx:
+    with ZenohTransport(link.rx) as rx, ZenohTransport(link.tx) as tx:
         inbox = Inbox.__new__(Inbox)  # the inbox's receive path, without its own subscription
-        Inbox.__init__(inbox, rx, KEYS, "b", [], ["a", "b"], FaultSpec(), 0, lambda: 0.0)
+        # the receive path as the agents run it, its rate accounting on at the bench's rate
+        Inbox.__init__(inbox, rx, KEYS, "b", [], ["a", "b"], FaultSpec(), 0, lambda: 1e9, dt_s=1.0 / rate)
         from fleetlink.inbox import _Channel
 
         inbox.channels["a"] = _Channel("a", "b", FaultSpec(), 0)
@@ -76,18 +108,17 @@ def bench_project(endpoint: str, n: int, rate: float, warmup: int) -> np.ndarray
     return lat
 
 
-def bench_zenoh(endpoint: str, n: int, rate: float, warmup: int) -> np.ndarray:
+def bench_zenoh(link: Link, n: int, rate: float, warmup: int) -> np.ndarray:
     import zenoh
 
     received = {}
-    conf = ZenohOptions(connect=(endpoint,), insecure=True).to_config
-    with zenoh.open(conf()) as rx, zenoh.open(conf()) as tx:
+    with zenoh.open(link.rx.to_config()) as rx, zenoh.open(link.tx.to_config()) as tx:
         def on(sample):
             data = sample.payload.to_bytes()
             received[int.from_bytes(data[-4:], "big")] = time.perf_counter()
 
-        sub = rx.declare_subscriber("bench/raw", on)
-        pub = tx.declare_publisher("bench/raw")
+        sub = rx.declare_subscriber(RAW_KEY, on)
+        pub = tx.declare_publisher(RAW_KEY)
         time.sleep(0.5)
         size = len(payload(0))
         lat = drive(lambda s: pub.put(bytes(size - 4) + s.to_bytes(4, "big")), received, n, rate, warmup)
@@ -138,29 +169,38 @@ def main(argv=None) -> int:
     parser.add_argument("--rounds", type=int, default=4)
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "link_latency.json"))
     args = parser.parse_args(argv)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     warmup = 200
-    pooled = {"project_link": [], "bare_zenoh": [], "raw_udp": []}
+    names = ["project_link", "bare_zenoh", "project_link_tls", "bare_zenoh_tls", "raw_udp"]
+    pooled = {name: [] for name in names}
     per_round = max(1, args.messages // args.rounds)
-    with ZenohTransport(ZenohOptions(listen=(endpoint,), mode="router", insecure=True)):
-        # rounds in alternating order, pooled: neither path always gets the warm router
-        for r in range(args.rounds):
-            order = ["project_link", "bare_zenoh"] if r % 2 == 0 else ["bare_zenoh", "project_link"]
-            for name in order:
-                fn = bench_project if name == "project_link" else bench_zenoh
-                pooled[name].append(fn(endpoint, per_round, args.rate_hz, warmup))
+    with tempfile.TemporaryDirectory() as tmp:
+        for secure in (False, True):
+            link = Link(Path(tmp) if secure else None)
+            suffix = "_tls" if secure else ""
+            with ZenohTransport(link.router):
+                # rounds in alternating order, pooled: neither path always gets the warm router
+                for r in range(args.rounds):
+                    order = ["project_link", "bare_zenoh"] if r % 2 == 0 else ["bare_zenoh", "project_link"]
+                    for name in order:
+                        fn = bench_project if name == "project_link" else bench_zenoh
+                        pooled[name + suffix].append(fn(link, per_round, args.rate_hz, warmup))
     for _ in range(args.rounds):
         pooled["raw_udp"].append(bench_udp(per_round, args.rate_hz, warmup))
     results = {name: stats(np.concatenate(parts)) for name, parts in pooled.items()}
     ratio = results["project_link"]["median_us"] / results["bare_zenoh"]["median_us"]
+    ratio_tls = results["project_link_tls"]["median_us"] / results["bare_zenoh_tls"]["median_us"]
+    tls_cost = results["project_link_tls"]["median_us"] / results["project_link"]["median_us"]
     for name, r in results.items():
-        print(f"{name:>13}: median {r['median_us']:8.1f} us   p99 {r['p99_us']:8.1f} us   ({r['count']} messages)")
-    print(f"project link / bare zenoh (median): {ratio:.2f}x (target <= 1.5x)")
+        print(f"{name:>16}: median {r['median_us']:8.1f} us   p99 {r['p99_us']:8.1f} us   ({r['count']} messages)")
+    print(f"project link / bare zenoh (median): {ratio:.2f}x over TCP, {ratio_tls:.2f}x over TLS (target <= 1.5x)")
+    print(f"secure project link / insecure project link (median): {tls_cost:.2f}x")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"benchmark": "link_latency", "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                                "messages": args.messages, "rounds": args.rounds, "rate_hz": args.rate_hz, "payload_bytes": len(payload(0)),
-                               "results": results, "project_over_zenoh_median": ratio}, indent=2) + "\n")
+                               "results": results, "project_over_zenoh_median": ratio,
+                               "project_over_zenoh_median_tls": ratio_tls, "tls_over_tcp_project_median": tls_cost},
+                              indent=2) + "\n")
     print(f"written {out}")
     return 0
 

@@ -22,30 +22,42 @@ PACE_TOLERANCE = 0.1  # measurement quantisation (ADS-B velocities are in cm/s)
 
 @dataclass(frozen=True)
 class PlausibleReport:
-    t_s: float
+    t_s: float  # the latest the measurement can have been taken
     s_s: float  # where on its path the report puts the obstacle (nominal time)
     pace_o: float
+    t_earliest_s: float | None = None  # the earliest (None: exactly at t_s)
+
+    @property
+    def t_first_s(self) -> float:
+        return self.t_s if self.t_earliest_s is None else self.t_earliest_s
 
 
 def check_report(obstacle, t_s: float, pos_enu_m, vel_enu_mps, last: PlausibleReport | None, *,
-                 tolerance_m: float) -> tuple[PlausibleReport | None, str | None]:
+                 tolerance_m: float, t_earliest_s: float | None = None) -> tuple[PlausibleReport | None, str | None]:
     """``(report, None)`` if the measurement is one the declared obstacle could produce after
     ``last`` (none yet: the mission's start, ``s = 0`` at a pace within eq. 15's band), else
-    ``(None, reason)``."""
+    ``(None, reason)``.
+
+    A report read from a socket is known to have been taken some time in ``[t_earliest_s, t_s]``
+    (since the previous read): the reachable stretch is then the union over that interval, so a
+    backlog read at once after a stall is not mistaken for a jump."""
     pos = np.asarray(pos_enu_m, dtype=float)
     vel = np.asarray(vel_enu_mps, dtype=float)
     if pos.shape != (3,) or vel.shape != (3,) or not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
         return None, "non_finite"
     ref = last or PlausibleReport(0.0, 0.0, 1.0)
-    dt = t_s - ref.t_s
-    if dt < 0:
+    if t_s < ref.t_first_s:
         return None, "out_of_order"
+    # reports come in the order they were taken: this one is no older than the last one
+    first = t_s if t_earliest_s is None else min(max(t_earliest_s, ref.t_first_s), t_s)
+    dt_lo, dt_hi = max(0.0, first - ref.t_s), t_s - ref.t_first_s  # the shortest and longest time since
     pace_max = 1.0 + obstacle.pace_dev_max
     if last is None:  # at the start its pace is anywhere within eq. 15's band
-        low = obstacle_s_bounds(0.0, 1.0 - obstacle.pace_dev_max, dt, obstacle.pace_ddot_max, pace_max)[0]
-        high = obstacle_s_bounds(0.0, pace_max, dt, obstacle.pace_ddot_max, pace_max)[1]
+        low = obstacle_s_bounds(0.0, 1.0 - obstacle.pace_dev_max, dt_lo, obstacle.pace_ddot_max, pace_max)[0]
+        high = obstacle_s_bounds(0.0, pace_max, dt_hi, obstacle.pace_ddot_max, pace_max)[1]
     else:
-        low, high = obstacle_s_bounds(ref.s_s, ref.pace_o, dt, obstacle.pace_ddot_max, pace_max)
+        low = obstacle_s_bounds(ref.s_s, ref.pace_o, dt_lo, obstacle.pace_ddot_max, pace_max)[0]
+        high = obstacle_s_bounds(ref.s_s, ref.pace_o, dt_hi, obstacle.pace_ddot_max, pace_max)[1]
     path = obstacle.trajectory
     speed_ref = float(np.linalg.norm(path.velocity_enu_mps(ref.s_s)[0]))
     tol_s = tolerance_m / max(speed_ref, 1e-3)
@@ -61,6 +73,6 @@ def check_report(obstacle, t_s: float, pos_enu_m, vel_enu_mps, last: PlausibleRe
         return None, "too_fast"
     if float(np.linalg.norm(vel - pace * tangent)) > PACE_TOLERANCE * max(nominal, 1e-3):
         return None, "off_tangent"  # not moving along its path
-    if last is not None and abs(pace - ref.pace_o) > obstacle.pace_ddot_max * dt + PACE_TOLERANCE:
+    if last is not None and abs(pace - ref.pace_o) > obstacle.pace_ddot_max * dt_hi + PACE_TOLERANCE:
         return None, "pace_jump"
-    return PlausibleReport(t_s, s, pace), None
+    return PlausibleReport(t_s, s, pace, None if t_earliest_s is None else first), None

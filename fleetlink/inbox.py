@@ -58,14 +58,16 @@ class _Channel:
         self.last_seq = -1
         self.pending: list = []  # (due mission time, msg)
         self.held = None  # newest delivered message
-        self.bucket = RATE_BURST  # messages this sender may still send now (token bucket)
+        self.bucket = math.inf  # messages this sender may still send now (token bucket; full at first)
         self.bucket_t_s = -math.inf
 
 
-# A sender ticks at the mission rate; a burst of this many, refilled at RATE_FACTOR times that
-# rate, covers a backlog after a stall; beyond it a flood is dropped before it is decoded.
-RATE_BURST = 50.0
+# A sender ticks at the mission rate. Its budget refills at RATE_FACTOR times that rate and holds
+# up to RATE_BURST_S mission seconds of it: a sender catching up after a stall (its late ticks
+# back to back), or a backlog delivered at once after the receiver's own stall, stays within it
+# (a compose run on 2 cores delivered over 50 at once); beyond it a flood is dropped undecoded.
 RATE_FACTOR = 4.0
+RATE_BURST_S = 2.0
 # A message stamped further ahead of the receiver's own clock than this is refused: a forged far-
 # future seq or time would otherwise lock the real sender out (old_seq) or look fresh for ever.
 AHEAD_S = 1.0
@@ -96,6 +98,7 @@ class Inbox:
         ``dt_s``: the mission's tick, which every sender's ``seq`` counts; with it, a ``seq``
         ahead of the receiver's own tick is refused and each sender's rate is accounted."""
         self.keys, self.receiver, self.now_s, self.dt_s = keys, receiver, now_s, dt_s
+        self.rate_burst = RATE_FACTOR * RATE_BURST_S / dt_s if dt_s else math.inf
         self.known = set(known_ids)
         self._lock = threading.Lock()
         self.channels = {nb: _Channel(nb, receiver, faults, seed) for nb in neighbours}
@@ -174,9 +177,10 @@ class Inbox:
             return ch.held
 
     def _within_rate(self, ch: _Channel) -> bool:
-        now = self.now_s()
+        now, burst = self.now_s(), self.rate_burst
         if math.isfinite(ch.bucket_t_s) and now > ch.bucket_t_s:
-            ch.bucket = min(RATE_BURST, ch.bucket + (now - ch.bucket_t_s) * RATE_FACTOR / self.dt_s)
+            ch.bucket = ch.bucket + (now - ch.bucket_t_s) * RATE_FACTOR / self.dt_s
+        ch.bucket = min(burst, ch.bucket)
         ch.bucket_t_s = now
         if ch.bucket < 1.0:
             return False

@@ -355,22 +355,22 @@ class GroundStation:
         turns), and then from the newest report."""
         if isinstance(self.sensor, TrafficReceiver):
             reports = self.sensor.new_reports()
-        else:  # the obstacle simulator's own key, which only it may put: its newest value
+        else:  # the obstacle simulator's own key, which only it may put: its newest value, time-stamped
             meas = self.sensor.get()
-            reports = [meas] if meas is not None and meas.seq != self._gated_seq else []
+            reports = [(meas, meas.t_s)] if meas is not None and meas.seq != self._gated_seq else []
         ob = self.mission.obstacle
         if not self._suspect(t_s) and self._candidate is not None:
             self._plausible, self._plausible_report = self._candidate
             self._candidate = None
             self._event("sensor_trusted", ob.id, f"no implausible report for {SUSPECT_S:g} s")
 
-        def check(meas, after):
+        def check(meas, earliest_s, after):
             return check_report(ob, meas.t_s, meas.pos_enu_m, meas.vel_enu_mps, after,
-                                tolerance_m=ob.sensor_tolerance_m)
+                                tolerance_m=ob.sensor_tolerance_m, t_earliest_s=earliest_s)
 
-        for meas in reports:
+        for meas, earliest_s in reports:
             self._gated_seq = meas.seq
-            report, why = check(meas, self._plausible_report)
+            report, why = check(meas, earliest_s, self._plausible_report)
             if not self._suspect(t_s):
                 if report is not None:
                     self._plausible, self._plausible_report = meas, report
@@ -382,7 +382,7 @@ class GroundStation:
             if report is None:
                 self._doubt(t_s, why)
                 continue
-            _, conflict = check(meas, self._last_report)
+            _, conflict = check(meas, earliest_s, self._last_report)
             self._last_report = report
             if conflict is not None:
                 self._doubt(t_s, "conflicting")

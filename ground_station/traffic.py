@@ -23,6 +23,7 @@ class TrafficReceiver:
         self.home, self.now_s = home, now_s
         self.mav = new_codec(255, mavlink.MAV_COMP_ID_MISSIONPLANNER)
         self.value: SensorMsg | None = None
+        self.last_read_s = -float("inf")
         self.received = 0
         self.rejected: dict = {}
         self._seq = 0
@@ -34,10 +35,13 @@ class TrafficReceiver:
         self.new_reports()
         return self.value
 
-    def new_reports(self) -> list[SensorMsg]:
-        """Every valid report since the last call, oldest first: each can be judged on its own, so a
-        flood of spoofed reports cannot hide the genuine ones between two looks."""
+    def new_reports(self) -> list[tuple[SensorMsg, float]]:
+        """Every valid report since the last call, oldest first, each with the earliest mission
+        time it can have been taken (the previous call; it is stamped with this call's): each can
+        be judged on its own, so a flood of spoofed reports cannot hide the genuine ones."""
         fresh = []
+        since = self.last_read_s
+        self.last_read_s = self.now_s()
         while True:
             try:
                 data = self.sock.recv(65535)
@@ -60,7 +64,7 @@ class TrafficReceiver:
                     continue
                 self._seq += 1
                 self.value = SensorMsg(self._seq, self.now_s(), pos, vel)
-                fresh.append(self.value)
+                fresh.append((self.value, since))
         return fresh
 
     def close(self) -> None:

@@ -117,3 +117,20 @@ def test_a_ground_station_alone_exits_non_zero_naming_the_missing_processes(tmp_
     assert res.returncode == 3
     assert "the mission did not start: not ready after 2 s: a, b" in res.stderr
     assert not (tmp_path / "parts" / "epoch.json").exists()
+
+
+def test_liveliness_tokens_of_unknown_ids_are_ignored(tmp_path):
+    """A token nobody in the mission declares is counted, never an event, never a ready process,
+    and never grows the ground station's state (a flood of made-up names costs a counter)."""
+    mission = mission_from_dict(minimal_mission())
+    bus = MemoryBus()
+    gs, _ = station(mission, bus, tmp_path)
+    outsider = MemoryTransport(bus)
+    keys = Keys("pk", mission.name)
+    for i in range(1000):
+        outsider.declare_token(keys.alive(f"intruder{i}"))
+    outsider.declare_token(keys.alive("a"))  # a known id: an event
+    assert gs.unknown_alive == 1000
+    assert set(gs._alive_state) <= {"a", "b", "ground_station"}
+    assert [e["who"] for e in gs.events if e["event"] == "joined"] == ["ground_station", "a"]
+    gs.close()

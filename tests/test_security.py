@@ -310,7 +310,7 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
 def test_no_single_message_locks_a_sender_out_or_stalls_the_receiver():
     """A far-future seq or time, a 10 MB payload and a flood, on the sender's own key."""
     from coordination.faults import FaultSpec
-    from fleetlink.inbox import RATE_BURST, Inbox
+    from fleetlink.inbox import Inbox
     from fleetlink.transport import MemoryBus, MemoryTransport
 
     bus = MemoryBus()
@@ -330,7 +330,7 @@ def test_no_single_message_locks_a_sender_out_or_stalls_the_receiver():
     for i in range(10_000):  # a flood at one instant: the burst is decoded, the rest counted only
         tx.publish(KEYS.state("a"), state(1000 + i, 10.0, 7.0))
     c = inbox.counters()["a->b"]
-    assert c["rejected"]["rate"] >= 10_000 - RATE_BURST
+    assert c["rejected"]["rate"] >= 10_000 - inbox.rate_burst
     now[0] = 11.0  # a second later the real sender gets through again
     tx.publish(KEYS.state("a"), state(550, 11.0, 2.0))
     held = inbox.neighbours(11.0, 0.5)["a"]
@@ -688,3 +688,23 @@ def test_spoofed_adsb_does_not_move_the_obstacle_estimate(tmp_path, mission_72_d
     assert sum(gs["sensor"]["implausible"].values()) > 50
     events = [e["event"] for e in net["fleet_events"]]
     assert "sensor_suspect" in events and "sensor_trusted" in events
+
+
+def test_a_backlog_read_at_once_after_a_stall_is_still_plausible(mission_72_data):
+    """Reports read from the socket are stamped with the read's time; after a 1.5 s stall, 75 of
+    them arrive at once, each known only to lie between the two reads. None is a jump."""
+    from coordination.mission import mission_from_dict
+    from coordination.sensing import check_report
+
+    mission = mission_from_dict(mission_72_data)
+    ob = mission.obstacle
+    last, prev_read, backlog = None, float("-inf"), []
+    for t, _, pos, vel in _obstacle_reports(mission):
+        backlog.append((pos, vel))
+        if 30.0 < t < 31.5:
+            continue  # the ground station is stalled: nothing read
+        for p, v in backlog:
+            rep, why = check_report(ob, t, p, v, last, tolerance_m=ob.sensor_tolerance_m, t_earliest_s=prev_read)
+            assert why is None, (t, why)
+            last = rep
+        backlog, prev_read = [], t
