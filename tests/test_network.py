@@ -119,11 +119,15 @@ def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data)
     b = mission.bounds
     assert np.nanmax(others[:, down].max(axis=0) - others[:, down].min(axis=0)) < b.gamma_dot_max * 10 + 0.1
     back_at = rejoined_at(tmp_path)
-    last_before = g["robot3"][np.flatnonzero((t < 20.5) & np.isfinite(g["robot3"]))][-1]
+    # robot3's gamma when it was killed: the fleet's then (its own last rows may be lost with it,
+    # unflushed, by SIGKILL: a loaded machine lost 0.7 s of them once)
+    at_kill = float(np.nanmean(others[:, np.argmin(abs(t - 20.0))]))
     first_after = g["robot3"][np.flatnonzero(np.isfinite(g["robot3"]) & (t >= back_at))][0]
+    fleet_then = float(np.nanmean(others[:, np.argmin(abs(t - back_at))]))
     # taken up from where its rover stopped (it flew its last setpoint for the failsafe's 1 s, then
-    # braked), not from where the fleet is, 8 s on
-    assert abs(first_after - last_before) < 1.5
+    # braked: about 1 s of its path), not from where the fleet is, 8 s on
+    assert 0.0 <= first_after - at_kill < 2.0
+    assert fleet_then - first_after > 4.0
     everyone = np.array(list(g.values()))
     back = (t >= back_at + 1.0) & (t < 80)
     assert np.all(np.isfinite(g["robot3"][back]))  # rejoined
