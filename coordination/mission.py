@@ -216,6 +216,10 @@ class SafetySpec:
     policy: str = "hold"
     horizon_s: float = 2.0
     margin_m: float = 0.1
+    # A vehicle this far (virtual seconds) from the fleet's schedule is an obstacle to the others
+    # in the pace law, over this look-ahead (virtual seconds; docs/law.md, several obstacles).
+    off_schedule_s: float = 0.5
+    look_ahead_s: float = 20.0
 
 
 @dataclass(frozen=True)
@@ -605,7 +609,8 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     avoidance = AvoidanceSpec(enabled, switch_off, case, gamma_safe, epsilon, eta, tuple(protect), per_vehicle)
     sr = r.sub("safety", {})
     safety = SafetySpec(sr.string("policy", "hold", choices=SAFETY_POLICIES), sr.number("horizon_s", 2.0, gt=0),
-                        sr.number("margin_m", 0.1, ge=0))
+                        sr.number("margin_m", 0.1, ge=0), sr.number("off_schedule_s", 0.5, gt=0),
+                        sr.number("look_ahead_s", 20.0, gt=0))
     sr.done()
     lr = r.sub("law", {})
     tr_r = lr.sub("tracking", {})

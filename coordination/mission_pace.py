@@ -29,6 +29,7 @@ def decide_pace(
     avoidance_on: bool,
     gamma_by_vehicle_s: dict | None = None,
     lag_m=None,
+    pair_terms=None,
 ) -> PaceDecision:
     """Raw mission pace at ``t_s``: the schedule, capped (case 2) or floored (case 1) by avoidance.
 
@@ -37,20 +38,25 @@ def decide_pace(
     obstacle later than its plan says); without it, every vehicle is taken at the leader's gamma,
     as the paper does for a coordinated fleet. ``lag_m``: each vehicle's along-path lag behind
     its target (``law.along_path_lag_m``), for Remark 4's tracking-error term: the pace drops
-    with the worst lag beyond a dead zone, so a vehicle that cannot keep up slows the fleet."""
+    with the worst lag beyond a dead zone, so a vehicle that cannot keep up slows the fleet.
+    ``pair_terms``: the vehicles off their schedule, as obstacles to the others
+    (``vehicle_conflicts.pair_terms``); the most restrictive of them and the obstacle's wins."""
     schedule_pace = mission.pace.target(t_s) - pace_reduction(lag_m, mission.tracking)
     deltas: dict[str, float] = {}
-    if estimate is None or not conflicts:
+    pair_terms = list(pair_terms or ())
+    if (estimate is None or not conflicts) and not pair_terms:
         return PaceDecision(schedule_pace, deltas, False)
     av = mission.avoidance
     active = avoidance_on and (av.switch_off_s is None or t_s < av.switch_off_s)
     paces, cases = [], []
-    for vid, c in conflicts.items():
+    for vid, c in (conflicts.items() if estimate is not None else ()):
         gamma = gamma_leader_s if gamma_by_vehicle_s is None else gamma_by_vehicle_s.get(vid, gamma_leader_s)
         deltas[vid] = gamma_delta_s(gamma, estimate.s_s, c)
         if active:
             paces.append(float(avoidance_pace(deltas[vid], estimate.pace_o, c.gamma_safe_s, av.epsilon_s, av.eta, c.case)))
             cases.append(c.case)
+    paces += [t.pace for t in pair_terms]
+    cases += [t.case for t in pair_terms]
     if not paces:
         return PaceDecision(schedule_pace, deltas, False)
     adjust = combine_paces(paces, cases)
