@@ -55,8 +55,10 @@ def decide_pace(
         if active:
             paces.append(float(avoidance_pace(deltas[vid], estimate.pace_o, c.gamma_safe_s, av.epsilon_s, av.eta, c.case)))
             cases.append(c.case)
-    paces += [t.pace for t in pair_terms]
-    cases += [t.case for t in pair_terms]
+    law_active = bool(paces)  # the obstacle's law is on (whatever it asks for)
+    limiting = [t for t in pair_terms if t.pace != 1.0]  # a pair that asks for nothing changes nothing
+    paces += [t.pace for t in limiting]
+    cases += [t.case for t in limiting]
     if not paces:
         return PaceDecision(schedule_pace, deltas, False)
     adjust = combine_paces(paces, cases)
@@ -66,7 +68,7 @@ def decide_pace(
         raw = max(schedule_pace, adjust)
     else:
         raw = schedule_pace
-    return PaceDecision(raw, deltas, True)
+    return PaceDecision(raw, deltas, law_active or bool(limiting))
 
 
 def next_pace(mission: Mission, prev: PaceState, decision: PaceDecision) -> PaceState:

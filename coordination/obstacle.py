@@ -58,16 +58,6 @@ class Conflict:
         return self.t_star_s - self.gamma_star_s
 
 
-@dataclass(frozen=True)
-class ConflictRegion:
-    """A conflict with the extent of its region: which ``gamma`` and which obstacle times ``t``
-    it spans (for an obstacle that may stand still: does it ever get there)."""
-
-    conflict: Conflict
-    gamma_range_s: tuple[float, float]
-    t_range_s: tuple[float, float]
-
-
 def find_conflicts(
     vehicle: str,
     path: Trajectory,
@@ -78,22 +68,6 @@ def find_conflicts(
     step_s: float = 0.05,
     max_cells: int = 6_000_000,
 ) -> list[Conflict]:
-    """All connected regions of ``{(gamma, t): ||p_i(gamma) - p_hat_o(t)|| <= d_safe}`` on a grid
-    (``conflict_regions``), each as its ``Conflict``."""
-    return [r.conflict for r in conflict_regions(vehicle, path, obstacle_path, d_safe_m, gamma_end_s, t_end_s,
-                                                 step_s, max_cells)]
-
-
-def conflict_regions(
-    vehicle: str,
-    path: Trajectory,
-    obstacle_path: Trajectory,
-    d_safe_m: float,
-    gamma_end_s: float,
-    t_end_s: float,
-    step_s: float = 0.05,
-    max_cells: int = 6_000_000,
-) -> list[ConflictRegion]:
     """All connected regions of ``{(gamma, t): ||p_i(gamma) - p_hat_o(t)|| <= d_safe}`` on a grid.
 
     Each region is reduced to its closest point ``(gamma_*, t_*)`` and the span of the time gap
@@ -132,10 +106,9 @@ def conflict_regions(
         else:
             # The nominal schedules already collide here: say so, stay behind by default.
             case, gamma_safe = 2, (gmin - centre) - step_s
-        rows, cols = np.nonzero(mask)
-        conflicts.append(ConflictRegion(
-            Conflict(vehicle, g_star, t_star, float(dist[ig, it]), gmin, gmax, case, gamma_safe),
-            (float(gammas[rows.min()]), float(gammas[rows.max()])), (float(times[cols.min()]), float(times[cols.max()]))))
+        conflicts.append(
+            Conflict(vehicle, g_star, t_star, float(dist[ig, it]), gmin, gmax, case, gamma_safe)
+        )
     return conflicts
 
 

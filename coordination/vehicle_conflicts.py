@@ -4,16 +4,21 @@ docs/law.md, "Several obstacles").
 A vehicle ``j`` that leaves its schedule (braked, parked, lagging: where it is on its own path,
 ``s_j``, differs from the fleet's virtual time by more than ``safety.off_schedule_s``) is, to
 every other vehicle ``i``, an obstacle on a known path: its own ``p_j(s)``, at its measured pace
-``s_j'`` (its speed along the path over the path's nominal speed there). The conflict regions of
-``i`` against ``j`` are eq. 12's with ``p_j`` in the place of ``p_hat_o``; a coordinated fleet has
-``gamma_i = s_j`` (zero gap), which eq. 1's deconfliction keeps clear of every region. So the
-paper's law applies unchanged, with ``gamma_delta_ij = gamma_i - (s_j + gamma_* - t_*)`` (eq. 13)
-and ``pace_o = s_j'`` (eq. 14), and the fleet's pace is the most restrictive of the obstacle's and
-all of these (``avoidance.combine_paces``), rate-limited by eq. 19-20 as the paper's is.
+``s_j'`` (its speed along the path over the path's nominal speed there). Its conflict with ``i``
+is eq. 12's region ``{(gamma, s): ||p_i(gamma) - p_j(s)|| <= d_safe}`` with ``p_j`` in the place of
+``p_hat_o``, restricted to what can happen within the look-ahead ``H``: ``gamma`` from ``gamma_i``
+to ``gamma_i + H gamma_dot_high``, ``s`` from ``s_j`` to ``s_j + H s_j'`` (a parked ``j`` is at one
+``s``). In that window the region is reduced as the paper reduces the obstacle's: its closest
+point gives ``gamma_* - t_*``, its span of the gap ``gamma - s`` gives the case (ahead of the
+current gap: case 2, stay behind; behind it: case 1, stay ahead) and ``gamma_safe`` (its edge,
+pushed out one grid step). The paper's law (eq. 22 / section 5.2.2) then applies unchanged with
+``gamma_delta = gamma_i - (s_j + gamma_* - t_*)`` (eq. 13) and ``pace_o = s_j'`` (eq. 14).
 
-A region counts only if ``j`` can be in it and ``i`` can reach it within the look-ahead: a
-parked ``j`` (``s_j' = 0``) threatens only the regions at its own ``s_j``, and for those the case-2
-law asks for the slowest pace there is (eq. 22 with ``pace_o = 0``); the safe state does the rest.
+Two things differ from the paper's obstacle, and both are stated: a region that enters the
+window would make the raw pace jump, so each pair's slow-down fades in over the far half of the
+window (the cubic ``rho`` of eq. 22 again, C1); and a parked ``j`` (``s_j' = 0``) makes eq. 22 ask
+for the slowest pace there is, which the eq. 19-20 limits turn into a ramp down to
+``1 - pace_dot_max`` (the pace cannot stop anyone: the safe state does the rest).
 """
 
 from __future__ import annotations
@@ -24,9 +29,9 @@ import numpy as np
 
 from .avoidance import avoidance_pace
 from .mission import Mission
-from .obstacle import ConflictRegion, conflict_regions, gamma_delta_s
 
-GRID_STEP_S = 0.1  # the pair regions' grid: coarser than the obstacle's, there are N(N-1) of them
+GRID_STEP_S = 0.1  # virtual seconds between the samples of both paths in the window
+S_SAMPLES_MAX = 60
 
 
 @dataclass(frozen=True)
@@ -44,54 +49,62 @@ class PairTerm:
 
     vehicle: str
     other: str
-    pace: float
+    pace: float  # raw, before eq. 19-20
     case: int
     gamma_delta_s: float
+    gamma_safe_s: float
+    entry_s: float  # virtual seconds until the vehicle would reach the region at pace 1
 
 
-def pair_regions(mission: Mission, other: str) -> dict[str, list[ConflictRegion]]:
-    """Every region where each other real vehicle's path comes within ``d_safe`` of ``other``'s
-    (the vehicle's virtual time against ``other``'s)."""
-    path_o = mission.vehicle(other).trajectory
-    end = mission.duration_s * (1 + mission.bounds.gamma_dot_max)
-    out = {}
-    for v in mission.vehicles:
-        if v.virtual or v.id == other:
-            continue
-        regions = conflict_regions(v.id, v.trajectory, path_o, mission.d_safe_m, gamma_end_s=end, t_end_s=end,
-                                   step_s=GRID_STEP_S)
-        if regions:
-            out[v.id] = regions
-    return out
+def local_conflict(path_i, gamma_s: float, path_j, off: OffSchedule, d_safe_m: float, look_ahead_s: float,
+                   gamma_rate_max: float):
+    """``(case, gamma_o0, gamma_safe, entry)`` of the pair's conflict within the look-ahead, or None."""
+    gammas = np.arange(gamma_s, gamma_s + gamma_rate_max * look_ahead_s + 0.5 * GRID_STEP_S, GRID_STEP_S)
+    span = max(off.pace, 0.0) * look_ahead_s
+    n_s = int(min(S_SAMPLES_MAX, np.ceil(span / GRID_STEP_S))) + 1
+    ss = off.s_s + np.linspace(0.0, span, n_s)
+    dist = np.linalg.norm(path_i.position_enu_m(gammas)[:, None, :] - path_j.position_enu_m(ss)[None, :, :], axis=2)
+    unsafe = dist <= d_safe_m
+    if not unsafe.any():
+        return None
+    gap = gammas[:, None] - ss[None, :]
+    ig, js = np.unravel_index(np.argmin(np.where(unsafe, dist, np.inf)), dist.shape)
+    centre = float(gap[ig, js])
+    gaps = gap[unsafe]
+    now_gap = gamma_s - off.s_s
+    entry = float(gammas[np.flatnonzero(unsafe.any(axis=1))[0]] - gamma_s)
+    step = max(GRID_STEP_S, span / max(n_s - 1, 1))
+    if gaps.min() > now_gap:  # the region lies ahead in the gap: i is catching up with j
+        return 2, centre, min(float(gaps.min()) - centre - step, -1e-6), entry
+    if gaps.max() < now_gap:  # behind: j is catching up with i
+        return 1, centre, max(float(gaps.max()) - centre + step, 1e-6), entry
+    return 2, centre, min(float(gaps.min()) - centre - step, -1e-6), entry  # already inside: slow down
 
 
-def relevant(region: ConflictRegion, gamma_s: float, off: OffSchedule, look_ahead_s: float,
-             gamma_rate_max: float) -> bool:
-    """Can ``off`` be in the region, and the vehicle (at ``gamma_s``) reach it, within the look-ahead?"""
-    (g_lo, g_hi), (t_lo, t_hi) = region.gamma_range_s, region.t_range_s
-    s_reach = off.s_s + max(off.pace, 0.0) * look_ahead_s
-    g_reach = gamma_s + gamma_rate_max * look_ahead_s
-    slack = GRID_STEP_S
-    return t_lo - slack <= s_reach and t_hi + slack >= off.s_s and g_lo - slack <= g_reach and g_hi + slack >= gamma_s
+def fade(entry_s: float, look_ahead_s: float) -> float:
+    """1 over the near half of the look-ahead, down to 0 at its end, C1 (eq. 22's cubic)."""
+    x = float(np.clip((entry_s - 0.5 * look_ahead_s) / (0.5 * look_ahead_s), 0.0, 1.0))
+    return 1.0 - 3.0 * x * x + 2.0 * x * x * x
 
 
-def pair_terms(mission: Mission, regions: dict[str, dict[str, list[ConflictRegion]]], off: list[OffSchedule],
-               gamma_by_vehicle_s: dict[str, float], look_ahead_s: float) -> list[PairTerm]:
-    """The avoidance pace each vehicle asks for against each off-schedule vehicle, from the
-    nearest relevant region (the one it would enter first)."""
+def pair_terms(mission: Mission, off: list[OffSchedule], gamma_by_vehicle_s: dict[str, float],
+               look_ahead_s: float) -> list[PairTerm]:
+    """The raw pace each real vehicle asks for against each off-schedule vehicle whose path it
+    may meet within the look-ahead."""
     av, b = mission.avoidance, mission.bounds
     out = []
     for o in off:
-        for vid, regs in regions.get(o.vid, {}).items():
-            g = gamma_by_vehicle_s.get(vid)
-            if g is None:
+        path_j = mission.vehicle(o.vid).trajectory
+        for vid, g in gamma_by_vehicle_s.items():
+            if vid == o.vid or mission.vehicle(vid).virtual:
                 continue
-            near = [r for r in regs if relevant(r, g, o, look_ahead_s, b.gamma_dot_high)]
-            if not near:
+            found = local_conflict(mission.vehicle(vid).trajectory, g, path_j, o, mission.d_safe_m, look_ahead_s,
+                                   b.gamma_dot_high)
+            if found is None:
                 continue
-            r = min(near, key=lambda r: r.gamma_range_s[0])
-            c = r.conflict
-            delta = gamma_delta_s(g, o.s_s, c)
-            pace = float(avoidance_pace(delta, o.pace, c.gamma_safe_s, av.epsilon_s, av.eta, c.case))
-            out.append(PairTerm(vid, o.vid, pace if np.isfinite(pace) else 1.0 - b.pace_dot_max, c.case, delta))
+            case, gamma_o0, gamma_safe, entry = found
+            delta = g - (o.s_s + gamma_o0)
+            law = float(avoidance_pace(delta, o.pace, gamma_safe, av.epsilon_s, av.eta, case))
+            pace = 1.0 + (law - 1.0) * fade(entry, look_ahead_s)
+            out.append(PairTerm(vid, o.vid, pace, case, delta, gamma_safe, entry))
     return out

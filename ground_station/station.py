@@ -28,6 +28,7 @@ from coordination.progress import gamma_from_position
 from coordination.safety import (hold_without_ground_station, obstacle_s_bounds, vehicles_to_hold,
                                  vehicles_to_hold_for_obstacle)
 from coordination.sensing import check_report
+from coordination.vehicle_conflicts import OffSchedule, pair_terms
 from fleetlink.inbox import GROUND_STATION, Inbox, LatestValue
 from mavlinkio.signing import mission_signing_keys
 from fleetlink.transport import Transport
@@ -107,6 +108,11 @@ class GroundStation:
             self.sensor = LatestValue(transport, keys.sensor(mission.obstacle.id), decode_sensor, "sensor")
         self.estimate: ObstacleEstimate | None = None
         self._gated_seq = None
+        # vehicles off their schedule as obstacles to the others: with their own telemetry and
+        # the safe state on only
+        self._pairs_on = self.vehicles is not None and mission.safety.policy == "hold"
+        self._pair_limiting: set = set()
+        self.pair_limited_ticks = 0
         self._plausible = None  # the newest plausible obstacle measurement
         self._plausible_report = None
         self._suspect_until_s = -math.inf
@@ -248,7 +254,8 @@ class GroundStation:
                 self.estimate = estimate_obstacle(mission.obstacle.trajectory, pos, meas.vel_enu_mps, self.estimate)
         decision = decide_pace(mission, self.conflicts, t_s, gamma_leader if math.isfinite(gamma_leader) else 0.0,
                                self.estimate if math.isfinite(gamma_leader) else None, self.avoidance_on,
-                               self._gammas_off_schedule(t_s, states, gamma_leader), lag_m=self._lags(t_s, states))
+                               self._gammas_off_schedule(t_s, states, gamma_leader), lag_m=self._lags(t_s, states),
+                               pair_terms=self._pair_terms(t_s, states, gamma_leader))
         if k > 0:
             self.pace = next_pace(mission, self.pace, decision)
         self.transport.publish(self.keys.pace, encode_pace(PaceMsg(k, t_s, self.pace.pace, self.pace.pace_dot)))
@@ -294,6 +301,41 @@ class GroundStation:
             if abs(g - gamma_leader) > OFF_SCHEDULE_S:
                 out[vid] = g
         return out or None
+
+    def _pair_terms(self, t_s: float, states: dict, gamma_leader: float) -> list | None:
+        """Every vehicle off the fleet's schedule (by more than ``safety.off_schedule_s``, from
+        where its own telemetry puts it on its path) as an obstacle to the others, in the pace
+        law (coordination.vehicle_conflicts; docs/law.md, several obstacles). None while the fleet
+        keeps together, so a healthy fleet's pace is the paper's."""
+        if not self._pairs_on or not math.isfinite(gamma_leader):
+            return None
+        mission, sf = self.mission, self.mission.safety
+        where, off = {}, []
+        for vid in self.remote:
+            seen = self.vehicles.truth(vid, t_s, self._truth_age_s())
+            if seen is None:
+                continue
+            spec = mission.vehicle(vid)
+            m = states.get(vid)
+            guess = self._proxy_gamma.get(vid, m.gamma + m.gamma_dot * (t_s - m.t_s) if m is not None else gamma_leader)
+            g, _ = gamma_from_position(spec.trajectory, seen.pos_enu_m, guess, window_s=5.0, gamma_min_s=spec.gamma0_s)
+            where[vid] = g
+            if abs(g - gamma_leader) > sf.off_schedule_s:
+                tangent = spec.trajectory.velocity_enu_mps(g)[0]
+                speed2 = float(np.dot(tangent, tangent))
+                rate = float(np.dot(seen.vel_enu_mps, tangent) / speed2) if speed2 > 1e-9 else 0.0
+                off.append(OffSchedule(vid, g, float(np.clip(rate, 0.0, mission.bounds.gamma_dot_high))))
+        if not off:
+            self._pair_limiting.clear()
+            return None
+        terms = pair_terms(mission, off, where, sf.look_ahead_s)
+        limiting = {(t.vehicle, t.other) for t in terms if t.pace != 1.0}
+        for i, j in sorted(limiting - self._pair_limiting):
+            self._event("vehicle_conflict", i, f"{j} is off its schedule where {i} will pass: the pace adapts")
+        self._pair_limiting = limiting
+        if limiting:
+            self.pair_limited_ticks += 1
+        return terms
 
     def _lags(self, t_s: float, states: dict) -> list[float] | None:
         """Each live agent's vehicle's lag behind its target along its path, from the vehicle's own
@@ -510,7 +552,9 @@ class GroundStation:
             out = {"process": "ground_station", "ticks": self.stats.as_dict(), "links": counters,
                    "observer": observer, "events": self.events,
                    "safe_state": {"policy": self.mission.safety.policy, "engagements": self.safe_engagements,
-                                  "held_ticks": self.held_ticks},
+                                  "held_ticks": self.held_ticks,
+                                  # ticks on which a vehicle off its schedule slowed the pace for another
+                                  "pace_limited_by_vehicles_ticks": self.pair_limited_ticks},
                    "proxied_ticks": self.proxied_ticks,
                    "sensor": {"received": self.sensor.received, "rejected": dict(self.sensor.rejected),
                               "implausible": dict(self.implausible)}

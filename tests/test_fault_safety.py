@@ -66,5 +66,13 @@ def test_only_the_safe_state_keeps_d_safe_behind_a_parked_vehicle(tmp_path, miss
     judged_on_the_truth(s)
     assert s["safe_state"]["engagements"] >= 1
     assert "hold" in [e["event"] for e in s["fleet_events"]]
+    # before the last resort, the parked rover was an obstacle to robot1 in the pace law: the pace
+    # slowed for it well ahead of the hold (docs/law.md, several obstacles)
+    first = {}
+    for e in s["fleet_events"]:
+        first.setdefault((e["event"], e["who"]), e["t_s"])
+    assert s["safe_state"]["pace_limited_by_vehicles_ticks"] > 0
+    assert first[("vehicle_conflict", "robot1")] < first[("hold", "robot1")] - 2.0
     assert w["record"]["complete"] and w["safe_state"]["engagements"] == 0
+    assert w["safe_state"]["pace_limited_by_vehicles_ticks"] == 0  # policy none: the paper's pace alone
     assert not w["collision_free"] and w["min_separation_m"] < w["d_safe_m"]
