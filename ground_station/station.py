@@ -43,6 +43,7 @@ log = logging.getLogger("pacekeeper.ground_station")
 
 EPOCH_PERIOD_S = 0.2  # real seconds between epoch announcements (late joiners learn it quickly)
 SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
+PAIR_EVERY = 10  # ticks between two looks at the vehicles off their schedule (0.2 s at 50 Hz)
 SUSPECT_S = 10.0  # mission seconds of caution after an implausible obstacle report
 SUSPECT_LOOK_AHEAD_S = 20.0  # virtual seconds of its path a protected vehicle checks then
 OFF_SCHEDULE_S = 0.5  # virtual seconds off the leader's gamma before a vehicle's own gamma decides its conflict
@@ -112,6 +113,7 @@ class GroundStation:
         # the safe state on only
         self._pairs_on = self.vehicles is not None and mission.safety.policy == "hold"
         self._pair_limiting: set = set()
+        self._pair_k, self._pair_last = 0, None
         self.pair_limited_ticks = 0
         self._plausible = None  # the newest plausible obstacle measurement
         self._plausible_report = None
@@ -309,6 +311,14 @@ class GroundStation:
         keeps together, so a healthy fleet's pace is the paper's."""
         if not self._pairs_on or not math.isfinite(gamma_leader):
             return None
+        if self._pair_k % PAIR_EVERY:  # ~2 ms a look: every tick at speed-up 4 the station fell behind
+            self._pair_k += 1
+            return self._pair_last
+        self._pair_k += 1
+        self._pair_last = self._pair_look(t_s, states, gamma_leader)
+        return self._pair_last
+
+    def _pair_look(self, t_s: float, states: dict, gamma_leader: float) -> list | None:
         mission, sf = self.mission, self.mission.safety
         where, off = {}, []
         for vid in self.remote:
@@ -334,7 +344,7 @@ class GroundStation:
             self._event("vehicle_conflict", i, f"{j} is off its schedule where {i} will pass: the pace adapts")
         self._pair_limiting = limiting
         if limiting:
-            self.pair_limited_ticks += 1
+            self.pair_limited_ticks += PAIR_EVERY
         return terms
 
     def _lags(self, t_s: float, states: dict) -> list[float] | None:

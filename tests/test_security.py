@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from pathlib import Path
 
 import pytest
 
@@ -242,6 +243,7 @@ def _attack(run_dir, stop, report):
         report["outsider"] = "refused"
     t = ZenohTransport(ZenohOptions(config_file=str(write_config(run_dir / "insider.json5", conf))))
     keys = report["keys"]
+    before = _fleet_rss_mb(run_dir)
     try:
         forged = wire.encode_state(wire.StateMsg("robot1", 2**62, 1e6 - 1, 1e5, 2.0, "follower"))
         for _ in range(20):
@@ -260,8 +262,28 @@ def _attack(run_dir, stop, report):
             t.put(keys.state("robot2"), junk)
             n += 1
         report["flood"] = n
+        time.sleep(1.0)
+        after = _fleet_rss_mb(run_dir)
+        report["rss_growth_mb"] = {pid: after[pid] - mb for pid, mb in before.items() if pid in after}
     finally:
         t.close()
+
+
+def _fleet_rss_mb(run_dir) -> dict[int, float]:
+    """Resident memory of the run's processes (those started with ``run_dir`` on their command line)."""
+    out = {}
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            if str(run_dir).encode() not in (proc / "cmdline").read_bytes():
+                continue
+            for line in (proc / "status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    out[int(proc.name)] = int(line.split()[1]) / 1024.0
+        except OSError:
+            continue  # gone meanwhile
+    return out
 
 
 @pytest.mark.zenoh
@@ -291,6 +313,10 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     sim = simulate(mission, Options(baseline=False)).summary
     assert report.get("outsider") == "refused"
     assert report.get("flood", 0) > 1000
+    # bounded memory: fourteen 10 MB payloads and the flood leave every process within 64 MB of
+    # where it was (the ground station grew by 228 MB before the size cap)
+    growth = report["rss_growth_mb"]
+    assert len(growth) >= 5 and max(growth.values()) < 64.0, growth
     assert net["failed_processes"] == []
     assert net["collision_free"] and net["record"]["complete"]
     # the forged far-future seq locked nobody out: robot1 kept taking robot2's real states
