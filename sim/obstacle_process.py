@@ -36,6 +36,9 @@ class ObstacleSim:
         self.pace += float(np.clip(self.ob.pace.target(t_s) - self.pace, -step_max, step_max))
 
 
+LATE_REPORT_TICKS = 2  # a report this many ticks late is not sent as traffic
+
+
 def run_obstacle(mission: Mission, transport: Transport, keys: Keys, clock: MissionClock, run_dir: Path | None,
                  traffic=None) -> None:
     """``traffic``: a ``sim.traffic.TrafficSender`` to report as MAVLink ADSB_VEHICLE traffic;
@@ -44,7 +47,7 @@ def run_obstacle(mission: Mission, transport: Transport, keys: Keys, clock: Miss
     rec = CsvRecorder(Path(run_dir) / "parts" / "obstacle.csv", OBSTACLE_COLUMNS) if run_dir else None
     dt = mission.dt_s
     k_end = int(round(mission.duration_s / dt))
-    # catch up silently if started late: the obstacle does not wait for anyone
+    # started late, it catches up (the obstacle does not wait for anyone), silently over ADS-B
     k = 0
     now_k = max(0, math.ceil(clock.now_s() / dt - 1e-9))
     try:
@@ -53,7 +56,11 @@ def run_obstacle(mission: Mission, transport: Transport, keys: Keys, clock: Miss
                 clock.sleep_until(k * dt)
             pos, vel = sim.measure()
             if traffic is not None:
-                traffic.send(pos, vel)
+                # a transponder reports where it is now: after a stall of this process, the ticks it
+                # catches up on are recorded but not sent (ADS-B carries no time of its own, so a
+                # burst of past positions would reach the ground station as present ones)
+                if clock.now_s() - k * dt <= LATE_REPORT_TICKS * dt:
+                    traffic.send(pos, vel)
             else:
                 transport.publish(keys.sensor(mission.obstacle.id), encode_sensor(SensorMsg(
                     k, k * dt, tuple(float(x) for x in pos), tuple(float(x) for x in vel))))
