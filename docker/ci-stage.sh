@@ -43,9 +43,11 @@ echo "== docker stage: compose, agent-robot3 killed at 20 s and started again at
 "${COMPOSE[@]}" --fault kill:robot3@20:restart@30
 rm -rf runs/ci-compose-kill && cp -r runs/compose runs/ci-compose-kill
 # its rover stood still while its agent was down: the agent takes up gamma from where the rover
-# is and the lag closes at most gamma_dot_max per second, so the coordination bounds are loose;
-# safety and completeness on the vehicles' true states are what this run must show
-"${PK[@]}" verify runs/ci-compose-kill --max-coordination-error 15 --max-final-coordination-error 10 \
+# is and the lag closes at most gamma_dot_max per second, so the coordination bounds are loose
+# (the largest error is the lag at the rejoin: 10 s down plus the container's start-up, times the
+# fleet's pace; 12.5 and 14.2 s measured on 2 cores); safety and completeness on the vehicles'
+# true states are what this run must show
+"${PK[@]}" verify runs/ci-compose-kill --max-coordination-error 25 --max-final-coordination-error 10 \
     --max-tracking-error 5 --rejoined robot3
 echo "== docker stage: compose, LOSS=0.3 DELAY_MS=100 JITTER_MS=20 from the environment"
 LOSS=0.3 DELAY_MS=100 JITTER_MS=20 "${COMPOSE[@]}"
