@@ -152,10 +152,14 @@ class AgentHost:
                 core = self.cores[vid]
                 rate = max(float(core.state.gamma_dot[0]), m.bounds.gamma_dot_low)  # held: as it would resume
                 was = self._gs_loss_hold.get(vid, False)
-                clearance = m.d_safe_m + m.safety.margin_m * (2.0 if was else 1.0)  # no chatter at the edge
+                # no chatter at the edge: holding, flying on must be clearly safe to leave, and
+                # where it stands need only stay clear by half the margin to stay (a single
+                # widened threshold for both toggled hold and go every tick at 0.52 m)
+                clearance = m.d_safe_m + m.safety.margin_m * (2.0 if was else 1.0)
+                standing = m.d_safe_m + m.safety.margin_m * (0.5 if was else 1.0)
                 verdict, d_here, why = hold_without_ground_station(
                     core.spec.trajectory, float(core.state.gamma[0]), rate, ob.trajectory, reach,
-                    clearance_m=clearance, look_ahead_s=GS_LOSS_LOOK_AHEAD_S)
+                    clearance_m=clearance, look_ahead_s=GS_LOSS_LOOK_AHEAD_S, standing_clearance_m=standing)
                 self._standing_clear[vid] = d_here >= m.d_safe_m + m.safety.margin_m
                 if verdict != was:
                     log.warning("%s: ground station lost at t=%.2f s: %s", vid, t_s, why)

@@ -90,8 +90,8 @@ def obstacle_s_bounds(s_est: float, pace_o: float, age_s: float, pace_ddot_max: 
 
 
 def hold_without_ground_station(path, gamma_s: float, rate: float, obstacle_path, reach, *, clearance_m: float,
-                                look_ahead_s: float, step_s: float = 0.1,
-                                samples: int = 40) -> tuple[bool, float, str]:
+                                look_ahead_s: float, step_s: float = 0.1, samples: int = 40,
+                                standing_clearance_m: float | None = None) -> tuple[bool, float, str]:
     """A protected vehicle that has lost the ground station (nobody senses the obstacle now).
 
     ``reach(tau)`` gives ``(s_low, s_high)``: where the obstacle can be ``tau`` seconds from now
@@ -100,12 +100,15 @@ def hold_without_ground_station(path, gamma_s: float, rate: float, obstacle_path
     be at the same ``tau`` (over ``look_ahead_s``), it holds, provided where it stands is clear of
     every place the obstacle can be over that time; already in the crossing, it goes on through
     (stopping there is worse). Returns ``(hold, standing_m, why)``, ``standing_m`` the closest
-    the obstacle can come to the vehicle standing where it is."""
+    the obstacle can come to the vehicle standing where it is. ``standing_clearance_m`` (default
+    ``clearance_m``) is the test of where it stands: a caller with hysteresis widens the flying-on
+    test and narrows this one while holding, so that both make staying put easier, not leaving."""
     d_on, d_here = flying_on_and_standing_m(path, gamma_s, rate, obstacle_path, reach, look_ahead_s=look_ahead_s,
                                             step_s=step_s, samples=samples)
+    standing = clearance_m if standing_clearance_m is None else standing_clearance_m
     if d_on >= clearance_m:
         return False, d_here, f"flying on keeps {d_on:.2f} m from wherever the obstacle can be"
-    if d_here < clearance_m:
+    if d_here < standing:
         return False, d_here, f"already {d_here:.2f} m from where the obstacle can be: going on through"
     return True, d_here, f"flying on could come {d_on:.2f} m from the obstacle: holding {d_here:.2f} m clear"
 

@@ -473,9 +473,11 @@ class GroundStation:
                 continue
             g = self._proxy_gamma.get(vid, msg.gamma + msg.gamma_dot * (t_s - msg.t_s))
             rate = max(msg.gamma_dot, m.bounds.gamma_dot_low)
-            clearance = m.d_safe_m + m.safety.margin_m * (2.0 if vid in self.hold else 1.0)
-            hold, _, why = hold_without_ground_station(m.vehicle(vid).trajectory, g, rate, ob.trajectory, reach,
-                                                       clearance_m=clearance, look_ahead_s=SUSPECT_LOOK_AHEAD_S)
+            held = vid in self.hold  # hysteresis as the agents' (agent.process.must_hold)
+            hold, _, why = hold_without_ground_station(
+                m.vehicle(vid).trajectory, g, rate, ob.trajectory, reach,
+                clearance_m=m.d_safe_m + m.safety.margin_m * (2.0 if held else 1.0), look_ahead_s=SUSPECT_LOOK_AHEAD_S,
+                standing_clearance_m=m.d_safe_m + m.safety.margin_m * (0.5 if held else 1.0))
             if hold:
                 out[vid] = "obstacle sensor suspect: " + why
         return out

@@ -94,3 +94,26 @@ def test_without_the_ground_station_a_vehicle_holds_only_if_flying_on_could_meet
     low, high = obstacle_s_bounds(0.0, 1.0, 4.0, 0.05, 1.2)
     assert low == pytest.approx(4.0 - 0.5 * 0.05 * 16) and high == pytest.approx(4.0 + 0.5 * 0.05 * 16)
     assert obstacle_s_bounds(0.0, 1.0, 100.0, 0.05, 1.2)[0] == pytest.approx(1.0 / (2 * 0.05))  # it may have stopped
+
+
+def test_the_ground_station_loss_hold_does_not_chatter_at_the_edge():
+    """Standing 0.55 m from where the obstacle can be, with d_safe 0.4 m and a 0.1 m margin: it
+    holds, and holding it stays held. One widened threshold for both tests (0.6 m while held)
+    let it go, then took it again, every look (seen at 0.52 m, every 0.1 s for seconds)."""
+    from coordination.safety import hold_without_ground_station, obstacle_s_bounds
+    from coordination.trajectories import Line
+
+    mine = Line([0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
+    ob = Line([5.0, -5.0, 0.0], [0.0, 1.0, 0.0])
+
+    def reach(tau):  # the obstacle 0.55 m short of the crossing, as the vehicle is: they would meet
+        return obstacle_s_bounds(4.45, 1.0, tau, 0.05, 1.2)
+
+    def look(held: bool, hysteresis: bool) -> bool:
+        d_safe, margin = 0.4, 0.1
+        standing = d_safe + margin * (0.5 if held else 1.0) if hysteresis else None
+        return hold_without_ground_station(mine, 4.45, 1.0, ob, reach, clearance_m=d_safe + margin * (2.0 if held else 1.0),
+                                           look_ahead_s=10.0, standing_clearance_m=standing)[0]
+
+    assert look(held=False, hysteresis=True) and look(held=True, hysteresis=True)  # takes it, keeps it
+    assert look(held=False, hysteresis=False) and not look(held=True, hysteresis=False)  # the old chatter
