@@ -14,7 +14,7 @@ from fleetlink.inbox import Inbox, LatestValue
 from fleetlink.transport import Transport
 from coordination.agent_core import AgentCore, step_agents
 from coordination.conflicts import conflicts_for
-from coordination.safety import hold_without_ground_station, obstacle_s_bounds
+from coordination.safety import hold_clearances_m, hold_without_ground_station, obstacle_s_bounds
 from fleetlink.runtime import (AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_incarnations,
                                agent_record_path, first_tick, record_row, wait_for)
 from fleetlink.wire import Keys, StateMsg, decode_epoch, decode_obstacle, decode_safe, encode_map, encode_state
@@ -152,11 +152,7 @@ class AgentHost:
                 core = self.cores[vid]
                 rate = max(float(core.state.gamma_dot[0]), m.bounds.gamma_dot_low)  # held: as it would resume
                 was = self._gs_loss_hold.get(vid, False)
-                # no chatter at the edge: holding, flying on must be clearly safe to leave, and
-                # where it stands need only stay clear by half the margin to stay (a single
-                # widened threshold for both toggled hold and go every tick at 0.52 m)
-                clearance = m.d_safe_m + m.safety.margin_m * (2.0 if was else 1.0)
-                standing = m.d_safe_m + m.safety.margin_m * (0.5 if was else 1.0)
+                clearance, standing = hold_clearances_m(m.d_safe_m, m.safety.margin_m, holding=was)
                 verdict, d_here, why = hold_without_ground_station(
                     core.spec.trajectory, float(core.state.gamma[0]), rate, ob.trajectory, reach,
                     clearance_m=clearance, look_ahead_s=GS_LOSS_LOOK_AHEAD_S, standing_clearance_m=standing)

@@ -45,3 +45,13 @@ def gamma_from_position(trajectory: Trajectory, pos_enu_m, gamma_guess_s: float,
     if dist > best:  # the refinement never makes it worse
         g, dist = float(grid[j]), best
     return g, dist
+
+
+def progress_rate(trajectory: Trajectory, gamma_s: float, vel_enu_mps, rate_max: float) -> float:
+    """How fast a vehicle at ``p(gamma_s)`` moving at ``vel_enu_mps`` progresses along its path, in
+    virtual seconds per second: its velocity on the path's tangent over the tangent's length,
+    clipped to ``[0, rate_max]`` (a vehicle standing on a stationary stretch progresses at 0)."""
+    tangent = trajectory.velocity_enu_mps(gamma_s)[0]
+    speed2 = float(np.dot(tangent, tangent))
+    rate = float(np.dot(np.asarray(vel_enu_mps, dtype=float), tangent) / speed2) if speed2 > 1e-9 else 0.0
+    return float(np.clip(rate, 0.0, rate_max))

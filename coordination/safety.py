@@ -89,6 +89,14 @@ def obstacle_s_bounds(s_est: float, pace_o: float, age_s: float, pace_ddot_max: 
     return low, high
 
 
+def hold_clearances_m(d_safe_m: float, margin_m: float, *, holding: bool) -> tuple[float, float]:
+    """``(flying_on, standing)`` thresholds of ``hold_without_ground_station``, with hysteresis so
+    the hold does not chatter at the edge: holding, flying on must be clearly safe to leave
+    (twice the margin), and where it stands need only stay clear by half the margin to stay (one
+    widened threshold for both tests let a vehicle go and took it again every look at 0.52 m)."""
+    return (d_safe_m + margin_m * (2.0 if holding else 1.0), d_safe_m + margin_m * (0.5 if holding else 1.0))
+
+
 def hold_without_ground_station(path, gamma_s: float, rate: float, obstacle_path, reach, *, clearance_m: float,
                                 look_ahead_s: float, step_s: float = 0.1, samples: int = 40,
                                 standing_clearance_m: float | None = None) -> tuple[bool, float, str]:

@@ -273,25 +273,22 @@ def insecurity(conf) -> list[str]:
     A peer or router listens (on plain TCP on every interface, by zenoh's default); TLS
     without client certificates or a password lets anyone with the CA's public certificate in;
     multicast scouting announces the process."""
-    def get(key):
-        return _get(conf, key)
-
-    mode = get("mode") or "peer"
+    mode = _get(conf, "mode") or "peer"
     why = []
     listen = listen_endpoints(conf)
-    connect = _endpoints(get("connect/endpoints"), mode)
+    connect = _endpoints(_get(conf, "connect/endpoints"), mode)
     why += [f"listens without TLS on {e}" for e in listen if not e.startswith(SECURE_SCHEMES)]
     why += [f"connects without TLS to {e}" for e in connect if not e.startswith(SECURE_SCHEMES)]
-    tls = get("transport/link/tls") or {}
+    tls = _get(conf, "transport/link/tls") or {}
     if (listen or connect) and not tls.get("root_ca_certificate"):
         why.append("no root_ca_certificate to verify the other side")
     if listen:
-        has_password = bool((get("transport/auth/usrpwd") or {}).get("dictionary_file"))
+        has_password = bool((_get(conf, "transport/auth/usrpwd") or {}).get("dictionary_file"))
         if any(e.startswith(SECURE_SCHEMES) for e in listen) and not tls.get("enable_mtls") and not has_password:
             why.append("listens with server-only TLS and no password dictionary: anyone can join")
-        if not (get("access_control") or {}).get("enabled") and mode == "router":
+        if not (_get(conf, "access_control") or {}).get("enabled") and mode == "router":
             why.append("a router without access control lets every client put any key")
-    if (get("scouting/multicast") or {}).get("enabled"):
+    if (_get(conf, "scouting/multicast") or {}).get("enabled"):
         why.append("multicast scouting is on")
     return why
 

@@ -24,8 +24,8 @@ from coordination.law import along_path_lag_m
 from coordination.mission import Mission
 from coordination.mission_pace import decide_pace, next_pace
 from coordination.obstacle import ObstacleEstimate, estimate_obstacle
-from coordination.progress import gamma_from_position
-from coordination.safety import (hold_without_ground_station, obstacle_s_bounds, vehicles_to_hold,
+from coordination.progress import gamma_from_position, progress_rate
+from coordination.safety import (hold_clearances_m, hold_without_ground_station, obstacle_s_bounds, vehicles_to_hold,
                                  vehicles_to_hold_for_obstacle)
 from coordination.sensing import check_report
 from coordination.vehicle_conflicts import OffSchedule, pair_terms
@@ -331,10 +331,8 @@ class GroundStation:
             g, _ = gamma_from_position(spec.trajectory, seen.pos_enu_m, guess, window_s=5.0, gamma_min_s=spec.gamma0_s)
             where[vid] = g
             if abs(g - gamma_leader) > sf.off_schedule_s:
-                tangent = spec.trajectory.velocity_enu_mps(g)[0]
-                speed2 = float(np.dot(tangent, tangent))
-                rate = float(np.dot(seen.vel_enu_mps, tangent) / speed2) if speed2 > 1e-9 else 0.0
-                off.append(OffSchedule(vid, g, float(np.clip(rate, 0.0, mission.bounds.gamma_dot_high))))
+                off.append(OffSchedule(vid, g, progress_rate(spec.trajectory, g, seen.vel_enu_mps,
+                                                             mission.bounds.gamma_dot_high)))
         if not off:
             self._pair_limiting.clear()
             return None
@@ -388,10 +386,7 @@ class GroundStation:
                 guess = last.gamma if last is not None else (gamma_leader if math.isfinite(gamma_leader) else t_s)
             g, _ = gamma_from_position(spec.trajectory, seen.pos_enu_m, guess, window_s=5.0 + 10 * dt,
                                        gamma_min_s=spec.gamma0_s)
-            tangent = spec.trajectory.velocity_enu_mps(g)[0]
-            speed2 = float(np.dot(tangent, tangent))
-            rate = float(np.dot(seen.vel_enu_mps, tangent) / speed2) if speed2 > 1e-9 else 0.0
-            rate = float(np.clip(rate, 0.0, mission.bounds.gamma_dot_high))
+            rate = progress_rate(spec.trajectory, g, seen.vel_enu_mps, mission.bounds.gamma_dot_high)
             self._proxy_gamma[vid] = g
             self.proxied_ticks[vid] += 1
             self.transport.publish(self.keys.proxy(vid), encode_state(StateMsg(vid, k, t_s + dt, g, rate, spec.role)))
@@ -473,11 +468,10 @@ class GroundStation:
                 continue
             g = self._proxy_gamma.get(vid, msg.gamma + msg.gamma_dot * (t_s - msg.t_s))
             rate = max(msg.gamma_dot, m.bounds.gamma_dot_low)
-            held = vid in self.hold  # hysteresis as the agents' (agent.process.must_hold)
-            hold, _, why = hold_without_ground_station(
-                m.vehicle(vid).trajectory, g, rate, ob.trajectory, reach,
-                clearance_m=m.d_safe_m + m.safety.margin_m * (2.0 if held else 1.0), look_ahead_s=SUSPECT_LOOK_AHEAD_S,
-                standing_clearance_m=m.d_safe_m + m.safety.margin_m * (0.5 if held else 1.0))
+            flying, standing = hold_clearances_m(m.d_safe_m, m.safety.margin_m, holding=vid in self.hold)
+            hold, _, why = hold_without_ground_station(m.vehicle(vid).trajectory, g, rate, ob.trajectory, reach,
+                                                       clearance_m=flying, look_ahead_s=SUSPECT_LOOK_AHEAD_S,
+                                                       standing_clearance_m=standing)
             if hold:
                 out[vid] = "obstacle sensor suspect: " + why
         return out

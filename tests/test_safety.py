@@ -100,7 +100,7 @@ def test_the_ground_station_loss_hold_does_not_chatter_at_the_edge():
     """Standing 0.55 m from where the obstacle can be, with d_safe 0.4 m and a 0.1 m margin: it
     holds, and holding it stays held. One widened threshold for both tests (0.6 m while held)
     let it go, then took it again, every look (seen at 0.52 m, every 0.1 s for seconds)."""
-    from coordination.safety import hold_without_ground_station, obstacle_s_bounds
+    from coordination.safety import hold_clearances_m, hold_without_ground_station, obstacle_s_bounds
     from coordination.trajectories import Line
 
     mine = Line([0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
@@ -110,10 +110,9 @@ def test_the_ground_station_loss_hold_does_not_chatter_at_the_edge():
         return obstacle_s_bounds(4.45, 1.0, tau, 0.05, 1.2)
 
     def look(held: bool, hysteresis: bool) -> bool:
-        d_safe, margin = 0.4, 0.1
-        standing = d_safe + margin * (0.5 if held else 1.0) if hysteresis else None
-        return hold_without_ground_station(mine, 4.45, 1.0, ob, reach, clearance_m=d_safe + margin * (2.0 if held else 1.0),
-                                           look_ahead_s=10.0, standing_clearance_m=standing)[0]
+        flying, standing = hold_clearances_m(0.4, 0.1, holding=held)  # d_safe 0.4 m, margin 0.1 m
+        return hold_without_ground_station(mine, 4.45, 1.0, ob, reach, clearance_m=flying, look_ahead_s=10.0,
+                                           standing_clearance_m=standing if hysteresis else None)[0]
 
     assert look(held=False, hysteresis=True) and look(held=True, hysteresis=True)  # takes it, keeps it
     assert look(held=False, hysteresis=False) and not look(held=True, hysteresis=False)  # the old chatter

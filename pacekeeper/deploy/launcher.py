@@ -94,11 +94,6 @@ def _ready_missing(out: Path) -> list[str]:
         return []
 
 
-def identities(pki_dir: Path, names: list[str]) -> dict:
-    """TLS identities for ``names`` from ``pki_dir``: made there (a fresh CA) if it is empty."""
-    return FleetPki(Path(pki_dir)).ensure(names)
-
-
 _PORTS_GIVEN: set[int] = set()
 
 
@@ -205,7 +200,7 @@ class Launch:
             return {n: (["--listen", endpoint] if n == "router" else ["--connect", endpoint]) + ["--insecure"]
                     for n in names}
         secrets = out / "secrets"
-        ids = identities(self.pki_dir or secrets, names)
+        ids = FleetPki(Path(self.pki_dir or secrets)).ensure(names)  # made there (a fresh CA) if empty
         keys = Keys(DEFAULT_PREFIX, mission.name)
         grants = fleet_grants(keys, agents=agents, virtual=[v.id for v in mission.vehicles if v.virtual],
                               real=[v.id for v in mission.vehicles if not v.virtual],
