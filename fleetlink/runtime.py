@@ -137,12 +137,16 @@ def clear_run_dir(run_dir: Path, mission_yaml: str, *, keep: tuple[str, ...] = (
 
 
 def install_stop_signals() -> None:
-    """SIGTERM behaves like Ctrl-C, so ``finally`` blocks close sessions and flush records."""
+    """SIGTERM and SIGINT behave like Ctrl-C, so ``finally`` blocks close sessions and flush
+    records. SIGINT explicitly too: a process started from a background shell job inherits it
+    ignored, and Python then installs no handler, so the launcher's SIGINT went unheard and its
+    vehicles were SIGKILLed and reported failed (a fresh-clone run started with `&`)."""
 
     def handler(signum, frame):
         raise KeyboardInterrupt(f"signal {signum}")
 
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
 
 
 def wait_for(predicate: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.01):
