@@ -26,7 +26,9 @@ READY_TIMEOUT_S = 300.0  # real seconds a ready agent waits for the mission to s
 TELEMETRY_EVERY = 5
 GS_LOSS_EVERY = 5  # ticks between two looks at the obstacle without the ground station
 GS_LOSS_LOOK_AHEAD_S = 20.0  # virtual seconds of its own path a protected vehicle checks then
-LATE_START_S = 0.5  # mission seconds: an agent that starts later than this rejoins  # ticks between telemetry messages
+LATE_START_S = 0.5  # mission seconds: an agent that starts later than this rejoins
+CONNECT_TIMEOUT_S = 60.0  # real seconds for a vehicle's first heartbeat (an autopilot still booting)
+PREPARE_TIMEOUT_S = 180.0  # real seconds for position, mode, arming and take-off (a slow EKF, a GPS fix)
 
 
 def pace_stale_s(mission: Mission) -> float:
@@ -57,6 +59,7 @@ class AgentHost:
             for vid in ids
         }
         self._gs_loss_hold: dict[str, bool] = {}
+        self._regained: dict[str, int] = {}
         self._standing_clear: dict[str, bool] = {}
         # sender -> the hosted agents that have it as a neighbour (handed its state directly)
         self._local_receivers = {vid: [r for r in ids if vid in mission.neighbours(r)] for vid in ids}
@@ -78,6 +81,11 @@ class AgentHost:
         ticking, dis, records = [], [], []
         for vid, core in self.cores.items():
             inbox = self.inboxes[vid]
+            vc = self.vehicles.get(vid)
+            if vc is not None and vc.flight.regained != self._regained.get(vid, 0):
+                # a pilot gave the vehicle back: take gamma up from where it is, as after a restart
+                self._regained[vid] = vc.flight.regained
+                core.joined = False
             if not core.joined:
                 vc = self.vehicles.get(vid)
                 if vc is not None:
@@ -209,7 +217,7 @@ class AgentHost:
                 core.joined = False
                 self._own_state_at_s[vid] = k * self.mission.dt_s  # the time its state is for
         self._fallback_after_s = k_now * self.mission.dt_s + self.mission.network.freshness_s
-        self.stats.skipped += k_now - k
+        self.stats.note_freeze(k_now * self.mission.dt_s, behind_s, k_now - k)
         return k_now
 
     def _resume_own(self, vid: str, t_s: float) -> bool:
@@ -229,7 +237,8 @@ class AgentHost:
             inbox.close()
         for r in self.recorders.values():
             r.close()
-        for vc in self.vehicles.values():
+        for vid, vc in self.vehicles.items():
+            vc.finish(vehicle_at_end(self.mission, vid))
             vc.close()
         try:
             self._write_counters()  # before the tokens go: "left" means "its records are complete"
@@ -245,9 +254,19 @@ class AgentHost:
             out = {"process": "agent", "ids": list(self.cores), "incarnation": self.incarnation,
                    "ticks": self.stats.as_dict(), "links": counters,
                    "proxied_ticks": {v: ib.proxied_ticks for v, ib in self.inboxes.items()},
-                   "rejoined_at_s": {v: c.rejoined_at_s for v, c in self.cores.items()}}
+                   "rejoined_at_s": {v: c.rejoined_at_s for v, c in self.cores.items()},
+                   "flight": {v: {"joined_in_flight": vc.flight.joined_in_flight, "yields": vc.flight.yields,
+                                  "regained": vc.flight.regained, "reguides": vc.flight.reguides,
+                                  "refusals": vc.flight.refusals, "events": vc.flight.events}
+                              for v, vc in self.vehicles.items()}}
             (Path(self.run_dir) / "parts" / f"counters-agent-{process_name(list(self.cores))}-{self.incarnation}.json").write_text(
                 json.dumps(out, indent=1))
+
+
+def vehicle_at_end(mission: Mission, vid: str) -> str:
+    """What the vehicle does when its agent is done: ``hold`` or ``land`` (its ``mavlink.at_end``)."""
+    cfg = mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {}
+    return str(cfg.get("at_end") or "hold")
 
 
 def hold_vehicles(mission: Mission, vehicles: dict) -> None:
@@ -298,18 +317,25 @@ def wait_for_epoch(transport: Transport, keys: Keys, timeout_s: float = EPOCH_TI
 
 
 def connect_vehicles(mission: Mission, endpoints: dict, signing_keys: dict | None = None) -> dict:
-    """Connect to and prepare each vehicle (mode, arm, take-off) before the mission starts.
-    ``signing_keys``: each vehicle's MAVLink 2 signing secret (none: unsigned)."""
+    """Connect to and prepare each vehicle (the flight state machine: position, mode, arming,
+    take-off, or joining it in flight) before the mission starts. ``endpoints``: vid -> a MAVLink
+    connection string (``tcp:H:P``, ``udpout:H:P``, a serial device...). ``signing_keys``: each
+    vehicle's MAVLink 2 signing secret (none: unsigned)."""
     from .vehicle_client import VehicleClient
 
     clients = {}
-    for vid, (host, port) in endpoints.items():
-        vc = VehicleClient(host, port, signing_key=(signing_keys or {}).get(vid))
-        info = vc.connect()
-        start = mission.vehicle(vid).trajectory.position_enu_m(mission.vehicle(vid).gamma0_s)[0]
-        vc.prepare(start, take_off_alt_m=float(start[2]))
-        log.info("%s: vehicle sysid %d (type %d, autopilot %d) ready", vid, info.sysid, info.mav_type, info.autopilot)
-        clients[vid] = vc
+    try:
+        for vid, url in endpoints.items():
+            vc = VehicleClient(url, signing_key=(signing_keys or {}).get(vid), name=vid)
+            clients[vid] = vc
+            info = vc.connect(timeout_s=CONNECT_TIMEOUT_S)
+            start = mission.vehicle(vid).trajectory.position_enu_m(mission.vehicle(vid).gamma0_s)[0]
+            vc.prepare(start, take_off_alt_m=float(start[2]), timeout_s=PREPARE_TIMEOUT_S)
+            log.info("%s: vehicle sysid %d (type %d, autopilot %d) ready", vid, info.sysid, info.mav_type, info.autopilot)
+    except BaseException:
+        for vc in clients.values():
+            vc.close()
+        raise
     return clients
 
 

@@ -1,10 +1,10 @@
 """The agent's MAVLink side: the companion computer of one vehicle, autopilot-agnostic.
 
-Connects, waits for the vehicle's heartbeat, reads which autopilot it faces, switches to the
-mode that takes external setpoints (ArduPilot GUIDED; PX4 OFFBOARD, after setpoints have been
-streaming, as PX4 requires), arms, takes off where the vehicle flies, requests the telemetry it
-needs, then streams position+velocity setpoints. The mission frame is ENU; MAVLink local frames
-are NED: ``north = y, east = x, down = -z`` at every crossing.
+Connects over any link MAVLink tools use (``udpout:``, ``udpin:``, ``tcp:``, ``tcpin:``, a
+serial radio: ``mavlinkio.connection``), keeps the vehicle's reported state (heartbeat, armed,
+mode, position, GPS fix, EKF, landed state, status texts), and leaves what to do with it to the
+flight state machine (``agent.flight``): set-up, take-over, failsafes, the end. The mission
+frame is ENU; MAVLink local frames are NED: ``north = y, east = x, down = -z`` at every crossing.
 """
 
 from __future__ import annotations
@@ -18,18 +18,16 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from coordination.geo import enu_to_ned, ned_to_enu
-from mavlinkio.peer import MavPeer
+from mavlinkio.connection import LinkUrl, MavConnection
+
+from .flight import Flight, VehicleError, VehicleState  # noqa: F401  (VehicleError: re-exported)
 
 log = logging.getLogger("pacekeeper.vehicle_client")
 
 POS_VEL_MASK = 0b110111000000  # use position and velocity; ignore acceleration, yaw, yaw rate
-ARDUPILOT_GUIDED = {mavlink.MAV_TYPE_QUADROTOR: 4, mavlink.MAV_TYPE_GROUND_ROVER: 15}
-PX4_MAIN_MODE_OFFBOARD = 6
 LINK_LOST_S = 3.0  # real seconds without a heartbeat
-
-
-class VehicleError(RuntimeError):
-    """The vehicle refused or did not answer a step of the set-up."""
+HEARTBEAT_EVERY_S = 1.0  # the companion computer's own heartbeat
+MAX_TEXTS = 20
 
 
 @dataclass
@@ -40,116 +38,168 @@ class VehicleInfo:
 
     @property
     def flies(self) -> bool:
-        return self.mav_type in (mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_TYPE_OCTOROTOR)
+        return VehicleState(mav_type=self.mav_type).flies
 
 
 class VehicleClient:
-    def __init__(self, host: str, port: int, *, signing_key: bytes | None = None, stream_hz: float = 20.0):
-        try:
-            self.peer = MavPeer(host, port, sysid=250, compid=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, signing_key=signing_key)
-        except OSError as exc:  # an unknown host name (a container not up yet), say
-            raise VehicleError(f"cannot reach the vehicle at {host}:{port}: {exc}") from None
+    def __init__(self, url: str | LinkUrl, port: int | None = None, *, signing_key: bytes | None = None,
+                 stream_hz: float = 20.0, name: str | None = None, monotonic=time.monotonic, sleep=time.sleep):
+        if port is not None:  # the old (host, port) form: a UDP endpoint
+            url = LinkUrl("udpout", host=str(url), port=int(port))
+        self.peer = MavConnection(url, sysid=250, compid=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
+                                  signing_key=signing_key, monotonic=monotonic)
+        self.monotonic = monotonic
         self.stream_hz = stream_hz
+        self.state = VehicleState()
         self.info: VehicleInfo | None = None
-        self.pos_enu_m: np.ndarray | None = None
-        self.vel_enu_mps: np.ndarray | None = None
-        self.last_heartbeat = -math.inf
         self.link_lost = False
         self.setpoints_sent = 0
-        self.in_control = False  # set once prepare() succeeded: from then on, keep the vehicle in GUIDED
-        self._guided_custom: tuple | None = None
-        self._last_reguide = -math.inf
-        self.reguides = 0
+        self._hb_sent = -math.inf
+        self._acks: dict[int, int] = {}
+        self.flight = Flight(self, monotonic=monotonic, sleep=sleep, name=name or self.peer.addr)
+
+    # --- what the vehicle says ----------------------------------------------------------------
+
+    @property
+    def pos_enu_m(self) -> np.ndarray | None:
+        return self.state.pos_enu_m
+
+    @property
+    def vel_enu_mps(self) -> np.ndarray | None:
+        return self.state.vel_enu_mps
+
+    @property
+    def in_control(self) -> bool:
+        return self.flight.in_control
+
+    @property
+    def reguides(self) -> int:
+        return self.flight.reguides
 
     def _heartbeat(self) -> None:
+        self._hb_sent = self.monotonic()
         self.peer.send(self.peer.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                                       0, 0, mavlink.MAV_STATE_ACTIVE))
 
+    def _take(self, m) -> None:
+        st, kind, now = self.state, m.get_type(), self.monotonic()
+        if st.sysid is not None and m.get_srcSystem() != st.sysid and kind != "HEARTBEAT":
+            return  # another system on a shared link (a radio, a GCS)
+        if kind == "HEARTBEAT":
+            if m.autopilot == mavlink.MAV_AUTOPILOT_INVALID or (st.sysid is not None and m.get_srcSystem() != st.sysid):
+                return  # a GCS or another companion, not our autopilot
+            st.sysid, st.mav_type, st.autopilot = m.get_srcSystem(), m.type, m.autopilot
+            st.heartbeat_s = now
+            st.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            st.custom_mode, st.system_status = m.custom_mode, m.system_status
+            if self.link_lost:
+                log.warning("vehicle %s: link back", self.peer.addr)
+                self.link_lost = False
+        elif kind == "LOCAL_POSITION_NED":
+            pos, vel = ned_to_enu((m.x, m.y, m.z)), ned_to_enu((m.vx, m.vy, m.vz))
+            if np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)):
+                st.pos_enu_m, st.vel_enu_mps, st.position_s = pos, vel, now
+        elif kind == "GLOBAL_POSITION_INT":
+            st.relative_alt_m = m.relative_alt / 1000.0
+        elif kind == "GPS_RAW_INT":
+            st.gps_fix_type = m.fix_type
+        elif kind == "EKF_STATUS_REPORT":
+            st.ekf_flags = m.flags
+        elif kind == "EXTENDED_SYS_STATE":
+            st.landed_state = m.landed_state
+        elif kind == "STATUSTEXT":
+            text = m.text if isinstance(m.text, str) else bytes(m.text).decode(errors="replace")
+            st.texts = (st.texts + [text.rstrip("\x00")])[-MAX_TEXTS:]
+            log.info("vehicle %s says: %s", self.peer.addr, st.texts[-1])
+        elif kind == "COMMAND_ACK":
+            self._acks[m.command] = m.result
+
+    def poll(self) -> None:
+        """Read what has arrived, then let the flight logic look at it; a lost link is
+        reported and retried, never raised."""
+        now = self.monotonic()
+        for m in self.peer.poll(0.0):
+            self._take(m)
+        self.peer.inbox.clear()
+        if now - self.state.heartbeat_s > LINK_LOST_S and not self.link_lost and self.state.heartbeat_s > -math.inf:
+            log.warning("vehicle %s: no heartbeat for %.1f s, retrying", self.peer.addr, now - self.state.heartbeat_s)
+            self.link_lost = True
+        if now - self._hb_sent >= HEARTBEAT_EVERY_S:
+            self._heartbeat()  # 1 Hz companion heartbeat; also (re)opens a udpout link
+        if self.flight.phase in ("ready", "yielded"):
+            self.flight.watch()
+
+    # --- commands -----------------------------------------------------------------------------
+
+    def command(self, cmd: int, *params: float, timeout_s: float = 3.0) -> int | None:
+        """COMMAND_LONG to the vehicle; its result, or None without an answer. ``timeout_s = 0``:
+        send and do not wait."""
+        p = list(params) + [0.0] * (7 - len(params))
+        self._acks.pop(cmd, None)
+        self.peer.send(self.peer.mav.command_long_encode(self.state.sysid or 0, 1, cmd, 0, *p))
+        deadline = self.monotonic() + timeout_s
+        while timeout_s > 0:
+            for m in self.peer.poll(min(0.05, max(0.0, deadline - self.monotonic()))):
+                self._take(m)
+            self.peer.inbox.clear()
+            if cmd in self._acks:
+                return self._acks.pop(cmd)
+            if self.monotonic() >= deadline:
+                break
+        return None
+
     def connect(self, timeout_s: float = 10.0) -> VehicleInfo:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        """Until the autopilot's heartbeat (sending the companion's own, which opens a UDP link)."""
+        deadline = self.monotonic() + timeout_s
+        while self.monotonic() < deadline:
             self._heartbeat()
-            hb = self.peer.wait_for("HEARTBEAT", 0.5, lambda m: m.autopilot != mavlink.MAV_AUTOPILOT_INVALID)
-            if hb is not None:
-                self.info = VehicleInfo(hb.get_srcSystem(), hb.type, hb.autopilot)
-                self.last_heartbeat = time.monotonic()
+            t_end = min(deadline, self.monotonic() + 0.5)
+            while self.monotonic() < t_end and self.state.heartbeat_s == -math.inf:
+                for m in self.peer.poll(0.05):
+                    self._take(m)
+                self.peer.inbox.clear()
+            if self.state.heartbeat_s > -math.inf:
+                st = self.state
+                self.info = VehicleInfo(st.sysid, st.mav_type, st.autopilot)
                 return self.info
         raise VehicleError(f"no heartbeat from the vehicle at {self.peer.addr} within {timeout_s:g} s")
 
-    def _command(self, cmd: int, *params, what: str) -> None:
-        ack = self.peer.command(self.info.sysid, cmd, *params)
-        if ack is None:
-            raise VehicleError(f"{what}: no COMMAND_ACK")
-        if ack.result != mavlink.MAV_RESULT_ACCEPTED:
-            raise VehicleError(f"{what}: refused with result {ack.result}")
+    def request_streams(self) -> None:
+        """Position at the agent's rate; the state messages the flight logic reads at 2 Hz."""
+        for mid, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.stream_hz),
+                        (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.stream_hz),
+                        (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)):
+            result = self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz, timeout_s=1.0)
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                log.info("vehicle %s: message %d at %g Hz: %s", self.peer.addr, mid, hz, result)
 
-    def prepare(self, start_enu_m, take_off_alt_m: float) -> None:
-        """Mode, arming, take-off and streams; ready for ``send_setpoint``."""
-        info = self.info or self.connect()
-        for mid in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
-            self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / self.stream_hz, what="telemetry rate")
-        custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if info.autopilot == mavlink.MAV_AUTOPILOT_PX4:
-            # PX4 accepts OFFBOARD only while setpoints are already arriving.
-            for _ in range(int(self.stream_hz)):
-                self.send_setpoint(start_enu_m, (0.0, 0.0, 0.0))
-                time.sleep(1.0 / self.stream_hz)
-            self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, PX4_MAIN_MODE_OFFBOARD, what="OFFBOARD mode")
-            self._guided_custom = (PX4_MAIN_MODE_OFFBOARD, PX4_MAIN_MODE_OFFBOARD << 16)
-            self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
-            if info.flies and take_off_alt_m > 0:  # in OFFBOARD a take-off is just a setpoint above
-                above = np.asarray(start_enu_m, dtype=float).copy()
-                above[2] = take_off_alt_m
-                for _ in range(int(self.stream_hz)):
-                    self.send_setpoint(above, (0.0, 0.0, 0.0))
-                    time.sleep(1.0 / self.stream_hz)
-            self.in_control = True
-            return
-        guided = ARDUPILOT_GUIDED.get(info.mav_type, 4)
-        self._command(mavlink.MAV_CMD_DO_SET_MODE, custom, guided, what="GUIDED mode")
-        self._guided_custom = (guided, guided)
-        self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
-        if info.flies and take_off_alt_m > 0:
-            self._command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, take_off_alt_m, what="take-off")
-        self.in_control = True
+    def prepare(self, start_enu_m, take_off_alt_m: float, timeout_s: float = 120.0) -> None:
+        """Streams, mode, arming, take-off (the flight state machine); ready for ``send_setpoint``."""
+        if self.info is None:
+            self.connect()
+        self.request_streams()
+        self.flight.prepare(start_enu_m, take_off_alt_m, timeout_s)
 
-    def send_setpoint(self, pos_enu_m, vel_enu_mps) -> None:
+    # --- targets ------------------------------------------------------------------------------
+
+    def send_target(self, pos_enu_m, vel_enu_mps) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED (position and velocity), whatever the phase."""
         p, v = enu_to_ned(pos_enu_m), enu_to_ned(vel_enu_mps)
-        sysid = self.info.sysid if self.info else 0
         self.peer.send(self.peer.mav.set_position_target_local_ned_encode(
-            0, sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_VEL_MASK, *p, *v, 0, 0, 0, 0, 0))
+            0, self.state.sysid or 0, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_VEL_MASK, *p, *v, 0, 0, 0, 0, 0))
         self.setpoints_sent += 1
 
-    def poll(self) -> None:
-        """Read what has arrived; notice a lost link (reported, retried, never raised)."""
-        now = time.monotonic()
-        for m in self.peer.poll(0.0):
-            kind = m.get_type()
-            if kind == "LOCAL_POSITION_NED":
-                self.pos_enu_m = ned_to_enu((m.x, m.y, m.z))
-                self.vel_enu_mps = ned_to_enu((m.vx, m.vy, m.vz))
-            elif kind == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
-                self.last_heartbeat = now
-                if self.link_lost:
-                    log.warning("vehicle %s: link back", self.peer.addr)
-                    self.link_lost = False
-                if self.in_control and self._guided_custom and m.custom_mode != self._guided_custom[1] \
-                        and now - self._last_reguide > 1.0:
-                    # the vehicle left GUIDED/OFFBOARD (its failsafe braked it): setpoints are
-                    # flowing again, so ask for the mode again, as its failsafe requires
-                    self._last_reguide = now
-                    self.reguides += 1
-                    log.warning("vehicle %s: in custom mode %d, asking for guided again", self.peer.addr, m.custom_mode)
-                    self.peer.send(self.peer.mav.command_long_encode(
-                        self.info.sysid, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                        self._guided_custom[0], 0, 0, 0, 0, 0))
-        self.peer.inbox.clear()
-        if now - self.last_heartbeat > LINK_LOST_S and not self.link_lost:
-            log.warning("vehicle %s: no heartbeat for %.1f s, retrying", self.peer.addr, now - self.last_heartbeat)
-            self.link_lost = True
-        if int(now) != int(getattr(self, "_hb_sent", 0.0)):
-            self._heartbeat()  # 1 Hz companion heartbeat; also re-opens the link after a loss
-            self._hb_sent = now
+    def send_setpoint(self, pos_enu_m, vel_enu_mps) -> None:
+        """The mission's target, only while the vehicle is the agent's to command."""
+        if self.flight.in_control:
+            self.flight.target(pos_enu_m, vel_enu_mps)
+        elif self.flight.phase == "yielded" and self.state.px4 and self.state.pos_enu_m is not None:
+            # PX4 takes OFFBOARD back only while targets stream: a still one, where it is, so a
+            # pilot or a GCS can hand it back; outside OFFBOARD PX4 flies none of them
+            self.flight.target(self.state.pos_enu_m, (0.0, 0.0, 0.0))
+
+    def finish(self, at_end: str = "hold") -> None:
+        self.flight.finish(at_end)
 
     def close(self) -> None:
         self.peer.close()

@@ -458,6 +458,12 @@ def _mavlink_section(m: _Reader) -> None:
             m.fail("signing_key_hex", "must be 64 hex digits (a 32-byte MAVLink 2 signing secret)")
     m.number("setpoint_timeout_s", 1.0, gt=0)
     m.number("max_yaw_rate_radps", 2.84, gt=0)
+    m.string("autopilot", "ardupilot", choices=("ardupilot", "px4"))
+    m.number("ekf_init_s", 1.0, ge=0)
+    m.string("at_end", "hold", choices=("hold", "land"))
+    if m.has("connection"):  # an external autopilot (its syntax is checked where the file is loaded)
+        if not m.string("connection").strip():
+            m.fail("connection", "must be a MAVLink connection string such as tcp:127.0.0.1:5760")
     m.done()
 
 

@@ -28,6 +28,16 @@ cleanup() {
     fi
 }
 trap cleanup EXIT
+# a failed check shows what CI's log needs to explain it: the fleet's events, the scheduling
+# record and every warning the processes logged
+check() {
+    local run="$1"; shift
+    if ! "${PK[@]}" verify "$run" "$@"; then
+        python3 -c 'import json,sys; s=json.load(open(sys.argv[1])); [print(k, json.dumps(s.get(k))) for k in ("fleet_events", "scheduling", "safe_state", "conflicts")]' "$run/summary.json" || true
+        grep -h "WARNING\|ERROR" "$run"/logs/*.log | head -60 || true
+        exit 1
+    fi
+}
 start=$SECONDS
 echo "== docker stage: the generated compose file is the committed one"
 "${PK[@]}" compose configs/paper-7.2-collision-avoidance.yaml -o - | diff -u docker-compose.yml -
@@ -38,7 +48,7 @@ echo "== docker stage: the same mission and seed with the local launcher, for co
 echo "== docker stage: compose, no fault"
 "${COMPOSE[@]}"
 rm -rf runs/ci-compose && cp -r runs/compose runs/ci-compose
-"${PK[@]}" verify runs/ci-compose --max-coordination-error 0.1 --like runs/ci-local
+check runs/ci-compose --max-coordination-error 0.1 --like runs/ci-local
 echo "== docker stage: compose, agent-robot3 killed at 20 s and started again at 30 s"
 "${COMPOSE[@]}" --fault kill:robot3@20:restart@30
 rm -rf runs/ci-compose-kill && cp -r runs/compose runs/ci-compose-kill
@@ -47,12 +57,12 @@ rm -rf runs/ci-compose-kill && cp -r runs/compose runs/ci-compose-kill
 # (the largest error is the lag at the rejoin: 10 s down plus the container's start-up, times the
 # fleet's pace; 12.5 and 14.2 s measured on 2 cores); safety and completeness on the vehicles'
 # true states are what this run must show
-"${PK[@]}" verify runs/ci-compose-kill --max-coordination-error 25 --max-final-coordination-error 10 \
+check runs/ci-compose-kill --max-coordination-error 25 --max-final-coordination-error 10 \
     --max-tracking-error 5 --rejoined robot3
 echo "== docker stage: compose, LOSS=0.3 DELAY_MS=100 JITTER_MS=20 from the environment"
 LOSS=0.3 DELAY_MS=100 JITTER_MS=20 "${COMPOSE[@]}"
 rm -rf runs/ci-compose-lossy && cp -r runs/compose runs/ci-compose-lossy
-"${PK[@]}" verify runs/ci-compose-lossy --max-coordination-error 0.1 --dropped 0.25:0.35
+check runs/ci-compose-lossy --max-coordination-error 0.1 --dropped 0.25:0.35
 left="$(leftovers)"
 if [ -n "$left" ]; then
     echo "docker stage: FAILED, left behind: $left"; exit 1

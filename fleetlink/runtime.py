@@ -31,11 +31,13 @@ class MissionClock:
         return (self.monotonic() - self.epoch_monotonic_s) * self.speedup
 
     def sleep_until(self, t_s: float) -> float:
-        """Sleep until mission time ``t_s``; returns how late we were [real seconds] (<= 0: on time)."""
+        """Sleep until mission time ``t_s``; returns how late the tick starts [real seconds]
+        (<= 0: on time), measured after the sleep: a process stopped while asleep wakes late."""
         due = self.epoch_monotonic_s + t_s / self.speedup
         wait = due - self.monotonic()
         if wait > 0:
             self.sleep(wait)
+            return self.monotonic() - due
         return -wait
 
 
@@ -45,6 +47,7 @@ class TickStats:
     late: int = 0  # ticks started more than LATE_S after their due time
     worst_late_s: float = 0.0
     skipped: int = 0  # ticks jumped over after a freeze (see AgentHost.skip_ahead)
+    freezes: list = field(default_factory=list)  # [{"t_s": resumed at, "behind_s": mission seconds lost}]
     LATE_S: float = 0.002
 
     def note(self, late_s: float) -> None:
@@ -53,9 +56,15 @@ class TickStats:
             self.late += 1
         self.worst_late_s = max(self.worst_late_s, late_s)
 
+    def note_freeze(self, t_s: float, behind_s: float, skipped: int) -> None:
+        """A stall the process cannot make up (see AgentHost.skip_ahead): in the record, so a
+        coordination error it causes is explained by the scheduler, not blamed on the law."""
+        self.skipped += skipped
+        self.freezes.append({"t_s": round(t_s, 3), "behind_s": round(behind_s, 3)})
+
     def as_dict(self) -> dict:
         return {"ticks": self.ticks, "late_ticks": self.late, "late_threshold_s": self.LATE_S,
-                "worst_late_s": self.worst_late_s, "skipped_ticks": self.skipped}
+                "worst_late_s": self.worst_late_s, "skipped_ticks": self.skipped, "freezes": self.freezes}
 
 
 @dataclass

@@ -93,6 +93,7 @@ class GroundStation:
         # and for the safe state.
         self.vehicles = VehicleWatch(vehicle_gcs, clock.now_s, signing_keys=signing_keys) if vehicle_gcs else None
         self.hold: dict[str, float] = {}  # vehicle -> mission time it last needed to hold
+        self._held_by_mavlink: set[str] = set()  # vehicles this station put in their hold mode itself
         self.safe_engagements = 0
         self.held_ticks = {v: 0 for v in remote}
         self.proxied_ticks = {v: 0 for v in remote}
@@ -509,9 +510,15 @@ class GroundStation:
             if vid not in self.hold:
                 self.safe_engagements += 1
                 self._event("hold", vid, why)
-                if self._agent_down(vid):
-                    self.vehicles.hold(vid)
+                if self._agent_down(vid) and self.vehicles.hold(vid):
+                    self._held_by_mavlink.add(vid)
             self.hold[vid] = t_s
+        for vid in [v for v in self._held_by_mavlink if not self._agent_down(v)]:
+            # its agent is back: hand the vehicle back (a hold sent just before the agent's return
+            # made the agent yield, as it yields to any GCS; the hand-back is its cue to rejoin)
+            if self.vehicles.give_back(vid):
+                self._held_by_mavlink.discard(vid)
+                self._event("handed back", vid, "its agent is back")
         for vid in [v for v, last in self.hold.items() if v not in need and t_s - last >= SAFE_RELEASE_S]:
             del self.hold[vid]
             self._event("release", vid)

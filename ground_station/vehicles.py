@@ -16,6 +16,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from coordination.geo import ned_to_enu
+from mavlinkio.connection import MavConnection
 from mavlinkio.peer import MavPeer
 
 log = logging.getLogger("pacekeeper.ground_station")
@@ -23,8 +24,11 @@ log = logging.getLogger("pacekeeper.ground_station")
 GCS_SYSID = 255
 STREAM_HZ = 10.0  # what the ground station asks for if nobody asked for more
 HEARTBEAT_EVERY_S = 0.5  # real seconds: the vehicle streams to the peers it hears from
-# ArduPilot custom modes that stop and hold a vehicle: Rover HOLD, Copter BRAKE
+# ArduPilot custom modes that stop and hold a vehicle: Rover HOLD, Copter BRAKE; PX4 AUTO.LOITER
 HOLD_MODE = {mavlink.MAV_TYPE_GROUND_ROVER: 4, mavlink.MAV_TYPE_QUADROTOR: 17}
+PX4_HOLD = (4, 3)  # DO_SET_MODE param2 main mode AUTO, param3 sub mode LOITER
+GUIDED_MODE = {mavlink.MAV_TYPE_GROUND_ROVER: 15, mavlink.MAV_TYPE_QUADROTOR: 4}  # ArduPilot GUIDED
+PX4_OFFBOARD = 6
 
 
 @dataclass
@@ -35,16 +39,18 @@ class Seen:
 
 
 class VehicleWatch:
-    """One GCS link per vehicle (``vid -> (host, port)``, signed with the vehicle's key if it has one)."""
+    """One GCS link per vehicle (``vid -> URL`` or ``(host, port)``, signed with the vehicle's key if it has one)."""
 
     def __init__(self, endpoints: dict, now_s, *, signing_keys: dict | None = None, monotonic=time.monotonic):
         self.now_s, self.monotonic = now_s, monotonic
-        self.peers: dict[str, MavPeer] = {}
-        for vid, (host, port) in endpoints.items():
+        self.peers: dict[str, MavConnection] = {}
+        for vid, where in endpoints.items():
             key = (signing_keys or {}).get(vid)
-            self.peers[vid] = MavPeer(host, port, sysid=GCS_SYSID, signing_key=key)
+            self.peers[vid] = (MavPeer(*where, sysid=GCS_SYSID, signing_key=key) if isinstance(where, tuple) else
+                               MavConnection(where, sysid=GCS_SYSID, signing_key=key))
         self.seen: dict[str, Seen] = {}
         self.mav_type: dict[str, int] = {}
+        self.autopilot: dict[str, int] = {}
         self.sysid: dict[str, int] = {}
         self.received = {vid: 0 for vid in endpoints}
         self._last_hb = -math.inf
@@ -74,6 +80,7 @@ class VehicleWatch:
                         self.seen[vid] = Seen(pos, vel, t_s)
                 elif kind == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                     self.mav_type[vid] = m.type
+                    self.autopilot[vid] = m.autopilot
                     self.sysid[vid] = m.get_srcSystem()
             peer.inbox.clear()
 
@@ -84,12 +91,29 @@ class VehicleWatch:
     def hold(self, vid: str) -> bool:
         """Ask a vehicle without its agent to stop and hold (its own failsafe does it too, after
         its setpoint timeout): returns whether a command went out."""
-        mode = HOLD_MODE.get(self.mav_type.get(vid))
-        if mode is None or vid not in self.sysid:
+        if self.autopilot.get(vid) == mavlink.MAV_AUTOPILOT_PX4:
+            main, sub = PX4_HOLD
+        else:
+            main, sub = HOLD_MODE.get(self.mav_type.get(vid)), 0
+        if main is None or vid not in self.sysid:
             return False
         peer = self.peers[vid]
         peer.send(peer.mav.command_long_encode(self.sysid[vid], 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
-                                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode, 0, 0, 0, 0, 0))
+                                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0))
+        return True
+
+    def give_back(self, vid: str) -> bool:
+        """Hand a vehicle held by ``hold`` back to its agent, now that it is back: the mode that
+        takes targets again (the agent yields to a GCS's hold and takes control back when given)."""
+        if vid not in self.sysid:
+            return False
+        if self.autopilot.get(vid) == mavlink.MAV_AUTOPILOT_PX4:
+            main, sub = PX4_OFFBOARD, 0
+        else:
+            main, sub = GUIDED_MODE.get(self.mav_type.get(vid), 4), 0
+        peer = self.peers[vid]
+        peer.send(peer.mav.command_long_encode(self.sysid[vid], 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0))
         return True
 
     def close(self) -> None:

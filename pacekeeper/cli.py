@@ -133,7 +133,7 @@ def cmd_agent(args) -> int:
     for vid in ids:
         if vid not in mission.ids:
             raise MissionError(args.mission, "--id", f"unknown vehicle {vid!r}")
-    endpoints = _endpoints(args.vehicle, ids, "--vehicle")
+    endpoints = {**_mission_connections(mission, ids), **_endpoints(args.vehicle, ids, "--vehicle")}
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         try:
             stats = run_agents(mission, ids, transport, _keys(args, mission), Path(args.run_dir) if args.run_dir else None,
@@ -146,14 +146,29 @@ def cmd_agent(args) -> int:
 
 
 def _endpoints(specs: list[str], ids: list[str], option: str) -> dict:
-    """``ID=HOST:PORT`` options as ``{id: (host, port)}``."""
+    """``ID=URL`` options (any MAVLink connection string: ``tcp:H:P``, ``udpout:H:P``,
+    ``udpin:H:P``, ``tcpin:H:P``, ``H:P``, a serial ``DEVICE[,BAUD]``) as ``{id: url}``."""
+    from mavlinkio.connection import LinkUrlError, parse_link_url
+
     out = {}
     for spec in specs:
-        vid, _, addr = spec.partition("=")
-        host, _, port = addr.rpartition(":")
-        if vid not in ids or not port.isdigit():
-            raise MissionError(option, spec, f"expected ID=HOST:PORT for one of {', '.join(ids)}")
-        out[vid] = (host or "127.0.0.1", int(port))
+        vid, sep, url = spec.partition("=")
+        if not sep or vid not in ids:
+            raise MissionError(option, spec, f"expected ID=URL for one of {', '.join(ids)}")
+        try:
+            out[vid] = str(parse_link_url(url))
+        except LinkUrlError as exc:
+            raise MissionError(option, spec, str(exc)) from None
+    return out
+
+
+def _mission_connections(mission, ids: list[str]) -> dict:
+    """The vehicles whose mission entry names an external autopilot (``mavlink.connection``)."""
+    out = {}
+    for vid in ids:
+        url = (mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {}).get("connection")
+        if url:
+            out[vid] = url
     return out
 
 
@@ -264,9 +279,11 @@ def cmd_vehicle(args) -> int:
                                   args.gcs_port if args.gcs_port is not None else port_for(index, gcs=True),
                                   speedup=args.speedup, host=args.host,
                                   run_dir=Path(args.run_dir) if args.run_dir else None, signing_key=key,
-                                  signing_state_path=Path(args.signing_state) if args.signing_state else None)
-    print(f"vehicle {args.id}: sysid {server.ap.sysid}, {server.ap.model}, UDP {server.port} (companion), "
-          f"{server.gcs_port} (GCS)", flush=True)
+                                  signing_state_path=Path(args.signing_state) if args.signing_state else None,
+                                  tcp_port=args.tcp_port, autopilot=args.autopilot)
+    tcp = f", TCP {server.tcp_port}" if server.tcp_port is not None else ""
+    print(f"vehicle {args.id}: sysid {server.ap.sysid}, {server.ap.model} ({server.ap.flavour}), UDP {server.port} "
+          f"(companion), {server.gcs_port} (GCS){tcp}", flush=True)
     try:
         server.serve()
     except KeyboardInterrupt:
@@ -305,10 +322,21 @@ def cmd_run(args) -> int:
     summary = Launch(mission, out, speedup=args.speedup, faults=faults, agents_per_process=args.agents_per_process,
                      avoidance=False if args.no_avoidance else None, progress=progress,
                      mavlink=not getattr(args, "no_mavlink", False), insecure=args.insecure,
-                     pki_dir=Path(args.pki) if args.pki else None).run()
+                     pki_dir=Path(args.pki) if args.pki else None,
+                     external_vehicles=_external_vehicles(args, mission)).run()
     print(format_summary(summary))
     print(f"run directory: {out}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/)")
     return _exit_with_verdict(summary)
+
+
+def _external_vehicles(args, mission) -> dict:
+    """``run --vehicle ID=URL`` over the mission's ``mavlink.connection``: autopilots the run uses
+    instead of spawning its own simulated vehicle."""
+    real = [v.id for v in mission.vehicles if not v.virtual]
+    out = {**_mission_connections(mission, real), **_endpoints(getattr(args, "vehicle", []) or [], real, "--vehicle")}
+    if out and getattr(args, "no_mavlink", False):
+        raise MissionError("--vehicle", ", ".join(out), "an external autopilot needs MAVLink: drop --no-mavlink")
+    return out
 
 
 def _exit_with_verdict(summary: dict) -> int:
@@ -364,7 +392,7 @@ def cmd_compose_run(args) -> int:
 
 
 def cmd_verify(args) -> int:
-    from pacekeeper.report.verify import verify
+    from pacekeeper.report.verify import freeze_note, verify
 
     dropped = None
     if args.dropped:
@@ -379,11 +407,15 @@ def cmd_verify(args) -> int:
                                final_coordination_error_s=args.max_final_coordination_error)
     for p in problems:
         print(f"FAIL {args.run_dir}: {p}")
+    note = freeze_note(summary, args.max_coordination_error)
+    if note:
+        print(f"note {args.run_dir}: {note}")
     if not problems:
         what = f", agrees with {args.like}" if args.like else ""
+        coordination = ("final coordination error within bound after the freezes" if note else
+                        f"coordination error {summary['max_coordination_error_s']:.4f} s <= {args.max_coordination_error} s")
         print(f"ok {args.run_dir}: collision-free on the vehicles' true states, record complete, "
-              f"coordination error {summary['max_coordination_error_s']:.4f} s <= {args.max_coordination_error} s, "
-              f"tracking error <= {args.max_tracking_error} m{what}")
+              f"{coordination}, tracking error <= {args.max_tracking_error} m{what}")
     return 1 if problems else 0
 
 
@@ -433,8 +465,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", required=True, help="vehicle id, or several separated by commas")
     p.add_argument("--rejoin", action="store_true", help="take up gamma from the neighbours (after a restart)")
     p.add_argument("--incarnation", type=int, help=argparse.SUPPRESS)  # default: the next free one in the run dir
-    p.add_argument("--vehicle", action="append", default=[], metavar="ID=HOST:PORT",
-                   help="command this vehicle over MAVLink 2 (UDP), e.g. robot1=127.0.0.1:14560")
+    p.add_argument("--vehicle", action="append", default=[], metavar="ID=URL",
+                   help="command this vehicle's autopilot over MAVLink 2: tcp:HOST:PORT (ArduPilot SITL's 5760), "
+                        "udpin:HOST:PORT, udpout:HOST:PORT (or HOST:PORT), tcpin:HOST:PORT, or a serial "
+                        "DEVICE[,BAUD] (default: the mission's vehicles[].mavlink.connection)")
     p.add_argument("--signing-key", action="append", default=[], metavar="ID=FILE",
                    help="vehicle ID's MAVLink 2 signing secret (64 hex digits in FILE, mode 0600)")
     p.set_defaults(func=cmd_agent)
@@ -446,6 +480,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, help="companion endpoint (default 14560 + 10 * index)")
     p.add_argument("--gcs-port", type=int, help="GCS endpoint (default 14561 + 10 * index)")
     p.add_argument("--host", default="127.0.0.1", help="address both endpoints bind (0.0.0.0 in a container)")
+    p.add_argument("--tcp-port", type=int, metavar="PORT",
+                   help="also serve MAVLink on this TCP port, as ArduPilot SITL does on 5760 (tcp:HOST:PORT clients)")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"),
+                   help="the autopilot it behaves like (default: the mission's vehicles[].mavlink.autopilot, ardupilot)")
     p.add_argument("--speedup", type=float, default=1.0, help="vehicle seconds per real second")
     p.add_argument("--run-dir", help="record the vehicle's true state after every physics step in "
                                      "RUN_DIR/parts/vehicle-ID.csv (what the summary judges safety on)")
@@ -471,7 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--traffic-port", type=int, help="sense the obstacle as MAVLink ADSB_VEHICLE traffic on this UDP port")
     p.add_argument("--traffic-bind", default="127.0.0.1", metavar="HOST",
                    help="address the traffic port binds (0.0.0.0 in a container)")
-    p.add_argument("--vehicle-gcs", action="append", default=[], metavar="ID=HOST:PORT",
+    p.add_argument("--vehicle-gcs", action="append", default=[], metavar="ID=URL",
                    help="a vehicle's GCS MAVLink endpoint: its own telemetry, for proxy states and the safe state")
     p.add_argument("--signing-key", action="append", default=[], metavar="ID=FILE",
                    help="vehicle ID's MAVLink 2 signing secret (64 hex digits in FILE, mode 0600)")
@@ -499,6 +537,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="process fault: kill:ID@T[:restart@T2], pause:ID@T:resume@T2 (SIGSTOP/SIGCONT) or "
                         "stop:ground_station@T (mission seconds)")
     p.add_argument("--agents-per-process", type=int, default=1)
+    p.add_argument("--vehicle", action="append", default=[], metavar="ID=URL",
+                   help="fly this external autopilot for vehicle ID instead of a simulated one, e.g. "
+                        "drone1=tcp:127.0.0.1:5760 (ArduPilot SITL); any MAVLink connection string (docs/autopilots.md)")
     p.add_argument("--no-mavlink", action="store_true",
                    help="no simulated MAVLink vehicles: the agents move their vehicle models themselves "
                         "(by default each vehicle is a MAVLink 2 SITL-like process the agent commands)")

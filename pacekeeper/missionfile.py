@@ -122,7 +122,22 @@ def load_mission(path: str | Path, overrides: list[str] | None = None, *, seed: 
     apply_overrides(data, (env_fault_overrides(environ) if environ is not None else []) + list(overrides or []))
     if seed is not None:
         data["seed"] = seed
-    return mission_from_dict(data, source=str(path))
+    mission = mission_from_dict(data, source=str(path))
+    check_connections(mission, str(path))
+    return mission
+
+
+def check_connections(mission: Mission, source: str) -> None:
+    """Each vehicle's ``mavlink.connection`` (an external autopilot) must be a MAVLink link."""
+    from mavlinkio.connection import LinkUrlError, parse_link_url
+
+    for i, v in enumerate(mission.resolved.get("vehicles") or []):
+        url = (v.get("mavlink") or {}).get("connection")
+        if url:
+            try:
+                parse_link_url(url)
+            except LinkUrlError as exc:
+                raise MissionError(source, f"vehicles[{i}].mavlink.connection", str(exc)) from None
 
 
 SECRET_FIELDS = ("signing_key_hex",)  # under a vehicle's mavlink section

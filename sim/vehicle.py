@@ -37,22 +37,31 @@ from mavlinkio.signing import SigningState, signed_codec, stamp
 PORT_BASE = 14560
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
 ROVER_MODES = {"MANUAL": 0, "HOLD": 4, "GUIDED": 15, "RTL": 11}
-# PX4 packs custom_mode as main_mode << 16 | sub_mode << 24; OFFBOARD plays the role of GUIDED,
-# AUTO.LOITER that of BRAKE/HOLD, AUTO.LAND that of LAND.
-PX4_MODES = {"MANUAL": 1 << 16, "POSCTL": 3 << 16, "GUIDED": 6 << 16, "BRAKE": (4 << 16) | (3 << 24),
-             "HOLD": (4 << 16) | (3 << 24), "LAND": (4 << 16) | (6 << 24)}
+# PX4 packs custom_mode as main_mode << 16 | sub_mode << 24 (px4_custom_mode.h); OFFBOARD plays
+# the role of GUIDED here, AUTO.LOITER that of HOLD/BRAKE.
+PX4_MODES = {"MANUAL": 1 << 16, "ALTCTL": 2 << 16, "POSCTL": 3 << 16, "GUIDED": 6 << 16,
+             "TAKEOFF": (4 << 16) | (2 << 24), "HOLD": (4 << 16) | (3 << 24), "MISSION": (4 << 16) | (4 << 24),
+             "RTL": (4 << 16) | (5 << 24), "LAND": (4 << 16) | (6 << 24)}
+PX4_MODES_ALIASES = {"BRAKE": "HOLD"}
 PX4_OFFBOARD_NEEDS_SETPOINTS_S = 0.5  # PX4 refuses OFFBOARD unless setpoints are already streaming
 EARTH_RADIUS_M = 6_378_137.0
 SETPOINT_POS_LIMIT_M = 1e4
 SETPOINT_VEL_LIMIT_MPS = 50.0
-DEFAULT_INTERVALS_S = {  # message id -> interval [vehicle seconds]
+ARRIVED_M = 0.3  # RTL legs and take-off: close enough to the leg's end
+DEFAULT_INTERVALS_S = {  # message id -> interval [vehicle seconds]; inf: only on request
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 0.1,
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.1,
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.2,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+    mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: math.inf,
 }
 STREAMABLE = set(DEFAULT_INTERVALS_S)
+POSITION_MESSAGES = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                     mavlink.MAVLINK_MSG_ID_HOME_POSITION}
 
 # type_mask bits of SET_POSITION_TARGET_LOCAL_NED (POSITION_TARGET_TYPEMASK)
 IGNORE_POS = 0b111
@@ -61,6 +70,18 @@ IGNORE_ACC = 0b111 << 6
 FORCE_SET = 1 << 9
 IGNORE_YAW = 1 << 10
 IGNORE_YAW_RATE = 1 << 11
+FRAMES = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_NED,
+          mavlink.MAV_FRAME_BODY_OFFSET_NED)
+GLOBAL_FRAMES_RELATIVE = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+GLOBAL_FRAMES_AMSL = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT)
+# the parameters each command needs (1-based); every other one may be NaN, "unused", as the
+# MAVLink command protocol says (MAVSDK fills them so, PX4's own tools too)
+NEEDED_PARAMS = {
+    mavlink.MAV_CMD_COMPONENT_ARM_DISARM: (1,),
+    mavlink.MAV_CMD_DO_SET_MODE: (1, 2),
+    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: (1, 2),
+    mavlink.MAV_CMD_REQUEST_MESSAGE: (1,),
+}
 
 
 def port_for(index: int, gcs: bool = False) -> int:
@@ -90,12 +111,21 @@ class Param:
     hi: float
 
 
+def _rot_yaw(v: np.ndarray, yaw: float) -> np.ndarray:
+    """A body-frame (forward, right, down) vector in NED, rotated by the heading only."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
 class Autopilot:
-    """The vehicle's autopilot logic: no sockets, time passed in (vehicle seconds)."""
+    """The vehicle's autopilot logic: no sockets, time passed in (vehicle seconds).
+
+    ``flavour`` ``ardupilot`` (Copter for the multirotor model, Rover for the ground one) or
+    ``px4``; what each behaviour follows in the autopilots' sources is in docs/mavlink.md."""
 
     def __init__(self, sysid: int, model: str, limits: Limits, home_lat_deg: float, home_lon_deg: float,
                  home_alt_m: float, start_pos_ned_m=(0.0, 0.0, 0.0), setpoint_timeout_s: float = 1.0,
-                 flavour: str = "ardupilot"):
+                 flavour: str = "ardupilot", ekf_init_s: float = 0.0):
         if model not in ("multirotor", "ground"):
             raise ValueError(f"unknown vehicle model {model!r}")
         if flavour not in ("ardupilot", "px4"):
@@ -103,37 +133,70 @@ class Autopilot:
         self.sysid, self.model, self.flavour = sysid, model, flavour
         if flavour == "px4":
             self.modes = dict(PX4_MODES)
-            self.mode = "MANUAL"
+            self.mode = "MANUAL" if model == "ground" else "POSCTL"
         else:
             self.modes = COPTER_MODES if model == "multirotor" else ROVER_MODES
             self.mode = "STABILIZE" if model == "multirotor" else "MANUAL"
         self.armed = False
         self.failsafe = False
         self.dyn = Dynamics(model, limits, start_pos_ned_m)
-        self.home = (home_lat_deg, home_lon_deg, home_alt_m)
+        self.origin = (home_lat_deg, home_lon_deg, home_alt_m)  # the local frame's origin (EKF origin)
+        self.home_ned = np.array(start_pos_ned_m, dtype=float)  # set again at arming, as ArduPilot and PX4 do
         self.setpoint: Setpoint | None = None
         self.last_setpoint_s = -math.inf
-        self.takeoff_alt_m: float | None = None
+        self.takeoff_alt_m: float | None = None  # in a take-off (ArduCopter's sub-mode, PX4's AUTO.TAKEOFF)
+        self.rtl_leg: str | None = None  # climb | return | land
+        self._rtl_down: float | None = None  # the return leg's altitude (NED down)
+        self.reposition: np.ndarray | None = None  # PX4 Hold's target after DO_REPOSITION
+        self.landed_since_s: float | None = 0.0  # armed on the ground since (ArduCopter's auto-disarm)
+        self.ekf_init_s = float(ekf_init_s)
         self.boot_s = 0.0
         self.now_s = 0.0
         self.intervals = dict(DEFAULT_INTERVALS_S)
+        if flavour == "px4":
+            self.intervals[mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT] = math.inf  # ArduPilot's message
         self.next_due = {mid: 0.0 for mid in self.intervals}
         self.counters = Counters()
         self.status_texts: list[str] = []
+        self.gcs_heartbeat_s: float | None = None  # the last heartbeat from the GCS (SYSID_MYGCS)
+        self.mission_items: list = []  # stored MISSION_ITEM_INTs (ArduPilot: item 0 is home)
         self.params = {
             "PK_MAX_SPEED": Param(limits.max_speed_mps, 0.01, 50.0),
             "PK_MAX_ACCEL": Param(limits.max_accel_mps2, 0.01, 50.0),
             "PK_MAX_YAWRATE": Param(limits.max_yaw_rate_radps, 0.01, 20.0),
-            "PK_SP_TIMEOUT": Param(setpoint_timeout_s, 0.05, 60.0),
             "SR_POSITION_HZ": Param(10.0, 0.0, 100.0),
             "SR_ATTITUDE_HZ": Param(10.0, 0.0, 100.0),
         }
+        if flavour == "px4":
+            self.params.update({
+                "COM_OF_LOSS_T": Param(setpoint_timeout_s, 0.0, 60.0),  # offboard loss -> Hold
+                "MIS_TAKEOFF_ALT": Param(2.5, 0.0, 100.0),  # m
+                "RTL_RETURN_ALT": Param(60.0, 0.0, 500.0),  # m
+                "MPC_LAND_SPEED": Param(0.7, 0.1, 5.0),  # m/s
+                "NAV_DLL_ACT": Param(0.0, 0.0, 6.0),  # data-link loss: 0 off, 2 Hold, 3 RTL, 4 Land
+                "COM_DL_LOSS_T": Param(10.0, 1.0, 300.0),  # s
+                "COM_DISARM_PRFLT": Param(10.0, -1.0, 20.0),  # s armed on the ground before disarming
+            })
+        else:
+            self.params.update({
+                "GUID_TIMEOUT": Param(setpoint_timeout_s, 0.05, 60.0),  # s: velocity targets then lapse
+                "DISARM_DELAY": Param(10.0, 0.0, 127.0),  # s landed and armed before disarming (Copter)
+                "RTL_ALT": Param(1500.0, 30.0, 300000.0),  # cm
+                "LAND_SPEED": Param(50.0, 30.0, 200.0),  # cm/s
+                "FS_GCS_ENABLE": Param(0.0, 0.0, 7.0),  # 0 off, 1 RTL, 5 Land (Copter's values)
+                "FS_GCS_TIMEOUT": Param(5.0, 2.0, 120.0),  # s
+                "SYSID_MYGCS": Param(255.0, 1.0, 255.0),
+            })
 
     # --- identity --------------------------------------------------------------------------
 
     @property
     def mav_type(self) -> int:
         return mavlink.MAV_TYPE_QUADROTOR if self.model == "multirotor" else mavlink.MAV_TYPE_GROUND_ROVER
+
+    @property
+    def px4(self) -> bool:
+        return self.flavour == "px4"
 
     def base_mode(self) -> int:
         m = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -148,65 +211,182 @@ class Autopilot:
             return mavlink.MAV_STATE_CRITICAL
         return mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
 
+    @property
+    def ekf_ready(self) -> bool:
+        return self.now_s >= self.ekf_init_s
+
+    @property
+    def on_ground(self) -> bool:
+        return self.model == "ground" or not self.dyn.flying
+
+    def landed_state(self) -> int:
+        if self.model == "ground":
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
+        if self.mode == "LAND" or self.rtl_leg == "land":
+            return mavlink.MAV_LANDED_STATE_LANDING if self.dyn.flying else mavlink.MAV_LANDED_STATE_ON_GROUND
+        if self.takeoff_alt_m is not None:
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        return mavlink.MAV_LANDED_STATE_IN_AIR if self.dyn.flying else mavlink.MAV_LANDED_STATE_ON_GROUND
+
+    def _say(self, text: str) -> None:
+        self.status_texts.append(text)
+
     # --- commands ---------------------------------------------------------------------------
 
     @property
     def autopilot_id(self) -> int:
-        return mavlink.MAV_AUTOPILOT_PX4 if self.flavour == "px4" else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        return mavlink.MAV_AUTOPILOT_PX4 if self.px4 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+
+    def mode_named(self, custom_mode: int) -> str | None:
+        for k, v in self.modes.items():
+            if v == custom_mode:
+                return k
+        return None
 
     def set_mode(self, custom_mode: int) -> int:
-        names = {}
-        for k, v in self.modes.items():
-            names.setdefault(v, k)
-        if custom_mode not in names:
+        name = self.mode_named(custom_mode)
+        if name is None:
             return mavlink.MAV_RESULT_DENIED
-        if (self.flavour == "px4" and names[custom_mode] == "GUIDED"
-                and self.now_s - self.last_setpoint_s > PX4_OFFBOARD_NEEDS_SETPOINTS_S):
+        return self.enter(name)
+
+    def enter(self, name: str) -> int:
+        """Switch to a mode by its name, with the autopilot's own conditions."""
+        if self.px4 and name == "GUIDED" and self.now_s - self.last_setpoint_s > PX4_OFFBOARD_NEEDS_SETPOINTS_S:
+            return mavlink.MAV_RESULT_DENIED  # PX4: OFFBOARD only with a setpoint stream
+        if name in ("RTL", "LAND") and not self.armed and self.px4:
+            return mavlink.MAV_RESULT_DENIED  # PX4 refuses them on the ground; ArduPilot just switches
+        if name == "LAND" and self.model != "multirotor":
             return mavlink.MAV_RESULT_DENIED
-        self.mode = names[custom_mode]
-        if self.mode == "GUIDED":
-            self.failsafe = False
-            self.last_setpoint_s = self.now_s  # a fresh start: the timeout counts from now
-            self.setpoint = None
+        self.mode = name
+        self.failsafe = False  # a mode chosen by the operator ends the failsafe's
+        self.takeoff_alt_m = None if name != "TAKEOFF" else self.takeoff_alt_m
+        self.rtl_leg = "climb" if name == "RTL" else None
+        self._rtl_down = None
+        self.reposition = None
+        if name == "GUIDED":
+            self.setpoint = None  # holds where it is until the first target
+            if self.px4:
+                self.last_setpoint_s = self.now_s
         return mavlink.MAV_RESULT_ACCEPTED
 
-    def command(self, cmd: int, p: list) -> int:
-        self.counters.commands += 1
-        if not all(math.isfinite(x) for x in p if x is not None):
-            return mavlink.MAV_RESULT_DENIED
-        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            if p[0] == 1.0:
-                if self.mode in ("LAND", "RTL"):
-                    return mavlink.MAV_RESULT_DENIED  # arming in a mode that forbids it
-                if self.failsafe:
-                    return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-                self.armed = True
+    def _arm(self, p: list) -> int:
+        if p[0] == 1.0:
+            if self.armed:
                 return mavlink.MAV_RESULT_ACCEPTED
-            if p[0] == 0.0:
-                if self.dyn.flying and p[1] != 21196.0:  # 21196: the forced-disarm magic number
-                    return mavlink.MAV_RESULT_DENIED
-                self.armed = False
-                return mavlink.MAV_RESULT_ACCEPTED
-            return mavlink.MAV_RESULT_DENIED
-        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
-            if self.model != "multirotor":
-                return mavlink.MAV_RESULT_UNSUPPORTED
-            if not self.armed or self.mode != "GUIDED" or not p[6] > 0:
-                return mavlink.MAV_RESULT_DENIED
-            self.takeoff_alt_m = float(p[6])
-            self.setpoint = Setpoint(np.array([self.dyn.pos[0], self.dyn.pos[1], -self.takeoff_alt_m]), None, None, None)
-            self.last_setpoint_s = self.now_s
+            if not self.ekf_ready:
+                self._say("PreArm: EKF3 waiting for GPS" if not self.px4 else "Preflight Fail: No valid position")
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED if self.px4 else mavlink.MAV_RESULT_FAILED
+            if not self.px4 and self.mode in ("LAND", "RTL", "BRAKE"):
+                return mavlink.MAV_RESULT_FAILED  # ArduPilot: this mode does not allow arming
+            if self.failsafe:
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            self.armed = True
+            self.home_ned = self.dyn.pos.copy()  # home is where it armed
+            self.landed_since_s = self.now_s
             return mavlink.MAV_RESULT_ACCEPTED
+        if p[0] == 0.0:
+            if not self.on_ground and p[1] != 21196.0:  # 21196: the forced-disarm magic number
+                # PX4's Commander answers any refused arming transition TEMPORARILY_REJECTED
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED if self.px4 else mavlink.MAV_RESULT_FAILED
+            self._disarm("disarmed by command")
+            return mavlink.MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_DENIED
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self.failsafe = False  # landing and disarming end a failsafe
+        self.takeoff_alt_m, self.rtl_leg, self.reposition = None, None, None
+        self.setpoint = None
+        self._say(f"Disarming motors ({why})")
+
+    def _takeoff(self, p: list) -> int:
+        if self.model != "multirotor":
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if not self.armed:
+            return mavlink.MAV_RESULT_DENIED if self.px4 else mavlink.MAV_RESULT_FAILED
+        if self.px4:
+            # PX4: AUTO.TAKEOFF to param7 (AMSL), never below home + MIS_TAKEOFF_ALT (Navigator's
+            # Takeoff raises a lower one and says so); NaN: home + MIS_TAKEOFF_ALT
+            least = self.params["MIS_TAKEOFF_ALT"].value
+            home_amsl = self.origin[2] - self.home_ned[2]
+            alt = max(p[6] - home_amsl, least) if math.isfinite(p[6]) else least
+            if math.isfinite(p[6]) and p[6] - home_amsl < least - 0.1:
+                self._say(f"Using minimum takeoff altitude: {least:.2f} m")
+            self.enter("TAKEOFF")
+        else:
+            # ArduCopter: only in GUIDED (or a mode that takes off), param7 above home, on the ground
+            if self.mode != "GUIDED" or not math.isfinite(p[6]) or not p[6] > 0:
+                return mavlink.MAV_RESULT_FAILED
+            if not self.on_ground:
+                return mavlink.MAV_RESULT_FAILED  # already flying: ArduCopter refuses a second take-off
+            alt = float(p[6])
+        self.takeoff_alt_m = float(alt)
+        self.setpoint = Setpoint(np.array([self.dyn.pos[0], self.dyn.pos[1], self.home_ned[2] - alt]), None, None, None)
+        self.last_setpoint_s = self.now_s
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _ned_from_global(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        lat0, lon0, _ = self.origin
+        n = math.radians(lat_deg - lat0) * EARTH_RADIUS_M
+        e = math.radians(lon_deg - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+        return n, e
+
+    def _reposition(self, p: list, frame: int) -> int:
+        """MAV_CMD_DO_REPOSITION: lat, lon (param5, 6), altitude (param7); NaN keeps the current."""
+        n, e, d = self.dyn.pos
+        if math.isfinite(p[4]) and math.isfinite(p[5]):
+            n, e = self._ned_from_global(p[4], p[5])
+        if math.isfinite(p[6]):
+            if frame in GLOBAL_FRAMES_AMSL:
+                d = -(p[6] - self.origin[2])
+            elif frame in GLOBAL_FRAMES_RELATIVE:
+                d = self.home_ned[2] - p[6]
+            else:
+                return mavlink.MAV_RESULT_DENIED
+        target = np.array([n, e, d if self.model == "multirotor" else 0.0])
+        if not np.all(np.abs(target) < SETPOINT_POS_LIMIT_M):
+            return mavlink.MAV_RESULT_DENIED
+        if self.px4:  # PX4 goes to Hold and flies there
+            if not self.armed:
+                return mavlink.MAV_RESULT_DENIED
+            self.enter("HOLD")
+            self.reposition = target
+            return mavlink.MAV_RESULT_ACCEPTED
+        change_mode = int(p[1]) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE if math.isfinite(p[1]) else 0
+        if self.mode != "GUIDED":
+            if not change_mode:
+                return mavlink.MAV_RESULT_DENIED
+            self.enter("GUIDED")
+        self.setpoint = Setpoint(target, None, None, None)  # a position target does not lapse
+        self.last_setpoint_s = self.now_s
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def command(self, cmd: int, p: list, frame: int = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT) -> int:
+        """COMMAND_LONG or COMMAND_INT (positions as degrees in params 5, 6); the MAV_RESULT."""
+        self.counters.commands += 1
+        p = [float(x) if x is not None else math.nan for x in p] + [math.nan] * (7 - len(p))
+        if any(not math.isfinite(p[i - 1]) for i in NEEDED_PARAMS.get(cmd, ())):
+            return mavlink.MAV_RESULT_DENIED
+        if any(math.isinf(x) for x in p):
+            return mavlink.MAV_RESULT_DENIED  # NaN means "unused"; infinity means nothing
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            return self._arm(p)
+        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            return self._takeoff(p)
         if cmd == mavlink.MAV_CMD_NAV_LAND:
             if self.model != "multirotor":
                 return mavlink.MAV_RESULT_UNSUPPORTED
-            self.mode = "LAND"
-            return mavlink.MAV_RESULT_ACCEPTED
+            return self.enter("LAND")
+        if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self.enter("RTL")
+        if cmd == mavlink.MAV_CMD_DO_REPOSITION:
+            return self._reposition(p, frame)
         if cmd == mavlink.MAV_CMD_DO_SET_MODE:
             if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return mavlink.MAV_RESULT_DENIED
-            if self.flavour == "px4":  # param2 main mode, param3 sub mode
-                return self.set_mode((int(p[1]) << 16) | (int(p[2]) << 24))
+            if self.px4:  # param2 main mode, param3 sub mode
+                sub = int(p[2]) if math.isfinite(p[2]) else 0
+                return self.set_mode((int(p[1]) << 16) | (sub << 24))
             return self.set_mode(int(p[1]))
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, interval_us = int(p[0]), p[1]
@@ -224,16 +404,23 @@ class Autopilot:
             return mavlink.MAV_RESULT_ACCEPTED
         return mavlink.MAV_RESULT_UNSUPPORTED
 
+    def heartbeat_from(self, sysid: int, mav_type: int) -> None:
+        """A peer's heartbeat: the GCS's keeps its data-link failsafe from triggering."""
+        if mav_type == mavlink.MAV_TYPE_GCS and (self.px4 or sysid == int(self.params["SYSID_MYGCS"].value)):
+            self.gcs_heartbeat_s = self.now_s
+
     def position_target(self, msg) -> None:
-        """SET_POSITION_TARGET_LOCAL_NED: fields used or ignored as type_mask says."""
-        mask = msg.type_mask
+        """SET_POSITION_TARGET_LOCAL_NED: fields used or ignored as type_mask says; LOCAL_NED,
+        LOCAL_OFFSET_NED (from where it is), BODY_NED and BODY_OFFSET_NED (from where it is,
+        rotated by its heading), as ArduPilot reads them."""
+        mask, frame = msg.type_mask, msg.coordinate_frame
         values = [msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz]
-        if msg.coordinate_frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED):
+        if frame not in FRAMES:
             self.counters.bad_setpoint += 1
             return
-        pos = None if mask & IGNORE_POS == IGNORE_POS else np.array(values[0:3])
-        vel = None if mask & IGNORE_VEL == IGNORE_VEL else np.array(values[3:6])
-        acc = None if mask & IGNORE_ACC == IGNORE_ACC else np.array(values[6:9])
+        pos = None if mask & IGNORE_POS == IGNORE_POS else np.array(values[0:3], dtype=float)
+        vel = None if mask & IGNORE_VEL == IGNORE_VEL else np.array(values[3:6], dtype=float)
+        acc = None if mask & IGNORE_ACC == IGNORE_ACC else np.array(values[6:9], dtype=float)
         used = [x for x in (pos, vel, acc) if x is not None]
         if not used or not all(np.all(np.isfinite(x)) for x in used):
             self.counters.bad_setpoint += 1
@@ -243,12 +430,23 @@ class Autopilot:
                 acc is not None and np.max(np.abs(acc)) > 100.0):
             self.counters.bad_setpoint += 1
             return
+        if self.px4:
+            self.last_setpoint_s = self.now_s  # PX4 watches the stream, whatever the mode
         if self.mode != "GUIDED" or not self.armed:
             self.counters.ignored_setpoint += 1
-            if self.flavour == "px4":
-                self.last_setpoint_s = self.now_s  # PX4 watches the stream before OFFBOARD
             return
-        if pos is not None and msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
+        if not self.px4 and self.model == "multirotor":
+            # ArduCopter: a target ends the take-off sub-mode; on the ground it is not flown
+            self.takeoff_alt_m = None
+            if self.on_ground:
+                self.setpoint = None  # the take-off's climb target is gone with its sub-mode
+                self.counters.ignored_setpoint += 1
+                return
+        if frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
+            pos = None if pos is None else self.dyn.pos + _rot_yaw(pos, self.dyn.yaw)
+            vel = None if vel is None else _rot_yaw(vel, self.dyn.yaw)
+            acc = None if acc is None else _rot_yaw(acc, self.dyn.yaw)
+        elif frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED and pos is not None:
             pos = self.dyn.pos + pos
         if self.model == "ground" and pos is not None:
             pos[2] = 0.0
@@ -275,46 +473,118 @@ class Autopilot:
 
     # --- time --------------------------------------------------------------------------------
 
+    def _target_timeout_s(self) -> float:
+        return self.params["COM_OF_LOSS_T" if self.px4 else "GUID_TIMEOUT"].value
+
+    def _failsafe(self, to: str, why: str) -> None:
+        self.enter(to)
+        self.failsafe = True
+        self._say(f"Failsafe: {why}, {to}")
+
+    def _datalink_failsafe(self) -> None:
+        if self.gcs_heartbeat_s is None or not self.armed or self.failsafe:
+            return
+        if self.px4:
+            act, timeout = int(self.params["NAV_DLL_ACT"].value), self.params["COM_DL_LOSS_T"].value
+            to = {2: "HOLD", 3: "RTL", 4: "LAND"}.get(act)
+        else:
+            act, timeout = int(self.params["FS_GCS_ENABLE"].value), self.params["FS_GCS_TIMEOUT"].value
+            to = {1: "RTL", 5: "LAND"}.get(act) if self.model == "multirotor" else {1: "RTL", 2: "HOLD"}.get(act)
+        if to is not None and self.now_s - self.gcs_heartbeat_s > timeout:
+            self._failsafe(to, f"GCS heartbeat lost for {timeout:g} s")
+
+    def _mode_setpoint(self) -> Setpoint | None:
+        """What the current mode flies (None: brake and hold where it is)."""
+        d = self.dyn
+        if self.mode == "LAND" or self.rtl_leg == "land":
+            speed = self.params["MPC_LAND_SPEED"].value if self.px4 else self.params["LAND_SPEED"].value / 100.0
+            return Setpoint(None, np.array([0.0, 0.0, speed]), None, None)
+        if self.mode == "RTL":
+            home = self.home_ned
+            if self.model == "ground":
+                if np.linalg.norm(d.pos[:2] - home[:2]) < ARRIVED_M:
+                    self.enter("HOLD")
+                    return None
+                return Setpoint(np.array([home[0], home[1], 0.0]), None, None, None)
+            alt = self.params["RTL_RETURN_ALT"].value if self.px4 else self.params["RTL_ALT"].value / 100.0
+            down = min(d.pos[2], home[2] - alt)  # climb to the return altitude, never descend to it
+            if self.rtl_leg == "climb":
+                if abs(d.pos[2] - down) < ARRIVED_M or d.pos[2] <= down:
+                    self.rtl_leg, self._rtl_down = "return", down
+                return Setpoint(np.array([d.pos[0], d.pos[1], down]), None, None, None)
+            target = np.array([home[0], home[1], self._rtl_down if self._rtl_down is not None else down])
+            if np.linalg.norm(d.pos[:2] - home[:2]) < ARRIVED_M:
+                self.rtl_leg = "land"
+            return Setpoint(target, None, None, None)
+        if self.mode == "TAKEOFF" or (self.mode == "GUIDED" and self.takeoff_alt_m is not None):
+            return self.setpoint
+        if self.mode == "HOLD" and self.reposition is not None:
+            return Setpoint(self.reposition, None, None, None)
+        if self.mode == "GUIDED":
+            sp = self.setpoint
+            if sp is not None and self.now_s - self.last_setpoint_s > self._target_timeout_s() and (
+                    sp.vel_ned_mps is not None or sp.acc_ned_mps2 is not None):
+                # ArduPilot: velocity and acceleration lapse after GUID_TIMEOUT; a position stays
+                self.setpoint = sp = (Setpoint(sp.pos_ned_m, None, None, sp.yaw_rad) if sp.pos_ned_m is not None
+                                      else None)
+            return sp
+        return None
+
     def step(self, now_s: float) -> None:
         dt = max(0.0, now_s - self.now_s)
         self.now_s = now_s
         if dt == 0.0:
             return
-        timeout = self.params["PK_SP_TIMEOUT"].value
-        if self.mode == "GUIDED" and self.armed and now_s - self.last_setpoint_s > timeout:
-            # Failsafe: brake and hold; it takes a fresh mode change to GUIDED to resume.
-            self.failsafe = True
-            self.mode = "BRAKE" if self.model == "multirotor" else "HOLD"
-            self.setpoint = None
-            self.status_texts.append(f"Failsafe: no setpoint for {timeout:g} s, {self.mode}")
+        self._datalink_failsafe()
+        if self.px4 and self.mode == "GUIDED" and self.armed and now_s - self.last_setpoint_s > self._target_timeout_s():
+            # PX4: offboard loss after COM_OF_LOSS_T; its failsafe action here is Hold
+            self._failsafe("HOLD", f"offboard setpoints lost for {self._target_timeout_s():g} s")
         if not self.armed:
-            sp = None
             self.dyn.vel[:] = 0.0
+            if self.model == "multirotor":
+                self.dyn.pos[2] = 0.0  # motors off: on the ground
             return
-        if self.mode == "LAND":
-            sp = Setpoint(None, np.array([0.0, 0.0, 0.5]), None, None)
-            if not self.dyn.flying and self.dyn.pos[2] >= 0.0:
-                self.armed = False  # landed: disarm, as ArduPilot does
-        elif self.mode == "GUIDED":
-            sp = self.setpoint
-        else:
-            sp = None
+        sp = self._mode_setpoint()
+        if self.takeoff_alt_m is not None and -(self.dyn.pos[2] - self.home_ned[2]) >= self.takeoff_alt_m - ARRIVED_M:
+            self.takeoff_alt_m = None  # take-off done: ArduCopter holds in GUIDED, PX4 goes to Hold
+            if self.px4:
+                self.enter("HOLD")
         self.dyn.step(sp, dt)
+        if self.model == "multirotor":
+            landing = self.mode == "LAND" or self.rtl_leg == "land"
+            if self.on_ground and self.takeoff_alt_m is None:
+                if landing:
+                    self._disarm("landed")
+                    return
+                if self.landed_since_s is None:
+                    self.landed_since_s = now_s
+                delay = self.params["COM_DISARM_PRFLT" if self.px4 else "DISARM_DELAY"].value
+                if delay > 0 and now_s - self.landed_since_s >= delay:
+                    self._disarm(f"on the ground for {delay:g} s without taking off")
+            else:
+                self.landed_since_s = None
 
     def due_streams(self, now_s: float) -> list[int]:
         out = []
         for mid, interval in self.intervals.items():
             if math.isfinite(interval) and now_s >= self.next_due[mid]:
-                out.append(mid)
                 self.next_due[mid] = max(self.next_due[mid] + interval, now_s)
+                if mid in POSITION_MESSAGES and not self.ekf_ready:
+                    continue  # no position before the EKF has one (ArduPilot sends none without an origin)
+                out.append(mid)
         return out
 
-    def global_position(self) -> tuple[int, int, int, int]:
-        lat0, lon0, alt0 = self.home
-        n, e, d = self.dyn.pos
+    def global_of(self, ned) -> tuple[int, int, int, int]:
+        """(lat 1e7, lon 1e7, AMSL mm, relative-to-home mm) of a local NED point."""
+        lat0, lon0, alt0 = self.origin
+        n, e, d = ned
         lat = lat0 + math.degrees(n / EARTH_RADIUS_M)
         lon = lon0 + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-        return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((alt0 - d) * 1000)), int(round(-d * 1000))
+        return (int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((alt0 - d) * 1000)),
+                int(round((self.home_ned[2] - d) * 1000)))
+
+    def global_position(self) -> tuple[int, int, int, int]:
+        return self.global_of(self.dyn.pos)
 
 
 TRUTH_COLUMNS = ("mono_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps", "armed", "mode")
@@ -345,6 +615,8 @@ def truth_path(parts: Path, vid: str) -> Path:
 class Endpoint:
     sock: socket.socket
     peer: tuple | None = None
+    stream: bool = False  # a TCP client: bytes, not datagrams; ``peer`` is set once it said something valid
+    upload: dict | None = None  # a mission upload in progress: {"count": n, "items": [...]}
 
 
 class VehicleServer:
@@ -352,7 +624,7 @@ class VehicleServer:
 
     def __init__(self, autopilot: Autopilot, port: int, gcs_port: int | None = None, host: str = "127.0.0.1",
                  *, speedup: float = 1.0, rate_hz: float = 100.0, signing_key: bytes | None = None,
-                 signing_state_path: Path | None = None,
+                 signing_state_path: Path | None = None, tcp_port: int | None = None,
                  monotonic: Callable[[], float] = time.monotonic, truth: "TruthLog | None" = None):
         self.ap = autopilot
         self.truth = truth
@@ -366,13 +638,47 @@ class VehicleServer:
         self.signing_state = SigningState(signing_state_path)
         floor = self.signing_state.floor_ticks() if signing_key is not None else 0
         self.mav = signed_codec(autopilot.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, signing_key)
-        self.rx = {id(ep): signed_codec(autopilot.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, signing_key, floor_ticks=floor)
-                   for ep in self.endpoints}
+        self._floor = floor
+        self.rx = {id(ep): self._rx_codec() for ep in self.endpoints}
+        self.listener: socket.socket | None = None  # a TCP server, as SITL's 5760: any number of clients
+        self.tcp_port = None
+        if tcp_port is not None:
+            self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self.listener.bind((host, tcp_port))
+            self.listener.listen(4)
+            self.listener.setblocking(False)
+            self.tcp_port = self.listener.getsockname()[1]
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = monotonic()
         self.sent = 0
         self.param_names = list(self.ap.params)
+
+    def _rx_codec(self):
+        return signed_codec(self.ap.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, self.signing_key, floor_ticks=self._floor)
+
+    def _accept(self) -> None:
+        try:
+            sock, addr = self.listener.accept()
+        except (BlockingIOError, InterruptedError, OSError):
+            return
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        # unsigned, a TCP client is a peer from its first byte (SITL streams at once); signed, only
+        # after a genuinely signed packet, as on UDP
+        ep = Endpoint(sock, peer=addr if self.signing_key is None else None, stream=True)
+        self.rx[id(ep)] = self._rx_codec()
+        self.endpoints.append(ep)
+
+    def _drop(self, ep: Endpoint) -> None:
+        if ep in self.endpoints:
+            self.endpoints.remove(ep)
+        self.rx.pop(id(ep), None)
+        try:
+            ep.sock.close()
+        except OSError:
+            pass
 
     @staticmethod
     def _bind(host: str, port: int) -> socket.socket:
@@ -389,13 +695,21 @@ class VehicleServer:
     def _send(self, msg, ep: Endpoint | None = None) -> None:
         stamp(self.mav)
         data = msg.pack(self.mav)
-        for e in ([ep] if ep is not None else self.endpoints):
-            if e.peer is not None:
-                try:
+        for e in ([ep] if ep is not None else list(self.endpoints)):
+            if e.peer is None:
+                continue
+            try:
+                if e.stream:
+                    e.sock.send(data)  # a full send buffer drops this message, as a radio would
+                else:
                     e.sock.sendto(data, e.peer)
-                    self.sent += 1
-                except OSError:
-                    pass  # a peer that went away: the next packet from it sets a new one
+                self.sent += 1
+            except BlockingIOError:
+                pass
+            except OSError:
+                if e.stream:
+                    self._drop(e)  # the TCP client went away
+                # a UDP peer that went away: the next packet from it sets a new one
 
     def _stream(self, mid: int, ep: Endpoint | None = None) -> None:
         ap, m = self.ap, self.mav
@@ -417,6 +731,23 @@ class VehicleServer:
             lat, lon, alt, rel = ap.global_position()
             hdg = int(round(math.degrees(_wrap(d.yaw)) % 360 * 100))
             msg = m.global_position_int_encode(t_ms, lat, lon, alt, rel, *[int(round(v * 100)) for v in d.vel], hdg)
+        elif mid == mavlink.MAVLINK_MSG_ID_GPS_RAW_INT:
+            lat, lon, alt, _ = ap.global_position()
+            fix = mavlink.GPS_FIX_TYPE_3D_FIX if ap.ekf_ready else mavlink.GPS_FIX_TYPE_NO_FIX
+            speed = int(round(float(np.linalg.norm(d.vel[:2])) * 100))
+            msg = m.gps_raw_int_encode(int(ap.now_s * 1e6), fix, lat if ap.ekf_ready else 0, lon if ap.ekf_ready else 0,
+                                       alt if ap.ekf_ready else 0, 121, 65535, speed, 65535, 10 if ap.ekf_ready else 0)
+        elif mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            msg = m.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, ap.landed_state())
+        elif mid == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
+            flags = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT
+                     | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS
+                     | mavlink.EKF_PRED_POS_HORIZ_REL | mavlink.EKF_PRED_POS_HORIZ_ABS) if ap.ekf_ready else 0
+            msg = m.ekf_status_report_encode(flags, 0.01, 0.01, 0.01, 0.01, 0.0)
+        elif mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            lat, lon, alt, _ = ap.global_of(ap.home_ned)
+            hn, he, hd = (float(x) for x in ap.home_ned)
+            msg = m.home_position_encode(lat, lon, alt, hn, he, hd, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
         elif mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                     | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
@@ -456,17 +787,28 @@ class VehicleServer:
             if msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
                 mid = int(p[0]) if math.isfinite(p[0]) else -1
                 supported = mid in STREAMABLE or mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+                if mid in POSITION_MESSAGES and not ap.ekf_ready:
+                    supported = False
                 self._send(self.mav.command_ack_encode(msg.command, mavlink.MAV_RESULT_ACCEPTED if supported
-                                                       else mavlink.MAV_RESULT_UNSUPPORTED, 0, 0,
+                                                       else mavlink.MAV_RESULT_UNSUPPORTED if mid not in STREAMABLE
+                                                       else mavlink.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0,
                                                        msg.get_srcSystem(), msg.get_srcComponent()), ep)
                 if supported:
                     self._stream(mid, ep)
                 return
-            result = ap.command(msg.command, p)
-            self._send(self.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
-                                                   msg.get_srcComponent()), ep)
-            if ap.status_texts:
-                self._flush_status()
+            self._command(msg, p, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, ep)
+        elif kind == "COMMAND_INT":
+            # positions as integers: degrees * 1e7 in x, y for a global frame; z an altitude
+            glob = msg.frame in GLOBAL_FRAMES_RELATIVE + GLOBAL_FRAMES_AMSL
+            x, y = (msg.x / 1e7, msg.y / 1e7) if glob else (float(msg.x), float(msg.y))
+            if glob and msg.x == 0 and msg.y == 0:
+                x = y = math.nan  # 0, 0 in a global frame: "here" (the convention for unused positions)
+            p = [msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z]
+            self._command(msg, p, msg.frame, ep)
+        elif kind == "HEARTBEAT":
+            ap.heartbeat_from(msg.get_srcSystem(), msg.type)
+        elif kind.startswith("MISSION_"):
+            self._mission(msg, ep)
         elif kind == "SET_MODE":
             ap.set_mode(int(msg.custom_mode))
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
@@ -484,18 +826,98 @@ class VehicleServer:
             if name in self.param_names:
                 ap.param_set(name, float(msg.param_value))  # on refusal, the reply carries the old value
                 self._param_value(self.param_names.index(name), ep)
-        # HEARTBEAT and everything else from the peers: nothing to do
+        # everything else from the peers: nothing to do
+
+    def _command(self, msg, p: list, frame: int, ep: Endpoint) -> None:
+        result = self.ap.command(msg.command, p, frame)
+        self._send(self.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                               msg.get_srcComponent()), ep)
+        if self.ap.status_texts:
+            self._flush_status()
+
+    def _mission(self, msg, ep: Endpoint) -> None:
+        """The mission protocol (download, upload, clear) for plain missions; fence and rally
+        lists are empty. ArduPilot keeps home as item 0; PX4 does not."""
+        ap, kind = self.ap, msg.get_type()
+        mtype = getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        items = ap.mission_items if mtype == mavlink.MAV_MISSION_TYPE_MISSION else []
+        if kind == "MISSION_REQUEST_LIST":
+            count = len(items) + (1 if not ap.px4 and mtype == mavlink.MAV_MISSION_TYPE_MISSION else 0)
+            self._send(self.mav.mission_count_encode(*src, count, mtype), ep)
+        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            seq = msg.seq
+            home = not ap.px4 and mtype == mavlink.MAV_MISSION_TYPE_MISSION
+            if home and seq == 0:
+                lat, lon, alt, _ = ap.global_of(ap.home_ned)
+                item = (0, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, lat, lon,
+                        alt / 1000.0)
+            else:
+                i = seq - (1 if home else 0)
+                if not 0 <= i < len(items):
+                    self._send(self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_INVALID_SEQUENCE, mtype), ep)
+                    return
+                item = (seq, *items[i][1:])
+            self._send(self.mav.mission_item_int_encode(*src, item[0], item[1], item[2], item[3], item[4], *item[5:9],
+                                                        item[9], item[10], item[11], mtype), ep)
+        elif kind == "MISSION_COUNT":
+            if mtype != mavlink.MAV_MISSION_TYPE_MISSION and msg.count > 0:
+                self._send(self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_UNSUPPORTED, mtype), ep)
+                return
+            ep.upload = {"count": int(msg.count), "items": [], "type": mtype}
+            if msg.count == 0:
+                ap.mission_items = [] if mtype == mavlink.MAV_MISSION_TYPE_MISSION else ap.mission_items
+                ep.upload = None
+                self._send(self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_ACCEPTED, mtype), ep)
+            else:
+                self._send(self.mav.mission_request_int_encode(*src, 0, mtype), ep)
+        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            up = ep.upload
+            if up is None or msg.seq != len(up["items"]):
+                self._send(self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_INVALID_SEQUENCE, mtype), ep)
+                return
+            x, y = (msg.x, msg.y) if kind == "MISSION_ITEM_INT" else (int(msg.x * 1e7), int(msg.y * 1e7))
+            up["items"].append((msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue, msg.param1,
+                                msg.param2, msg.param3, msg.param4, x, y, msg.z))
+            if len(up["items"]) < up["count"]:
+                self._send(self.mav.mission_request_int_encode(*src, len(up["items"]), mtype), ep)
+                return
+            stored = up["items"][1:] if not ap.px4 else up["items"]  # ArduPilot: item 0 is home
+            ap.mission_items = list(stored)
+            ep.upload = None
+            self._send(self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_ACCEPTED, mtype), ep)
+        elif kind == "MISSION_CLEAR_ALL":
+            if mtype in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
+                ap.mission_items = []
+            self._send(self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_ACCEPTED, mtype), ep)
+        # MISSION_ACK, MISSION_SET_CURRENT...: nothing to do
 
     def _receive(self, ep: Endpoint) -> None:
         parser = self.rx[id(ep)]
         while True:
             try:
-                data, addr = ep.sock.recvfrom(65535)
+                if ep.stream:
+                    data, addr = ep.sock.recv(65535), ep.sock.getpeername()
+                    if not data:
+                        self._drop(ep)  # the client closed its end
+                        return
+                else:
+                    data, addr = ep.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
+                if ep.stream:
+                    self._drop(ep)
                 return
             self.ap.counters.received += 1
+            if ep.stream:  # a stream: frames span reads, nothing is dropped at a read's end
+                try:
+                    msgs = parser.parse_buffer(data) or []
+                except Exception:
+                    msgs = []
+                    self.ap.counters.bad_data += 1
+                self._take(msgs, ep, addr)
+                continue
             try:
                 msgs = parser.parse_buffer(data) or []
             except Exception:  # pymavlink raises on some malformed input even in robust mode
@@ -503,12 +925,15 @@ class VehicleServer:
                 self.ap.counters.bad_data += 1
             if drop_partial_frame(parser):
                 self.ap.counters.bad_data += 1
-            for msg in msgs:
-                if msg.get_type() != "BAD_DATA":
-                    # telemetry goes only where a valid (with signing: a genuinely signed) packet
-                    # came from; a stray datagram cannot redirect it
-                    ep.peer = addr
-                self._handle(msg, ep)
+            self._take(msgs, ep, addr)
+
+    def _take(self, msgs: list, ep: Endpoint, addr) -> None:
+        for msg in msgs:
+            if msg.get_type() != "BAD_DATA":
+                # telemetry goes only where a valid (with signing: a genuinely signed) packet
+                # came from; a stray datagram cannot redirect it
+                ep.peer = addr
+            self._handle(msg, ep)
 
     def _flush_status(self) -> None:
         while self.ap.status_texts:
@@ -517,9 +942,11 @@ class VehicleServer:
 
     def receive(self, timeout_s: float) -> None:
         """Wait up to ``timeout_s`` real seconds for packets and handle what came."""
-        socks = [ep.sock for ep in self.endpoints]
+        socks = [ep.sock for ep in self.endpoints] + ([self.listener] if self.listener is not None else [])
         ready, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
-        for ep in self.endpoints:
+        if self.listener is not None and self.listener in ready:
+            self._accept()
+        for ep in list(self.endpoints):
             if ep.sock in ready:
                 self._receive(ep)
 
@@ -572,8 +999,10 @@ class VehicleServer:
         return self._thread is not None and self._thread.is_alive()
 
     def close(self) -> None:
-        for ep in self.endpoints:
+        for ep in list(self.endpoints):
             ep.sock.close()
+        if self.listener is not None:
+            self.listener.close()
         if self.signing_key is not None:
             self.signing_state.save(self._codecs(), force=True)
         if self.truth is not None:
@@ -589,7 +1018,8 @@ class VehicleServer:
 
 def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, speedup: float = 1.0,
                          host: str = "127.0.0.1", run_dir: Path | None = None, signing_key: bytes | None = None,
-                         signing_state_path: Path | None = None) -> VehicleServer:
+                         signing_state_path: Path | None = None, tcp_port: int | None = None,
+                         autopilot: str | None = None) -> VehicleServer:
     """A vehicle server for mission vehicle ``vid``: its ``mavlink`` section, model limits, start.
     ``signing_key`` (else the mission's ``signing_key_hex``) signs both ports; its timestamps
     persist in ``signing_state_path`` across restarts."""
@@ -607,7 +1037,9 @@ def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, 
     ap = Autopilot(int(cfg.get("sysid") or mission.ids.index(vid) + 1), model, limits,
                    float(home.get("lat_deg", DEFAULT_HOME[0])), float(home.get("lon_deg", DEFAULT_HOME[1])),
                    float(home.get("alt_m", DEFAULT_HOME[2])), start_ned,
-                   setpoint_timeout_s=float(cfg.get("setpoint_timeout_s") or 1.0))
+                   setpoint_timeout_s=float(cfg.get("setpoint_timeout_s") or 1.0),
+                   flavour=autopilot or str(cfg.get("autopilot") or "ardupilot"),
+                   ekf_init_s=float(cfg.get("ekf_init_s") if cfg.get("ekf_init_s") is not None else 1.0))
     if model == "ground":
         # face along the path at the start, as a robot placed on its track would
         v = spec.trajectory.velocity_enu_mps(spec.gamma0_s)[0]
@@ -615,5 +1047,5 @@ def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, 
             ap.dyn.yaw = math.atan2(v[0], v[1])  # NED heading from north: atan2(east, north)
     return VehicleServer(ap, port, gcs_port, host, speedup=speedup,
                          signing_key=signing_key or (bytes.fromhex(key_hex) if key_hex else None),
-                         signing_state_path=signing_state_path,
+                         signing_state_path=signing_state_path, tcp_port=tcp_port,
                          truth=TruthLog(truth_path(Path(run_dir) / "parts", vid)) if run_dir is not None else None)

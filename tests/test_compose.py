@@ -14,7 +14,7 @@ import yaml
 
 from agent.process import next_incarnation
 from coordination.mission import MissionError, mission_from_dict
-from pacekeeper.report.verify import Tolerances, check_run, compare
+from pacekeeper.report.verify import Tolerances, check_run, compare, freeze_note
 from pacekeeper.deploy.compose import compose_spec, relative_mission_path, render
 from pacekeeper.deploy.containers import ComposeRun, ContainerError, ContainerFault
 from pacekeeper.report.merge import records_complete
@@ -262,6 +262,21 @@ def test_verify_accepts_a_good_run_and_names_what_is_wrong():
     rejoined = {**GOOD, "processes": [{"ids": ["robot2"], "rejoined_at_s": {"robot2": 33.8}}]}
     assert check_run(rejoined, max_coordination_error_s=0.1, rejoined=("robot2",)) == []
     assert "did not rejoin" in check_run(GOOD, max_coordination_error_s=0.1, rejoined=("robot2",))[0]
+
+
+def test_a_recorded_freeze_explains_a_large_coordination_error_but_nothing_else():
+    # one scheduler stall must not fail a real-time run that stayed safe, complete and converged,
+    # and only a freeze the record shows waives the bound: an unexplained lag still fails
+    lagging = {**GOOD, "max_coordination_error_s": 7.35}
+    assert "7.35" in check_run(lagging, max_coordination_error_s=0.1)[0]
+    assert freeze_note(lagging, 0.1) is None
+    frozen = {**lagging, "scheduling": {"worst_late_s": {"agent robot2": 1.9},
+                                        "freezes": [{"who": "agent robot2", "t_s": 23.0, "behind_s": 7.4}]}}
+    assert check_run(frozen, max_coordination_error_s=0.1) == []
+    assert "agent robot2 lost 7.40 s at 23.0 s" in freeze_note(frozen, 0.1)
+    assert compare(frozen, GOOD) == []
+    unsafe = {**frozen, "collision_free": False, "final_coordination_error_s": 0.5}
+    assert len(check_run(unsafe, max_coordination_error_s=0.1)) == 2
 
 
 def test_verify_checks_that_the_link_faults_took_effect():

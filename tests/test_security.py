@@ -479,7 +479,7 @@ def test_the_agents_client_ignores_forged_vehicle_packets():
     client = VehicleClient("127.0.0.1", v.port, signing_key=key)
     try:
         client.connect()
-        local = client.peer.sock.getsockname()
+        local = client.peer.local_address
         forger = signed_codec(SYSID, mavlink.MAV_COMP_ID_AUTOPILOT1, b"\x02" * 32)
         forger.signing.timestamp = 2**47
         stamp(forger)

@@ -56,6 +56,8 @@ def guided_armed(p, take_off=True):
     assert p.command(SYS, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
     if take_off:
         assert p.command(SYS, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0).result == mavlink.MAV_RESULT_ACCEPTED
+        # ArduCopter: a target before the copter is off the ground ends the take-off there
+        assert p.wait_for("LOCAL_POSITION_NED", 5.0, lambda m: m.z < -0.75) is not None
 
 
 def stream_setpoints(p, seconds, mask, pos=(0, 0, 0), vel=(0, 0, 0), acc=(0, 0, 0), frame=mavlink.MAV_FRAME_LOCAL_NED,
@@ -95,14 +97,15 @@ def test_arming_and_mode_rules(vehicle):
     with vehicle.peer() as p:
         R = mavlink
         assert p.command(SYS, R.MAV_CMD_DO_SET_MODE, CUSTOM, 9).result == R.MAV_RESULT_ACCEPTED  # LAND
-        assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == R.MAV_RESULT_DENIED  # not in LAND
+        assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == R.MAV_RESULT_FAILED  # not in LAND
         assert p.command(SYS, R.MAV_CMD_DO_SET_MODE, CUSTOM, 99).result == R.MAV_RESULT_DENIED  # no such mode
         assert p.command(SYS, R.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER).result == R.MAV_RESULT_ACCEPTED
-        assert p.command(SYS, R.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0).result == R.MAV_RESULT_DENIED  # disarmed
+        assert p.command(SYS, R.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0).result == R.MAV_RESULT_FAILED  # disarmed
         assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == R.MAV_RESULT_ACCEPTED
         assert p.command(SYS, R.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0).result == R.MAV_RESULT_ACCEPTED
         time.sleep(1.0)
-        assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == R.MAV_RESULT_DENIED  # flying
+        assert p.command(SYS, R.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0).result == R.MAV_RESULT_FAILED  # flying
+        assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == R.MAV_RESULT_FAILED  # flying
         assert p.command(SYS, R.MAV_CMD_DO_FLIGHTTERMINATION, 1).result == R.MAV_RESULT_UNSUPPORTED
         assert p.command(SYS, R.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196).result == R.MAV_RESULT_ACCEPTED  # forced
 
@@ -199,58 +202,103 @@ def test_parameters(vehicle):
         assert math.hypot(*vehicle.ap.dyn.vel[:2]) <= 0.5 + 1e-9  # the new limit applies
 
 
-def test_failsafe_on_lost_setpoints_and_resumption():
-    """Driven on the vehicle's injected clock: no wall-clock waiting for the timeout."""
-    now = {"t": 0.0}
-    ap = Autopilot(SYS, "multirotor", Limits(2.0, 2.0, 2.84), 47.397742, 8.545594, 488.0, setpoint_timeout_s=1.0)
-    srv = VehicleServer(ap, 0, None, monotonic=lambda: now["t"])
-    with srv, MavPeer("127.0.0.1", srv.port) as p:
-        def run_for(seconds, vel=None):
-            """Advance the vehicle by ``seconds`` in 10 ms polls, streaming a velocity setpoint at 20 Hz."""
-            for i in range(int(round(seconds / 0.01))):
-                if vel is not None and i % 5 == 0:
-                    p.send(p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_LOCAL_NED,
-                                                                      VEL_ONLY, 0, 0, 0, *vel, 0, 0, 0, 0, 0))
-                now["t"] += 0.01
-                srv.poll(0.0)
+class Stepped:
+    """A vehicle driven on its injected clock: no wall-clock waiting for time-outs."""
 
-        def newest_heartbeat():
-            """The last HEARTBEAT the vehicle sent during the time just run."""
-            p.poll(0.1, full=True)
-            hbs = [m for m in p.inbox if m.get_type() == "HEARTBEAT"]
-            p.inbox.clear()
-            return hbs[-1]
+    def __init__(self, flavour="ardupilot", model="multirotor", **kw):
+        self.now = 0.0
+        self.ap = Autopilot(SYS, model, Limits(2.0, 2.0, 2.84), 47.397742, 8.545594, 488.0, setpoint_timeout_s=1.0,
+                            flavour=flavour, **kw)
+        self.srv = VehicleServer(self.ap, 0, None, monotonic=lambda: self.now)
+        self.p = MavPeer("127.0.0.1", self.srv.port)
+        self.p.send(self.p.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        self.run_for(0.02)
 
-        def command(*args):
-            p.send(p.mav.command_long_encode(SYS, 1, args[0], 0, *(list(args[1:]) + [0.0] * (8 - len(args)))))
-            run_for(0.02)
-            return p.wait_for("COMMAND_ACK", 2, lambda m: m.command == args[0]).result
+    def run_for(self, seconds, vel=None, pos=None):
+        """Advance the vehicle by ``seconds`` in 10 ms polls, streaming a target at 20 Hz."""
+        p = self.p
+        for i in range(int(round(seconds / 0.01))):
+            if (vel is not None or pos is not None) and i % 5 == 0:
+                mask = POS_ONLY if vel is None else VEL_ONLY if pos is None else POS_VEL
+                p.send(p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                                                                  *(pos or (0, 0, 0)), *(vel or (0, 0, 0)),
+                                                                  0, 0, 0, 0, 0))
+            self.now += 0.01
+            self.srv.poll(0.0)
 
-        p.send(p.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
-        run_for(0.02)
-        assert command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
-        assert command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
-        assert command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == mavlink.MAV_RESULT_ACCEPTED
-        run_for(1.5, vel=(0.5, 0, 0))
-        assert ap.mode == "GUIDED" and ap.dyn.vel[0] > 0.3
-        run_for(0.9)  # silent, but not yet for PK_SP_TIMEOUT = 1 s
-        assert ap.mode == "GUIDED"
-        run_for(0.2)  # now longer than the timeout
-        assert p.wait_for("STATUSTEXT", 2, lambda m: "Failsafe" in m.text)  # it says so ...
-        p.inbox.clear()
-        run_for(1.0)
-        hb = newest_heartbeat()
-        assert hb.custom_mode == 17 and hb.system_status == mavlink.MAV_STATE_CRITICAL  # ... and in BRAKE
-        assert np.linalg.norm(ap.dyn.vel) < 0.05  # braked and holding
-        run_for(0.5, vel=(0.5, 0, 0))
-        assert ap.mode == "BRAKE" and np.linalg.norm(ap.dyn.vel) < 0.05  # setpoints alone do not resume
-        assert command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
-        run_for(2.0, vel=(0.5, 0, 0))
-        assert ap.dyn.vel[0] == pytest.approx(0.5, abs=0.05)
+    def newest_heartbeat(self):
+        """The last HEARTBEAT the vehicle sent during the time just run."""
+        p = self.p
         p.poll(0.1, full=True)
+        hbs = [m for m in p.inbox if m.get_type() == "HEARTBEAT"]
         p.inbox.clear()
-        run_for(1.0, vel=(0.5, 0, 0))
-        assert newest_heartbeat().system_status == mavlink.MAV_STATE_ACTIVE
+        return hbs[-1]
+
+    def command(self, *args):
+        p = self.p
+        p.send(p.mav.command_long_encode(SYS, 1, args[0], 0, *(list(args[1:]) + [0.0] * (8 - len(args)))))
+        self.run_for(0.02)
+        return p.wait_for("COMMAND_ACK", 2, lambda m: m.command == args[0]).result
+
+    def close(self):
+        self.p.close()
+        self.srv.close()
+
+
+def test_arducopter_guided_holds_without_targets():
+    """ArduCopter: velocity targets lapse after GUID_TIMEOUT and the copter holds, in GUIDED, with
+    no failsafe (its own GCS failsafe is another matter); a position target does not lapse."""
+    v = Stepped()
+    try:
+        ap = v.ap
+        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
+        assert v.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+        assert v.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+        v.run_for(3.0)  # the climb, without a target
+        assert -ap.dyn.pos[2] == pytest.approx(1.0, abs=0.3) and ap.mode == "GUIDED"
+        v.run_for(1.5, vel=(0.5, 0, 0))
+        assert ap.dyn.vel[0] > 0.3
+        v.run_for(0.9)  # silent, but not yet for GUID_TIMEOUT = 1 s
+        assert ap.dyn.vel[0] > 0.3
+        v.run_for(2.0)  # longer than the time-out: the velocity lapsed, it brakes and holds
+        assert np.linalg.norm(ap.dyn.vel) < 0.05 and ap.mode == "GUIDED" and not ap.failsafe
+        assert v.newest_heartbeat().system_status == mavlink.MAV_STATE_ACTIVE
+        v.run_for(2.0, vel=(0.5, 0, 0))  # targets again: it flies them, no mode change needed
+        assert ap.dyn.vel[0] == pytest.approx(0.5, abs=0.05)
+        v.run_for(0.3, pos=(3.0, 0.0, -1.0))
+        v.run_for(8.0)  # a position target stays: it gets there and stays
+        assert ap.dyn.pos[0] == pytest.approx(3.0, abs=0.1) and np.linalg.norm(ap.dyn.vel) < 0.05
+    finally:
+        v.close()
+
+
+def test_px4_offboard_loss_holds_and_takes_offboard_again():
+    """PX4: no setpoint for COM_OF_LOSS_T leaves OFFBOARD for Hold, as a failsafe; setpoints
+    alone do not resume it, OFFBOARD again (with the stream) does; disarming clears the failsafe."""
+    v = Stepped("px4")
+    try:
+        ap = v.ap
+        offboard = (CUSTOM, 6, 0)
+        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, *offboard) == mavlink.MAV_RESULT_DENIED  # no stream yet
+        v.run_for(1.0, pos=(0, 0, 0))
+        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, *offboard) == mavlink.MAV_RESULT_ACCEPTED
+        assert v.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+        v.run_for(4.0, pos=(0, 0, -1.5))  # OFFBOARD climbs by setpoint
+        assert -ap.dyn.pos[2] == pytest.approx(1.5, abs=0.2)
+        v.run_for(1.5)
+        assert ap.mode == "HOLD" and ap.failsafe
+        v.p.poll(0.1, full=True)
+        v.p.inbox.clear()
+        v.run_for(1.1)
+        hb = v.newest_heartbeat()
+        assert hb.custom_mode == (4 << 16) | (3 << 24) and hb.system_status == mavlink.MAV_STATE_CRITICAL
+        v.run_for(1.0, pos=(2.0, 0, -1.5))
+        assert ap.mode == "HOLD" and abs(ap.dyn.pos[0]) < 0.1  # setpoints alone do not resume
+        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, *offboard) == mavlink.MAV_RESULT_ACCEPTED
+        v.run_for(4.0, pos=(2.0, 0, -1.5))
+        assert ap.dyn.pos[0] == pytest.approx(2.0, abs=0.2) and not ap.failsafe
+    finally:
+        v.close()
 
 
 def test_signing_accepts_only_correctly_signed_commands():
@@ -317,7 +365,7 @@ def test_mavproxy_sees_the_vehicle_its_mode_and_downloads_its_parameters(vehicle
     try:
         deadline = time.monotonic() + 40
         out = ""
-        while time.monotonic() < deadline and "Received 6 parameters" not in out:
+        while time.monotonic() < deadline and f"Received {len(vehicle.ap.params)} parameters" not in out:
             line = proc.stdout.readline().decode(errors="replace")
             if not line and proc.poll() is not None:
                 break
@@ -334,4 +382,4 @@ def test_mavproxy_sees_the_vehicle_its_mode_and_downloads_its_parameters(vehicle
     assert "Mode STABILIZE" in out, out
     assert f"Received {len(vehicle.ap.params)} parameters" in out, out
     saved = (tmp_path / "mav_3_1.parm").read_text()
-    assert "PK_MAX_SPEED" in saved and "PK_SP_TIMEOUT" in saved
+    assert "PK_MAX_SPEED" in saved and "GUID_TIMEOUT" in saved

@@ -127,6 +127,5 @@ def test_signed_mission_vehicle_and_client(tmp_path):
         signed.prepare((0, 0, 0), 0.0)
         assert srv.ap.armed and srv.ap.mode == "GUIDED"
         unsigned.info = signed.info
-        with pytest.raises(VehicleError):
-            unsigned._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, what="disarming unsigned")
+        assert unsigned.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, timeout_s=1.0) is None  # unheard
         assert srv.ap.armed and srv.ap.counters.bad_signature >= 1

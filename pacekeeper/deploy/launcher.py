@@ -185,6 +185,7 @@ class Launch:
     mavlink: bool = True  # simulated MAVLink vehicles, commanded by the agents over MAVLink 2
     insecure: bool = False  # plain TCP, no certificates, no access control (said on every start)
     pki_dir: Path | None = None  # the user's fleet CA and certificates; default: a fresh CA per run
+    external_vehicles: dict = field(default_factory=dict)  # vid -> MAVLink URL of an autopilot not spawned here
     # where each process listens, once ``run`` has chosen: "router", "traffic" (the ground station's
     # ADS-B port), "vehicle-ID" and "gcs-ID" -> (host, port); for tools and tests that look in
     endpoints: dict = field(default_factory=dict, init=False, repr=False)
@@ -230,13 +231,18 @@ class Launch:
         groups = [agents_ids[i:i + self.agents_per_process] for i in range(0, len(agents_ids), self.agents_per_process)]
         zargs = self._zenoh_args(out, port, groups)
         self.endpoints["router"] = ("127.0.0.1", port)
-        key_files = self._signing_key_files(out / "secrets", agents_ids) if self.mavlink else {}
+        key_files = (self._signing_key_files(out / "secrets", [v for v in agents_ids if v not in self.external_vehicles])
+                     if self.mavlink else {})
         common = ["--mission", str(mission_path), "--run-dir", str(out)]
         logs = out / "logs"
         router = Child("router", py + ["router"] + zargs["router"], logs / "router.log")
         vehicles, vehicle_args, gcs_args = [], {}, []
         if self.mavlink:
-            for vid in agents_ids:
+            for vid, url in self.external_vehicles.items():
+                # an autopilot of the user's: the agent flies it; its truth is what it reports
+                vehicle_args[vid] = ["--vehicle", f"{vid}={url}"]
+                self.endpoints[f"vehicle-{vid}"] = url
+            for vid in [v for v in agents_ids if v not in self.external_vehicles]:
                 v_port, gcs = free_port(), free_port()
                 signing = (["--signing-key", str(key_files[vid]),
                             "--signing-state", str(out / "secrets" / f"mavlink-{vid}.state")] if vid in key_files else [])

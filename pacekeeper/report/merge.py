@@ -243,6 +243,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     messages = _messages(parts, ids, ticks_by_vehicle)
     (out / "messages.json").write_text(json.dumps(messages, indent=2) + "\n")
     summary["messages"] = messages["totals"]
+    summary["scheduling"] = scheduling(messages["processes"])
 
     rec_every = max(1, int(round(mission.rate_hz / mission.record_hz)))
     sel = np.arange(0, K, rec_every)
@@ -308,6 +309,27 @@ def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:
     totals = {key: sum(acc[key] for acc in links.values()) for key in ("sent", "received", "delivered", "dropped",
                                                                         "rejected", "stale")}
     return {"links": links, "totals": totals, "processes": processes}
+
+
+def _process_label(p: dict) -> str:
+    if p.get("process") == "agent":
+        inc = p.get("incarnation") or 0
+        return "agent " + ",".join(p.get("ids") or []) + (f" (incarnation {inc})" if inc else "")
+    return str(p.get("process"))
+
+
+def scheduling(processes: list[dict]) -> dict:
+    """How well the OS kept each process on time: its latest tick start (real seconds) and the
+    freezes it could not make up. A real-time run's coordination error after a freeze is the
+    scheduler's doing; the record says so instead of leaving it to be blamed on the law."""
+    worst, freezes = {}, []
+    for p in processes:
+        ticks = p.get("ticks") or {}
+        label = _process_label(p)
+        if ticks.get("worst_late_s") is not None:
+            worst[label] = round(float(ticks["worst_late_s"]), 4)
+        freezes += [{"who": label, **f} for f in ticks.get("freezes") or []]
+    return {"worst_late_s": worst, "freezes": sorted(freezes, key=lambda f: f["t_s"])}
 
 
 def records_complete(parts: Path, mission: Mission) -> list[str]:

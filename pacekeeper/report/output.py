@@ -116,6 +116,15 @@ def format_summary(summary: dict) -> str:
         held = {v: n for v, n in (ss.get("held_ticks") or {}).items() if n}
         lines.append(f"  safe state: engaged {ss['engagements']} times (held ticks: "
                      + ", ".join(f"{v} {n}" for v, n in held.items()) + ")")
+    sched = summary.get("scheduling") or {}
+    if sched.get("worst_late_s"):
+        who = max(sched["worst_late_s"], key=sched["worst_late_s"].get)
+        line = f"  scheduling: latest tick {1e3 * sched['worst_late_s'][who]:.0f} ms late ({who})"
+        freezes = sched.get("freezes") or []
+        if freezes:
+            line += "; FROZEN: " + ", ".join(f"{f['who']} lost {f['behind_s']:.1f} s at {f['t_s']:.1f} s"
+                                             for f in freezes[:3]) + (" ..." if len(freezes) > 3 else "")
+        lines.append(line)
     lines.append(f"  bound violations: {summary['bound_violations']}; "
                  f"collision free: {'yes' if summary['collision_free'] else 'NO'}")
     return "\n".join(lines)

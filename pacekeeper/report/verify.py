@@ -99,7 +99,7 @@ def check_run(summary: dict, *, max_coordination_error_s: float, final_coordinat
         problems.append(f"not collision-free: obstacle distances {summary.get('min_obstacle_distance_m')}, "
                         f"separation {summary.get('min_separation_m')} m, d_safe {summary.get('d_safe_m')} m")
     err = summary.get("max_coordination_error_s")
-    if err is None or err > max_coordination_error_s:
+    if err is None or (err > max_coordination_error_s and not freezes(summary)):
         problems.append(f"max coordination error {err} s above {max_coordination_error_s} s")
     final = summary.get("final_coordination_error_s")
     if final is None or final > final_coordination_error_s:
@@ -126,6 +126,24 @@ def check_run(summary: dict, *, max_coordination_error_s: float, final_coordinat
     return problems
 
 
+def freezes(summary: dict) -> list[dict]:
+    """The stalls the record shows (a process woke too late to make its ticks up)."""
+    return list((summary.get("scheduling") or {}).get("freezes") or [])
+
+
+def freeze_note(summary: dict, max_coordination_error_s: float) -> str | None:
+    """Why the bound on the largest coordination error was not applied, if it was not: a frozen
+    process comes back behind and closes the lag at the rate the bounds allow, whatever the law
+    does; safety, completeness and the final error are still checked."""
+    err = summary.get("max_coordination_error_s")
+    found = freezes(summary)
+    if err is None or err <= max_coordination_error_s or not found:
+        return None
+    what = ", ".join(f"{f['who']} lost {f['behind_s']:.2f} s at {f['t_s']:.1f} s" for f in found)
+    return (f"max coordination error {err:.4f} s above {max_coordination_error_s} s follows recorded freezes "
+            f"({what}): that bound is not applied; safety, the record and the final error are")
+
+
 def compare(a: dict, b: dict, tol: Tolerances = Tolerances()) -> list[str]:
     """Where run ``a`` and run ``b`` (same mission, same seed) disagree beyond ``tol``."""
     problems = []
@@ -136,8 +154,9 @@ def compare(a: dict, b: dict, tol: Tolerances = Tolerances()) -> list[str]:
         db = (b.get("min_obstacle_distance_m") or {}).get(vid)
         if da is None or db is None or abs(da - db) > tol.min_obstacle_distance_m:
             problems.append(f"{vid}: closest to the obstacle {da} m vs {db} m (tolerance {tol.min_obstacle_distance_m} m)")
-    for key, bound in (("max_coordination_error_s", tol.max_coordination_error_s),
-                       ("final_coordination_error_s", tol.final_coordination_error_s), ("final_pace", tol.final_pace)):
+    keys = [("max_coordination_error_s", tol.max_coordination_error_s)] if not (freezes(a) or freezes(b)) else []
+    for key, bound in keys + [("final_coordination_error_s", tol.final_coordination_error_s),
+                              ("final_pace", tol.final_pace)]:
         x, y = a.get(key), b.get(key)
         if x is None or y is None or abs(x - y) > bound:
             problems.append(f"{key}: {x} vs {y} (tolerance {bound})")
