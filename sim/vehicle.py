@@ -276,8 +276,8 @@ class Autopilot:
             if not self.ekf_ready:
                 self._say("PreArm: EKF3 waiting for GPS" if not self.px4 else "Preflight Fail: No valid position")
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED if self.px4 else mavlink.MAV_RESULT_FAILED
-            if not self.px4 and self.mode in ("LAND", "RTL", "BRAKE"):
-                return mavlink.MAV_RESULT_FAILED  # ArduPilot: this mode does not allow arming
+            if self.mode in ("LAND", "RTL", "BRAKE"):  # modes that do not allow arming
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED if self.px4 else mavlink.MAV_RESULT_FAILED
             if self.failsafe:
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
             self.armed = True
@@ -294,6 +294,8 @@ class Autopilot:
 
     def _disarm(self, why: str) -> None:
         self.armed = False
+        if self.model == "multirotor" and self.on_ground:
+            self.dyn.pos[2], self.dyn.vel[:] = 0.0, 0.0  # motors off: on the ground
         self.failsafe = False  # landing and disarming end a failsafe
         self.takeoff_alt_m, self.rtl_leg, self.reposition = None, None, None
         self.setpoint = None
