@@ -62,6 +62,21 @@ def test_one_container_per_process_wired_by_service_name():
         assert "./m.yaml:/mission/mission.yaml:ro" in s["volumes"]
 
 
+def test_an_external_autopilot_gets_no_vehicle_container():
+    """A vehicle whose mission entry names its autopilot: its agent connects there (the host is
+    host.docker.internal), nothing simulates it, the ground station has no GCS link to it."""
+    mission = load_mission(DEFAULT, ["vehicles.1.mavlink.connection=tcp:host.docker.internal:5760"])
+    services = compose_spec(mission, "./m.yaml")["services"]
+    vid = mission.vehicles[1].id
+    assert f"vehicle-{vid}" not in services and f"agent-{vid}" in services
+    cmd = services[f"agent-{vid}"]["command"]
+    assert cmd[cmd.index("--vehicle") + 1] == f"{vid}=tcp:host.docker.internal:5760"
+    assert services[f"agent-{vid}"]["extra_hosts"] == ["host.docker.internal:host-gateway"]
+    assert f"{vid}=" not in " ".join(services["ground-station"]["command"])
+    with pytest.raises(MissionError, match="connection"):
+        load_mission(DEFAULT, ["vehicles.1.mavlink.connection=tcp:nowhere"])
+
+
 def test_a_vehicle_id_that_cannot_name_a_container_is_refused():
     data = minimal_mission()
     data["vehicles"][1]["id"] = "B"

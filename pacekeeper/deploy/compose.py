@@ -107,13 +107,28 @@ def write_secrets(mission: Mission, secrets_dir: Path) -> Path:
     return secrets_dir
 
 
+def external_vehicles(mission: Mission) -> dict:
+    """The vehicles whose mission entry names an external autopilot (``mavlink.connection``)."""
+    out = {}
+    for v in mission.resolved.get("vehicles") or []:
+        url = (v.get("mavlink") or {}).get("connection")
+        if url:
+            out[v["id"]] = str(url)
+    return out
+
+
 def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/compose",
                  image: str = "${PACEKEEPER_IMAGE:-pacekeeper:latest}", *, insecure: bool = False,
-                 secrets_dir: str = SECRETS_DIR) -> dict:
+                 secrets_dir: str = SECRETS_DIR, external: dict | None = None) -> dict:
     """The compose document (a dict) for ``mission``; paths are relative to the compose file.
     Secure unless ``insecure``: mutual TLS with the fleet ACL and signed MAVLink, each service
-    mounting its own ``secrets_dir/<service>`` (``write_secrets``)."""
+    mounting its own ``secrets_dir/<service>`` (``write_secrets``). ``external`` (default: the
+    mission's ``mavlink.connection`` fields): vid -> MAVLink URL of an autopilot outside the
+    deployment; no vehicle container for it, its agent connects there (``host.docker.internal``
+    is the host)."""
     real = [v.id for v in mission.vehicles if not v.virtual]
+    external = dict(external_vehicles(mission) if external is None else external)
+    simulated = [vid for vid in real if vid not in external]
     for vid in real:
         if not SERVICE_NAME.match(agent_service(vid)):
             raise MissionError("compose", f"vehicles.{vid}", "id must be lower-case letters, digits, '_', '.' or '-' "
@@ -149,15 +164,20 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
                                                      str(READY_TIMEOUT_S), "--merge"]
                                   + (["--traffic-port", str(TRAFFIC_PORT), "--traffic-bind", "0.0.0.0"]
                                      if mission.obstacle is not None else [])
-                                  + [a for vid in real for a in ("--vehicle-gcs", f"{vid}={vehicle_service(vid)}:{VEHICLE_GCS_PORT}")]
-                                  + [a for vid in real
+                                  + [a for vid in simulated
+                                     for a in ("--vehicle-gcs", f"{vid}={vehicle_service(vid)}:{VEHICLE_GCS_PORT}")]
+                                  + [a for vid in simulated
                                      for a in signed("--signing-key", f"{vid}={SECRETS_IN_CONTAINER}/mavlink-{vid}.key")],
                                   ["router"], networks=("fleet", "vehicles")),
     }
     if mission.obstacle is not None:
         services["obstacle"] = service("obstacle", ["obstacle", *fleet, "--traffic", f"ground-station:{TRAFFIC_PORT}"],
                                        ["router", "ground-station"])
-    for vid in real:
+    for vid, url in external.items():
+        services[agent_service(vid)] = service(
+            agent_service(vid), ["agent", *fleet, "--id", vid, "--vehicle", f"{vid}={url}"], ["router"],
+            networks=("fleet",), extra_hosts=["host.docker.internal:host-gateway"])
+    for vid in simulated:
         index = mission.ids.index(vid)
         services[vehicle_service(vid)] = service(
             vehicle_service(vid),
