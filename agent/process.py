@@ -181,7 +181,8 @@ class AgentHost:
         otherwise brake them) at the start of their paths."""
         while self.vehicles and self.clock.now_s() < -self.mission.dt_s:
             hold_vehicles(self.mission, self.vehicles)
-            time.sleep(0.05)
+            # never past tick 0: an agent's rows are the record of a vehicle that keeps none itself
+            time.sleep(max(0.0, min(0.05, (-self.mission.dt_s - self.clock.now_s()) / self.clock.speedup)))
 
     def run(self, k_end: int) -> None:
         self.hold_until_start()

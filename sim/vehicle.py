@@ -798,7 +798,8 @@ class VehicleServer:
                 if supported:
                     self._stream(mid, ep)
                 return
-            self._command(msg, p, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, ep)
+            # COMMAND_LONG altitudes: above home for ArduPilot, AMSL for PX4 (its DO_REPOSITION, NAV_TAKEOFF)
+            self._command(msg, p, mavlink.MAV_FRAME_GLOBAL if ap.px4 else mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, ep)
         elif kind == "COMMAND_INT":
             # positions as integers: degrees * 1e7 in x, y for a global frame; z an altitude
             glob = msg.frame in GLOBAL_FRAMES_RELATIVE + GLOBAL_FRAMES_AMSL
@@ -873,6 +874,14 @@ class VehicleServer:
                 self._send(self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_ACCEPTED, mtype), ep)
             else:
                 self._send(self.mav.mission_request_int_encode(*src, 0, mtype), ep)
+        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM") and msg.current == 2 and not ap.px4:
+            # ArduPilot's "guided mode" item (MAVProxy's `guided`, Mission Planner's fly-to-here):
+            # fly there in GUIDED, acknowledged with MISSION_ACK
+            lat, lon = (msg.x / 1e7, msg.y / 1e7) if kind == "MISSION_ITEM_INT" else (msg.x, msg.y)
+            ok = ap.mode == "GUIDED" and ap._reposition([math.nan, 0.0, 0.0, math.nan, lat, lon, msg.z],
+                                                         msg.frame) == mavlink.MAV_RESULT_ACCEPTED
+            self._send(self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_ACCEPTED if ok else mavlink.MAV_MISSION_ERROR,
+                                                   mtype), ep)
         elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
             up = ep.upload
             if up is None or msg.seq != len(up["items"]):

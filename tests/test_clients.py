@@ -1,7 +1,8 @@
 """Real third-party MAVLink clients against the simulated vehicle, in both personas, over TCP as
 they reach ArduPilot SITL: MAVSDK (its own mavsdk_server, from the mavsdk-grpc wheel) and
 MAVProxy. Each flies a whole sortie: connect, health, home and GPS, parameters, arm, take off
-to 3 m and reach it, go to a point (COMMAND_INT), offboard position and velocity, return to
+to 3 m and reach it, go to a point (MAVSDK: COMMAND_INT; MAVProxy: its guided item or
+DO_REPOSITION), offboard position and velocity (MAVSDK; MAVProxy: a position target), return to
 launch and land, arm again, take off, land. The vehicle's own state is the judge."""
 
 from __future__ import annotations
@@ -200,7 +201,17 @@ def test_mavproxy_flies_a_whole_sortie(flavour, tmp_path):
             assert wait(lambda: ap.armed, 10), mp.lines[-5:]
             mp.say("takeoff 3")
             assert wait(lambda: -ap.dyn.pos[2] >= 2.7, 20), (ap.mode, ap.dyn.pos, mp.lines[-5:])
-            # PX4 in MAVProxy: mode names are not mapped for it here, the command is
+            # go to a point 2.2 m north: ArduPilot's guided-mode item (MAVProxy `guided`); PX4's
+            # DO_REPOSITION (altitude AMSL)
+            lat = HOME[0] + 2e-5
+            mp.say(f"long DO_REPOSITION -1 1 0 nan {lat} {HOME[1]} {HOME[2] + 3}" if flavour == "px4"
+                   else f"guided {lat} {HOME[1]} 3")
+            assert wait(lambda: abs(ap.dyn.pos[0] - 2.224) < 0.2, 20), (ap.mode, ap.dyn.pos, mp.lines[-5:])
+            if flavour == "ardupilot":  # a position target from where it is (LOCAL_OFFSET_NED)
+                here = ap.dyn.pos.copy()
+                mp.say("position 0 1 0")
+                assert wait(lambda: np.linalg.norm(ap.dyn.pos - here - [0, 1, 0]) < 0.2, 20), (ap.dyn.pos, here)
+            # PX4 in MAVProxy: its mode names do not map here, the commands do
             mp.say("long NAV_RETURN_TO_LAUNCH" if flavour == "px4" else "mode rtl")
             assert wait(lambda: not ap.armed, 60), (ap.mode, ap.dyn.pos)
             assert np.linalg.norm(ap.dyn.pos[:2] - ap.home_ned[:2]) < 0.35 and ap.dyn.pos[2] == 0.0

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pacekeeper.report.merge import TRUTH_MAX_GAP_S, read_truth, truth_on_grid, worst_truth_gap_s
-from pacekeeper.report.verify import (EXIT_FAILED_PROCESS, EXIT_INCOMPLETE, EXIT_OK, EXIT_UNSAFE, check_run,
+from pacekeeper.report.verify import (EXIT_FAILED_PROCESS, EXIT_INCOMPLETE, EXIT_OFF_PLAN, EXIT_OK, EXIT_UNSAFE, check_run,
                                       verdict)
 
 EPOCH = {"epoch_monotonic_s": 1000.0, "speedup": 4.0}
@@ -72,6 +72,10 @@ SAFE = {"d_safe_m": 0.4, "collision_free": True, "min_obstacle_distance_m": {"r1
      "995 ticks of r2"),
     ({**SAFE, "collision_free": False, "record": {}}, EXIT_INCOMPLETE, "truth record"),
     ({**SAFE, "failed_processes": ["ground_station"]}, EXIT_FAILED_PROCESS, "ground_station"),
+    # a copter left on the ground: far from its plan all along, however safe
+    ({**SAFE, "tracking_error_m": {"r1": {"max": 1.6, "mean": 1.2}, "r2": {"max": 0.1, "mean": 0.02}}},
+     EXIT_OFF_PLAN, "r1 (mean 1.20 m"),
+    ({**SAFE, "tracking_error_m": {"r1": {"max": 2.3, "mean": 0.37}}}, EXIT_OK, "ok"),  # a lag after a fault
 ])
 def test_the_verdict_of_a_run_says_why_in_one_line(summary, code, words):
     got, reason = verdict(summary)

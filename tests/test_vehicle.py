@@ -225,6 +225,9 @@ class Stepped:
                                                                   0, 0, 0, 0, 0))
             self.now += 0.01
             self.srv.poll(0.0)
+            if i % 100 == 99:  # keep the socket drained over long runs (its buffer would drop the newest)
+                p.poll(0.0)
+                p.inbox = [m for m in p.inbox if m.get_type() in ("HEARTBEAT", "STATUSTEXT")][-20:]
 
     def newest_heartbeat(self):
         """The last HEARTBEAT the vehicle sent during the time just run."""
@@ -383,3 +386,98 @@ def test_mavproxy_sees_the_vehicle_its_mode_and_downloads_its_parameters(vehicle
     assert f"Received {len(vehicle.ap.params)} parameters" in out, out
     saved = (tmp_path / "mav_3_1.parm").read_text()
     assert "PK_MAX_SPEED" in saved and "GUID_TIMEOUT" in saved
+
+
+def test_gcs_failsafe_as_the_parameters_define_it():
+    """ArduCopter: FS_GCS_ENABLE 1 returns home once the GCS (SYSID_MYGCS) is silent for
+    FS_GCS_TIMEOUT; landing and disarming end the failsafe and it arms again. Off by default."""
+    v = Stepped()
+    try:
+        ap, p = v.ap, v.p
+        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
+        assert v.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+        assert v.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0) == mavlink.MAV_RESULT_ACCEPTED
+        v.run_for(8.0)  # the GCS heard once, then silent: the failsafe is off by default
+        assert ap.mode == "GUIDED" and not ap.failsafe
+        ap.param_set("FS_GCS_ENABLE", 1.0)
+        ap.param_set("RTL_ALT", 300.0)
+        p.send(p.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        v.run_for(4.0)
+        assert ap.mode == "GUIDED"  # silent for less than FS_GCS_TIMEOUT = 5 s
+        v.run_for(1.5)
+        assert ap.mode == "RTL" and ap.failsafe
+        v.run_for(30.0)
+        assert not ap.armed and not ap.failsafe and ap.dyn.pos[2] == 0.0  # home, landed, disarmed
+        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
+        assert v.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+    finally:
+        v.close()
+
+
+def test_px4_data_link_loss_holds():
+    v = Stepped("px4")
+    try:
+        ap = v.ap
+        ap.param_set("NAV_DLL_ACT", 2.0)  # Hold
+        assert v.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+        assert v.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7)) == mavlink.MAV_RESULT_ACCEPTED
+        v.run_for(5.0)
+        assert -ap.dyn.pos[2] == pytest.approx(2.5, abs=0.35) and ap.mode == "HOLD" and not ap.failsafe
+        v.run_for(6.0)  # COM_DL_LOSS_T = 10 s after the GCS's one heartbeat
+        assert ap.mode == "HOLD" and ap.failsafe
+    finally:
+        v.close()
+
+
+def test_body_frames_rotate_by_heading_and_offset_from_where_it_is():
+    v = Stepped()
+    try:
+        ap, p = v.ap, v.p
+        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
+        assert v.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+        assert v.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+        v.run_for(3.0)
+        ap.dyn.yaw = math.pi / 2  # facing east
+        here = ap.dyn.pos.copy()
+        p.send(p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_BODY_OFFSET_NED, POS_ONLY,
+                                                          1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+        v.run_for(0.02)
+        np.testing.assert_allclose(ap.setpoint.pos_ned_m, here + [0.0, 1.0, 0.0], atol=0.02)  # 1 m forward = east
+        p.send(p.mav.set_position_target_local_ned_encode(0, SYS, 1, mavlink.MAV_FRAME_BODY_NED, VEL_ONLY,
+                                                          0, 0, 0, 0.5, 0, 0, 0, 0, 0, 0, 0))
+        v.run_for(0.02)
+        np.testing.assert_allclose(ap.setpoint.vel_ned_mps, [0.0, 0.5, 0.0], atol=1e-9)
+    finally:
+        v.close()
+
+
+def test_mission_upload_and_download():
+    """The mission protocol as a GCS runs it: count, the vehicle asks for each item, ack; ArduPilot
+    keeps item 0 as home (an upload's item 0 is the home a GCS sends)."""
+    v = Stepped()
+    try:
+        p = v.p
+        lat, lon = 473977420, 85455940
+        p.send(p.mav.mission_count_encode(SYS, 1, 3, mavlink.MAV_MISSION_TYPE_MISSION))
+        for seq in range(3):
+            v.run_for(0.02)
+            req = p.wait_for("MISSION_REQUEST_INT", 2)
+            assert req is not None and req.seq == seq
+            p.send(p.mav.mission_item_int_encode(SYS, 1, seq, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                                 mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, lat + seq * 100,
+                                                 lon, 5.0, mavlink.MAV_MISSION_TYPE_MISSION))
+        v.run_for(0.02)
+        assert p.wait_for("MISSION_ACK", 2).type == mavlink.MAV_MISSION_ACCEPTED
+        assert len(v.ap.mission_items) == 2
+        p.send(p.mav.mission_request_list_encode(SYS, 1, mavlink.MAV_MISSION_TYPE_MISSION))
+        v.run_for(0.02)
+        assert p.wait_for("MISSION_COUNT", 2).count == 3  # home and the two waypoints
+        p.send(p.mav.mission_request_int_encode(SYS, 1, 2, mavlink.MAV_MISSION_TYPE_MISSION))
+        v.run_for(0.02)
+        item = p.wait_for("MISSION_ITEM_INT", 2)
+        assert item.seq == 2 and item.x == lat + 200 and item.z == 5.0
+        p.send(p.mav.mission_clear_all_encode(SYS, 1, mavlink.MAV_MISSION_TYPE_MISSION))
+        v.run_for(0.02)
+        assert p.wait_for("MISSION_ACK", 2).type == mavlink.MAV_MISSION_ACCEPTED and v.ap.mission_items == []
+    finally:
+        v.close()

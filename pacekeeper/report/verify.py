@@ -39,8 +39,19 @@ def read_summary(run_dir: str | Path) -> dict:
         raise VerifyError(f"{path}: unreadable summary ({exc})") from None
 
 
-EXIT_OK, EXIT_FAILED_PROCESS, EXIT_UNSAFE, EXIT_INCOMPLETE = 0, 1, 3, 4
+EXIT_OK, EXIT_FAILED_PROCESS, EXIT_UNSAFE, EXIT_INCOMPLETE, EXIT_OFF_PLAN = 0, 1, 3, 4, 5
 DEFAULT_MAX_TRACKING_ERROR_M = 1.0
+# A vehicle whose mean distance from its plan is above this never flew the mission (a copter
+# left on the ground, a rover that never moved): the run did not do what it says, whatever the
+# distances. The mean, not the max: a vehicle whose agent was killed lags for a while legitimately.
+OFF_PLAN_MEAN_M = 1.0
+
+
+def off_plan(summary: dict) -> list[str]:
+    """The vehicles that did not follow their plan, with their mean tracking error."""
+    return [f"{vid} (mean {te['mean']:.2f} m from p_i(gamma_i))"
+            for vid, te in (summary.get("tracking_error_m") or {}).items()
+            if te is not None and te.get("mean") is not None and te["mean"] > OFF_PLAN_MEAN_M]
 
 
 def unsafe_reasons(summary: dict) -> list[str]:
@@ -81,6 +92,9 @@ def verdict(summary: dict) -> tuple[int, str]:
         return EXIT_INCOMPLETE, "INCOMPLETE: the record misses " + "; ".join(missing) + ": safety cannot be shown"
     if not summary.get("collision_free"):
         return EXIT_UNSAFE, "UNSAFE: the summary says not collision-free"
+    stray = off_plan(summary)
+    if stray:
+        return EXIT_OFF_PLAN, "OFF PLAN: the vehicles did not fly the mission: " + ", ".join(stray)
     return EXIT_OK, "ok: collision-free on the vehicles' true states, record complete"
 
 
