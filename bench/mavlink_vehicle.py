@@ -5,7 +5,8 @@
 2. Round trip over real UDP on loopback: a SET_POSITION_TARGET_LOCAL_NED with a new target,
    until a LOCAL_POSITION_NED arrives that the vehicle produced after handling it (the
    vehicle streams at 200 Hz here), beside a bare pymavlink echo loop (a socket that answers
-   each setpoint with one LOCAL_POSITION_NED, nothing else) in the same run.
+   each setpoint with one LOCAL_POSITION_NED, nothing else) in the same run, reached through the
+   project's link (pymavlink's mavutil) and through a raw socket with the same codec.
 Prints the figures and writes bench/results/mavlink_vehicle.json.
 
     python3 bench/mavlink_vehicle.py [--count 20000] [--trips 500]
@@ -61,6 +62,9 @@ def vehicle_round_trip(trips: int) -> np.ndarray:
         p.wait_for("HEARTBEAT", 3)
         p.command(1, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4)
         p.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        # in the air first: ArduCopter's GUIDED flies no target on the ground
+        p.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0)
+        p.wait_for("LOCAL_POSITION_NED", 10, lambda m: m.z < -0.9)
         for i in range(trips):
             handled_before = ap.counters.setpoints
             t0 = time.perf_counter()
@@ -80,7 +84,40 @@ def vehicle_round_trip(trips: int) -> np.ndarray:
     return np.array(out) * 1e6
 
 
-def bare_round_trip(trips: int) -> np.ndarray:
+class RawSocketClient:
+    """The agent's link as a bare socket and pymavlink codec (what the client was before it used
+    mavutil), for the comparison."""
+
+    def __init__(self, port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.addr = ("127.0.0.1", port)
+        self.mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+        self.mav.robust_parsing = True
+
+    def send(self, msg) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.addr)
+
+    def wait_for(self, kind: str, timeout_s: float):
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            ready, _, _ = select.select([self.sock], [], [], max(0.0, end - time.monotonic()))
+            if ready:
+                data, _ = self.sock.recvfrom(65535)
+                for m in self.mav.parse_buffer(data) or []:
+                    if m.get_type() == kind:
+                        return m
+        return None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.sock.close()
+
+
+def bare_round_trip(trips: int, client: str = "mavutil") -> np.ndarray:
+    """A setpoint answered by one LOCAL_POSITION_NED from a bare echo loop; the client is the
+    project's link (``MavPeer``, pymavlink's mavutil underneath) or a raw socket."""
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     stop = threading.Event()
@@ -99,7 +136,8 @@ def bare_round_trip(trips: int) -> np.ndarray:
     th = threading.Thread(target=echo, daemon=True)
     th.start()
     out = []
-    with MavPeer("127.0.0.1", rx.getsockname()[1], sysid=250, compid=191) as p:
+    port = rx.getsockname()[1]
+    with (MavPeer("127.0.0.1", port, sysid=250, compid=191) if client == "mavutil" else RawSocketClient(port)) as p:
         for i in range(trips):
             t0 = time.perf_counter()
             p.send(p.mav.set_position_target_local_ned_encode(0, 1, 1, 1, POS_ONLY, 0.001 * i, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0))
@@ -125,14 +163,17 @@ def main(argv=None) -> int:
     codec = codec_rates(args.count)
     vehicle = stats(vehicle_round_trip(args.trips))
     bare = stats(bare_round_trip(args.trips))
+    raw = stats(bare_round_trip(args.trips, client="socket"))
     print(f"codec: {codec['encode_msgs_per_s']:,.0f} msgs/s encoded, {codec['parse_msgs_per_s']:,.0f} msgs/s parsed")
     print(f"setpoint -> telemetry round trip, vehicle (200 Hz stream): median {vehicle['median_us']:.0f} us, "
           f"p99 {vehicle['p99_us']:.0f} us")
-    print(f"bare pymavlink echo loop:                         median {bare['median_us']:.0f} us, p99 {bare['p99_us']:.0f} us")
+    print(f"bare echo loop, the project's link (mavutil):      median {bare['median_us']:.0f} us, p99 {bare['p99_us']:.0f} us")
+    print(f"bare echo loop, a raw socket client:              median {raw['median_us']:.0f} us, p99 {raw['p99_us']:.0f} us")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"benchmark": "mavlink_vehicle", "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                               "codec": codec, "round_trip_vehicle": vehicle, "round_trip_bare_pymavlink": bare},
+                               "codec": codec, "round_trip_vehicle": vehicle, "round_trip_bare_pymavlink": bare,
+                               "round_trip_bare_raw_socket": raw},
                               indent=2) + "\n")
     print(f"written {out}")
     return 0
