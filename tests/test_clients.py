@@ -207,10 +207,15 @@ def test_mavproxy_flies_a_whole_sortie(flavour, tmp_path):
             mp.say(f"long DO_REPOSITION -1 1 0 nan {lat} {HOME[1]} {HOME[2] + 3}" if flavour == "px4"
                    else f"guided {lat} {HOME[1]} 3")
             assert wait(lambda: abs(ap.dyn.pos[0] - 2.224) < 0.2, 20), (ap.mode, ap.dyn.pos, mp.lines[-5:])
-            if flavour == "ardupilot":  # a position target from where it is (LOCAL_OFFSET_NED)
+            if flavour == "ardupilot":  # a position target from where it is (LOCAL_OFFSET_NED) ...
                 here = ap.dyn.pos.copy()
                 mp.say("position 0 1 0")
                 assert wait(lambda: np.linalg.norm(ap.dyn.pos - here - [0, 1, 0]) < 0.2, 20), (ap.dyn.pos, here)
+                # ... and a velocity in the body frame (BODY_NED, rotated by the heading); sent once,
+                # so it outlives GUID_TIMEOUT only if that is long
+                ap.param_set("GUID_TIMEOUT", 30.0)
+                mp.say("velocity 0.5 0 0")
+                assert wait(lambda: abs(np.linalg.norm(ap.dyn.vel[:2]) - 0.5) < 0.05, 20), ap.dyn.vel
             # PX4 in MAVProxy: its mode names do not map here, the commands do
             mp.say("long NAV_RETURN_TO_LAUNCH" if flavour == "px4" else "mode rtl")
             assert wait(lambda: not ap.armed, 60), (ap.mode, ap.dyn.pos)
