@@ -27,13 +27,19 @@ def link_schedule_mu(mission: Mission, window_s: float) -> float | None:
                            np.random.default_rng(mission.seed))
     dt = mission.dt_s
     fresh = mission.network.freshness_s
-    last = np.full(src.size, -np.inf)
+    last = np.full(src.size, -np.inf)  # send time of the newest copy that has arrived, per link
     schedule = LinkSchedule(n, src, dst, dt, PE_DT_S)
+    in_flight: dict[int, list] = {}  # arrival tick -> [(links, send time)]
     for k in range(int(round(mission.duration_s / dt))):
         t = k * dt
         delivered, delay = model.sample(t)
-        # a message counts from the tick it arrives on: delay beyond one tick postpones it
-        last = np.where(delivered & (t + delay <= t + dt), np.maximum(last, t), last)
+        # a message counts from the first tick at or after its arrival, and from then on by the
+        # age of what it carries: delayed past the next tick it is late, not lost
+        arrive = k + np.ceil(np.broadcast_to(delay, src.shape) / dt - 1e-9).astype(int)
+        for ka in np.unique(arrive[delivered]):
+            in_flight.setdefault(int(ka), []).append((delivered & (arrive == ka), t))
+        for links, sent in in_flight.pop(k, ()):
+            last = np.where(links, np.maximum(last, sent), last)
         schedule.add((t - last) <= fresh)
     return schedule.mu(window_s)
 
