@@ -8,6 +8,8 @@ import math
 import time
 from pathlib import Path
 
+import numpy as np
+
 from coordination.mission import Mission
 from mavlinkio.signing import mission_signing_keys
 from fleetlink.inbox import Inbox, LatestValue
@@ -16,7 +18,7 @@ from coordination.agent_core import AgentCore, step_agents
 from coordination.conflicts import conflicts_for
 from coordination.safety import hold_clearances_m, hold_without_ground_station, obstacle_s_bounds
 from fleetlink.runtime import (AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_incarnations,
-                               agent_record_path, first_tick, record_row, wait_for)
+                               agent_record_path, first_tick, last_recorded_position, record_row, wait_for)
 from fleetlink.wire import Keys, StateMsg, decode_epoch, decode_obstacle, decode_safe, encode_map, encode_state
 
 log = logging.getLogger("pacekeeper.agent")
@@ -71,6 +73,12 @@ class AgentHost:
         self._own_state_at_s: dict[str, float] = {}  # after a freeze: what to fall back on
         self._fallback_after_s = math.inf
         self.recorders = {}
+        self._left_at = {}
+        if run_dir is not None and incarnation > 0 and not self.vehicles:
+            for vid in ids:
+                pos = last_recorded_position(Path(run_dir) / "parts", vid, incarnation)
+                if pos is not None:
+                    self._left_at[vid] = np.array(pos)
         if run_dir is not None:
             for vid in ids:
                 self.recorders[vid] = CsvRecorder(agent_record_path(Path(run_dir) / "parts", vid, incarnation),
@@ -90,7 +98,9 @@ class AgentHost:
                 vc = self.vehicles.get(vid)
                 if vc is not None:
                     vc.poll()
-                where = vc.pos_enu_m if vc is not None else None  # the truth, when there is a vehicle
+                # the truth, when there is a vehicle; without one, where the agent's own model of it
+                # was left by an earlier incarnation (the vehicle did not move while nobody drove it)
+                where = vc.pos_enu_m if vc is not None else self._left_at.get(vid)
                 if core.take_up(t_s, inbox.neighbours(t_s, mission.network.freshness_s), where):
                     self._own_state_at_s.pop(vid, None)
                     log.info("%s rejoined at t=%.2f s with gamma=%.3f (its vehicle %.2f s behind the fleet)",

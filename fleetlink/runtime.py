@@ -130,6 +130,30 @@ def agent_incarnations(parts: Path) -> dict[str, list[int]]:
     return out
 
 
+def last_recorded_position(parts: Path, vid: str, before_incarnation: int) -> tuple[float, float, float] | None:
+    """Where an earlier incarnation of ``vid``'s agent last recorded its vehicle (ENU), or None:
+    without MAVLink the agent is its vehicle's simulator too, and a restarted one must find the
+    vehicle where the dead one left it, not at the start of its path."""
+    for inc in range(before_incarnation - 1, -1, -1):
+        path = agent_record_path(parts, vid, inc)
+        try:
+            lines = path.read_text(encoding="utf-8").splitlines()
+        except OSError:
+            continue
+        header = lines[0].split(",") if lines else []
+        for line in reversed(lines[1:]):  # the last whole row (a killed writer may leave half of one)
+            cells = line.split(",")
+            if len(cells) != len(header):
+                continue
+            try:
+                pos = tuple(float(cells[header.index(c)]) for c in ("x_m", "y_m", "z_m"))
+            except ValueError:
+                continue
+            if all(math.isfinite(x) for x in pos):
+                return pos
+    return None
+
+
 def clear_run_dir(run_dir: Path, mission_yaml: str, *, keep: tuple[str, ...] = ()) -> Path:
     """A run directory for a new run: ``parts/`` emptied of an earlier run's records (but files
     matching a ``keep`` pattern), the resolved mission written beside it. Returns the mission

@@ -163,3 +163,36 @@ def test_a_frozen_agent_takes_gamma_up_from_a_neighbour_that_kept_going():
         assert abs((2.0 + 4.0 * 1.0) - b.state.gamma[0]) > 0.3
         leader.close()
         follower.close()
+
+
+def test_without_mavlink_a_restarted_agent_finds_its_vehicle_where_it_was_left(tmp_path):
+    """--no-mavlink: the agent simulates its own vehicle; restarted, it takes its vehicle up where
+    the dead incarnation last recorded it (parked, lagging), not at the start of its path or at
+    the fleet's place."""
+    from agent.process import AgentHost
+    from fleetlink import wire
+    from fleetlink.runtime import AGENT_COLUMNS, MissionClock, last_recorded_position
+    from fleetlink.transport import MemoryBus, MemoryTransport
+
+    mission = mission_from_dict(minimal_mission(duration_s=20))
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    spec = mission.vehicle("b")
+    left = spec.trajectory.position_enu_m(4.0)[0]  # b's vehicle stopped at gamma = 4 s
+    row = {c: "0" for c in AGENT_COLUMNS} | {"vehicle": "b", "role": "follower", "x_m": str(left[0]),
+                                            "y_m": str(left[1]), "z_m": str(left[2])}
+    (parts / "agent-b-0.csv").write_text(",".join(AGENT_COLUMNS) + "\n" + ",".join(row[c] for c in AGENT_COLUMNS)
+                                         + "\n12,0.24,b,foll\n")  # and half a row, as a kill leaves it
+    assert last_recorded_position(parts, "b", 1) == pytest.approx(tuple(left))
+    assert last_recorded_position(parts, "b", 0) is None
+    keys = wire.Keys("pk", mission.name)
+    clock = MissionClock(0.0, 1.0, monotonic=lambda: 10.0)
+    with MemoryTransport(MemoryBus()) as tr:
+        host = AgentHost(mission, ["b"], tr, keys, clock, tmp_path, rejoin=True, incarnation=1)
+        core = host.cores["b"]
+        fleet = {"a": wire.StateMsg("a", 500, 10.0, 10.0, 1.0, "leader")}  # the fleet at gamma 10 s
+        where = host._left_at.get("b")
+        assert core.take_up(10.0, fleet, where)
+        host.close()
+    assert core.state.gamma[0] == pytest.approx(4.0, abs=0.05) and core.rejoin_lag_s == pytest.approx(6.0, abs=0.05)
+    np.testing.assert_allclose(core.pos[0], left, atol=1e-9)
