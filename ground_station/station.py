@@ -484,17 +484,32 @@ class GroundStation:
         sf = mission.safety
         n = len(self.remote)
         pos, vel = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
+        resume = np.full((n, 3), np.nan)
         for i, vid in enumerate(self.remote):
             seen = self.vehicles.truth(vid, t_s, self._truth_age_s())
             if seen is None:
                 continue
             pos[i], vel[i] = seen.pos_enu_m, seen.vel_enu_mps
-            if vid in self.hold:  # judged on the motion it would resume with, not on its standstill
+            resume[i] = vel[i]
+            if vid in self.hold:  # whether it may go: judged on the motion it would resume with
                 m = states.get(vid)
                 g = self._proxy_gamma.get(vid, m.gamma if m is not None else None)
                 if g is not None:
-                    vel[i] = mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * mission.bounds.gamma_dot_low
-        need = vehicles_to_hold(self.remote, pos, vel, horizon_s=sf.horizon_s, threshold_m=mission.d_safe_m + sf.margin_m)
+                    resume[i] = mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * mission.bounds.gamma_dot_low
+        threshold = mission.d_safe_m + sf.margin_m
+        # whether the others must stop: on how the vehicles really move, a held one standing still
+        # (judged on its resume motion, a held vehicle seemed to be leaving, and one closing on it
+        # from behind held too late: 0.396 m at d_safe 0.4 m)
+        need = vehicles_to_hold(self.remote, pos, vel, horizon_s=sf.horizon_s, threshold_m=threshold)
+        for i, vid in enumerate(self.remote):
+            # a held vehicle goes only if it can resume among the others as they move (a held
+            # neighbour stands, and does not resume with it)
+            if vid in self.hold and vid not in need and np.all(np.isfinite(resume[i])):
+                v = vel.copy()
+                v[i] = resume[i]
+                why = vehicles_to_hold(self.remote, pos, v, horizon_s=sf.horizon_s, threshold_m=threshold).get(vid)
+                if why is not None:
+                    need[vid] = why
         meas = self._plausible if self.sensor is not None else None
         if self._suspect(t_s):
             for vid, why in self._cautious_holds(t_s, states).items():
