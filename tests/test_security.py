@@ -313,10 +313,10 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     sim = simulate(mission, Options(baseline=False)).summary
     assert report.get("outsider") == "refused"
     assert report.get("flood", 0) > 1000
-    # bounded memory: fourteen 10 MB payloads and the flood leave every process within 64 MB of
+    # bounded memory: fourteen 10 MB payloads and the flood leave every process within 96 MB of
     # where it was (the ground station grew by 228 MB before the size cap)
     growth = report["rss_growth_mb"]
-    # (64 MB once measured 64.2: a bound on the cap, with room for the allocator, not a tight fit)
+    # (a bound that tells the cap from none, with room for the allocator: 64 MB once measured 64.2)
     assert len(growth) >= 5 and max(growth.values()) < 96.0, growth
     assert net["failed_processes"] == []
     assert net["collision_free"] and net["record"]["complete"]
