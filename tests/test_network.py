@@ -124,9 +124,11 @@ def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data)
     at_kill = float(np.nanmean(others[:, np.argmin(abs(t - 20.0))]))
     first_after = g["robot3"][np.flatnonzero(np.isfinite(g["robot3"]) & (t >= back_at))][0]
     fleet_then = float(np.nanmean(others[:, np.argmin(abs(t - back_at))]))
-    # taken up from where its rover stopped (it flew its last setpoint for the failsafe's 1 s, then
-    # braked: about 1 s of its path), not from where the fleet is, 8 s on
-    assert 0.0 <= first_after - at_kill < 2.0
+    # taken up from where its rover stopped, not from where the fleet is, 8 s on. It stopped near
+    # where the fleet was at the kill: a little on if it flew its last target until GUIDED's
+    # velocity lapsed (1 s), a little behind if the ground station's hold stopped it first, at
+    # its tracking lag (-0.85 s of path measured once)
+    assert -1.5 < first_after - at_kill < 2.0
     assert fleet_then - first_after > 4.0
     everyone = np.array(list(g.values()))
     back = (t >= back_at + 1.0) & (t < 80)
