@@ -292,6 +292,14 @@ def test_a_recorded_freeze_explains_a_large_coordination_error_but_nothing_else(
     assert compare(frozen, GOOD) == []
     unsafe = {**frozen, "collision_free": False, "final_coordination_error_s": 0.5}
     assert len(check_run(unsafe, max_coordination_error_s=0.1)) == 2
+    # a freeze late in the run: the lag it left closes at most gamma_dot_max per second, so what
+    # is left at the end is allowed, and no more (measured: 2 s lost at 74 s of 80, 0.33 s left)
+    late = {**GOOD, "duration_s": 80.0, "max_coordination_error_s": 1.48, "final_coordination_error_s": 0.33,
+            "final_pace": 0.802, "scheduling": {"gamma_dot_max": 0.2, "freezes": [
+                {"who": "agent robot2", "t_s": 74.0, "behind_s": 2.03}]}}
+    assert check_run(late, max_coordination_error_s=0.1) == []
+    assert "above 0.83" in check_run({**late, "final_coordination_error_s": 0.9}, max_coordination_error_s=0.1)[0]
+    assert compare(late, GOOD) == []  # the distances agree; the recovery is not an agreement question
 
 
 def test_verify_checks_that_the_link_faults_took_effect():

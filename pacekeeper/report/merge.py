@@ -243,7 +243,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     messages = _messages(parts, ids, ticks_by_vehicle)
     (out / "messages.json").write_text(json.dumps(messages, indent=2) + "\n")
     summary["messages"] = messages["totals"]
-    summary["scheduling"] = scheduling(messages["processes"])
+    summary["scheduling"] = {**scheduling(messages["processes"]), "gamma_dot_max": mission.bounds.gamma_dot_max}
 
     rec_every = max(1, int(round(mission.rate_hz / mission.record_hz)))
     sel = np.arange(0, K, rec_every)

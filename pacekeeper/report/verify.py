@@ -116,8 +116,9 @@ def check_run(summary: dict, *, max_coordination_error_s: float, final_coordinat
     if err is None or (err > max_coordination_error_s and not freezes(summary)):
         problems.append(f"max coordination error {err} s above {max_coordination_error_s} s")
     final = summary.get("final_coordination_error_s")
-    if final is None or final > final_coordination_error_s:
-        problems.append(f"final coordination error {final} s above {final_coordination_error_s} s")
+    allowed = max(final_coordination_error_s, freeze_residual_s(summary))
+    if final is None or final > allowed:
+        problems.append(f"final coordination error {final} s above {allowed:g} s")
     if summary.get("bound_violations"):
         problems.append(f"{summary['bound_violations']} feasibility-bound violations")
     missing = incomplete_reasons(summary)
@@ -145,6 +146,16 @@ def freezes(summary: dict) -> list[dict]:
     return list((summary.get("scheduling") or {}).get("freezes") or [])
 
 
+def freeze_residual_s(summary: dict) -> float:
+    """The coordination error a recorded freeze may still leave at the end: the time it lost, less
+    what the lag can have closed since at ``gamma_dot_max`` (eq. 5's fastest catch-up)."""
+    sched = summary.get("scheduling") or {}
+    rate, end = sched.get("gamma_dot_max"), summary.get("duration_s")
+    if not freezes(summary) or not rate or end is None:
+        return 0.0
+    return max(0.0, max(f["behind_s"] - rate * (end - f["t_s"]) for f in freezes(summary)))
+
+
 def freeze_note(summary: dict, max_coordination_error_s: float) -> str | None:
     """Why the bound on the largest coordination error was not applied, if it was not: a frozen
     process comes back behind and closes the lag at the rate the bounds allow, whatever the law
@@ -168,9 +179,12 @@ def compare(a: dict, b: dict, tol: Tolerances = Tolerances()) -> list[str]:
         db = (b.get("min_obstacle_distance_m") or {}).get(vid)
         if da is None or db is None or abs(da - db) > tol.min_obstacle_distance_m:
             problems.append(f"{vid}: closest to the obstacle {da} m vs {db} m (tolerance {tol.min_obstacle_distance_m} m)")
-    keys = [("max_coordination_error_s", tol.max_coordination_error_s)] if not (freezes(a) or freezes(b)) else []
-    for key, bound in keys + [("final_coordination_error_s", tol.final_coordination_error_s),
-                              ("final_pace", tol.final_pace)]:
+    # after a freeze (the scheduler's), the coordination figures say how the fleet recovered, not
+    # whether the two runners agree: only the distances are compared then
+    keys = [] if (freezes(a) or freezes(b)) else [("max_coordination_error_s", tol.max_coordination_error_s),
+                                                  ("final_coordination_error_s", tol.final_coordination_error_s),
+                                                  ("final_pace", tol.final_pace)]
+    for key, bound in keys:
         x, y = a.get(key), b.get(key)
         if x is None or y is None or abs(x - y) > bound:
             problems.append(f"{key}: {x} vs {y} (tolerance {bound})")
