@@ -165,8 +165,7 @@ class MavConnection:
             self.send_errors += 1
             return
         try:
-            with contextlib.redirect_stdout(io.StringIO()):
-                self.conn.write(data)
+            self.conn.write(data)
         except OSError as exc:  # no route for now: counted; the missing heartbeats report the loss
             self.send_errors += 1
             self.last_send_error = exc.strerror or str(exc)
@@ -181,8 +180,7 @@ class MavConnection:
             return out
         for _ in range(MAX_READ_PER_POLL):
             try:
-                with contextlib.redirect_stdout(io.StringIO()):
-                    m = self.conn.recv_msg()
+                m = self.conn.recv_msg()  # (not wrapped per message: redirecting stdout is process-wide)
             except Exception as exc:  # a reset TCP link, an unplugged radio, garbage pymavlink chokes on
                 if self.url.kind in ("tcp", "serial"):
                     self._broken(exc)

@@ -133,7 +133,9 @@ def cmd_agent(args) -> int:
     for vid in ids:
         if vid not in mission.ids:
             raise MissionError(args.mission, "--id", f"unknown vehicle {vid!r}")
-    endpoints = {**_mission_connections(mission, ids), **_endpoints(args.vehicle, ids, "--vehicle")}
+    from pacekeeper.missionfile import mission_connections
+
+    endpoints = {**mission_connections(mission, ids), **_endpoints(args.vehicle, ids, "--vehicle")}
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         try:
             stats = run_agents(mission, ids, transport, _keys(args, mission), Path(args.run_dir) if args.run_dir else None,
@@ -159,16 +161,6 @@ def _endpoints(specs: list[str], ids: list[str], option: str) -> dict:
             out[vid] = str(parse_link_url(url))
         except LinkUrlError as exc:
             raise MissionError(option, spec, str(exc)) from None
-    return out
-
-
-def _mission_connections(mission, ids: list[str]) -> dict:
-    """The vehicles whose mission entry names an external autopilot (``mavlink.connection``)."""
-    out = {}
-    for vid in ids:
-        url = (mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {}).get("connection")
-        if url:
-            out[vid] = url
     return out
 
 
@@ -332,8 +324,10 @@ def cmd_run(args) -> int:
 def _external_vehicles(args, mission) -> dict:
     """``run --vehicle ID=URL`` over the mission's ``mavlink.connection``: autopilots the run uses
     instead of spawning its own simulated vehicle."""
+    from pacekeeper.missionfile import mission_connections
+
     real = [v.id for v in mission.vehicles if not v.virtual]
-    out = {**_mission_connections(mission, real), **_endpoints(getattr(args, "vehicle", []) or [], real, "--vehicle")}
+    out = {**mission_connections(mission, real), **_endpoints(getattr(args, "vehicle", []) or [], real, "--vehicle")}
     if out and getattr(args, "no_mavlink", False):
         raise MissionError("--vehicle", ", ".join(out), "an external autopilot needs MAVLink: drop --no-mavlink")
     return out

@@ -127,17 +127,25 @@ def load_mission(path: str | Path, overrides: list[str] | None = None, *, seed: 
     return mission
 
 
+def mission_connections(mission: Mission, ids: list[str] | None = None) -> dict:
+    """Vehicle id -> the external autopilot its mission entry names (``mavlink.connection``)."""
+    out = {}
+    for v in mission.resolved.get("vehicles") or []:
+        url = (v.get("mavlink") or {}).get("connection")
+        if url and (ids is None or v["id"] in ids):
+            out[v["id"]] = str(url)
+    return out
+
+
 def check_connections(mission: Mission, source: str) -> None:
     """Each vehicle's ``mavlink.connection`` (an external autopilot) must be a MAVLink link."""
     from mavlinkio.connection import LinkUrlError, parse_link_url
 
-    for i, v in enumerate(mission.resolved.get("vehicles") or []):
-        url = (v.get("mavlink") or {}).get("connection")
-        if url:
-            try:
-                parse_link_url(url)
-            except LinkUrlError as exc:
-                raise MissionError(source, f"vehicles[{i}].mavlink.connection", str(exc)) from None
+    for vid, url in mission_connections(mission).items():
+        try:
+            parse_link_url(url)
+        except LinkUrlError as exc:
+            raise MissionError(source, f"vehicles[{mission.ids.index(vid)}].mavlink.connection", str(exc)) from None
 
 
 SECRET_FIELDS = ("signing_key_hex",)  # under a vehicle's mavlink section

@@ -243,6 +243,12 @@ class Stepped:
         self.run_for(0.02)
         return p.wait_for("COMMAND_ACK", 2, lambda m: m.command == args[0]).result
 
+    def take_off(self, alt_m: float) -> None:
+        """ArduCopter's way up: GUIDED, arm, NAV_TAKEOFF (each accepted)."""
+        for cmd, *params in ((mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER), (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1),
+                             (mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)):
+            assert self.command(cmd, *params) == mavlink.MAV_RESULT_ACCEPTED
+
     def close(self):
         self.p.close()
         self.srv.close()
@@ -254,9 +260,7 @@ def test_arducopter_guided_holds_without_targets():
     v = Stepped()
     try:
         ap = v.ap
-        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
-        assert v.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
-        assert v.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+        v.take_off(1.0)
         v.run_for(3.0)  # the climb, without a target
         assert -ap.dyn.pos[2] == pytest.approx(1.0, abs=0.3) and ap.mode == "GUIDED"
         v.run_for(1.5, vel=(0.5, 0, 0))
@@ -394,9 +398,7 @@ def test_gcs_failsafe_as_the_parameters_define_it():
     v = Stepped()
     try:
         ap, p = v.ap, v.p
-        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
-        assert v.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
-        assert v.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0) == mavlink.MAV_RESULT_ACCEPTED
+        v.take_off(2.0)
         v.run_for(8.0)  # the GCS heard once, then silent: the failsafe is off by default
         assert ap.mode == "GUIDED" and not ap.failsafe
         ap.param_set("FS_GCS_ENABLE", 1.0)
@@ -433,9 +435,7 @@ def test_body_frames_rotate_by_heading_and_offset_from_where_it_is():
     v = Stepped()
     try:
         ap, p = v.ap, v.p
-        assert v.command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_COPTER) == mavlink.MAV_RESULT_ACCEPTED
-        assert v.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
-        assert v.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+        v.take_off(1.0)
         v.run_for(3.0)
         ap.dyn.yaw = math.pi / 2  # facing east
         here = ap.dyn.pos.copy()

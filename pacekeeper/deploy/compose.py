@@ -16,6 +16,7 @@ from pathlib import Path
 import yaml
 
 from coordination.mission import Mission, MissionError
+from pacekeeper.missionfile import mission_connections
 from sim.vehicle import port_for
 
 ROUTER_PORT = 7447
@@ -107,16 +108,6 @@ def write_secrets(mission: Mission, secrets_dir: Path) -> Path:
     return secrets_dir
 
 
-def external_vehicles(mission: Mission) -> dict:
-    """The vehicles whose mission entry names an external autopilot (``mavlink.connection``)."""
-    out = {}
-    for v in mission.resolved.get("vehicles") or []:
-        url = (v.get("mavlink") or {}).get("connection")
-        if url:
-            out[v["id"]] = str(url)
-    return out
-
-
 def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/compose",
                  image: str = "${PACEKEEPER_IMAGE:-pacekeeper:latest}", *, insecure: bool = False,
                  secrets_dir: str = SECRETS_DIR, external: dict | None = None) -> dict:
@@ -127,7 +118,7 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
     deployment; no vehicle container for it, its agent connects there (``host.docker.internal``
     is the host)."""
     real = [v.id for v in mission.vehicles if not v.virtual]
-    external = dict(external_vehicles(mission) if external is None else external)
+    external = dict(mission_connections(mission) if external is None else external)
     simulated = [vid for vid in real if vid not in external]
     for vid in real:
         if not SERVICE_NAME.match(agent_service(vid)):
