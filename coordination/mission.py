@@ -17,6 +17,7 @@ from . import trajectories as tr
 from .faults import DelaySpec, DownWindow, FaultSpec, LinkFault, LossSpec, Partition
 from .graph import TOPOLOGIES, GraphError, topology_edges
 from .law import Bounds, Gains, TrackingTerm
+from .tuning import TRIAL_DELAY_S, TuningError, tune
 
 SCHEMA_VERSION = 1
 VEHICLE_MODELS = ("ideal", "first_order", "second_order", "unicycle")
@@ -485,6 +486,25 @@ def _case_and_gamma_safe(a: _Reader) -> tuple[int | None, float | None]:
     return case, gamma_safe
 
 
+def _tuned_gains(r: _Reader, ids, leaders, network: NetworkSpec, bounds: Bounds, dt_s: float) -> Gains:
+    """``gains: auto``: tuned for the graph (coordination.tuning) and written back as numbers, so
+    every process of a run reads the same gains from the resolved mission without tuning again."""
+    index = {v: i for i, v in enumerate(ids)}
+    if len(ids) < 2:
+        gains = Gains(1.0, 1.5, 0.5)  # one vehicle: nothing to coordinate, the law is its own pace loop
+    else:
+        try:
+            f = network.faults
+            delay = max([TRIAL_DELAY_S] + [x.delay.mean_s + x.delay.jitter_s for x in (f.default, *f.per_link.values())])
+            gains = tune(len(ids), [(index[a], index[b]) for a, b in network.edges],
+                         [index[a] for a in leaders], bounds, dt_s, freshness_s=network.freshness_s,
+                         delay_s=min(delay, network.freshness_s)).gains
+        except TuningError as exc:
+            r.fail("gains", f"auto: {exc}")
+    r.data["gains"] = {"a": gains.a, "b": gains.b, "k": gains.k, "auto": True}
+    return gains
+
+
 def mission_from_dict(data, source: str = "<mission>") -> Mission:
     """Validate a parsed mission mapping; raise ``MissionError`` naming the field on any mistake."""
     data = copy.deepcopy(data)
@@ -504,9 +524,14 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     seed = r.integer("seed", 0, ge=0)
     d_safe = r.number("d_safe_m", gt=0)
 
-    g = r.sub("gains")
-    gains = Gains(g.number("a", gt=0), g.number("b", gt=0), g.number("k", gt=0))
-    g.done()
+    auto_gains = r.raw("gains") == "auto"
+    gains = None
+    if not auto_gains:
+        g = r.sub("gains")
+        gains = Gains(g.number("a", gt=0), g.number("b", gt=0), g.number("k", gt=0))
+        if g.has("auto"):
+            g.boolean("auto")  # a resolved ``gains: auto``: the tuned values, kept as they were
+        g.done()
     b = r.sub("bounds")
     bounds = Bounds(
         b.number("gamma_dot_max", gt=0, lt=1), b.number("gamma_ddot_max", gt=0),
@@ -568,6 +593,8 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     network = _network(r.sub("network", {}), ids, seed, leaders)
     if len(ids) > 1 and not _connected(ids, network.edges):
         r.fail("network", "the graph is not connected: some vehicles can never coordinate (eq. 10 fails)")
+    if auto_gains:
+        gains = _tuned_gains(r, ids, leaders, network, bounds, 1.0 / rate)
 
     obstacle = None
     if r.has("obstacle"):
