@@ -9,8 +9,13 @@ from .faults import LinkFaultModel
 from .graph import PE_MAX_N, LinkSchedule, laplacian, theorem1_check, theorem2_check
 from .mission import Mission
 from .trajectories import min_pairwise_distance_m
+from .tuning import PACE_LAG_MAX_S, TuningError, analyse_loop, tune
+
+# How many of the slowest coordination modes ``check`` prints.
+MODES_SHOWN = 4
 
 PE_DT_S = 0.1
+PACE_LAG_SHOWN_MAX_S = PACE_LAG_MAX_S
 
 
 def link_schedule_mu(mission: Mission, window_s: float) -> float | None:
@@ -44,7 +49,85 @@ def link_schedule_mu(mission: Mission, window_s: float) -> float | None:
     return schedule.mu(window_s)
 
 
-def analyse(mission: Mission, window_s: float = 1.0) -> dict:
+def reachable_lead_s(t_s: float, pace_dot_max: float, pace_ddot_max: float) -> float:
+    """The largest ``|int_0^t (pace - 1)|`` eq. 19-20 allow: ramp at ``pace_ddot_max`` to
+    ``pace_dot_max``, then hold (the obstacle on its nominal pace)."""
+    t_ramp = pace_dot_max / pace_ddot_max
+    if t_s <= t_ramp:
+        return 0.5 * pace_ddot_max * t_s**2
+    return pace_dot_max * (t_s - 0.5 * t_ramp)
+
+
+def feasibility(mission: Mission, conflicts: dict) -> dict:
+    """What the avoidance must hold at once, and whether it can (docs/law.md, feasibility).
+
+    The fleet is coordinated, so every ``gamma_delta`` moves with one quantity: the fleet's lead
+    on the obstacle ``D = gamma - s_o`` (0 when both are nominal), ``gamma_delta_c = D +
+    nominal_c``. Case 2 asks ``gamma_delta_c <= gamma_safe_c``: ``D <= gamma_safe_c - nominal_c``;
+    case 1 asks ``D >= gamma_safe_c - nominal_c``. The law holds every guarded conflict at every
+    instant, so the mission is feasible only if the intervals meet, and if the pace can take
+    ``D`` there (eq. 19-20) by each conflict's time."""
+    b = mission.bounds
+    per = {}
+    lo, hi = -np.inf, np.inf
+    lo_by, hi_by = None, None
+    problems = []
+    for vid, c in conflicts.items():
+        edge = c.gamma_safe_s - c.nominal_gamma_delta_s
+        reach = reachable_lead_s(c.t_star_s, b.pace_dot_max, b.pace_ddot_max)
+        if c.case == 2:
+            need = (-np.inf, edge)
+            if edge < hi:
+                hi, hi_by = edge, vid
+            if edge < -reach:
+                problems.append(f"{vid} needs the fleet {-edge:.2f} s behind the obstacle by t = {c.t_star_s:.1f} s; "
+                                f"the pace bounds allow {reach:.2f} s")
+        else:
+            need = (edge, np.inf)
+            if edge > lo:
+                lo, lo_by = edge, vid
+            if edge > reach:
+                problems.append(f"{vid} needs the fleet {edge:.2f} s ahead of the obstacle by t = {c.t_star_s:.1f} s; "
+                                f"the pace bounds allow {reach:.2f} s")
+        per[vid] = {"case": c.case, "gamma_delta_needed_s": [c.gamma_safe_s, None] if c.case == 1 else [None, c.gamma_safe_s],
+                    "lead_needed_s": [None if not np.isfinite(x) else float(x) for x in need],
+                    "reachable_lead_s": float(reach)}
+    if lo > hi:
+        problems.insert(0, f"{hi_by} (case 2) needs the fleet's lead D <= {hi:+.2f} s and {lo_by} (case 1) needs "
+                           f"D >= {lo:+.2f} s: no pace keeps both")
+    return {"lead_interval_s": [None if not np.isfinite(lo) else float(lo), None if not np.isfinite(hi) else float(hi)],
+            "binding": [lo_by, hi_by], "conflicts": per, "feasible": not problems, "problems": problems}
+
+
+def loop_report(mission: Mission, propose: bool = True) -> dict | None:
+    """The closed loop of eq. 21 on the nominal graph for the mission's gains, and the gains
+    ``coordination.tuning`` proposes for it."""
+    n = len(mission.ids)
+    if n < 2:
+        return None
+    index = {v: i for i, v in enumerate(mission.ids)}
+    edges = [(index[a], index[b]) for a, b in mission.network.edges]
+    leaders = [index[v.id] for v in mission.vehicles if v.role == "leader"]
+    here = analyse_loop(n, edges, leaders, mission.gains, mission.dt_s)
+    distinct = np.unique(np.round(here.eigenvalues, 9))  # a symmetric graph repeats its modes
+    slow = sorted(distinct, key=lambda e: (-e.real, -e.imag))[:MODES_SHOWN]
+    out = {"gains": mission.gains.__dict__, "auto": bool(mission.resolved.get("gains", {}).get("auto")),
+           "stable": here.stable, "decay_rate_per_s": here.decay_rate, "settle_s": here.settle_s,
+           "damping": here.damping, "pace_lag_s": here.pace_lag_s, "stiffness": here.stiffness,
+           "slowest_modes": [[float(e.real), float(e.imag)] for e in slow], "modes": int(here.eigenvalues.size),
+           "proposed": None}
+    if propose and not out["auto"]:
+        try:
+            t = tune(n, edges, leaders, mission.bounds, mission.dt_s, freshness_s=mission.network.freshness_s)
+            out["proposed"] = {"gains": t.gains.__dict__, "decay_rate_per_s": t.nominal.decay_rate,
+                               "settle_s": t.nominal.settle_s, "pace_lag_s": t.nominal.pace_lag_s,
+                               "pace_lag_ok": t.pace_lag_ok, "damping": t.nominal.damping}
+        except TuningError as exc:
+            out["proposed"] = {"error": str(exc)}
+    return out
+
+
+def analyse(mission: Mission, window_s: float = 1.0, propose: bool = True) -> dict:
     ids = mission.ids
     n = len(ids)
     real = [v for v in mission.vehicles if not v.virtual]
@@ -61,6 +144,7 @@ def analyse(mission: Mission, window_s: float = 1.0) -> dict:
     th1 = theorem1_check(g.a, g.b, g.k, n, mission.n_leaders, max(mu, 1e-12), window_s,
                          b.gamma_dot_max, b.gamma_ddot_max, b.pace_dot_max, b.pace_ddot_max) if n > 1 else None
     conflicts = conflicts_for(mission)
+    feasible = feasibility(mission, conflicts) if mission.obstacle is not None and mission.avoidance.enabled else None
     th2 = {}
     if mission.obstacle is not None:
         for vid, c in conflicts.items():
@@ -85,6 +169,8 @@ def analyse(mission: Mission, window_s: float = 1.0) -> dict:
         "conflicts": {vid: {**c.__dict__, "gamma_o0_s": c.gamma_o0_s, "nominal_gamma_delta_s": c.nominal_gamma_delta_s}
                       for vid, c in conflicts.items()},
         "theorem2": th2,
+        "feasibility": feasible,
+        "loop": loop_report(mission, propose),
     }
 
 
@@ -106,6 +192,26 @@ def format_analysis(a: dict) -> str:
                      f"{'holds' if th1['pace_bound_ok'] else 'FAILS'}; gains as in appendix A (a = b/N, k <= gamma_lambda/4): "
                      f"{'yes' if th1['gains_as_in_proof'] else 'no'}; kappa1 = {th1['kappa1']:.3g}, kappa2 = {th1['kappa2']:.3g}; "
                      f"eq. 25 {'holds' if th1['eq25_ok'] else 'does not hold (the guarantee does not apply; the law may still work)'}")
+    loop = a.get("loop")
+    if loop:
+        g = loop["gains"]
+        modes = ", ".join(f"{re:.3g}{im:+.3g}j" for re, im in loop["slowest_modes"])
+        lines.append(f"  eq. 21 closed loop, gains a = {g['a']:.4g}, b = {g['b']:.4g}, k = {g['k']:.4g}"
+                     f"{' (auto)' if loop['auto'] else ''}: "
+                     + (f"stable, slowest distinct modes {modes} (of {loop['modes']}), errors fall 100x in {loop['settle_s']:.0f} s, "
+                        f"damping {loop['damping']:.2f}" if loop["stable"] else
+                        f"UNSTABLE, modes {modes}: a symmetric fault-free run can hide it, any loss shows it "
+                        "(on a complete graph the follower modes need a > k)"))
+        lines.append(f"    pace lag {loop['pace_lag_s']:.2f} s per unit pace step (the leaders' authority; "
+                     f"<= {PACE_LAG_SHOWN_MAX_S:g} s keeps it)")
+        p = loop.get("proposed")
+        if p and "error" in p:
+            lines.append(f"    gains: auto cannot tune this graph: {p['error']}")
+        elif p:
+            pg = p["gains"]
+            lines.append(f"    proposed (gains: auto): a = {pg['a']:.4g}, b = {pg['b']:.4g}, k = {pg['k']:.4g}: errors fall "
+                         f"100x in {p['settle_s']:.0f} s, pace lag {p['pace_lag_s']:.2f} s"
+                         + ("" if p["pace_lag_ok"] else " (NO gains keep the leaders' authority on this graph: add leaders or links)"))
     for vid, c in a["conflicts"].items():
         lines.append(f"  conflict {vid}: gamma_* = {c['gamma_star_s']:.2f} s, t_* = {c['t_star_s']:.2f} s, "
                      f"closest {c['min_distance_m']:.3f} m, case {c['case']}, gamma_safe = {c['gamma_safe_s']:+.2f} s, "
@@ -115,6 +221,29 @@ def format_analysis(a: dict) -> str:
             lines.append(f"    Theorem 2 (case {t2['case']}): obstacle pace deviation allowed <= {t2['pace_o_max_allowed']:.3f}; "
                          f"epsilon <= |gamma_safe| gamma_dot_max {'holds' if t2['epsilon_ok'] else 'FAILS'}; "
                          f"eq. 27 {'holds' if t2['eq27_ok'] else 'FAILS'} (eta_bar = {t2['eta_bar']:.3f})")
+    f = a.get("feasibility")
+    if f:
+        lo, hi = f["lead_interval_s"]
+        lines.append(f"  feasibility: the guarded conflicts need the fleet's lead on the obstacle in "
+                     f"[{'-inf' if lo is None else f'{lo:+.2f}'}, {'+inf' if hi is None else f'{hi:+.2f}'}] s"
+                     + (" -> feasible" if f["feasible"] else " -> INFEASIBLE"))
+        for problem in f["problems"]:
+            lines.append(f"    {problem}")
     if not a["conflicts"]:
         lines.append("  no conflict with the obstacle's nominal path" if a.get("theorem2") is not None else "")
     return "\n".join(line for line in lines if line)
+
+
+def verdict(a: dict) -> list[str]:
+    """Why ``check`` fails the mission (empty: it passes): a loop that diverges or conflicts the
+    avoidance cannot all keep. Theorem 1's conservative constants do not fail a mission."""
+    out = []
+    loop = a.get("loop")
+    if loop and not loop["stable"]:
+        g = loop["gains"]
+        out.append(f"the coordination loop is unstable with a = {g['a']:g}, b = {g['b']:g}, k = {g['k']:g} "
+                   "(try gains: auto)")
+    f = a.get("feasibility")
+    if f and not f["feasible"]:
+        out.append("the avoidance cannot keep every conflict: " + "; ".join(f["problems"]))
+    return out

@@ -69,11 +69,17 @@ def cmd_sim(args) -> int:
 
 def cmd_check(args) -> int:
     from pacekeeper.missionfile import load_mission
-    from coordination.analysis import analyse, format_analysis
+    from coordination.analysis import analyse, format_analysis, verdict
 
     mission = load_mission(args.mission, args.set)
     report = analyse(mission, window_s=args.window)
-    print(json.dumps(report, indent=2, default=str) if args.json else format_analysis(report))
+    failures = verdict(report)
+    report["verdict"] = {"ok": not failures, "failures": failures}
+    print(json.dumps(report, indent=2, default=str) if args.json else format_analysis(report), flush=True)
+    if failures:
+        for reason in failures:
+            print(f"{args.mission}: FAILS: {reason}", file=sys.stderr)
+        return 1
     print(f"{args.mission}: valid (schema version {mission.version})", file=sys.stderr)
     return 0
 
