@@ -34,3 +34,82 @@ def test_loss_lowers_mu_and_total_loss_removes_it():
     lossy = _mu({"loss": {"model": "bernoulli", "p": 0.3}})
     assert 0 < lossy <= clean
     assert _mu({"loss": {"model": "bernoulli", "p": 0.999}}, freshness_s=0.02) < 0.1 * clean
+
+
+def _robots_on_one_circle(data: dict, n: int) -> dict:
+    """The issue's mission: section 7.2 with n robots spread on its one 1.5 m circle."""
+    import copy
+    import math
+
+    robot = data["vehicles"][1]
+    data["vehicles"] = data["vehicles"][:1]
+    for i in range(n):
+        r = copy.deepcopy(robot)
+        r["id"], r["mavlink"]["sysid"] = f"robot{i + 1}", i + 2
+        r["trajectory"]["phase_rad"] = 2 * math.pi * i / n
+        data["vehicles"].append(r)
+    data["avoidance"]["protect"] = [v["id"] for v in data["vehicles"][1:]]
+    return data
+
+
+def test_conflicts_no_pace_can_keep_fail_check_naming_them(tmp_path, mission_72_data, capsys):
+    """Twelve robots on one circle pass the obstacle's crossing 3.5 s apart; it needs about 1.8 s
+    clear on each side, so robot 11 (case 2) and robot 3 (case 1) ask for leads that exclude each
+    other. The simulator then finds 0.19 m; check now says so first."""
+    import yaml
+
+    from coordination.analysis import analyse
+    from pacekeeper.cli import main
+
+    data = _robots_on_one_circle(mission_72_data, 12)
+    f = analyse(mission_from_dict(data), propose=False)["feasibility"]
+    assert not f["feasible"]
+    lo, hi = f["lead_interval_s"]
+    assert lo > hi  # the two requirements, as leads: D >= lo and D <= hi
+    assert set(f["binding"]) == {"robot3", "robot11"}
+    assert f["conflicts"]["robot11"]["gamma_delta_needed_s"][1] == pytest.approx(-1.9, abs=0.06)
+    assert f["conflicts"]["robot3"]["gamma_delta_needed_s"][0] == pytest.approx(1.9, abs=0.06)
+    path = tmp_path / "twelve.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["check", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert "FAILS" in err and "robot11" in err and "robot3" in err
+
+
+def test_the_paper_mission_is_feasible_and_its_lead_interval_holds_the_nominal(mission_72_data):
+    from coordination.analysis import analyse
+
+    a = analyse(mission_from_dict(mission_72_data), propose=False)
+    lo, hi = a["feasibility"]["lead_interval_s"]
+    assert a["feasibility"]["feasible"] and lo < 0.0 < hi
+    # robot 1 (case 2, gamma_safe -2 s, nominal -3.5 s) allows the fleet at most 1.5 s ahead
+    assert hi == pytest.approx(1.5, abs=1e-9) and a["feasibility"]["binding"][1] == "robot1"
+
+
+def test_a_conflict_beyond_what_the_pace_bounds_can_reach_is_infeasible(mission_72_data):
+    """robot 1 asked to be 9 s behind the obstacle at t* = 36.5 s: eq. 19-20 give 7.1 s at most
+    (and robot 2's case 1 then cannot hold either)."""
+    from coordination.analysis import analyse, reachable_lead_s
+
+    assert reachable_lead_s(36.5, 0.2, 0.1) == pytest.approx(0.2 * (36.5 - 1.0))
+    mission_72_data["avoidance"]["vehicles"]["robot1"] = {"case": 2, "gamma_safe_s": -12.5}
+    f = analyse(mission_from_dict(mission_72_data), propose=False)["feasibility"]
+    assert not f["feasible"]
+    assert any("robot1 needs the fleet 9.00 s behind" in p and "allow 7.10 s" in p for p in f["problems"])
+
+
+def test_an_unstable_loop_fails_check_and_auto_is_proposed(tmp_path, mission_72_data, capsys):
+    import yaml
+
+    from pacekeeper.cli import main
+
+    data = _robots_on_one_circle(mission_72_data, 12)
+    data["avoidance"]["protect"] = ["robot1"]
+    data["network"] = {"topology": "all_to_all"}
+    data["gains"] = {"a": 0.25, "b": 1.5, "k": 0.5}  # the issue's limit cycle
+    path = tmp_path / "unstable.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["check", str(path)]) == 1
+    out, err = capsys.readouterr()
+    assert "UNSTABLE" in out and "proposed (gains: auto)" in out
+    assert "the coordination loop is unstable" in err
