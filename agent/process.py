@@ -18,7 +18,9 @@ from coordination.agent_core import AgentCore, step_agents
 from coordination.conflicts import conflicts_for
 from coordination.safety import hold_clearances_m, hold_without_ground_station, obstacle_s_bounds
 from fleetlink.runtime import (AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_incarnations,
-                               agent_record_path, first_tick, last_recorded_position, record_row, wait_for)
+                               agent_record_path, first_tick, frozen_s, last_recorded_position, record_row,
+                               wait_for)
+from fleetlink.clock import SYNC_TIMEOUT_S, ClockFault, ClockSync, utc_clock
 from fleetlink.wire import Keys, StateMsg, decode_epoch, decode_obstacle, decode_safe, encode_map, encode_state
 
 log = logging.getLogger("pacekeeper.agent")
@@ -34,8 +36,9 @@ PREPARE_TIMEOUT_S = 180.0  # real seconds for position, mode, arming and take-of
 
 
 def pace_stale_s(mission: Mission) -> float:
-    """The pace counts as stale after this much mission time without a fresh message."""
-    return max(4.0 * mission.network.freshness_s, 10.0 * mission.dt_s)
+    """The pace counts as stale after this much mission time without a fresh message: the
+    mission's ``safety.max_lag_s``, so a ground station lagging beyond it is stale by construction."""
+    return mission.safety.max_lag_s
 
 
 class AgentHost:
@@ -43,14 +46,22 @@ class AgentHost:
 
     def __init__(self, mission: Mission, ids: list[str], transport: Transport, keys: Keys, clock: MissionClock,
                  run_dir: Path | None, *, rejoin: bool = False, incarnation: int = 0, vehicles: dict | None = None,
-                 tokens: list | None = None):
+                 tokens: list | None = None, clock_sync=None, clock_fault=None, conflicts: dict | None = None):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
+        # the offset to the ground station's clock (fleetlink/clock.py); None: this process reads
+        # the reference clock itself (tests, one host without the exchange)
+        self.clock_sync, self.clock_fault = clock_sync, clock_fault
+        self.clock_stale_ticks = 0
+        self._clock_stale = False
+        self._worst_uncertainty_s = 0.0
         self.vehicles = vehicles or {}  # vid -> VehicleClient: command real vehicles over MAVLink
         self.cores = {vid: AgentCore(mission, vid, rejoin=rejoin) for vid in ids}
         hosted = frozenset(ids)
         # Ground-station loss: the protected vehicles' conflicts and the last obstacle estimate
         ob = mission.obstacle
-        self.conflicts = dict(conflicts_for(mission, only=set(ids))) if ob is not None else {}
+        if conflicts is None:
+            conflicts = dict(conflicts_for(mission, only=set(ids))) if ob is not None else {}
+        self.conflicts = conflicts
         extra = {"safe": (keys.safe, decode_safe)}
         self.inboxes = {
             vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
@@ -67,7 +78,7 @@ class AgentHost:
         self._local_receivers = {vid: [r for r in ids if vid in mission.neighbours(r)] for vid in ids}
         # liveliness: "ready, holding its vehicle"; run_agents declares it before the epoch exists
         self.tokens = tokens if tokens is not None else [transport.declare_token(keys.alive(vid)) for vid in ids]
-        self.stats = TickStats()
+        self.stats = TickStats(lag_threshold_s=mission.safety.max_lag_s)
         self.run_dir = run_dir
         self.incarnation = incarnation
         self._own_state_at_s: dict[str, float] = {}  # after a freeze: what to fall back on
@@ -84,9 +95,35 @@ class AgentHost:
                 self.recorders[vid] = CsvRecorder(agent_record_path(Path(run_dir) / "parts", vid, incarnation),
                                                   AGENT_COLUMNS)
 
+    def clock_stale(self, t_s: float) -> bool:
+        """Whether this process's mission time is too uncertain to fly on (network.clock_uncertainty_max_s):
+        it then holds its vehicles and publishes nothing, so the others see it stale."""
+        if self.clock_sync is None:
+            return False
+        u = self.clock_sync.uncertainty_s()
+        self._worst_uncertainty_s = max(self._worst_uncertainty_s, u if math.isfinite(u) else 1e9)
+        stale = not u <= self.mission.network.clock_uncertainty_max_s
+        if stale != self._clock_stale:
+            self._clock_stale = stale
+            log.warning("%s: clock offset uncertainty %.4f s at t=%.2f s: %s", ",".join(self.cores), u, t_s,
+                        "holding and reporting stale" if stale else "flying again")
+        self.clock_stale_ticks += stale
+        return stale
+
+    def clock_report(self) -> dict | None:
+        if self.clock_sync is None:
+            return None
+        out = {**self.clock_sync.report(), "stale_ticks": self.clock_stale_ticks,
+               "worst_uncertainty_s": self._worst_uncertainty_s}
+        if self.clock_fault is not None:
+            out["fault"] = self.clock_fault.fault.spec()
+            out["injected_offset_s"] = self.clock_fault.true_offset_s()
+        return out
+
     def step(self, k: int, t_s: float) -> None:
         mission = self.mission
         ticking, dis, records = [], [], []
+        clock_stale = self.clock_stale(t_s)
         for vid, core in self.cores.items():
             inbox = self.inboxes[vid]
             vc = self.vehicles.get(vid)
@@ -113,7 +150,10 @@ class AgentHost:
                 if msg is not None and t_s - msg.t_s <= pace_stale_s(mission):
                     pace_target = msg.pace
             was = core.holding
-            core.set_hold(self.must_hold(vid, k, t_s))
+            vc = self.vehicles.get(vid)
+            measured = vc is not None and vc.pos_enu_m is not None
+            core.set_hold(self.must_hold(vid, k, t_s) or clock_stale, vc.pos_enu_m if measured else None,
+                          vc.vel_enu_mps if measured else None)
             if core.holding != was:
                 log.warning("%s: %s the safe state at t=%.2f s", vid, "enters" if core.holding else "leaves", t_s)
             rec, d = core.begin(k, t_s, inbox.neighbours(t_s, mission.network.freshness_s), pace_target)
@@ -131,9 +171,10 @@ class AgentHost:
                     rec.vel_enu_mps = vc.vel_enu_mps[None, :].copy()
                 vc.send_setpoint(*core.setpoint())
             key, payload = self.keys.state(vid), encode_state(StateMsg(vid, k, *core.published(t_s), core.spec.role))
-            self.transport.publish(key, payload)  # for the other processes and the ground station
-            for r in self._local_receivers[vid]:
-                self.inboxes[r].deliver(vid, key, payload)
+            if not clock_stale:  # a state stamped on a clock nobody can vouch for is not sent
+                self.transport.publish(key, payload)  # for the other processes and the ground station
+                for r in self._local_receivers[vid]:
+                    self.inboxes[r].deliver(vid, key, payload)
             if k % TELEMETRY_EVERY == 0:
                 self.transport.publish(self.keys.telemetry(vid), encode_map("telemetry", {
                     "id": vid, "seq": k, "t": t_s, "pos_enu_m": [float(x) for x in rec.pos_enu_m[0]],
@@ -205,8 +246,10 @@ class AgentHost:
                 if core.joined and core.rejoined_at_s is None:
                     core.carry_forward(k * dt)
         while k <= k_end:
-            self.stats.note(self.clock.sleep_until(k * dt))
+            late = self.clock.sleep_until(k * dt)
             behind_s = self.clock.now_s() - k * dt
+            if self.stats.note(late, behind_s, k * dt):
+                log.warning("%s: lagging %.2f s behind the mission clock at t=%.2f s", ",".join(self.cores), behind_s, k * dt)
             if behind_s > frozen_s(self.mission):
                 k = self.skip_ahead(k, behind_s)
             self.step(k, k * dt)
@@ -269,7 +312,8 @@ class AgentHost:
                    "flight": {v: {"joined_in_flight": vc.flight.joined_in_flight, "yields": vc.flight.yields,
                                   "regained": vc.flight.regained, "reguides": vc.flight.reguides,
                                   "refusals": vc.flight.refusals, "events": vc.flight.events}
-                              for v, vc in self.vehicles.items()}}
+                              for v, vc in self.vehicles.items()},
+                   "clock": self.clock_report()}
             (Path(self.run_dir) / "parts" / f"counters-agent-{process_name(list(self.cores))}-{self.incarnation}.json").write_text(
                 json.dumps(out, indent=1))
 
@@ -291,12 +335,6 @@ def hold_vehicles(mission: Mission, vehicles: dict) -> None:
 def process_name(ids: list[str]) -> str:
     """A short, file-safe name for the agents of one process."""
     return ids[0] if len(ids) == 1 else f"{ids[0]}-to-{ids[-1]}-x{len(ids)}"
-
-
-def frozen_s(mission: Mission) -> float:
-    """Behind schedule by more than this (mission seconds), a process has been frozen rather
-    than slow (a busy machine stalls a tick by a few tens of ms): its copies are long stale."""
-    return max(4.0 * mission.network.freshness_s, 25.0 * mission.dt_s)
 
 
 def next_incarnation(run_dir: Path | None, ids: list[str]) -> int:
@@ -352,30 +390,50 @@ def connect_vehicles(mission: Mission, endpoints: dict, signing_keys: dict | Non
 
 def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Keys, run_dir: Path | None,
                *, rejoin: bool = False, incarnation: int | None = None, vehicle_endpoints: dict | None = None,
-               signing_keys: dict | None = None) -> dict:
+               signing_keys: dict | None = None, clock_fault: ClockFault | None = None,
+               clock_timeout_s: float = SYNC_TIMEOUT_S) -> dict:
     # Ready first, then the epoch: the ground station starts the mission once every agent holds
     # its vehicle (armed, in the mode that takes setpoints) and has said so with its token.
     vehicles = connect_vehicles(mission, vehicle_endpoints or {},
                                 mission_signing_keys(mission) if signing_keys is None else signing_keys)
+    own_clock = utc_clock()  # this computer's clock on the UTC scale (fleetlink/clock.py)
+    if clock_fault is not None:
+        own_clock = clock_fault.apply(own_clock)
+        log.warning("%s: clock fault injected: %s", ",".join(ids), clock_fault.spec())
+    sync = ClockSync(transport, keys, ids[0], own_clock)
+    # the heavy part of the host (its vehicles' conflicts, about a second for six) before it says
+    # it is ready: after the epoch it made a packed process start nine ticks late
+    conflicts = dict(conflicts_for(mission, only=set(ids))) if mission.obstacle is not None else {}
     tokens = [transport.declare_token(keys.alive(vid)) for vid in ids]
     try:
         # from arming on, a vehicle needs a setpoint stream, or its failsafe brakes it
+        # the ground station answers the clock exchange from its start: an agent that gets no
+        # answer does not start, rather than fly on a clock nobody has checked
+        sync.wait_ready(clock_timeout_s, while_waiting=lambda: hold_vehicles(mission, vehicles))
         ep = wait_for_epoch(transport, keys, READY_TIMEOUT_S, while_waiting=lambda: hold_vehicles(mission, vehicles))
     except BaseException:
+        sync.close()
         for tok in tokens:
             tok.undeclare()
         for vc in vehicles.values():
             vc.close()
         raise
-    clock = MissionClock(ep.epoch_monotonic_s, ep.speedup)
+    report = sync.report()
+    log.info("%s: offset to the ground station's clock %+.4f s (uncertainty %.4f s, %d samples)", ",".join(ids),
+             report["offset_s"], report["uncertainty_s"], report["samples"])
+    clock = MissionClock(ep.epoch_utc_s, ep.speedup, monotonic=own_clock, offset=sync.offset_s)
     if clock.now_s() > LATE_START_S:
         rejoin = True  # the fleet is already flying: starting from gamma(0) would drag it back
     if incarnation is None:
         incarnation = next_incarnation(run_dir, ids)
     host = AgentHost(mission, ids, transport, keys, clock, run_dir, rejoin=rejoin, incarnation=incarnation,
-                     vehicles=vehicles, tokens=tokens)
+                     vehicles=vehicles, tokens=tokens, clock_sync=sync,
+                     clock_fault=own_clock if clock_fault is not None else None, conflicts=conflicts)
     try:
         host.run(int(round(mission.duration_s / mission.dt_s)))
     finally:
-        host.close()
+        try:
+            host.close()
+        finally:
+            sync.close()
     return host.stats.as_dict()

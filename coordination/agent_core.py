@@ -57,7 +57,8 @@ class AgentCore:
         self.joined = not rejoin
         self.rejoined_at_s: float | None = None
         self.rejoin_lag_s = 0.0  # how far behind the fleet its vehicle was when it rejoined
-        self.holding = False  # the safe state: gamma frozen, the vehicle held at its target
+        self.holding = False  # the safe state: gamma frozen, the vehicle stopped where it was
+        self.hold_pos = None  # where the vehicle stops while holding [m, ENU], (1, 3)
         self.resuming = False  # out of it: gamma_dot back up to 1 - gamma_dot_max at gamma_ddot_max
         m = self.spec.model
         self._model = (m.type, np.array([m.kp]), np.array([m.kd]), np.array([m.max_speed_mps]), np.array([m.max_accel_mps2]))
@@ -110,13 +111,27 @@ class AgentCore:
         self.rejoined_at_s = t_s
         return True
 
-    def set_hold(self, hold: bool) -> None:
+    def set_hold(self, hold: bool, pos_enu_m=None, vel_enu_mps=None) -> None:
         """Enter or leave the safe state (docs/law.md): a declared stop outside eq. 5, taken only
-        when the pace cannot keep ``d_safe``; leaving it ramps back within eq. 6."""
+        when the pace cannot keep ``d_safe``; leaving it ramps back within eq. 6.
+
+        The vehicle stops where it is, not at its frozen target: one that lags its target (just
+        after a rejoin) would otherwise drive on to it, into the vehicle it holds for (0.6 m
+        after the hold seen, down to 0.32 m of separation). ``pos_enu_m`` and ``vel_enu_mps``: the
+        vehicle as measured; without them the agent's model of it."""
+        if hold and not self.holding:
+            pos = np.asarray(self.pos if pos_enu_m is None else pos_enu_m, dtype=float).reshape(-1)[:3]
+            vel = np.asarray(self.vel if vel_enu_mps is None else vel_enu_mps, dtype=float).reshape(-1)[:3]
+            speed = float(np.linalg.norm(vel))
+            amax = float(self.spec.model.max_accel_mps2)
+            # where it comes to rest braking at its limit: a point behind it would turn a rover round
+            braking_s = speed / (2.0 * amax) if np.isfinite(amax) and amax > 0 and speed > 0 else 0.0
+            self.hold_pos = (pos + vel * braking_s)[None, :]
         if hold:
             self.holding, self.resuming = True, False
         elif self.holding:
             self.holding, self.resuming = False, True
+            self.hold_pos = None
 
     @property
     def outside_law(self) -> bool:
@@ -203,11 +218,14 @@ class AgentCore:
         g = self.state.gamma[0]
         self.target = self.spec.trajectory.position_enu_m(g)
         ff = self.spec.trajectory.velocity_enu_mps(g) * self.state.gamma_dot[0]
+        goal = self.target
+        if self.holding and self.hold_pos is not None:
+            goal, ff = self.hold_pos, np.zeros_like(ff)
         if self._unicycle is not None:
-            self.pos, self.vel = self._unicycle.step(self.target, ff, dt)
+            self.pos, self.vel = self._unicycle.step(goal, ff, dt)
         else:
             kind, kp, kd, vmax, amax = self._model
-            self.pos, self.vel = track(kind, self.pos, self.vel, self.target, ff, kp, kd, vmax, amax, dt)
+            self.pos, self.vel = track(kind, self.pos, self.vel, goal, ff, kp, kd, vmax, amax, dt)
 
     def published(self, t_s: float) -> tuple[float, float, float]:
         """``(t, gamma, gamma_dot)`` of the state just computed on the tick at ``t_s``, stamped
@@ -216,7 +234,10 @@ class AgentCore:
         return t_s + self.mission.dt_s, float(self.state.gamma[0]), float(self.state.gamma_dot[0])
 
     def setpoint(self) -> tuple[np.ndarray, np.ndarray]:
-        """Virtual target ``p_i(gamma_i)`` [m, ENU] and its velocity ``p_i'(gamma_i) gamma_dot_i`` [m/s]."""
+        """Virtual target ``p_i(gamma_i)`` [m, ENU] and its velocity ``p_i'(gamma_i) gamma_dot_i`` [m/s];
+        holding, where the vehicle stops, still."""
+        if self.holding and self.hold_pos is not None:
+            return self.hold_pos[0].copy(), np.zeros(3)
         g = self.state.gamma[0]
         return (self.spec.trajectory.position_enu_m(g)[0],
                 self.spec.trajectory.velocity_enu_mps(g)[0] * self.state.gamma_dot[0])

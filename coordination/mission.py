@@ -174,6 +174,9 @@ class NetworkSpec:
     freshness_s: float
     delay_compensation: bool
     faults: FaultSpec
+    # A process whose offset to the ground station's clock is less certain than this flies on
+    # nothing: it holds and reports itself stale (fleetlink/clock.py).
+    clock_uncertainty_max_s: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -221,6 +224,10 @@ class SafetySpec:
     # in the pace law, over this look-ahead (virtual seconds; docs/law.md, several obstacles).
     off_schedule_s: float = 0.5
     look_ahead_s: float = 20.0
+    # A process this far behind the mission clock (mission seconds) is lagging: an event in the
+    # summary, and the pace it sends is stale at the leaders (their hold-last rule and the
+    # ground-station-loss hold then apply). None: max(4 freshness_s, 10 dt), set at load.
+    max_lag_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -365,6 +372,7 @@ def _network(r: _Reader, ids: list[str], seed: int, leaders: list[str]) -> Netwo
         edges = [(ids[i], ids[j]) for i, j in idx]
     freshness = r.number("freshness_s", 0.5, gt=0)
     compensation = r.boolean("delay_compensation", True)
+    clock_max = r.number("clock_uncertainty_max_s", 0.05, gt=0)
     f = r.sub("faults", {})
     default = _link_fault(f.sub("default", {}))
     per_link = {}
@@ -405,7 +413,7 @@ def _network(r: _Reader, ids: list[str], seed: int, leaders: list[str]) -> Netwo
     f.done()
     r.done()
     spec = FaultSpec(default, per_link, tuple(down), tuple(partitions))
-    return NetworkSpec(topology, tuple(edges), freshness, compensation, spec)
+    return NetworkSpec(topology, tuple(edges), freshness, compensation, spec, clock_max)
 
 
 def _icao(o) -> int:
@@ -643,7 +651,8 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     sr = r.sub("safety", {})
     safety = SafetySpec(sr.string("policy", "hold", choices=SAFETY_POLICIES), sr.number("horizon_s", 2.0, gt=0),
                         sr.number("margin_m", 0.1, ge=0), sr.number("off_schedule_s", 0.5, gt=0),
-                        sr.number("look_ahead_s", 20.0, gt=0))
+                        sr.number("look_ahead_s", 20.0, gt=0),
+                        sr.number("max_lag_s", max(4.0 * network.freshness_s, 10.0 / rate), gt=0))
     sr.done()
     lr = r.sub("law", {})
     tr_r = lr.sub("tracking", {})
@@ -651,8 +660,19 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     tr_r.done()
     lr.done()
     for item in r.items("process_faults", []):
-        action = item.string("action", choices=("kill", "stop", "pause"))
+        action = item.string("action", choices=("kill", "stop", "pause", "clock"))
         target = item.string("target")
+        if action == "clock":  # the agent's clock off and drifting from the start (fleetlink/clock.py)
+            if target not in known_ids or vehicles[ids.index(target)].virtual:
+                item.fail("target", f"unknown or virtual agent {target!r} (the ground station's clock is the reference)")
+            offset = item.number("offset_s", 0.0)
+            drift = item.number("drift_ppm", 0.0)
+            if abs(offset) > 3600 or abs(drift) > 1e5:
+                item.fail("offset_s", "an offset within an hour and a drift within 100000 ppm")
+            if offset == 0 and drift == 0:
+                item.fail("offset_s", "a clock fault needs offset_s, drift_ppm or both")
+            item.done()
+            continue
         at = item.number("at_s", ge=0)
         if item.has("restart_s"):
             item.number("restart_s", gt=at)

@@ -20,20 +20,26 @@ class RuntimeFault(RuntimeError):
 
 @dataclass
 class MissionClock:
-    """Mission time ``(monotonic - epoch) * speedup`` on the host's shared monotonic clock."""
+    """Mission time ``(clock + offset - epoch) * speedup``.
 
-    epoch_monotonic_s: float
+    ``monotonic`` is this process's clock (the host's monotonic clock, or its UTC mapping with
+    any injected fault: fleetlink/clock.py), ``epoch_s`` mission time 0 on the reference clock
+    (the ground station's), ``offset`` the estimated reference-minus-own offset (0 for the
+    ground station itself, and for processes that share its clock)."""
+
+    epoch_s: float
     speedup: float
     monotonic: Callable[[], float] = time.monotonic
     sleep: Callable[[float], None] = time.sleep
+    offset: Callable[[], float] = lambda: 0.0
 
     def now_s(self) -> float:
-        return (self.monotonic() - self.epoch_monotonic_s) * self.speedup
+        return (self.monotonic() + self.offset() - self.epoch_s) * self.speedup
 
     def sleep_until(self, t_s: float) -> float:
         """Sleep until mission time ``t_s``; returns how late the tick starts [real seconds]
         (<= 0: on time), measured after the sleep: a process stopped while asleep wakes late."""
-        due = self.epoch_monotonic_s + t_s / self.speedup
+        due = self.epoch_s + t_s / self.speedup - self.offset()
         wait = due - self.monotonic()
         if wait > 0:
             self.sleep(wait)
@@ -48,13 +54,31 @@ class TickStats:
     worst_late_s: float = 0.0
     skipped: int = 0  # ticks jumped over after a freeze (see AgentHost.skip_ahead)
     freezes: list = field(default_factory=list)  # [{"t_s": resumed at, "behind_s": mission seconds lost}]
+    # Lag: how far behind the mission clock a tick runs (mission seconds). Beyond the mission's
+    # safety.max_lag_s the process is lagging: an event, and what it says is stale to the others.
+    lag_threshold_s: float = float("inf")
+    worst_lag_s: float = 0.0
+    lag_events: list = field(default_factory=list)  # [{"t_s": tick, "lag_s": how far behind}]
     LATE_S: float = 0.002
+    _lagging: bool = field(default=False, repr=False)
 
-    def note(self, late_s: float) -> None:
+    def note(self, late_s: float, lag_s: float | None = None, t_s: float | None = None) -> bool:
+        """One tick, ``late_s`` real seconds after its due time and ``lag_s`` mission seconds
+        behind the mission clock; True when this tick starts a lag episode."""
         self.ticks += 1
         if late_s > self.LATE_S:
             self.late += 1
         self.worst_late_s = max(self.worst_late_s, late_s)
+        if lag_s is None:
+            return False
+        self.worst_lag_s = max(self.worst_lag_s, lag_s)
+        if lag_s > self.lag_threshold_s and not self._lagging:
+            self._lagging = True
+            self.lag_events.append({"t_s": round(t_s if t_s is not None else 0.0, 3), "lag_s": round(lag_s, 3)})
+            return True
+        if lag_s <= 0.5 * self.lag_threshold_s:  # hysteresis: one episode, not one event per tick
+            self._lagging = False
+        return False
 
     def note_freeze(self, t_s: float, behind_s: float, skipped: int) -> None:
         """A stall the process cannot make up (see AgentHost.skip_ahead): in the record, so a
@@ -64,7 +88,15 @@ class TickStats:
 
     def as_dict(self) -> dict:
         return {"ticks": self.ticks, "late_ticks": self.late, "late_threshold_s": self.LATE_S,
-                "worst_late_s": self.worst_late_s, "skipped_ticks": self.skipped, "freezes": self.freezes}
+                "worst_late_s": self.worst_late_s, "skipped_ticks": self.skipped, "freezes": self.freezes,
+                "worst_lag_s": self.worst_lag_s, "lag_threshold_s": self.lag_threshold_s,
+                "lag_events": self.lag_events}
+
+
+def frozen_s(mission) -> float:
+    """Behind schedule by more than this (mission seconds), a process has been frozen rather
+    than slow (a busy machine stalls a tick by a few tens of ms): its copies are long stale."""
+    return max(4.0 * mission.network.freshness_s, 25.0 * mission.dt_s)
 
 
 @dataclass

@@ -165,12 +165,13 @@ class Grant:
 def fleet_grants(keys: Keys, *, agents: dict[str, list[str]], virtual: list[str], real: list[str],
                  obstacle: str | None, ground_station: str = "ground_station",
                  obstacle_process: str = "obstacle") -> dict[str, Grant]:
-    """Each process's own keys: an agent process its vehicles' state, telemetry and liveliness;
-    the ground station the pace, obstacle, epoch, safe state, the virtual leader's state and the
-    proxies; the obstacle simulator its sensor."""
-    grants = {name: Grant(tuple(k for v in ids for k in (keys.state(v), keys.telemetry(v))),
+    """Each process's own keys: an agent process its vehicles' state, telemetry, clock requests
+    and liveliness; the ground station the pace, obstacle, epoch, safe state, the virtual
+    leader's state, the proxies and the clock replies; the obstacle simulator its sensor."""
+    grants = {name: Grant(tuple(k for v in ids for k in (keys.state(v), keys.telemetry(v), keys.clock_request(v))),
                           tuple(keys.alive(v) for v in ids)) for name, ids in agents.items()}
-    gs_puts = [keys.pace, keys.epoch, keys.safe] + [keys.state(v) for v in virtual] + [keys.proxy(v) for v in real]
+    gs_puts = ([keys.pace, keys.epoch, keys.safe] + [keys.state(v) for v in virtual] + [keys.proxy(v) for v in real]
+               + [keys.clock_reply(v) for v in real])
     if obstacle is not None:
         gs_puts.append(keys.obstacle(obstacle))
         grants[obstacle_process] = Grant((keys.sensor(obstacle),), (keys.alive(obstacle),))

@@ -76,6 +76,18 @@ class Keys:
     def epoch(self) -> str:
         return f"{self.root}/epoch"
 
+    def clock_request(self, vid: str) -> str:
+        """An agent process's clock exchange with the ground station (fleetlink/clock.py), named
+        by the first vehicle it hosts."""
+        return f"{self.root}/clock/req/{vid}"
+
+    @property
+    def clock_request_all(self) -> str:
+        return f"{self.root}/clock/req/*"
+
+    def clock_reply(self, vid: str) -> str:
+        return f"{self.root}/clock/rep/{vid}"
+
     def alive(self, name: str) -> str:
         return f"{self.root}/alive/{name}"
 
@@ -105,8 +117,22 @@ class PaceMsg:
 @dataclass(frozen=True)
 class EpochMsg:
     seq: int
-    epoch_monotonic_s: float  # mission time 0 on the shared monotonic clock
+    epoch_utc_s: float  # mission time 0 on the ground station's clock (UTC, fleetlink/clock.py)
     speedup: float
+
+
+@dataclass(frozen=True)
+class ClockRequestMsg:
+    seq: int
+    t1: float  # the client's clock as it sends [UTC s]
+
+
+@dataclass(frozen=True)
+class ClockReplyMsg:
+    seq: int
+    t1: float  # echoed
+    t2: float  # the ground station's clock on receipt
+    t3: float  # ... and as it replies
 
 
 @dataclass(frozen=True)
@@ -141,7 +167,30 @@ def encode_pace(m: PaceMsg) -> bytes:
 
 
 def encode_epoch(m: EpochMsg) -> bytes:
-    return _pack("epoch", {"seq": m.seq, "epoch": m.epoch_monotonic_s, "speedup": m.speedup})
+    return _pack("epoch", {"seq": m.seq, "epoch": m.epoch_utc_s, "speedup": m.speedup})
+
+
+# Clock stamps are UTC seconds: within a century of 2026 either way
+CLOCK_RANGE_S = (0.0, 5e9)
+
+
+def encode_clock_request(m: ClockRequestMsg) -> bytes:
+    return _pack("clock_req", {"seq": m.seq, "t1": m.t1})
+
+
+def decode_clock_request(payload: bytes) -> ClockRequestMsg:
+    d = _unpack(payload, "clock_req")
+    return ClockRequestMsg(_seq(d), _num(d, "t1", *CLOCK_RANGE_S))
+
+
+def encode_clock_reply(m: ClockReplyMsg) -> bytes:
+    return _pack("clock_rep", {"seq": m.seq, "t1": m.t1, "t2": m.t2, "t3": m.t3})
+
+
+def decode_clock_reply(payload: bytes) -> ClockReplyMsg:
+    d = _unpack(payload, "clock_rep")
+    return ClockReplyMsg(_seq(d), _num(d, "t1", *CLOCK_RANGE_S), _num(d, "t2", *CLOCK_RANGE_S),
+                         _num(d, "t3", *CLOCK_RANGE_S))
 
 
 def encode_sensor(m: SensorMsg) -> bytes:
@@ -229,7 +278,7 @@ def decode_pace(payload: bytes) -> PaceMsg:
 
 def decode_epoch(payload: bytes) -> EpochMsg:
     d = _unpack(payload, "epoch")
-    return EpochMsg(_seq(d), _num(d, "epoch", -1e12, 1e12), _num(d, "speedup", 1e-3, 1e3))
+    return EpochMsg(_seq(d), _num(d, "epoch", *CLOCK_RANGE_S), _num(d, "speedup", 1e-3, 1e3))
 
 
 def decode_sensor(payload: bytes) -> SensorMsg:

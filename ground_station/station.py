@@ -29,10 +29,12 @@ from coordination.safety import (hold_clearances_m, hold_without_ground_station,
                                  vehicles_to_hold_for_obstacle)
 from coordination.sensing import check_report
 from coordination.vehicle_conflicts import OffSchedule, pair_terms
+from fleetlink.clock import ClockServer
 from fleetlink.inbox import GROUND_STATION, Inbox, LatestValue
 from mavlinkio.signing import mission_signing_keys
 from fleetlink.transport import Transport
-from fleetlink.runtime import AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_record_path, first_tick, fmt, record_row
+from fleetlink.runtime import (AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_record_path, first_tick,
+                               fmt, frozen_s, record_row)
 from fleetlink.wire import (EpochMsg, Keys, PaceMsg, SafeMsg, StateMsg, decode_sensor, encode_epoch, encode_map,
                             encode_pace, encode_safe, encode_state)
 
@@ -123,7 +125,7 @@ class GroundStation:
         self._candidate = None  # what trust resumes from
         self.implausible: dict = defaultdict(int)  # obstacle reports refused, by reason
         self.pace = PaceState(mission.pace.target(0.0), 0.0)
-        self.stats = TickStats()
+        self.stats = TickStats(lag_threshold_s=mission.safety.max_lag_s)
         self.events: list[dict] = []
         self._events_lock = threading.Lock()
         self._alive_state: dict[str, bool] = {}
@@ -134,6 +136,10 @@ class GroundStation:
         self.unknown_alive = 0
         self._alive_sub = transport.watch_alive(keys.alive_all, self._on_alive)
         self._epoch_seq = 0
+        # The mission's reference clock (fleetlink/clock.py): this process's clock mapped to UTC
+        # once, so the epoch crosses machines; the others estimate their offset to it.
+        self._utc_base_s = time.time() - time.monotonic()
+        self.clock_server = ClockServer(transport, keys, self.reference_clock)
         self._last_epoch_real = -math.inf
         self.recorders = {}
         self.gs_rec = None
@@ -200,9 +206,13 @@ class GroundStation:
                 log.info("waiting for: %s", ", ".join(missing))
                 said = now
             sleep(0.02)
-        self.clock.epoch_monotonic_s = monotonic() + lead_s
+        self.clock.epoch_s = monotonic() + lead_s
         log.info("every process is ready after %.1f s: mission time 0 in %.1f s", monotonic() - start, lead_s)
         self._write_note("ready.json", {"ready": True, "after_s": monotonic() - start})
+
+    def reference_clock(self) -> float:
+        """The ground station's clock on the UTC scale: what the epoch and the clock replies are on."""
+        return self.clock.monotonic() + self._utc_base_s
 
     def write_epoch_note(self) -> None:
         """Mission time 0 on the host's monotonic clock and on the wall clock, for what is not on
@@ -210,7 +220,8 @@ class GroundStation:
         maps the vehicles' own (monotonic) truth records to mission time with it."""
         c = self.clock
         self._write_note("epoch.json", {
-            "epoch_monotonic_s": c.epoch_monotonic_s, "epoch_unix_s": time.time() + (c.epoch_monotonic_s - time.monotonic()),
+            "epoch_monotonic_s": c.epoch_s, "epoch_unix_s": time.time() + (c.epoch_s - time.monotonic()),
+            "epoch_utc_s": c.epoch_s + self._utc_base_s,
             "speedup": c.speedup, "duration_s": self.mission.duration_s})
 
     def _write_note(self, name: str, data: dict) -> None:
@@ -224,8 +235,8 @@ class GroundStation:
         now = time.monotonic()
         if force or now - self._last_epoch_real >= EPOCH_PERIOD_S:
             self._epoch_seq += 1
-            self.transport.publish(self.keys.epoch, encode_epoch(EpochMsg(self._epoch_seq, self.clock.epoch_monotonic_s,
-                                                                          self.clock.speedup)))
+            epoch_utc_s = self.clock.epoch_s + self._utc_base_s
+            self.transport.publish(self.keys.epoch, encode_epoch(EpochMsg(self._epoch_seq, epoch_utc_s, self.clock.speedup)))
             self._last_epoch_real = now
 
     def step(self, k: int, t_s: float) -> None:
@@ -553,11 +564,29 @@ class GroundStation:
             if stop_at_s is not None and k * dt >= stop_at_s:
                 self._event("stopped", GROUND_STATION)
                 break
-            self.stats.note(self.clock.sleep_until(k * dt))
+            late = self.clock.sleep_until(k * dt)
+            behind_s = self.clock.now_s() - k * dt
+            if self.stats.note(late, behind_s, k * dt):
+                self._event("lagging", GROUND_STATION, f"{behind_s:.2f} s behind the mission clock: its pace is stale")
+            if behind_s > frozen_s(self.mission):
+                k = self._catch_up(k, behind_s)
             self.step(k, k * dt)
             k += 1
 
+    def _catch_up(self, k: int, behind_s: float) -> int:
+        """Behind by more than a freeze (a starved CPU, a stopped container): replaying the
+        missed ticks would publish states that are stale on arrival, so jump to the current tick,
+        carrying the virtual leaders on at their own rate (the vehicles' truth is unaffected)."""
+        dt = self.mission.dt_s
+        k_now = math.ceil(self.clock.now_s() / dt - 1e-9)
+        for core in self.cores.values():
+            core.carry_forward((k_now - k) * dt)
+        self.stats.note_freeze(k_now * dt, behind_s, k_now - k)
+        log.warning("ground station: %.2f s behind the mission clock: skipping %d ticks", behind_s, k_now - k)
+        return k_now
+
     def close(self) -> None:
+        self.clock_server.close()
         self._alive_sub.undeclare()
         for sub in self._telemetry_subs:
             sub.undeclare()
@@ -578,6 +607,8 @@ class GroundStation:
                 counters.update(inbox.counters())
             observer = self.watch.counters()
             out = {"process": "ground_station", "ticks": self.stats.as_dict(), "links": counters,
+                   "clock": {"reference": True, "served": dict(self.clock_server.served),
+                             "rejected": self.clock_server.rejected},
                    "observer": observer, "events": self.events,
                    "safe_state": {"policy": self.mission.safety.policy, "engagements": self.safe_engagements,
                                   "held_ticks": self.held_ticks,

@@ -142,13 +142,27 @@ def cmd_agent(args) -> int:
     from pacekeeper.missionfile import mission_connections
 
     endpoints = {**mission_connections(mission, ids), **_endpoints(args.vehicle, ids, "--vehicle")}
+    from fleetlink.clock import ClockError, ClockFault
+
+    fault = None
+    if args.clock_fault:
+        try:
+            fault = ClockFault.parse(args.clock_fault)
+        except ClockError as exc:
+            raise MissionError("--clock-fault", args.clock_fault, str(exc)) from None
+        if fault.target not in ids:
+            raise MissionError("--clock-fault", args.clock_fault, f"{fault.target!r} is not one of --id {args.id}")
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         try:
             stats = run_agents(mission, ids, transport, _keys(args, mission), Path(args.run_dir) if args.run_dir else None,
                                rejoin=args.rejoin, incarnation=args.incarnation, vehicle_endpoints=endpoints,
-                               signing_keys=_signing_keys(args, mission))
+                               signing_keys=_signing_keys(args, mission), clock_fault=fault,
+                               **({"clock_timeout_s": args.clock_timeout} if args.clock_timeout else {}))
         except KeyboardInterrupt:
             return 130
+        except ClockError as exc:
+            print(f"agent {args.id}: {exc}", file=sys.stderr, flush=True)
+            return 2
     print(f"agents {','.join(ids)} done: {stats}", flush=True)
     return 0
 
@@ -225,6 +239,7 @@ def cmd_obstacle(args) -> int:
     from agent.process import READY_TIMEOUT_S, wait_for_epoch
     from fleetlink.transport import ZenohTransport, zenoh_options_from_args
     from pacekeeper.missionfile import load_mission
+    from fleetlink.clock import utc_clock
     from fleetlink.runtime import MissionClock, install_stop_signals
     from sim.obstacle_process import run_obstacle
 
@@ -246,7 +261,7 @@ def cmd_obstacle(args) -> int:
             traffic = TrafficSender(host or "127.0.0.1", int(port), DEFAULT_HOME,
                                     icao_address=mission.obstacle.icao_address)
         try:
-            run_obstacle(mission, transport, keys, MissionClock(ep.epoch_monotonic_s, ep.speedup),
+            run_obstacle(mission, transport, keys, MissionClock(ep.epoch_utc_s, ep.speedup, monotonic=utc_clock()),
                          Path(args.run_dir) if args.run_dir else None, traffic)
         except KeyboardInterrupt:
             return 130
@@ -313,12 +328,15 @@ def cmd_run(args) -> int:
     from pacekeeper.deploy.launcher import Launch, ProcessFault
 
     mission = load_mission(args.mission, args.set, seed=args.seed, environ=os.environ)
-    faults = [ProcessFault.parse(f, mission) for f in args.fault]
-    faults += [ProcessFault(**f) for f in mission.resolved.get("process_faults") or []]
+    from pacekeeper.deploy.launcher import clock_faults_of
+
+    clocks = clock_faults_of(mission, [f for f in args.fault if f.startswith("clock:")])
+    faults = [ProcessFault.parse(f, mission) for f in args.fault if not f.startswith("clock:")]
+    faults += [ProcessFault(**f) for f in mission.resolved.get("process_faults") or [] if f.get("action") != "clock"]
     out = Path(args.out or _default_out(mission.name, "run"))
     progress = None if args.quiet else Progress(f"run {mission.name} x{args.speedup:g}")
-    summary = Launch(mission, out, speedup=args.speedup, faults=faults, agents_per_process=args.agents_per_process,
-                     avoidance=False if args.no_avoidance else None, progress=progress,
+    summary = Launch(mission, out, speedup=args.speedup, faults=faults, clock_faults=clocks,
+                     agents_per_process=args.agents_per_process, avoidance=False if args.no_avoidance else None, progress=progress,
                      mavlink=not getattr(args, "no_mavlink", False), insecure=args.insecure,
                      pki_dir=Path(args.pki) if args.pki else None,
                      external_vehicles=_external_vehicles(args, mission)).run()
@@ -471,6 +489,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "DEVICE[,BAUD] (default: the mission's vehicles[].mavlink.connection)")
     p.add_argument("--signing-key", action="append", default=[], metavar="ID=FILE",
                    help="vehicle ID's MAVLink 2 signing secret (64 hex digits in FILE, mode 0600)")
+    p.add_argument("--clock-fault", metavar="SPEC",
+                   help="run this process on a wrong clock, to test the offset estimate: clock:ID+0.5s, "
+                        "clock:ID@200ppm or both (ID one of --id)")
+    p.add_argument("--clock-timeout", type=float, default=None, metavar="S",
+                   help="real seconds to wait for the ground station's clock before giving up (default 60)")
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("vehicle", help="a simulated MAVLink 2 vehicle (SITL-like) for one mission vehicle")
@@ -534,8 +557,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default: runs/<mission>-run-<time>)")
     p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="process fault: kill:ID@T[:restart@T2], pause:ID@T:resume@T2 (SIGSTOP/SIGCONT) or "
-                        "stop:ground_station@T (mission seconds)")
+                   help="process fault: kill:ID@T[:restart@T2], pause:ID@T:resume@T2 (SIGSTOP/SIGCONT), "
+                        "stop:ground_station@T (mission seconds), or a clock fault for the whole mission: "
+                        "clock:ID+0.5s, clock:ID-300ms, clock:ID@200ppm (docs/network.md, time)")
     p.add_argument("--agents-per-process", type=int, default=1)
     p.add_argument("--vehicle", action="append", default=[], metavar="ID=URL",
                    help="fly this external autopilot for vehicle ID instead of a simulated one, e.g. "

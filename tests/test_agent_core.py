@@ -196,3 +196,25 @@ def test_without_mavlink_a_restarted_agent_finds_its_vehicle_where_it_was_left(t
         host.close()
     assert core.state.gamma[0] == pytest.approx(4.0, abs=0.05) and core.rejoin_lag_s == pytest.approx(6.0, abs=0.05)
     np.testing.assert_allclose(core.pos[0], left, atol=1e-9)
+
+
+def test_the_safe_state_stops_the_vehicle_where_it_is_not_at_its_target(mission_72_data):
+    """A vehicle 0.9 m behind its target (just after a rejoin) told to hold stops where it is,
+    plus its braking distance, still: driving on to the frozen target took it 0.6 m closer to
+    the vehicle it held for (0.32 m of separation seen, d_safe 0.4 m)."""
+    from coordination.agent_core import AgentCore
+    from coordination.mission import mission_from_dict
+
+    core = AgentCore(mission_from_dict(mission_72_data), "robot1")
+    target, _ = core.setpoint()
+    pos = target - np.array([0.9, 0.0, 0.0])
+    vel = np.array([0.2, 0.0, 0.0])
+    core.set_hold(True, pos, vel)
+    where, still = core.setpoint()
+    braking = 0.2 / (2 * 0.5)  # its speed over twice its max_accel_mps2, along its velocity
+    np.testing.assert_allclose(where, pos + vel * braking, atol=1e-12)
+    np.testing.assert_allclose(still, 0.0)
+    core.set_hold(True, pos + 1.0, vel)  # already holding: the stop point does not move
+    np.testing.assert_allclose(core.setpoint()[0], pos + vel * braking, atol=1e-12)
+    core.set_hold(False)
+    np.testing.assert_allclose(core.setpoint()[0], target, atol=1e-9)  # out of it: the plan again

@@ -50,7 +50,7 @@ def test_the_ground_station_starts_the_mission_when_every_agent_is_ready(tmp_pat
             late.append(agents.declare_token(Keys("pk", mission.name).alive("b")))
 
     gs.wait_for_fleet(60.0, 1.0, monotonic=fake.monotonic, sleep=sleep)
-    assert clock.epoch_monotonic_s == pytest.approx(108.0, abs=0.05)  # ready at 107, lead 1 s
+    assert clock.epoch_s == pytest.approx(108.0, abs=0.05)  # ready at 107, lead 1 s
     assert json.loads((tmp_path / "parts" / "ready.json").read_text())["ready"] is True
     gs.close()
 
@@ -134,3 +134,46 @@ def test_liveliness_tokens_of_unknown_ids_are_ignored(tmp_path):
     assert set(gs._alive_state) <= {"a", "b", "ground_station"}
     assert [e["who"] for e in gs.events if e["event"] == "joined"] == ["ground_station", "a"]
     gs.close()
+
+
+def test_a_ground_station_that_falls_behind_says_so_and_catches_up(tmp_path):
+    """Issue: fleets beyond three. A ground station whose every tick takes 1.5 periods (an
+    injected clock: no real load) falls behind the mission clock by 10 ms a tick; beyond the
+    mission's safety.max_lag_s it is an event, counted in its record and the summary, and beyond a
+    freeze it skips to the current tick instead of staying behind for the rest of the mission."""
+    from pacekeeper.report.merge import scheduling
+
+    data = minimal_mission(duration_s=10)
+    data["safety"] = {"max_lag_s": 0.5}
+    mission = mission_from_dict(data)
+    fake = FakeClock()
+    clock = MissionClock(fake.t, 1.0, monotonic=fake.monotonic, sleep=fake.sleep)
+    gs = GroundStation(mission, MemoryTransport(MemoryBus()), Keys("pk", mission.name), clock, tmp_path)
+    step = gs.step
+
+    def slow_step(k, t_s):
+        step(k, t_s)
+        fake.t += 1.5 * mission.dt_s
+
+    gs.step = slow_step
+    gs.run(int(round(mission.duration_s / mission.dt_s)))
+    ticks = gs.stats.as_dict()
+    gs.close()
+    first = ticks["lag_events"][0]
+    assert first["t_s"] == pytest.approx(1.0, abs=0.05) and first["lag_s"] == pytest.approx(0.5, abs=0.02)
+    assert [e["event"] for e in gs.events].count("lagging") == len(ticks["lag_events"]) >= 2
+    assert ticks["freezes"] and ticks["skipped_ticks"] > 0  # it caught up instead of staying behind
+    assert 0.5 < ticks["worst_lag_s"] <= 2.5  # never more than a freeze behind (frozen_s = 2 s)
+    sched = scheduling([{"process": "ground_station", "ticks": ticks}])
+    assert sched["lag_events"][0]["who"] == "ground_station" and sched["worst_lag_s"]["ground_station"] > 0.5
+    counters = json.loads((tmp_path / "parts" / "counters-ground_station.json").read_text())
+    assert counters["ticks"]["lag_events"] == ticks["lag_events"]
+
+
+def test_the_pace_goes_stale_at_the_lag_threshold():
+    from agent.process import pace_stale_s
+
+    data = minimal_mission()
+    assert pace_stale_s(mission_from_dict(data)) == pytest.approx(2.0)  # max(4 freshness, 10 dt), as before
+    data["safety"] = {"max_lag_s": 0.8}
+    assert pace_stale_s(mission_from_dict(data)) == 0.8

@@ -278,3 +278,53 @@ def test_twelve_robots_on_a_lossy_ring_converge_with_auto_gains(tmp_path):
     t_end = max(float(r["t_s"]) for r in rows)
     late = [abs(float(r["gamma_ddot"])) for r in rows if float(r["t_s"]) > t_end - 10.0]
     assert late and sum(abs(x - mission.bounds.gamma_ddot_max) < 1e-6 for x in late) == 0
+
+
+@pytest.mark.timeout(300)
+def test_agents_on_wrong_clocks_find_the_ground_stations_and_fly_as_if_on_one(tmp_path, mission_72_data):
+    """Issue: agents on separate computers. robot1's clock 0.5 s ahead, robot2's 0.3 s behind,
+    robot3's running 200 ppm fast, injected through the clock each agent process reads: every
+    offset is estimated within 5 ms of the one injected, the run is collision-free, and its
+    coordination error is within 10 % of the simulator's run of the same mission (no clock at
+    all to be wrong), or 5 ms, whichever is larger."""
+    from fleetlink.clock import ClockFault
+
+    mission = mission_from_dict(mission_72_data)
+    faults = [ClockFault.parse(s) for s in ("clock:robot1+0.5s", "clock:robot2-0.3s", "clock:robot3@200ppm")]
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=False, clock_faults=faults).run()
+    sim = simulate(mission, Options(baseline=False)).summary
+    assert net["failed_processes"] == [] and net["collision_free"] and net["record"]["complete"]
+    clocks = net["clocks"]
+    assert len(clocks) == 3
+    for who, c in clocks.items():
+        assert c["fault"] in {f.spec() for f in faults}
+        assert abs(c["offset_s"] - c["injected_offset_s"]) < 5e-3, (who, c)
+        assert c["stale_ticks"] == 0
+    drifting = next(c for c in clocks.values() if "ppm" in c["fault"])
+    assert drifting["drift_ppm"] == pytest.approx(-200.0, abs=60.0)  # the ground station runs slow to it
+    tol = max(0.1 * sim["max_coordination_error_s"], 5e-3)
+    if not net["scheduling"]["freezes"]:  # a stall of the machine is the scheduler's, not the clock's
+        assert abs(net["max_coordination_error_s"] - sim["max_coordination_error_s"]) <= tol
+    for vid, d in sim["min_obstacle_distance_m"].items():
+        assert net["min_obstacle_distance_m"][vid] == pytest.approx(d, abs=DIST_TOL_M)
+
+
+@pytest.mark.timeout(120)
+def test_an_agent_that_cannot_reach_the_ground_station_does_not_start(tmp_path, zenoh_endpoint):
+    """No ground station to estimate the offset to: the agent process exits 2 with a message
+    naming the clock and the ground station, instead of flying on a clock nobody checked."""
+    import subprocess
+    import sys
+
+    from pacekeeper.missionfile import dump_mission
+
+    from .conftest import minimal_mission
+
+    mission = mission_from_dict(minimal_mission())
+    path = tmp_path / "m.yaml"
+    path.write_text(dump_mission(mission))
+    proc = subprocess.run([sys.executable, "-m", "pacekeeper.cli", "agent", "--mission", str(path), "--id", "b",
+                           "--connect", zenoh_endpoint, "--insecure", "--clock-timeout", "3"],
+                          capture_output=True, text=True, timeout=90)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "ground station" in proc.stderr and "clock" in proc.stderr

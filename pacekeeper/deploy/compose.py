@@ -16,6 +16,7 @@ from pathlib import Path
 import yaml
 
 from coordination.mission import Mission, MissionError
+from fleetlink.clock import ClockFault
 from pacekeeper.missionfile import mission_connections
 from sim.vehicle import port_for
 
@@ -164,9 +165,15 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
     if mission.obstacle is not None:
         services["obstacle"] = service("obstacle", ["obstacle", *fleet, "--traffic", f"ground-station:{TRAFFIC_PORT}"],
                                        ["router", "ground-station"])
+    # an agent on a wrong clock (the mission's process_faults, action clock): its container's
+    # process reads a clock off and drifting, and has to find the ground station's over the link
+    clock_of = {f["target"]: ["--clock-fault", ClockFault(f["target"], float(f.get("offset_s") or 0.0),
+                                                          float(f.get("drift_ppm") or 0.0)).spec()]
+                for f in mission.resolved.get("process_faults") or [] if f.get("action") == "clock"}
     for vid, url in external.items():
         services[agent_service(vid)] = service(
-            agent_service(vid), ["agent", *fleet, "--id", vid, "--vehicle", f"{vid}={url}"], ["router"],
+            agent_service(vid), ["agent", *fleet, "--id", vid, "--vehicle", f"{vid}={url}", *clock_of.get(vid, [])],
+            ["router"],
             networks=("fleet",), extra_hosts=["host.docker.internal:host-gateway"])
     for vid in simulated:
         index = mission.ids.index(vid)
@@ -183,7 +190,7 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
         services[agent_service(vid)] = service(
             agent_service(vid),
             ["agent", *fleet, "--id", vid, "--vehicle", f"{vid}={vehicle_service(vid)}:{VEHICLE_PORT}"]
-            + signed("--signing-key", f"{vid}={SECRETS_IN_CONTAINER}/mavlink.key"),
+            + signed("--signing-key", f"{vid}={SECRETS_IN_CONTAINER}/mavlink.key") + clock_of.get(vid, []),
             ["router", vehicle_service(vid)], networks=("fleet", "vehicles"))
     # Two networks: "fleet" is the radio (Zenoh, the obstacle's traffic), "vehicles" the
     # companion-to-autopilot wire; cutting an agent off "fleet" is a partition that leaves it

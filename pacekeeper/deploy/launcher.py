@@ -25,6 +25,7 @@ from typing import Callable
 from agent.process import process_name
 from coordination.mission import Mission, MissionError
 from pacekeeper.report.merge import baseline_for, merge_run
+from fleetlink.clock import ClockError, ClockFault
 from pacekeeper.missionfile import dump_mission
 from fleetlink.runtime import clear_run_dir
 from fleetlink.security import (FleetPki, client_config, fleet_grants, router_acl, router_config, write_config,
@@ -77,6 +78,29 @@ class ProcessFault:
         for t in (self.at_s, self.restart_s):
             if t is not None and not 0 <= t <= mission.duration_s:
                 raise MissionError(source, field_name, f"{t:g} s is outside the mission (0 to {mission.duration_s:g} s)")
+
+
+def clock_faults_of(mission: Mission, specs: list[str]) -> list[ClockFault]:
+    """The clock faults of ``--fault clock:...`` and of the mission's process_faults (action
+    clock), each on a real vehicle, one per vehicle."""
+    out = []
+    for spec in specs:
+        try:
+            out.append(ClockFault.parse(spec))
+        except ClockError as exc:
+            raise MissionError("--fault", spec, str(exc)) from None
+    for f in mission.resolved.get("process_faults") or []:
+        if f.get("action") == "clock":
+            out.append(ClockFault(f["target"], float(f.get("offset_s") or 0.0), float(f.get("drift_ppm") or 0.0)))
+    seen = set()
+    for f in out:
+        if f.target not in mission.ids or mission.vehicle(f.target).virtual:
+            raise MissionError("--fault", f.spec(), f"unknown or virtual agent {f.target!r} "
+                                                     "(the ground station's clock is the reference)")
+        if f.target in seen:
+            raise MissionError("--fault", f.spec(), f"a second clock fault for {f.target!r}")
+        seen.add(f.target)
+    return out
 
 
 def _last_line(path: Path) -> str:
@@ -178,6 +202,7 @@ class Launch:
     out_dir: Path
     speedup: float = 4.0
     faults: list = field(default_factory=list)
+    clock_faults: list = field(default_factory=list)  # ClockFault: an agent process on a wrong clock
     agents_per_process: int = 1
     avoidance: bool | None = None
     progress: Callable[[float], None] | None = None
@@ -254,9 +279,14 @@ class Launch:
                 vehicle_args[vid] = ["--vehicle", f"{vid}=127.0.0.1:{v_port}"] + key_arg
                 self.endpoints[f"vehicle-{vid}"], self.endpoints[f"gcs-{vid}"] = ("127.0.0.1", v_port), ("127.0.0.1", gcs)
                 gcs_args += ["--vehicle-gcs", f"{vid}=127.0.0.1:{gcs}"] + key_arg
+        clocks = {f.target: f for f in self.clock_faults}
+        for g in groups:
+            if sum(vid in clocks for vid in g) > 1:
+                raise LaunchError(f"agents {', '.join(g)} share a process and so a clock: one clock fault among them")
         agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common
                         + zargs["agent-" + process_name(g)]
-                        + [a for vid in g for a in vehicle_args.get(vid, [])],
+                        + [a for vid in g for a in vehicle_args.get(vid, [])]
+                        + [a for vid in g if vid in clocks for a in ("--clock-fault", clocks[vid].spec())],
                         logs / f"agent-{process_name(g)}.log") for g in groups]
         children = [router]
         try:

@@ -244,6 +244,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     (out / "messages.json").write_text(json.dumps(messages, indent=2) + "\n")
     summary["messages"] = messages["totals"]
     summary["scheduling"] = {**scheduling(messages["processes"]), "gamma_dot_max": mission.bounds.gamma_dot_max}
+    summary["clocks"] = clocks(messages["processes"])
 
     rec_every = max(1, int(round(mission.rate_hz / mission.record_hz)))
     sel = np.arange(0, K, rec_every)
@@ -292,7 +293,7 @@ def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:
     processes = []
     for path in sorted(parts.glob("counters-*.json")):
         data = json.loads(path.read_text())
-        processes.append({k: data.get(k) for k in ("process", "ids", "incarnation", "ticks", "rejoined_at_s")})
+        processes.append({k: data.get(k) for k in ("process", "ids", "incarnation", "ticks", "rejoined_at_s", "clock")})
         for name, c in (data.get("links") or {}).items():
             acc = links.setdefault(name, {"sent": 0, "received": 0, "delivered": 0, "dropped": 0, "rejected": 0,
                                           "rejected_by_reason": {}, "stale": 0})
@@ -322,14 +323,34 @@ def scheduling(processes: list[dict]) -> dict:
     """How well the OS kept each process on time: its latest tick start (real seconds) and the
     freezes it could not make up. A real-time run's coordination error after a freeze is the
     scheduler's doing; the record says so instead of leaving it to be blamed on the law."""
-    worst, freezes = {}, []
+    worst, freezes, lag, lagging = {}, [], {}, []
     for p in processes:
         ticks = p.get("ticks") or {}
         label = _process_label(p)
         if ticks.get("worst_late_s") is not None:
             worst[label] = round(float(ticks["worst_late_s"]), 4)
+        if ticks.get("worst_lag_s") is not None:
+            lag[label] = round(float(ticks["worst_lag_s"]), 4)
         freezes += [{"who": label, **f} for f in ticks.get("freezes") or []]
-    return {"worst_late_s": worst, "freezes": sorted(freezes, key=lambda f: f["t_s"])}
+        lagging += [{"who": label, **e} for e in ticks.get("lag_events") or []]
+    return {"worst_late_s": worst, "freezes": sorted(freezes, key=lambda f: f["t_s"]),
+            # mission seconds behind the mission clock, and each episode beyond safety.max_lag_s
+            "worst_lag_s": lag, "lag_events": sorted(lagging, key=lambda e: e["t_s"])}
+
+
+def clocks(processes: list[dict]) -> dict:
+    """Each agent process's offset to the ground station's clock as it estimated it at the end,
+    its uncertainty (and the worst over the mission), the ticks it held for an uncertain clock
+    and, where a clock fault was injected, the offset that fault really made (fleetlink/clock.py)."""
+    out = {}
+    for p in processes:
+        c = p.get("clock")
+        if p.get("process") != "agent" or not c:
+            continue
+        keep = ("offset_s", "uncertainty_s", "worst_uncertainty_s", "drift_ppm", "samples", "stale_ticks", "fault",
+                "injected_offset_s")
+        out[_process_label(p)] = {k: c[k] for k in keep if k in c}
+    return out
 
 
 def records_complete(parts: Path, mission: Mission) -> list[str]:

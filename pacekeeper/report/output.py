@@ -124,7 +124,25 @@ def format_summary(summary: dict) -> str:
         if freezes:
             line += "; FROZEN: " + ", ".join(f"{f['who']} lost {f['behind_s']:.1f} s at {f['t_s']:.1f} s"
                                              for f in freezes[:3]) + (" ..." if len(freezes) > 3 else "")
+        lagging = sched.get("lag_events") or []
+        if lagging:
+            line += f"; LAGGING {len(lagging)} times: " + ", ".join(
+                f"{e['who']} {e['lag_s']:.1f} s behind at {e['t_s']:.1f} s" for e in lagging[:3]) + (
+                " ..." if len(lagging) > 3 else "")
         lines.append(line)
+    clock_lines = []
+    for who, c in (summary.get("clocks") or {}).items():
+        if c.get("offset_s") is None:
+            continue
+        text = f"{who} {c['offset_s']:+.4f} s (+-{1e3 * c['uncertainty_s']:.1f} ms)"
+        if "injected_offset_s" in c:
+            text += f", injected {c['fault']}: error {1e3 * (c['offset_s'] - c['injected_offset_s']):+.1f} ms"
+        if c.get("stale_ticks"):
+            text += f", STALE {c['stale_ticks']} ticks"
+        clock_lines.append(text)
+    if clock_lines:
+        lines.append("  clock offsets to the ground station: " + "; ".join(clock_lines[:4])
+                     + (" ..." if len(clock_lines) > 4 else ""))
     lines.append(f"  bound violations: {summary['bound_violations']}; "
                  f"collision free: {'yes' if summary['collision_free'] else 'NO'}")
     return "\n".join(lines)
