@@ -63,6 +63,22 @@ echo "== docker stage: compose, LOSS=0.3 DELAY_MS=100 JITTER_MS=20 from the envi
 LOSS=0.3 DELAY_MS=100 JITTER_MS=20 "${COMPOSE[@]}"
 rm -rf runs/ci-compose-lossy && cp -r runs/compose runs/ci-compose-lossy
 check runs/ci-compose-lossy --max-coordination-error 0.1 --dropped 0.25:0.35
+echo "== docker stage: compose, agents on wrong clocks (robot1 +0.5 s, robot2 -0.3 s, robot3 200 ppm)"
+# each agent container reads a clock off or drifting and must find the ground station's over the
+# link; its own compose file, beside the mission that declares the faults
+mkdir -p runs/ci-clock-src
+python3 - <<'PY'
+import yaml
+m = yaml.safe_load(open("configs/paper-7.2-collision-avoidance.yaml"))
+m["process_faults"] = [{"action": "clock", "target": "robot1", "offset_s": 0.5},
+                       {"action": "clock", "target": "robot2", "offset_s": -0.3},
+                       {"action": "clock", "target": "robot3", "drift_ppm": 200}]
+yaml.safe_dump(m, open("runs/ci-clock-src/mission.yaml", "w"), sort_keys=False)
+PY
+"${PK[@]}" compose runs/ci-clock-src/mission.yaml -o runs/ci-clock-src/docker-compose.yml
+"${PK[@]}" compose-run -f runs/ci-clock-src/docker-compose.yml -p "$PROJECT" --speedup 4 --timeout 300 --quiet
+rm -rf runs/ci-compose-clock && cp -r runs/ci-clock-src/runs/compose runs/ci-compose-clock
+check runs/ci-compose-clock --max-coordination-error 0.1 --max-clock-error 0.005
 left="$(leftovers)"
 if [ -n "$left" ]; then
     echo "docker stage: FAILED, left behind: $left"; exit 1

@@ -422,7 +422,8 @@ def cmd_verify(args) -> int:
     summary, problems = verify(args.run_dir, like=args.like, max_coordination_error_s=args.max_coordination_error,
                                rejoined=tuple(args.rejoined), dropped=dropped,
                                max_tracking_error_m=args.max_tracking_error,
-                               final_coordination_error_s=args.max_final_coordination_error)
+                               final_coordination_error_s=args.max_final_coordination_error,
+                               max_clock_error_s=args.max_clock_error)
     for p in problems:
         print(f"FAIL {args.run_dir}: {p}")
     note = freeze_note(summary, args.max_coordination_error)
@@ -598,6 +599,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-coordination-error", type=float, default=0.1, metavar="S",
                    help="bound on the max coordination error after the first second (default 0.1 s)")
     p.add_argument("--rejoined", action="append", default=[], metavar="ID", help="this agent must have rejoined")
+    p.add_argument("--max-clock-error", type=float, metavar="S",
+                   help="every injected clock fault was estimated within S seconds, and no agent held for an uncertain clock")
     p.add_argument("--dropped", metavar="LO:HI", help="the fraction of messages dropped by the link faults lies in [LO, HI]")
     p.add_argument("--max-final-coordination-error", type=float, default=0.01, metavar="S",
                    help="bound on the coordination error at the end (default 0.01 s)")

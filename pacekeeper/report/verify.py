@@ -191,10 +191,32 @@ def compare(a: dict, b: dict, tol: Tolerances = Tolerances()) -> list[str]:
     return problems
 
 
+def clock_problems(summary: dict, max_clock_error_s: float) -> list[str]:
+    """Every agent process with an injected clock fault estimated its offset within
+    ``max_clock_error_s`` of the one the fault made, and none flew stale for an uncertain clock."""
+    clocks = summary.get("clocks") or {}
+    faulted = {w: c for w, c in clocks.items() if "injected_offset_s" in c}
+    if not faulted:
+        return ["no clock fault was injected (or no agent recorded its clock)"]
+    out = []
+    for who, c in faulted.items():
+        if c.get("offset_s") is None:
+            out.append(f"{who} ({c['fault']}): no offset estimated")
+            continue
+        err = c["offset_s"] - c["injected_offset_s"]
+        if abs(err) > max_clock_error_s:
+            out.append(f"{who} ({c['fault']}): offset {c['offset_s']:+.4f} s, the fault made {c['injected_offset_s']:+.4f} s "
+                       f"({1e3 * err:+.1f} ms, limit {1e3 * max_clock_error_s:g} ms)")
+    for who, c in clocks.items():
+        if c.get("stale_ticks"):
+            out.append(f"{who}: {c['stale_ticks']} ticks held for an uncertain clock")
+    return out
+
+
 def verify(run_dir: str | Path, *, like: str | Path | None = None, max_coordination_error_s: float = 0.1,
            rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None,
            max_tracking_error_m: float = DEFAULT_MAX_TRACKING_ERROR_M,
-           final_coordination_error_s: float = 0.01) -> tuple[dict, list[str]]:
+           final_coordination_error_s: float = 0.01, max_clock_error_s: float | None = None) -> tuple[dict, list[str]]:
     summary = read_summary(run_dir)
     messages = Path(run_dir) / "messages.json"
     if rejoined and messages.exists():
@@ -202,6 +224,8 @@ def verify(run_dir: str | Path, *, like: str | Path | None = None, max_coordinat
     problems = check_run(summary, max_coordination_error_s=max_coordination_error_s, rejoined=rejoined,
                          dropped=dropped, max_tracking_error_m=max_tracking_error_m,
                          final_coordination_error_s=final_coordination_error_s)
+    if max_clock_error_s is not None:
+        problems += clock_problems(summary, max_clock_error_s)
     if like is not None:
         problems += [f"vs {like}: {p}" for p in compare(summary, read_summary(like))]
     return summary, problems
