@@ -35,6 +35,10 @@ def link_schedule_mu(mission: Mission, window_s: float) -> float | None:
     last = np.full(src.size, -np.inf)  # send time of the newest copy that has arrived, per link
     schedule = LinkSchedule(n, src, dst, dt, PE_DT_S)
     in_flight: dict[int, list] = {}  # arrival tick -> [(links, send time)]
+    # eq. 10 from the first tick a copy can have arrived on: the first max-delay of the mission
+    # is the link filling, not a link down (with a pure delay under the freshness, mu is the
+    # lossless mu)
+    first = int(np.ceil(model.max_delay_s / dt - 1e-9))
     for k in range(int(round(mission.duration_s / dt))):
         t = k * dt
         delivered, delay = model.sample(t)
@@ -45,7 +49,8 @@ def link_schedule_mu(mission: Mission, window_s: float) -> float | None:
             in_flight.setdefault(int(ka), []).append((delivered & (arrive == ka), t))
         for links, sent in in_flight.pop(k, ()):
             last = np.where(links, np.maximum(last, sent), last)
-        schedule.add((t - last) <= fresh)
+        if k >= first:
+            schedule.add((t - last) <= fresh)
     return schedule.mu(window_s)
 
 

@@ -74,18 +74,22 @@ def vehicles_to_hold_for_obstacle(ids: list[str], pos_enu_m: np.ndarray, vel_enu
     return out
 
 
-def obstacle_s_bounds(s_est: float, pace_o: float, age_s: float, pace_ddot_max: float,
-                      pace_max: float) -> tuple[float, float]:
+def obstacle_s_bounds(s_est: float, pace_o: float, age_s, pace_ddot_max: float,
+                      pace_max: float):
     """Where the obstacle can be ``age_s`` after an estimate ``(s, pace_o)``, if its pace changes by
     at most ``pace_ddot_max`` per second (eq. 15's bound) and stays in ``[0, pace_max]``: the
-    uncertainty the last estimate carries grows quadratically with its age."""
-    a, tau = max(pace_ddot_max, 1e-9), max(age_s, 0.0)
+    uncertainty the last estimate carries grows quadratically with its age. ``age_s`` may be an
+    array (one bound per age, in one pass: the ground station asks for 200 of them a tick)."""
+    a = max(pace_ddot_max, 1e-9)
+    tau = np.maximum(np.asarray(age_s, dtype=float), 0.0)
     p0 = min(max(pace_o, 0.0), pace_max)
     t_stop = p0 / a  # slowing as hard as it may, it stops then
-    low = s_est + (p0 * tau - 0.5 * a * tau * tau if tau < t_stop else p0 * p0 / (2 * a))
+    low = s_est + np.where(tau < t_stop, p0 * tau - 0.5 * a * tau * tau, p0 * p0 / (2 * a))
     t_top = (pace_max - p0) / a
-    high = s_est + (p0 * tau + 0.5 * a * tau * tau if tau < t_top else
-                    p0 * t_top + 0.5 * a * t_top * t_top + pace_max * (tau - t_top))
+    high = s_est + np.where(tau < t_top, p0 * tau + 0.5 * a * tau * tau,
+                            p0 * t_top + 0.5 * a * t_top * t_top + pace_max * (tau - t_top))
+    if low.ndim == 0:
+        return float(low), float(high)
     return low, high
 
 
@@ -103,7 +107,7 @@ def hold_without_ground_station(path, gamma_s: float, rate: float, obstacle_path
     """A protected vehicle that has lost the ground station (nobody senses the obstacle now).
 
     ``reach(tau)`` gives ``(s_low, s_high)``: where the obstacle can be ``tau`` seconds from now
-    (``obstacle_s_bounds`` of the last estimate). Flying on at ``rate``, the vehicle is at
+    (``obstacle_s_bounds`` of the last estimate), for an array of ``tau``. Flying on at ``rate``, the vehicle is at
     ``p_i(gamma + rate tau)``; if that comes within ``clearance_m`` of any place the obstacle can
     be at the same ``tau`` (over ``look_ahead_s``), it holds, provided where it stands is clear of
     every place the obstacle can be over that time; already in the crossing, it goes on through
@@ -126,7 +130,7 @@ def flying_on_and_standing_m(path, gamma_s: float, rate: float, obstacle_path, r
     """Closest the obstacle can come over ``look_ahead_s``: to the vehicle flying on at ``rate``,
     and to the vehicle standing where it is."""
     tau = np.arange(0.0, look_ahead_s + 0.5 * step_s, step_s)
-    lows, highs = np.array([reach(t) for t in tau]).T
+    lows, highs = (np.broadcast_to(np.asarray(x, dtype=float), tau.shape) for x in reach(tau))  # reach takes arrays
     frac = np.linspace(0.0, 1.0, samples)
     s = lows[:, None] + (highs - lows)[:, None] * frac[None, :]  # (tau, samples)
     ob = obstacle_path.position_enu_m(s.ravel()).reshape(tau.size, samples, 3)

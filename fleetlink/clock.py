@@ -136,6 +136,7 @@ class OffsetEstimate:
     samples: list = field(default_factory=list)
     accepted: int = 0
     rejected: int = 0
+    fit: tuple | None = None  # (best offset, its t4, its delay, drift), updated by add
 
     def add(self, sample: ClockSample) -> bool:
         """A sample; an impossible one (negative round trip, non-finite) is counted and dropped."""
@@ -146,16 +147,20 @@ class OffsetEstimate:
         self.samples.append(sample)
         del self.samples[:-WINDOW]
         self.accepted += 1
+        best = min(self.samples, key=lambda x: x.delay_s)
+        # one immutable tuple, replaced whole: readers on other threads need no lock, and a read
+        # on every tick (or every message) costs two multiplications, not a fit
+        self.fit = (best.offset_s, best.t4, best.delay_s, self._drift())
         return True
 
     @property
     def ready(self) -> bool:
-        return bool(self.samples)
-
-    def _best(self) -> ClockSample:
-        return min(self.samples, key=lambda s: s.delay_s)
+        return self.fit is not None
 
     def drift(self) -> float:
+        return self.fit[3] if self.fit is not None else 0.0
+
+    def _drift(self) -> float:
         """The offset's rate of change (s/s): the least-squares slope of the samples' offsets
         over the window, or 0 with fewer than three."""
         if len(self.samples) < 3:
@@ -168,18 +173,19 @@ class OffsetEstimate:
 
     def offset_s(self, now: float | None = None) -> float:
         """The offset at ``now`` (client clock): the best sample carried on by the measured drift."""
-        best = self._best()
+        offset, t4, _, drift = self.fit
         if now is None or len(self.samples) < 3:
-            return best.offset_s
-        return best.offset_s + self.drift() * (now - best.t4)
+            return offset
+        return offset + drift * (now - t4)
 
     def uncertainty_s(self, now: float) -> float:
         """How far the true offset can be from ``offset_s(now)``: half the best round trip,
         and the drift since it was taken at the larger of the measured drift and DRIFT_FLOOR."""
-        if not self.samples:
+        fit = self.fit
+        if fit is None:
             return math.inf
-        best = self._best()
-        return 0.5 * best.delay_s + max(abs(self.drift()), DRIFT_FLOOR) * max(0.0, now - best.t4)
+        _, t4, delay, drift = fit
+        return 0.5 * delay + max(abs(drift), DRIFT_FLOOR) * max(0.0, now - t4)
 
 
 # --- the exchange over the link --------------------------------------------------------------
@@ -187,7 +193,7 @@ class OffsetEstimate:
 log = logging.getLogger("pacekeeper.clock")
 
 SYNC_PERIOD_S = 0.5  # real seconds between requests once synchronised
-SYNC_FIRST_PERIOD_S = 0.05  # ... and while the first samples come in
+SYNC_FIRST_PERIOD_S = 0.02  # ... and while the first samples come in
 SYNC_FIRST_SAMPLES = 4
 SYNC_TIMEOUT_S = 60.0  # no reply for this long at start (real seconds): the agent does not start
 
@@ -296,12 +302,12 @@ class ClockSync:
             self._sleep(0.05)
 
     def offset_s(self) -> float:
-        with self._lock:
-            return self.estimate.offset_s(self.clock()) if self.estimate.ready else 0.0
+        """Read by the mission clock on every tick and every received message: lock-free."""
+        e = self.estimate
+        return e.offset_s(self.clock()) if e.ready else 0.0
 
     def uncertainty_s(self) -> float:
-        with self._lock:
-            return self.estimate.uncertainty_s(self.clock())
+        return self.estimate.uncertainty_s(self.clock())
 
     def report(self) -> dict:
         with self._lock:

@@ -48,6 +48,7 @@ SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is n
 PAIR_EVERY = 10  # ticks between two looks at the vehicles off their schedule (0.2 s at 50 Hz)
 SUSPECT_S = 10.0  # mission seconds of caution after an implausible obstacle report
 SUSPECT_LOOK_AHEAD_S = 20.0  # virtual seconds of its path a protected vehicle checks then
+SUSPECT_EVERY = 5  # ... every this many ticks (0.1 s at 50 Hz), the decision held between
 OFF_SCHEDULE_S = 0.5  # virtual seconds off the leader's gamma before a vehicle's own gamma decides its conflict
 SAFE_RELEASE_S = 0.5  # mission seconds a hold stays after it was last needed (no chatter at the edge)
 
@@ -136,6 +137,7 @@ class GroundStation:
         self.unknown_alive = 0
         self._alive_sub = transport.watch_alive(keys.alive_all, self._on_alive)
         self._epoch_seq = 0
+        self._suspect_holds: dict | None = None
         # The mission's reference clock (fleetlink/clock.py): this process's clock mapped to UTC
         # once, so the epoch crosses machines; the others estimate their offset to it.
         self._utc_base_s = time.time() - time.monotonic()
@@ -523,8 +525,15 @@ class GroundStation:
                     need[vid] = why
         meas = self._plausible if self.sensor is not None else None
         if self._suspect(t_s):
-            for vid, why in self._cautious_holds(t_s, states).items():
+            # every SUSPECT_EVERY ticks: 20 s of look-ahead against the obstacle's whole reach
+            # is a millisecond a vehicle, and a spoofer who makes the sensor suspect must not
+            # be able to make the ground station fall behind (2 s behind every 3 s, seen)
+            if k % SUSPECT_EVERY == 0 or self._suspect_holds is None:
+                self._suspect_holds = self._cautious_holds(t_s, states)
+            for vid, why in self._suspect_holds.items():
                 need.setdefault(vid, why)
+        else:
+            self._suspect_holds = None
         if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
             age = t_s - meas.t_s
             ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age

@@ -20,11 +20,11 @@ def _mu(faults: dict, freshness_s: float = 0.5) -> float:
 def test_a_delay_longer_than_a_tick_is_late_not_lost():
     clean = _mu({"delay": {"mean_s": 0.0}})
     assert clean > 0
-    # 0.1 s is five ticks at 50 Hz, well inside the 0.5 s freshness: the links stay fresh once
-    # the first copies arrive, so only the first 1 s window loses its first 0.1 s (mu is the
-    # worst window); counted as lost, as before, mu was 0
-    assert _mu({"delay": {"mean_s": 0.1}}) == pytest.approx(0.9 * clean, rel=0.02)
-    assert 0.85 * clean <= _mu({"delay": {"mean_s": 0.1, "jitter_s": 0.05}}) <= 0.95 * clean
+    # 0.1 s is five ticks at 50 Hz, well inside the 0.5 s freshness: once the first copies are
+    # in (eq. 10 is measured from then on) the links stay fresh, so mu is the lossless mu;
+    # counted as lost, as before, mu was 0
+    assert _mu({"delay": {"mean_s": 0.1}}) == pytest.approx(clean, rel=1e-9)
+    assert _mu({"delay": {"mean_s": 0.1, "jitter_s": 0.05}}) == pytest.approx(clean, rel=1e-9)
     # older on arrival than the freshness: never fresh, no exchange at all
     assert _mu({"delay": {"mean_s": 0.6}}) == pytest.approx(0.0, abs=1e-9)
 

@@ -137,9 +137,10 @@ def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data)
     assert spread[-1] < spread[0]  # the lag closes (at most gamma_dot_max per second)
     procs = json.loads((tmp_path / "net" / "messages.json").read_text())["processes"]
     rejoined = [p for p in procs if p.get("incarnation") == 1]
-    # restart at 30 s; a new Python process needs a real second or two to import, connect and
-    # take its vehicle back (x4 in mission time)
-    assert rejoined and 30.0 <= rejoined[0]["rejoined_at_s"]["robot3"] <= 42.0
+    # restart at 30 s; a new Python process needs a real second or two to import, connect, take
+    # its vehicle back, compute its conflicts (1.2 s measured) and check its clock (x4 in mission
+    # time)
+    assert rejoined and 30.0 <= rejoined[0]["rejoined_at_s"]["robot3"] <= 47.0
     events = [(e["event"], e["who"]) for e in net["fleet_events"]]
     assert ("left", "robot3") in events and events.count(("joined", "robot3")) == 2
 
