@@ -35,7 +35,7 @@ def judged_on_the_truth(s: dict) -> None:
 def test_the_fleet_keeps_d_safe_through_the_fault(tmp_path, mission_72_data, scenario):
     seed = 1 + [sc.name for sc in SCENARIOS].index(scenario.name)
     mission = scenario.mission(mission_72_data, seed)
-    s = Launch(mission, tmp_path / "run", speedup=SPEEDUP, faults=scenario.process_faults(mission)).run()
+    s = Launch(mission, tmp_path / "run", speedup=SPEEDUP, faults=scenario.process_faults(mission), report=False).run()
     judged_on_the_truth(s)
     events = [(e["event"], e["who"]) for e in s["fleet_events"]]
     if scenario.name.startswith("kill-") and "for-good" not in scenario.name:
@@ -61,7 +61,8 @@ def test_only_the_safe_state_keeps_d_safe_behind_a_parked_vehicle(tmp_path, miss
         data = copy.deepcopy(mission_72_data)
         data["safety"] = {"policy": policy}
         m = mission_from_dict(data)
-        runs[policy] = Launch(m, tmp_path / policy, speedup=SPEEDUP, faults=[ProcessFault.parse("kill:robot2@20", m)]).run()
+        runs[policy] = Launch(m, tmp_path / policy, speedup=SPEEDUP, faults=[ProcessFault.parse("kill:robot2@20", m)],
+                              report=False).run()
     s, w = runs["hold"], runs["none"]
     judged_on_the_truth(s)
     assert s["safe_state"]["engagements"] >= 1

@@ -280,7 +280,7 @@ def test_run_flies_an_external_autopilot_over_tcp(tmp_path):
                             "--speedup", "4"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         summary = Launch(mission, tmp_path / "run", speedup=4.0, insecure=True,
-                         external_vehicles={"b": f"tcp:127.0.0.1:{tcp}"}).run()
+                         external_vehicles={"b": f"tcp:127.0.0.1:{tcp}"}, report=False).run()
     finally:
         ext.terminate()
         ext.wait(timeout=10)

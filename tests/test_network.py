@@ -77,7 +77,7 @@ def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
     # its ramp out takes 8 s), which would be measured here instead of the law's recovery.
     data["safety"] = {"policy": "none"}
     mission = mission_from_dict(data)
-    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP).run()
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, report=False).run()
     # signed MAVLink and mutual TLS by default, and nothing secret readable by other users
     from .test_security import secrets_readable_by_others
 
@@ -101,7 +101,7 @@ def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
 def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data):
     mission = mission_from_dict(mission_72_data)
     fault = ProcessFault.parse("kill:robot3@20:restart@30", mission)
-    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=[fault])
+    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=[fault], report=False)
     net = launch.run()
     assert len(launch.pids) == 10  # router, ground station, obstacle, 3 vehicles, 3 agents, 1 restart
     for pid in launch.pids:  # no orphan: every child was waited for
@@ -209,7 +209,7 @@ def test_followers_keep_coordinating_when_the_ground_station_stops(tmp_path, mis
     mission_72_data["process_faults"] = [{"action": "stop", "target": "ground_station", "at_s": 50}]
     mission = mission_from_dict(mission_72_data)
     faults = [ProcessFault(**f) for f in mission.resolved["process_faults"]]
-    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=faults).run()
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, faults=faults, report=False).run()
     assert net["failed_processes"] == []
     t, g = timeseries(tmp_path / "net")
     assert np.all(np.isnan(g["leader"][t > 51]))  # the virtual leader went with its station
@@ -226,7 +226,7 @@ def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
     """Agents command simulated rovers over MAVLink 2; distances come from the vehicles' reports.
     The mission's robots are unicycles, the model the simulator flies too (coordination.tracking.Dynamics)."""
     mission = mission_from_dict(mission_72_data)
-    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP)  # MAVLink vehicles are the default
+    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP, report=False)  # MAVLink vehicles are the default
     net = launch.run()
     sim = simulate(mission, Options(baseline=False)).summary
     assert net["failed_processes"] == []
@@ -246,7 +246,7 @@ def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
 def test_networked_71_with_mavlink_multirotors(tmp_path, mission_71_data):
     """Section 7.1 as processes: two simulated quadrotors (take-off, GUIDED), pace known to drone1 only."""
     mission = mission_from_dict(mission_71_data)
-    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP).run()
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, report=False).run()
     sim = simulate(mission, Options(baseline=False)).summary
     assert net["failed_processes"] == []
     assert net["final_coordination_error_s"] < 1e-3
@@ -266,7 +266,8 @@ def test_twelve_robots_on_a_lossy_ring_converge_with_auto_gains(tmp_path):
     from pacekeeper.fleets import paper_fleet
 
     mission = mission_from_dict(paper_fleet(12, topology="ring", loss=0.05), source="fleet-12")
-    summary = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=False, agents_per_process=6).run()
+    summary = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=False, agents_per_process=6,
+                     report=False).run()
     assert summary["failed_processes"] == []
     assert summary["collision_free"] and summary["record"]["complete"]
     frozen = bool(summary.get("scheduling", {}).get("freezes"))
@@ -292,7 +293,7 @@ def test_agents_on_wrong_clocks_find_the_ground_stations_and_fly_as_if_on_one(tm
 
     mission = mission_from_dict(mission_72_data)
     faults = [ClockFault.parse(s) for s in ("clock:robot1+0.5s", "clock:robot2-0.3s", "clock:robot3@200ppm")]
-    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=False, clock_faults=faults).run()
+    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=False, clock_faults=faults, report=False).run()
     sim = simulate(mission, Options(baseline=False)).summary
     assert net["failed_processes"] == [] and net["collision_free"] and net["record"]["complete"]
     clocks = net["clocks"]

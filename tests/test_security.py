@@ -306,7 +306,7 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     attacker = threading.Thread(target=_attack, args=(out, stop, report), daemon=True)
     attacker.start()
     try:
-        net = Launch(mission, out, speedup=4.0, mavlink=False).run()
+        net = Launch(mission, out, speedup=4.0, mavlink=False, report=False).run()
     finally:
         stop.set()
         attacker.join(timeout=30)
@@ -687,7 +687,7 @@ def test_spoofed_adsb_does_not_move_the_obstacle_estimate(tmp_path, mission_72_d
 
     mission = mission_from_dict(mission_72_data)
     out = tmp_path / "run"
-    launch = Launch(mission, out, speedup=4.0)  # MAVLink vehicles and ADS-B sensing, the default
+    launch = Launch(mission, out, speedup=4.0, report=False)  # MAVLink vehicles and ADS-B sensing, the default
     report, stop = {}, threading.Event()
     spoofer = threading.Thread(target=_spoof_adsb, args=(launch, out, stop, report, mission, 4.0), daemon=True)
     spoofer.start()

@@ -211,6 +211,9 @@ class Launch:
     insecure: bool = False  # plain TCP, no certificates, no access control (said on every start)
     pki_dir: Path | None = None  # the user's fleet CA and certificates; default: a fresh CA per run
     external_vehicles: dict = field(default_factory=dict)  # vid -> MAVLink URL of an autopilot not spawned here
+    # False: the summary and the truth record only, no plots and no simulated run without
+    # avoidance beside it (for callers that judge the truth alone: 2-3 s less a run)
+    report: bool = True
     # where each process listens, once ``run`` has chosen: "router", "traffic" (the ground station's
     # ADS-B port), "vehicle-ID" and "gcs-ID" -> (host, port); for tools and tests that look in
     endpoints: dict = field(default_factory=dict, init=False, repr=False)
@@ -336,7 +339,8 @@ class Launch:
                 c.stop()
         failed = [c.name for c in children if c is not router and c.expected_exit and c.proc.returncode not in (0, None)]
         self.pids = [pid for c in children for pid in c.pids]
-        summary = merge_run(out, mission, runner="network", baseline=baseline_for(mission, self.avoidance), extra={
+        summary = merge_run(out, mission, runner="network", plots=self.report,
+                            baseline=baseline_for(mission, self.avoidance) if self.report else None, extra={
             "speedup": self.speedup,
             "process_faults": [f.__dict__ for f in self.faults],
             "failed_processes": failed,
