@@ -6,7 +6,7 @@ import numpy as np
 
 from .conflicts import conflicts_for
 from .faults import LinkFaultModel
-from .graph import PE_MAX_N, LinkSchedule, laplacian, theorem1_check, theorem2_check
+from .graph import PE_MAX_N, LinkSchedule, laplacian, q_matrix, theorem1_check, theorem2_check
 from .mission import Mission
 from .trajectories import min_pairwise_distance_m
 from .tuning import PACE_LAG_MAX_S, TuningError, analyse_loop, tune
@@ -52,6 +52,18 @@ def link_schedule_mu(mission: Mission, window_s: float) -> float | None:
         if k >= first:
             schedule.add((t - last) <= fresh)
     return schedule.mu(window_s)
+
+
+def initial_error_norm(mission: Mission) -> float:
+    """``||x_TC(0)||`` of Theorem 1: ``xi(0) = Q gamma(0)`` (eq. 11), ``z(0) = gamma_dot(0) - pace(0)``
+    and the followers' ``chi_I(0) - pace(0)``, from the mission's initial conditions."""
+    vs = mission.vehicles
+    pace0 = mission.pace.target(0.0)
+    gamma0 = np.array([v.gamma0_s for v in vs])
+    xi = q_matrix(len(vs)) @ gamma0
+    z = np.array([v.gamma_dot0 for v in vs]) - pace0
+    chi = np.array([v.chi_i0 for v in vs if v.role != "leader"]) - pace0
+    return float(np.linalg.norm(np.concatenate([xi, z, chi])))
 
 
 def reachable_lead_s(t_s: float, pace_dot_max: float, pace_ddot_max: float) -> float:
@@ -136,7 +148,8 @@ def analyse(mission: Mission, window_s: float = 1.0, propose: bool = True) -> di
     ids = mission.ids
     n = len(ids)
     real = [v for v in mission.vehicles if not v.virtual]
-    d_min, pair, t_at = min_pairwise_distance_m([v.trajectory for v in real], mission.duration_s * 1.2)
+    # eq. 1 over the plan, t in [0, t_f]: the mission's own times, nothing past its end
+    d_min, pair, t_at = min_pairwise_distance_m([v.trajectory for v in real], mission.duration_s)
     index = {v: i for i, v in enumerate(ids)}
     L = laplacian(n, [(index[a], index[b]) for a, b in mission.network.edges])
     eig = np.linalg.eigvalsh(L)
@@ -146,16 +159,21 @@ def analyse(mission: Mission, window_s: float = 1.0, propose: bool = True) -> di
     mu = mu_faults if mu_faults is not None else mu_nominal
     b = mission.bounds
     g = mission.gains
-    th1 = theorem1_check(g.a, g.b, g.k, n, mission.n_leaders, max(mu, 1e-12), window_s,
-                         b.gamma_dot_max, b.gamma_ddot_max, b.pace_dot_max, b.pace_ddot_max) if n > 1 else None
+    # Assumption 1 takes mu in (0, 1]: a better-connected graph does not buy a faster bound
+    mu_theorem = min(max(mu, 1e-12), 1.0)
+    x_tc0 = initial_error_norm(mission) if n > 1 else 0.0
+    th1 = theorem1_check(g.a, g.b, g.k, n, mission.n_leaders, mu_theorem, window_s,
+                         b.gamma_dot_max, b.gamma_ddot_max, b.pace_dot_max, b.pace_ddot_max,
+                         x_tc0_norm=x_tc0) if n > 1 else None
     conflicts = conflicts_for(mission)
     feasible = feasibility(mission, conflicts) if mission.obstacle is not None and mission.avoidance.enabled else None
     th2 = {}
     if mission.obstacle is not None:
         for vid, c in conflicts.items():
-            th2[vid] = theorem2_check(c.case, c.gamma_safe_s, mission.avoidance.epsilon_s, mission.avoidance.eta,
-                                      mission.obstacle.pace_dev_max, b.gamma_dot_max, b.gamma_ddot_max,
-                                      b.pace_ddot_max).__dict__
+            t2 = theorem2_check(c.case, c.gamma_safe_s, mission.avoidance.epsilon_s, mission.avoidance.eta,
+                                mission.obstacle.pace_dev_max, b.gamma_dot_max, b.gamma_ddot_max, b.pace_ddot_max)
+            th2[vid] = {**t2.__dict__, "pace_o_dev_declared": mission.obstacle.pace_dev_max,
+                        "deviation_ok": bool(mission.obstacle.pace_dev_max <= t2.pace_o_max_allowed)}
     return {
         "mission": mission.name,
         "vehicles": n,
@@ -169,12 +187,13 @@ def analyse(mission: Mission, window_s: float = 1.0, propose: bool = True) -> di
             "eq1_holds": bool(not np.isfinite(d_min) or d_min >= mission.d_safe_m),
         },
         "graph": {"lambda2": lambda2, "connected": lambda2 > 1e-9 or n == 1},
-        "pe": {"window_s": window_s, "mu_nominal": mu_nominal, "mu_with_faults": mu_faults},
+        "pe": {"window_s": window_s, "mu_nominal": mu_nominal, "mu_with_faults": mu_faults, "mu_theorem": mu_theorem},
         "theorem1": th1.__dict__ if th1 else None,
         "conflicts": {vid: {**c.__dict__, "gamma_o0_s": c.gamma_o0_s, "nominal_gamma_delta_s": c.nominal_gamma_delta_s}
                       for vid, c in conflicts.items()},
         "theorem2": th2,
         "feasibility": feasible,
+        "obstacle": mission.obstacle is not None,
         "loop": loop_report(mission, propose),
     }
 
@@ -190,13 +209,16 @@ def format_analysis(a: dict) -> str:
     pe = a["pe"]
     mf = pe["mu_with_faults"]
     lines.append(f"  eq. 10 PE-like condition, T = {pe['window_s']:g} s: mu = {pe['mu_nominal']:.4f} nominal"
-                 + (f", {mf:.4f} with the mission's faults" if mf is not None else ", faults not measured (N too large)"))
+                 + (f", {mf:.4f} with the mission's faults" if mf is not None else ", faults not measured (N too large)")
+                 + (f"; Theorem 1 takes mu = {pe['mu_theorem']:.4g} (Assumption 1: mu in (0, 1])"
+                    if pe.get("mu_theorem") is not None else ""))
     th1 = a["theorem1"]
     if th1:
         lines.append(f"  Theorem 1: lambda_TC < {th1['rate_bound']:.3e} 1/s; eq. 24 (pace_dot_max < gamma_dot_max) "
                      f"{'holds' if th1['pace_bound_ok'] else 'FAILS'}; gains as in appendix A (a = b/N, k <= gamma_lambda/4): "
                      f"{'yes' if th1['gains_as_in_proof'] else 'no'}; kappa1 = {th1['kappa1']:.3g}, kappa2 = {th1['kappa2']:.3g}; "
-                     f"eq. 25 {'holds' if th1['eq25_ok'] else 'does not hold (the guarantee does not apply; the law may still work)'}")
+                     f"eq. 25 with ||x_TC(0)|| = {th1['x_tc0_norm']:.3g} "
+                     f"{'holds' if th1['eq25_ok'] else 'does not hold (the guarantee does not apply; the law may still work)'}")
     loop = a.get("loop")
     if loop:
         g = loop["gains"]
@@ -223,7 +245,9 @@ def format_analysis(a: dict) -> str:
                      f"nominal gamma_delta = {c['nominal_gamma_delta_s']:+.2f} s")
         t2 = a["theorem2"].get(vid)
         if t2:
-            lines.append(f"    Theorem 2 (case {t2['case']}): obstacle pace deviation allowed <= {t2['pace_o_max_allowed']:.3f}; "
+            dev = ("" if t2.get("deviation_ok", True) else
+                   f" (the mission declares {t2['pace_o_dev_declared']:.3f}: BEYOND it, the guarantee does not apply)")
+            lines.append(f"    Theorem 2 (case {t2['case']}): obstacle pace deviation allowed <= {t2['pace_o_max_allowed']:.3f}{dev}; "
                          f"epsilon <= |gamma_safe| gamma_dot_max {'holds' if t2['epsilon_ok'] else 'FAILS'}; "
                          f"eq. 27 {'holds' if t2['eq27_ok'] else 'FAILS'} (eta_bar = {t2['eta_bar']:.3f})")
     f = a.get("feasibility")
@@ -235,7 +259,8 @@ def format_analysis(a: dict) -> str:
         for problem in f["problems"]:
             lines.append(f"    {problem}")
     if not a["conflicts"]:
-        lines.append("  no conflict with the obstacle's nominal path" if a.get("theorem2") is not None else "")
+        lines.append("  no conflict with the obstacle's nominal path" if a.get("feasibility") is not None
+                     or a.get("obstacle") else "")
     return "\n".join(line for line in lines if line)
 
 

@@ -113,3 +113,51 @@ def test_an_unstable_loop_fails_check_and_auto_is_proposed(tmp_path, mission_72_
     out, err = capsys.readouterr()
     assert "UNSTABLE" in out and "proposed (gains: auto)" in out
     assert "the coordination loop is unstable" in err
+
+
+def test_eq25_takes_the_missions_real_initial_error():
+    """Issue: what the user sees. Two vehicles 1.6 s apart at the start: ||x_TC(0)|| = ||Q gamma(0)||
+    = 1.6 / sqrt(2) = 1.13 s (z(0) = 0, chi_I(0) = pace(0)); it used to be taken as 0."""
+    from coordination.analysis import analyse, initial_error_norm
+
+    data = minimal_mission()
+    data["vehicles"][1]["initial"] = {"gamma_s": 1.6}
+    m = mission_from_dict(data)
+    assert initial_error_norm(m) == pytest.approx(1.6 / 2**0.5, rel=1e-12)
+    th1 = analyse(m, propose=False)["theorem1"]
+    assert th1["x_tc0_norm"] == pytest.approx(1.131, abs=1e-3) and not th1["eq25_ok"]
+    data["vehicles"][1]["initial"] = {"gamma_dot": 1.1, "chi_i": 0.9}
+    assert initial_error_norm(mission_from_dict(data)) == pytest.approx((0.1**2 + 0.1**2) ** 0.5, rel=1e-12)
+
+
+def test_theorem1_takes_mu_at_most_one_and_check_says_so(mission_72_data):
+    from coordination.analysis import analyse, format_analysis
+    from coordination.graph import theorem1_rate_bound
+
+    m = mission_from_dict(mission_72_data)
+    a = analyse(m, propose=False)
+    assert a["pe"]["mu_nominal"] == pytest.approx(4.0) and a["pe"]["mu_theorem"] == 1.0
+    g = m.gains
+    assert a["theorem1"]["rate_bound"] == pytest.approx(theorem1_rate_bound(g.a, g.b, 4, 1, 1.0, 1.0))
+    assert "Theorem 1 takes mu = 1" in format_analysis(a)
+
+
+def test_check_speaks_of_conflicts_only_with_an_obstacle_and_of_times_inside_the_mission(mission_71_data, mission_72_data):
+    from coordination.analysis import analyse, format_analysis
+
+    text = format_analysis(analyse(mission_from_dict(mission_71_data), propose=False))
+    assert "conflict " not in text and "obstacle" not in text  # "deconfliction" (eq. 1) is not a conflict line
+    a = analyse(mission_from_dict(mission_72_data), propose=False)
+    assert 0.0 <= a["deconfliction"]["at_gamma_s"] <= mission_72_data["duration_s"]
+
+
+def test_an_obstacle_deviation_beyond_theorem2_is_flagged(mission_72_data):
+    from coordination.analysis import analyse, format_analysis
+
+    a = analyse(mission_from_dict(mission_72_data), propose=False)
+    t2 = a["theorem2"]["robot1"]
+    assert t2["pace_o_dev_declared"] == pytest.approx(0.2) and t2["pace_o_max_allowed"] == pytest.approx(0.08, abs=1e-3)
+    assert not t2["deviation_ok"] and "BEYOND it" in format_analysis(a)
+    mission_72_data["obstacle"]["pace_dev_max"] = 0.05
+    mission_72_data["obstacle"]["pace_profile"] = [{"t_s": 0, "pace": 1.0}, {"t_s": 15, "pace": 0.96}]
+    assert analyse(mission_from_dict(mission_72_data), propose=False)["theorem2"]["robot1"]["deviation_ok"]
