@@ -182,7 +182,7 @@ class AgentCore:
             self.hold_step()
             return rec
         res = law.step(self.state, np.array([dis]), self.pace.pace, self.mission.gains, self.mission.bounds,
-                       self.mission.dt_s)
+                       self.mission.dt_s, self.mission.anti_windup)
         self.finish(res.state, float(res.gamma_ddot[0]))
         return rec
 
@@ -261,7 +261,8 @@ def step_agents(cores: list, dis: list[float]) -> None:
                            np.concatenate([c.state.chi_i for c in cores]),
                            np.concatenate([c.state.is_leader for c in cores]))
     pace = np.array([c.pace.pace for c in cores])
-    res = law.step(state, np.asarray(dis, dtype=float), pace, mission.gains, mission.bounds, mission.dt_s)
+    res = law.step(state, np.asarray(dis, dtype=float), pace, mission.gains, mission.bounds, mission.dt_s,
+                   mission.anti_windup)
     for i, c in enumerate(cores):
         s = slice(i, i + 1)
         c.finish(law.CoordState(res.state.gamma[s], res.state.gamma_dot[s], res.state.chi_i[s],

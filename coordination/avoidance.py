@@ -20,10 +20,6 @@ class AvoidanceError(ValueError):
     """Invalid avoidance parameters."""
 
 
-# Below this |gamma_delta| [s] the case-1 ratio is taken as infinite (the margin is gone).
-_GAMMA_DELTA_FLOOR_S = 1e-9
-
-
 def rho(omega, eta: float, case: int):
     """C1 blend on ``[1 - eta, 1]`` (case 1) or ``[1, 1 + eta]`` (case 2), 1 at omega = 1, 0 at the far end.
 
@@ -50,8 +46,12 @@ def omega(gamma_delta_s, pace_o, gamma_safe_s: float, epsilon_s: float, case: in
     """``omega(t)`` of eq. 22 (case 1) or of section 5.2.2 (case 2)."""
     gd = np.asarray(gamma_delta_s, dtype=float)
     if case == 1:
-        # gamma_delta <= 0 means the margin has already collapsed: press as hard as possible.
-        return (gamma_safe_s + epsilon_s) / np.maximum(gd, _GAMMA_DELTA_FLOOR_S) * pace_o
+        # As the paper writes it: gamma_delta < 0 gives omega < 0 and so the nominal pace (the law
+        # asks nothing once the vehicle is behind the obstacle's point; the safe state, not the
+        # pace, acts then). gamma_delta = 0, where the formula divides by zero, is taken from
+        # below: any omega <= 0 gives the same pace 1.
+        safe = np.where(gd != 0.0, gd, 1.0)
+        return np.where(gd != 0.0, (gamma_safe_s + epsilon_s) / safe * pace_o, -1.0)
     return gd / (gamma_safe_s - epsilon_s) * pace_o
 
 
@@ -101,13 +101,24 @@ def limit_pace(prev: PaceState, raw_pace: float, bounds: Bounds, dt_s: float) ->
 
 
 def combine_paces(paces: list[float], cases: list[int]) -> float:
-    """One mission pace from several threatened vehicles: the most cautious of each kind.
+    """One mission pace from several threatened vehicles.
 
-    Case-2 vehicles ask for a pace at most theirs (min), case-1 vehicles at least theirs (max).
-    If both kinds are active the slow-down wins: stopping short is recoverable, rushing is not.
+    A conflict whose pace is 1 asks for nothing and takes no part. When the conflicts that ask
+    are all of one kind, the most cautious decides: the least pace of the case-2 ones (they keep
+    ``min{1, omega}``), the greatest of the case-1 ones (``max{1, omega}``), each with its blending
+    band. So one conflict alone gives the paper's pace exactly, smooth through ``omega = 1``
+    (a case-2 pace of 1.0259 in the band is kept, not cut to 1). Both kinds asking: the slow-down
+    wins (stopping short is recoverable, rushing is not), then the speed-up, else 1.
     """
-    slow = [p for p, c in zip(paces, cases) if c == 2 and p < 1.0]
-    fast = [p for p, c in zip(paces, cases) if c == 1 and p > 1.0]
+    asking = [(float(p), c) for p, c in zip(paces, cases) if p != 1.0]
+    if not asking:
+        return 1.0
+    kinds = {c for _, c in asking}
+    if len(kinds) == 1:
+        values = [p for p, _ in asking]
+        return min(values) if kinds == {2} else max(values)
+    slow = [p for p, c in asking if c == 2 and p < 1.0]
+    fast = [p for p, c in asking if c == 1 and p > 1.0]
     if slow:
         return min(slow)
     if fast:

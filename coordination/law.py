@@ -129,12 +129,14 @@ def step(
     gains: Gains,
     bounds: Bounds,
     dt_s: float,
+    anti_windup: bool = True,
 ) -> StepResult:
     """Advance eq. 18 by ``dt_s`` for every vehicle in ``state``.
 
     ``disagreement_s[i] = sum_{j in N_i(t)} (gamma_i - gamma_j)`` over the neighbours whose state
     is fresh at this tick (a dropped link simply leaves the sum). ``pace`` is the mission pace
-    ``gamma_dot_d`` seen by the leaders; followers ignore it.
+    ``gamma_dot_d`` seen by the leaders; followers ignore it. ``anti_windup=False``: eq. 18 as the
+    paper writes it, the integrator never frozen nor clamped (mission field ``law.anti_windup``).
     """
     if not dt_s > 0.0:
         raise CoordinationError(f"dt must be > 0, got {dt_s!r}")
@@ -158,12 +160,13 @@ def step(
     np.sign(sat_dir, out=sat_dir)
     saturated = sat_dir != 0.0
     chi_rate = disagreement_s * (-gains.k)
-    # Freeze the integrator when it would drive the reference further into the active bound.
-    wind_up = saturated & (np.sign(chi_rate) == sat_dir)
     chi_new = chi_rate * dt_s
     chi_new += state.chi_i
-    np.copyto(chi_new, state.chi_i, where=wind_up)
-    np.clip(chi_new, bounds.gamma_dot_low, bounds.gamma_dot_high, out=chi_new)
+    if anti_windup:
+        # Freeze the integrator when it would drive the reference further into the active bound.
+        wind_up = saturated & (np.sign(chi_rate) == sat_dir)
+        np.copyto(chi_new, state.chi_i, where=wind_up)
+        np.clip(chi_new, bounds.gamma_dot_low, bounds.gamma_dot_high, out=chi_new)
     np.copyto(chi_new, ref, where=leader)
     return StepResult(
         state=CoordState(gamma_new, gd_new, chi_new, leader),

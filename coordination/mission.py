@@ -250,6 +250,7 @@ class Mission:
     resolved: dict  # the mapping with every default filled in
     safety: SafetySpec = SafetySpec()
     tracking: TrackingTerm = TrackingTerm()
+    anti_windup: bool = True  # law.anti_windup: false runs eq. 18 exactly as the paper writes it
 
     @property
     def ids(self) -> list[str]:
@@ -658,6 +659,7 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     tr_r = lr.sub("tracking", {})
     tracking = TrackingTerm(tr_r.number("gain_per_m", 0.5, ge=0), tr_r.number("deadband_m", 0.25, ge=0))
     tr_r.done()
+    anti_windup = lr.boolean("anti_windup", True)
     lr.done()
     for item in r.items("process_faults", []):
         action = item.string("action", choices=("kill", "stop", "pause", "clock"))
@@ -687,4 +689,4 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
         item.done()
     r.done()
     return Mission(version, name, source, duration, rate, record, seed, d_safe, gains, bounds, pace,
-                   tuple(vehicles), network, obstacle, avoidance, data, safety, tracking)
+                   tuple(vehicles), network, obstacle, avoidance, data, safety, tracking, anti_windup)

@@ -345,7 +345,7 @@ def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResu
             break
 
         # 4. coordination law
-        res = law.step(state, disagreement, pace.pace, gains, bounds, dt)
+        res = law.step(state, disagreement, pace.pace, gains, bounds, dt, mission.anti_windup)
         gdd = res.gamma_ddot
         gd_new = res.state.gamma_dot
         if (gd_new.max() > bounds.gamma_dot_high + tol or gd_new.min() < bounds.gamma_dot_low - tol

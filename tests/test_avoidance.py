@@ -79,8 +79,10 @@ def test_case1_pace_shape():
     assert av.avoidance_pace(10.0, 1.0, gs, eps, eta, 1) == pytest.approx(1.0)
     assert av.avoidance_pace(gs + eps, 1.1, gs, eps, eta, 1) == pytest.approx(1.1)
     assert av.avoidance_pace(1.5, 1.0, gs, eps, eta, 1) > 1.0
-    # a collapsed margin asks for as much pace as possible, never NaN
-    assert np.isfinite(av.avoidance_pace(-1.0, 1.0, gs, eps, eta, 1))
+    # gamma_delta <= 0 as the paper writes it: omega <= 0, the nominal pace (never NaN)
+    assert av.avoidance_pace(-1.0, 1.0, gs, eps, eta, 1) == 1.0
+    assert av.avoidance_pace(0.0, 1.0, gs, eps, eta, 1) == 1.0
+    assert av.avoidance_pace(1e-6, 1.0, gs, eps, eta, 1) > 1.1  # just above 0 it presses hard
 
 
 def test_parameters_are_checked():
@@ -115,3 +117,18 @@ def test_combine_paces_is_cautious():
     assert av.combine_paces([1.1, 1.05], [1, 1]) == 1.1
     assert av.combine_paces([1.0, 1.0], [1, 2]) == 1.0
     assert av.combine_paces([1.1, 0.9], [1, 2]) == 0.9
+
+
+def test_one_conflict_alone_gives_the_papers_pace_band_included():
+    """Issue: what the user sees. A case-2 pace in its blending band (omega = 1.04, eta = 0.1) is
+    above 1; another vehicle's conflict that asks for nothing must not cut it to 1."""
+    gs, eps, eta = -2.0, 0.3, 0.1
+    band = float(av.avoidance_pace(1.04 * (gs - eps) / 1.0, 1.0, gs, eps, eta, 2))
+    assert 1.0 < band < 1.04
+    assert av.combine_paces([band, 1.0, 1.0], [2, 1, 1]) == band
+    assert av.combine_paces([band, 0.95], [2, 2]) == 0.95  # one kind: the most cautious
+    assert av.combine_paces([band, 1.2], [2, 1]) == 1.2  # both kinds, none slowing: the speed-up
+    # smooth through omega = 1: the combined pace moves continuously with gamma_delta
+    w = np.linspace(0.95, 1.15, 401)
+    p = [av.combine_paces([float(av.avoidance_pace(x * (gs - eps), 1.0, gs, eps, eta, 2)), 1.0], [2, 1]) for x in w]
+    assert np.max(np.abs(np.diff(p))) < 2e-3

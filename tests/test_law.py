@@ -159,3 +159,38 @@ def test_step_rejects_bad_dt_and_gains():
 def test_disagreement_helper():
     assert law.disagreement(1.0, [0.5, 2.0]) == pytest.approx(2 * 1.0 - 2.5)
     assert law.disagreement(1.0, []) == 0.0
+
+
+def test_anti_windup_off_is_eq18_as_written():
+    """law.anti_windup: false never freezes nor clamps the integrator; on, it never leaves the
+    feasible interval. Held at the rate bound with the disagreement pushing further in, the
+    paper's integrator winds on."""
+    bounds = law.Bounds(0.2, 0.1, 0.2, 0.1)
+    gains = law.Gains(1.0, 1.5, 0.5)
+    st = law.CoordState.initial(np.array([False]), gamma_dot0=1.2, chi_i0=1.2)
+    for aw, expect in ((True, 1.2), (False, 1.2 + 0.5 * 2.0 * 0.02 * 10)):
+        s = st.copy()
+        for _ in range(10):
+            s = law.step(s, np.array([-2.0]), 1.0, gains, bounds, 0.02, anti_windup=aw).state
+        assert s.chi_i[0] == pytest.approx(expect)
+
+
+def test_anti_windup_off_shows_on_the_paper_mission(mission_72_data):
+    """docs/law.md's table: robot 1 starting 4 s ahead settles with the anti-wind-up and does not
+    without it."""
+    import copy
+
+    from coordination.mission import mission_from_dict
+    from sim.simulator import Options, simulate
+
+    out = {}
+    for aw in (True, False):
+        d = copy.deepcopy(mission_72_data)
+        d["vehicles"][1]["initial"] = {"gamma_s": 4.0}
+        d["law"] = {"anti_windup": aw}
+        r = simulate(mission_from_dict(d), Options(baseline=False))
+        late = r.record.t_s > 30.0
+        out[aw] = (float((r.record.gamma.max(1) - r.record.gamma.min(1))[late].max()),
+                   float(np.nanmin(r.record.chi_i[:, 1])), float(np.nanmax(r.record.chi_i[:, 1])))
+    assert out[True][0] < 0.1 and 0.8 - 1e-9 <= out[True][1] and out[True][2] <= 1.2 + 1e-9
+    assert out[False][0] > 1.0 and out[False][1] < 0.0 and out[False][2] > 1.2
