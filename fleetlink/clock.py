@@ -33,6 +33,9 @@ from typing import Callable
 
 import numpy as np
 
+from .wire import (ClockReplyMsg, ClockRequestMsg, WireError, decode_clock_reply, decode_clock_request,
+                   encode_clock_reply, encode_clock_request)
+
 
 class ClockError(ValueError):
     """A clock fault that cannot be parsed, or an offset that cannot be estimated."""
@@ -202,21 +205,16 @@ class ClockServer:
     """The ground station's side: answers every request on its reference clock at once."""
 
     def __init__(self, transport, keys, clock: Callable[[], float]):
-        from .wire import WireError
-
         self.transport, self.keys, self.clock = transport, keys, clock
         self.served: dict[str, int] = {}
         self.rejected = 0
-        self._wire_error = WireError
         self._sub = transport.subscribe(keys.clock_request_all, self._on_request)
 
     def _on_request(self, key: str, payload: bytes) -> None:
-        from .wire import ClockReplyMsg, decode_clock_request, encode_clock_reply
-
         t2 = self.clock()
         try:
             req = decode_clock_request(payload)
-        except self._wire_error:
+        except WireError:
             self.rejected += 1
             return
         vid = key.rsplit("/", 1)[-1]
@@ -233,8 +231,6 @@ class ClockSync:
 
     def __init__(self, transport, keys, name: str, clock: Callable[[], float], *,
                  period_s: float = SYNC_PERIOD_S, sleep: Callable[[float], None] = time.sleep):
-        from .wire import ClockRequestMsg, WireError, decode_clock_reply, encode_clock_request
-
         self.transport, self.keys, self.name, self.clock = transport, keys, name, clock
         self.period_s = period_s
         self.estimate = OffsetEstimate()
@@ -244,8 +240,6 @@ class ClockSync:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._sleep = sleep
-        self._encode = lambda seq, t1: encode_clock_request(ClockRequestMsg(seq, t1))
-        self._decode, self._wire_error = decode_clock_reply, WireError
         self._sub = transport.subscribe(keys.clock_reply(name), self._on_reply)
         self._thread = threading.Thread(target=self._loop, name=f"clock-sync-{name}", daemon=True)
         self._thread.start()
@@ -259,7 +253,7 @@ class ClockSync:
             for old in [s for s in self._pending if s < seq - 2 * WINDOW]:
                 del self._pending[old]
                 self.unanswered += 1
-        self.transport.publish(self.keys.clock_request(self.name), self._encode(seq, t1))
+        self.transport.publish(self.keys.clock_request(self.name), encode_clock_request(ClockRequestMsg(seq, t1)))
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -272,8 +266,8 @@ class ClockSync:
     def _on_reply(self, key: str, payload: bytes) -> None:
         t4 = self.clock()
         try:
-            rep = self._decode(payload)
-        except self._wire_error:
+            rep = decode_clock_reply(payload)
+        except WireError:
             with self._lock:
                 self.estimate.rejected += 1
             return
