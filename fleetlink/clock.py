@@ -219,7 +219,8 @@ class ClockServer:
             return
         vid = key.rsplit("/", 1)[-1]
         self.served[vid] = self.served.get(vid, 0) + 1
-        self.transport.publish(self.keys.clock_reply(vid), encode_clock_reply(ClockReplyMsg(req.seq, req.t1, t2, self.clock())))
+        reply = ClockReplyMsg(req.seq, req.t1, t2, self.clock())
+        self.transport.publish(self.keys.clock_reply(vid), encode_clock_reply(reply))
 
     def close(self) -> None:
         self._sub.undeclare()
