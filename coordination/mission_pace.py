@@ -71,5 +71,7 @@ def decide_pace(
     return PaceDecision(raw, deltas, law_active or bool(limiting))
 
 
-def next_pace(mission: Mission, prev: PaceState, decision: PaceDecision) -> PaceState:
-    return limit_pace(prev, decision.raw_pace, mission.bounds, mission.dt_s)
+def next_pace(mission: Mission, prev: PaceState, decision: PaceDecision, ticks: int = 1) -> PaceState:
+    """The pace ``ticks`` periods after ``prev`` (more than one after skipped ticks: the rate
+    limit of eq. 20 is on time, so a ground station that skips does not also ramp slower)."""
+    return limit_pace(prev, decision.raw_pace, mission.bounds, mission.dt_s * ticks)

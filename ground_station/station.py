@@ -49,6 +49,7 @@ PAIR_EVERY = 10  # ticks between two looks at the vehicles off their schedule (0
 SUSPECT_S = 10.0  # mission seconds of caution after an implausible obstacle report
 SUSPECT_LOOK_AHEAD_S = 20.0  # virtual seconds of its path a protected vehicle checks then
 SUSPECT_EVERY = 5  # ... every this many ticks (0.1 s at 50 Hz), the decision held between
+GS_BEHIND_MAX_TICKS = 5  # further behind the mission clock than this, the ground station skips to now
 OFF_SCHEDULE_S = 0.5  # virtual seconds off the leader's gamma before a vehicle's own gamma decides its conflict
 SAFE_RELEASE_S = 0.5  # mission seconds a hold stays after it was last needed (no chatter at the edge)
 
@@ -126,6 +127,7 @@ class GroundStation:
         self._candidate = None  # what trust resumes from
         self.implausible: dict = defaultdict(int)  # obstacle reports refused, by reason
         self.pace = PaceState(mission.pace.target(0.0), 0.0)
+        self._last_k = 0  # the tick the pace was last decided on
         self.stats = TickStats(lag_threshold_s=mission.safety.max_lag_s)
         self.events: list[dict] = []
         self._events_lock = threading.Lock()
@@ -273,7 +275,8 @@ class GroundStation:
                                self._gammas_off_schedule(t_s, states, gamma_leader), lag_m=self._lags(t_s, states),
                                pair_terms=self._pair_terms(t_s, states, gamma_leader))
         if k > 0:
-            self.pace = next_pace(mission, self.pace, decision)
+            self.pace = next_pace(mission, self.pace, decision, max(1, k - self._last_k))
+        self._last_k = k
         self.transport.publish(self.keys.pace, encode_pace(PaceMsg(k, t_s, self.pace.pace, self.pace.pace_dot)))
         if self.estimate is not None and k % 5 == 0:
             self.transport.publish(self.keys.obstacle(mission.obstacle.id), encode_map("obstacle", {
@@ -577,21 +580,26 @@ class GroundStation:
             behind_s = self.clock.now_s() - k * dt
             if self.stats.note(late, behind_s, k * dt):
                 self._event("lagging", GROUND_STATION, f"{behind_s:.2f} s behind the mission clock: its pace is stale")
-            if behind_s > frozen_s(self.mission):
+            if behind_s > GS_BEHIND_MAX_TICKS * self.mission.dt_s:
                 k = self._catch_up(k, behind_s)
             self.step(k, k * dt)
             k += 1
 
     def _catch_up(self, k: int, behind_s: float) -> int:
-        """Behind by more than a freeze (a starved CPU, a stopped container): replaying the
-        missed ticks would publish states that are stale on arrival, so jump to the current tick,
-        carrying the virtual leaders on at their own rate (the vehicles' truth is unaffected)."""
+        """More than a few ticks behind (a starved CPU, a stopped container): replaying the
+        missed ticks would decide the pace on a leader's gamma older than the obstacle it is
+        compared with (a ground station that ran 2 s behind let robot 1 come 0.17 m from the
+        obstacle), so jump to the current tick, carrying the virtual leaders on at their own
+        rate. Counted as skipped ticks; behind by more than a freeze, recorded as a freeze too."""
         dt = self.mission.dt_s
         k_now = math.ceil(self.clock.now_s() / dt - 1e-9)
         for core in self.cores.values():
             core.carry_forward((k_now - k) * dt)
-        self.stats.note_freeze(k_now * dt, behind_s, k_now - k)
-        log.warning("ground station: %.2f s behind the mission clock: skipping %d ticks", behind_s, k_now - k)
+        if behind_s > frozen_s(self.mission):
+            self.stats.note_freeze(k_now * dt, behind_s, k_now - k)
+            log.warning("ground station: %.2f s behind the mission clock: skipping %d ticks", behind_s, k_now - k)
+        else:
+            self.stats.skipped += k_now - k
         return k_now
 
     def close(self) -> None:

@@ -12,6 +12,11 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
 
 
+class MachineDisturbance(UserWarning):
+    """A real-time run the machine stalled (a freeze, a lag, a starved process): reported in the
+    test summary, never an error (pyproject.toml's filterwarnings shows it once)."""
+
+
 def load_yaml(name: str) -> dict:
     return yaml.safe_load((CONFIGS / name).read_text())
 

@@ -138,9 +138,11 @@ def test_liveliness_tokens_of_unknown_ids_are_ignored(tmp_path):
 
 def test_a_ground_station_that_falls_behind_says_so_and_catches_up(tmp_path):
     """Issue: fleets beyond three. A ground station whose every tick takes 1.5 periods (an
-    injected clock: no real load) falls behind the mission clock by 10 ms a tick; beyond the
-    mission's safety.max_lag_s it is an event, counted in its record and the summary, and beyond a
-    freeze it skips to the current tick instead of staying behind for the rest of the mission."""
+    injected clock: no real load) falls behind by 10 ms a tick; more than five ticks behind, it
+    skips to the current tick instead of deciding the pace on an old leader state for the rest
+    of the mission. One stall of 3 s (beyond the mission's safety.max_lag_s, and beyond a
+    freeze) is a lag event, counted in its record and the summary, and a freeze."""
+    from ground_station.station import GS_BEHIND_MAX_TICKS
     from pacekeeper.report.merge import scheduling
 
     data = minimal_mission(duration_s=10)
@@ -153,21 +155,22 @@ def test_a_ground_station_that_falls_behind_says_so_and_catches_up(tmp_path):
 
     def slow_step(k, t_s):
         step(k, t_s)
-        fake.t += 1.5 * mission.dt_s
+        fake.t += 1.5 * mission.dt_s + (3.0 if k == 200 else 0.0)
 
     gs.step = slow_step
     gs.run(int(round(mission.duration_s / mission.dt_s)))
     ticks = gs.stats.as_dict()
     gs.close()
-    first = ticks["lag_events"][0]
-    assert first["t_s"] == pytest.approx(1.0, abs=0.05) and first["lag_s"] == pytest.approx(0.5, abs=0.02)
-    assert [e["event"] for e in gs.events].count("lagging") == len(ticks["lag_events"]) >= 2
-    assert ticks["freezes"] and ticks["skipped_ticks"] > 0  # it caught up instead of staying behind
-    assert 0.5 < ticks["worst_lag_s"] <= 2.5  # never more than a freeze behind (frozen_s = 2 s)
+    assert ticks["skipped_ticks"] > 100  # it kept up by skipping, a few ticks at a time
+    assert [e["t_s"] for e in ticks["lag_events"]] == [pytest.approx(4.0 + 3 * mission.dt_s, abs=0.2)]
+    assert ticks["lag_events"][0]["lag_s"] > 3.0 and len(ticks["freezes"]) == 1
+    assert [e["event"] for e in gs.events].count("lagging") == 1
+    assert ticks["worst_lag_s"] < 3.2  # never more behind than the one stall
     sched = scheduling([{"process": "ground_station", "ticks": ticks}])
-    assert sched["lag_events"][0]["who"] == "ground_station" and sched["worst_lag_s"]["ground_station"] > 0.5
+    assert sched["lag_events"][0]["who"] == "ground_station" and sched["worst_lag_s"]["ground_station"] > 3.0
     counters = json.loads((tmp_path / "parts" / "counters-ground_station.json").read_text())
     assert counters["ticks"]["lag_events"] == ticks["lag_events"]
+    assert GS_BEHIND_MAX_TICKS * mission.dt_s < 0.5
 
 
 def test_the_pace_goes_stale_at_the_lag_threshold():

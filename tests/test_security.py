@@ -705,7 +705,10 @@ def test_spoofed_adsb_does_not_move_the_obstacle_estimate(tmp_path, mission_72_d
     with (out / "parts" / "ground_station.csv").open() as fh:
         est = {int(r["k"]): float(r["s_obstacle_s"]) for r in csv.DictReader(fh) if r["s_obstacle_s"]}
     common = sorted(set(truth) & set(est))
-    assert len(common) > 0.9 * len(truth)
+    # every tick is in the station's record but those a starved station skipped (counted) and
+    # the few before its first report; and enough of them to judge the estimate by
+    skipped = (net["scheduling"].get("skipped_ticks") or {}).get("ground_station", 0)
+    assert len(truth) - len(common) <= skipped + 10 and len(common) > 0.5 * len(truth)
     # never moved towards the spoofs (2 s and more ahead of the obstacle): held back while in
     # doubt, it may lag, never lead; trusted again after the attack, it is where the obstacle is
     assert max(est[k] - truth[k] for k in common) < 0.3

@@ -323,10 +323,12 @@ def scheduling(processes: list[dict]) -> dict:
     """How well the OS kept each process on time: its latest tick start (real seconds) and the
     freezes it could not make up. A real-time run's coordination error after a freeze is the
     scheduler's doing; the record says so instead of leaving it to be blamed on the law."""
-    worst, freezes, lag, lagging = {}, [], {}, []
+    worst, freezes, lag, lagging, skipped = {}, [], {}, [], {}
     for p in processes:
         ticks = p.get("ticks") or {}
         label = _process_label(p)
+        if ticks.get("skipped_ticks"):
+            skipped[label] = int(ticks["skipped_ticks"])
         if ticks.get("worst_late_s") is not None:
             worst[label] = round(float(ticks["worst_late_s"]), 4)
         if ticks.get("worst_lag_s") is not None:
@@ -335,7 +337,9 @@ def scheduling(processes: list[dict]) -> dict:
         lagging += [{"who": label, **e} for e in ticks.get("lag_events") or []]
     return {"worst_late_s": worst, "freezes": sorted(freezes, key=lambda f: f["t_s"]),
             # mission seconds behind the mission clock, and each episode beyond safety.max_lag_s
-            "worst_lag_s": lag, "lag_events": sorted(lagging, key=lambda e: e["t_s"])}
+            "worst_lag_s": lag, "lag_events": sorted(lagging, key=lambda e: e["t_s"]),
+            # ticks a process jumped over to keep up (a starved ground station decides less often)
+            "skipped_ticks": skipped}
 
 
 def clocks(processes: list[dict]) -> dict:
