@@ -29,6 +29,7 @@ import numpy as np
 
 from .avoidance import avoidance_pace
 from .mission import Mission
+from .obstacle import grid_distance_m
 
 GRID_STEP_S = 0.1  # virtual seconds between the samples of both paths in the window
 S_SAMPLES_MAX = 60
@@ -63,7 +64,7 @@ def local_conflict(path_i, gamma_s: float, path_j, off: OffSchedule, d_safe_m: f
     span = max(off.pace, 0.0) * look_ahead_s
     n_s = int(min(S_SAMPLES_MAX, np.ceil(span / GRID_STEP_S))) + 1
     ss = off.s_s + np.linspace(0.0, span, n_s)
-    dist = np.linalg.norm(path_i.position_enu_m(gammas)[:, None, :] - path_j.position_enu_m(ss)[None, :, :], axis=2)
+    dist = grid_distance_m(path_i.position_enu_m(gammas), path_j.position_enu_m(ss))
     unsafe = dist <= d_safe_m
     if not unsafe.any():
         return None
