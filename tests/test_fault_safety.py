@@ -30,8 +30,12 @@ def judged_on_the_truth(s: dict) -> None:
     assert s["collision_free"]
 
 
+# tests/test_network.py's rejoin test flies kill-robot3 (and judges it on the truth as here)
+HERE = [sc for sc in SCENARIOS if sc.name != "kill-robot3"]
+
+
 @pytest.mark.timeout(200)
-@pytest.mark.parametrize("scenario", SCENARIOS, ids=[sc.name for sc in SCENARIOS])
+@pytest.mark.parametrize("scenario", HERE, ids=[sc.name for sc in HERE])
 def test_the_fleet_keeps_d_safe_through_the_fault(tmp_path, mission_72_data, scenario):
     seed = 1 + [sc.name for sc in SCENARIOS].index(scenario.name)
     mission = scenario.mission(mission_72_data, seed)
@@ -46,25 +50,14 @@ def test_the_fleet_keeps_d_safe_through_the_fault(tmp_path, mission_72_data, sce
             assert events.count(("release", held)) == events.count(("hold", held)), (held, events)
     if scenario.name.startswith("stop-gs"):
         assert ("stopped", "ground_station") in events
+    if scenario.name == "kill-robot2-for-good":
+        only_the_safe_state_kept_d_safe(s)
 
 
-@pytest.mark.timeout(300)
-def test_only_the_safe_state_keeps_d_safe_behind_a_parked_vehicle(tmp_path, mission_72_data):
-    """robot2's agent dies for good at 20 s and its rover parks on the circle the others fly: no
-    pace can stop them (eq. 5), so without the safe state someone drives into it; with it, the
-    vehicle closing in holds (an event, counted in the summary). That the fleet resumes once the
-    conflict clears is shown by the kill-and-restart scenarios above."""
-    from pacekeeper.deploy.launcher import ProcessFault
-
-    runs = {}
-    for policy in ("hold", "none"):
-        data = copy.deepcopy(mission_72_data)
-        data["safety"] = {"policy": policy}
-        m = mission_from_dict(data)
-        runs[policy] = Launch(m, tmp_path / policy, speedup=SPEEDUP, faults=[ProcessFault.parse("kill:robot2@20", m)],
-                              report=False).run()
-    s, w = runs["hold"], runs["none"]
-    judged_on_the_truth(s)
+def only_the_safe_state_kept_d_safe(s: dict) -> None:
+    """robot2's agent died for good at 20 s and its rover parked on the circle the others fly: no
+    pace can stop them (eq. 5), so the vehicle closing in held (an event, counted in the summary);
+    the test below shows that without the safe state someone drives into it."""
     assert s["safe_state"]["engagements"] >= 1
     assert "hold" in [e["event"] for e in s["fleet_events"]]
     # before the last resort, the parked rover was an obstacle to robot1 in the pace law: the pace
@@ -74,6 +67,20 @@ def test_only_the_safe_state_keeps_d_safe_behind_a_parked_vehicle(tmp_path, miss
         first.setdefault((e["event"], e["who"]), e["t_s"])
     assert s["safe_state"]["pace_limited_by_vehicles_ticks"] > 0
     assert first[("vehicle_conflict", "robot1")] < first[("hold", "robot1")] - 2.0
+
+
+@pytest.mark.timeout(300)
+def test_without_the_safe_state_someone_drives_into_a_parked_vehicle(tmp_path, mission_72_data):
+    """The kill-robot2-for-good scenario above (robot2's rover parked on the others' circle), with
+    the mission's safety policy none: the paper's pace alone cannot keep d_safe (eq. 5). With the
+    policy hold, the scenario above is safe: only the safe state keeps d_safe there."""
+    from pacekeeper.deploy.launcher import ProcessFault
+
+    data = copy.deepcopy(mission_72_data)
+    data["safety"] = {"policy": "none"}
+    m = mission_from_dict(data)
+    w = Launch(m, tmp_path / "none", speedup=SPEEDUP, faults=[ProcessFault.parse("kill:robot2@20", m)],
+               report=False).run()
     assert w["record"]["complete"] and w["safe_state"]["engagements"] == 0
     assert w["safe_state"]["pace_limited_by_vehicles_ticks"] == 0  # policy none: the paper's pace alone
     assert not w["collision_free"] and w["min_separation_m"] < w["d_safe_m"]

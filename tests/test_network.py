@@ -61,29 +61,6 @@ def timeseries(run_dir):
 
 
 @pytest.mark.timeout(240)
-def test_networked_72_matches_the_simulator(tmp_path, mission_72_data):
-    """Agents moving their own vehicle models (no MAVLink): the link and the law alone."""
-    mission = mission_from_dict(mission_72_data)
-    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=False).run()
-    sim = simulate(mission, Options(baseline=False)).summary
-    assert net["failed_processes"] == []
-    assert net["collision_free"] and net["record"]["complete"]
-    if not disturbed(net):
-        assert abs(net["max_coordination_error_s"] - sim["max_coordination_error_s"]) < COORD_TOL_S
-        assert net["final_coordination_error_s"] < sim["final_coordination_error_s"] + COORD_TOL_S
-        for vid, d in sim["min_obstacle_distance_m"].items():
-            assert net["min_obstacle_distance_m"][vid] == pytest.approx(d, abs=DIST_TOL_M)
-        assert net["final_pace"] == pytest.approx(sim["final_pace"], abs=PACE_TOL)
-        assert net["pace_tracking_error"] < sim["pace_tracking_error"] + PACE_TOL
-    out = tmp_path / "net"
-    for name in ("mission.yaml", "timeseries.csv", "summary.json", "messages.json", "pace.png", "obstacle_distance.png"):
-        assert (out / name).exists(), name
-    messages = json.loads((out / "messages.json").read_text())
-    assert messages["links"]["robot1->robot2"]["delivered"] > 0.95 * messages["links"]["robot1->robot2"]["sent"]
-    assert messages["totals"]["rejected"] == 0
-
-
-@pytest.mark.timeout(240)
 def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
     data = mission_72_data
     data["network"]["faults"] = {
@@ -125,8 +102,10 @@ def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data)
     for pid in launch.pids:  # no orphan: every child was waited for
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
-    assert net["failed_processes"] == []
-    assert net["collision_free"] and net["record"]["complete"]  # on the vehicles' true states
+    # the fault scenario kill-robot3, judged on the vehicles' true states as the others are
+    from .test_fault_safety import judged_on_the_truth
+
+    judged_on_the_truth(net)
     t, g = timeseries(tmp_path / "net")
     down = (t > 21) & (t < 29)
     assert np.all(np.isnan(g["robot3"][down]))  # its agent really gone (its rover is in the record)
@@ -245,9 +224,11 @@ def test_followers_keep_coordinating_when_the_ground_station_stops(tmp_path, mis
 @pytest.mark.timeout(240)
 def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
     """Agents command simulated rovers over MAVLink 2; distances come from the vehicles' reports.
-    The mission's robots are unicycles, the model the simulator flies too (coordination.tracking.Dynamics)."""
+    The mission's robots are unicycles, the model the simulator flies too (coordination.tracking.Dynamics).
+    The run with the agents moving their own vehicle models (no MAVLink: the link and the law
+    alone) is the clock test's below, held to the simulator as well."""
     mission = mission_from_dict(mission_72_data)
-    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP, report=False)  # MAVLink vehicles are the default
+    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP)  # MAVLink vehicles are the default
     net = launch.run()
     sim = simulate(mission, Options(baseline=False)).summary
     assert net["failed_processes"] == []
@@ -256,6 +237,15 @@ def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
         for vid, d in sim["min_obstacle_distance_m"].items():
             assert net["min_obstacle_distance_m"][vid] == pytest.approx(d, abs=DIST_TOL_M)
         assert abs(net["max_coordination_error_s"] - sim["max_coordination_error_s"]) < COORD_TOL_S
+        assert net["final_coordination_error_s"] < sim["final_coordination_error_s"] + COORD_TOL_S
+        assert net["final_pace"] == pytest.approx(sim["final_pace"], abs=PACE_TOL)
+        assert net["pace_tracking_error"] < sim["pace_tracking_error"] + PACE_TOL
+    out = tmp_path / "net"
+    for name in ("mission.yaml", "timeseries.csv", "summary.json", "messages.json", "pace.png", "obstacle_distance.png"):
+        assert (out / name).exists(), name
+    messages = json.loads((out / "messages.json").read_text())
+    assert messages["links"]["robot1->robot2"]["delivered"] > 0.95 * messages["links"]["robot1->robot2"]["sent"]
+    assert messages["totals"]["rejected"] == 0
     for pid in launch.pids:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
