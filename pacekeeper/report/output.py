@@ -124,6 +124,9 @@ def format_summary(summary: dict) -> str:
         if freezes:
             line += "; FROZEN: " + ", ".join(f"{f['who']} lost {f['behind_s']:.1f} s at {f['t_s']:.1f} s"
                                              for f in freezes[:3]) + (" ..." if len(freezes) > 3 else "")
+        skipped = sched.get("skipped_ticks") or {}
+        if skipped:  # a process short of CPU kept up by deciding less often
+            line += "; skipped ticks to keep up: " + ", ".join(f"{w} {n}" for w, n in skipped.items())
         lagging = sched.get("lag_events") or []
         if lagging:
             line += f"; LAGGING {len(lagging)} times: " + ", ".join(
