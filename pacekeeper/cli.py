@@ -473,10 +473,11 @@ def build_parser() -> argparse.ArgumentParser:
         from fleetlink.transport import add_zenoh_arguments
 
         p.add_argument("--mission", required=True, help="mission file (YAML)")
-        p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+        p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                       help="override a mission field, e.g. --set gains.a=2 (dotted path, list indices, a YAML value)")
         p.add_argument("--run-dir", help="write records under RUN_DIR/parts")
         p.add_argument("--prefix", default="pk", help="key prefix (default pk)")
-        p.add_argument("--verbose", action="store_true")
+        p.add_argument("--verbose", action="store_true", help="log at DEBUG level")
         add_zenoh_arguments(p)
 
     p = sub.add_parser("agent", help="run one or more agents (one per vehicle) on the fleet link")
@@ -498,9 +499,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("vehicle", help="a simulated MAVLink 2 vehicle (SITL-like) for one mission vehicle")
-    p.add_argument("--mission", required=True)
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
-    p.add_argument("--id", required=True)
+    p.add_argument("--mission", required=True, help="mission file (YAML)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a mission field, e.g. --set gains.a=2 (dotted path, list indices, a YAML value)")
+    p.add_argument("--id", required=True, help="the mission vehicle this process simulates")
     p.add_argument("--port", type=int, help="companion endpoint (default 14560 + 10 * index)")
     p.add_argument("--gcs-port", type=int, help="GCS endpoint (default 14561 + 10 * index)")
     p.add_argument("--host", default="127.0.0.1", help="address both endpoints bind (0.0.0.0 in a container)")
@@ -528,7 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-lead", type=float, default=1.0, metavar="S",
                    help="real seconds from 'everyone is ready' to mission time 0")
     p.add_argument("--epoch-monotonic", type=float, help=argparse.SUPPRESS)
-    p.add_argument("--no-avoidance", action="store_true")
+    p.add_argument("--no-avoidance", action="store_true", help="fly the schedule without the collision-avoidance law")
     p.add_argument("--stop-at", type=float, help="stop at this mission time (fault injection)")
     p.add_argument("--traffic-port", type=int, help="sense the obstacle as MAVLink ADSB_VEHICLE traffic on this UDP port")
     p.add_argument("--traffic-bind", default="127.0.0.1", metavar="HOST",
@@ -561,16 +563,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="process fault: kill:ID@T[:restart@T2], pause:ID@T:resume@T2 (SIGSTOP/SIGCONT), "
                         "stop:ground_station@T (mission seconds), or a clock fault for the whole mission: "
                         "clock:ID+0.5s, clock:ID-300ms, clock:ID@200ppm (docs/network.md, time)")
-    p.add_argument("--agents-per-process", type=int, default=1)
+    p.add_argument("--agents-per-process", type=int, default=1, metavar="N",
+                   help="host N agents in each agent process (default 1; packing many saves CPU on large fleets)")
     p.add_argument("--vehicle", action="append", default=[], metavar="ID=URL",
                    help="fly this external autopilot for vehicle ID instead of a simulated one, e.g. "
                         "drone1=tcp:127.0.0.1:5760 (ArduPilot SITL); any MAVLink connection string (docs/autopilots.md)")
     p.add_argument("--no-mavlink", action="store_true",
                    help="no simulated MAVLink vehicles: the agents move their vehicle models themselves "
                         "(by default each vehicle is a MAVLink 2 SITL-like process the agent commands)")
-    p.add_argument("--no-avoidance", action="store_true")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-avoidance", action="store_true", help="fly the schedule without the collision-avoidance law")
+    p.add_argument("--seed", type=int, help="override the mission's seed (faults, random topologies)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     security_args(p)
     p.set_defaults(func=cmd_run)
 
@@ -583,18 +586,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_compose)
 
     p = sub.add_parser("compose-run", help="run a compose deployment to its end, with container-level faults")
-    p.add_argument("--file", "-f", default="docker-compose.yml")
-    p.add_argument("--project-name", "-p", default="pacekeeper")
+    p.add_argument("--file", "-f", default="docker-compose.yml", help="compose file (default docker-compose.yml)")
+    p.add_argument("--project-name", "-p", default="pacekeeper", help="compose project name (default pacekeeper)")
     p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="kill:ID@T[:restart@T2] | pause:ID@T:resume@T2 | disconnect:ID@T:reconnect@T2 "
                         "(ID: a vehicle id or a service; T: mission seconds)")
     p.add_argument("--timeout", type=float, default=600.0, help="real seconds before giving up (default 600)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compose_run)
 
     p = sub.add_parser("verify", help="check a run directory's summary (collision-free, coordination bound, agreement)")
-    p.add_argument("run_dir")
+    p.add_argument("run_dir", help="a run directory (with summary.json)")
     p.add_argument("--like", metavar="RUN_DIR", help="another run of the same mission and seed to agree with")
     p.add_argument("--max-coordination-error", type=float, default=0.1, metavar="S",
                    help="bound on the max coordination error after the first second (default 0.1 s)")
@@ -611,7 +614,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run the default mission (paper section 7.2) as a networked fleet, write plots")
     p.add_argument("--out", help="run directory (default: runs/demo)")
     p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     security_args(p)
     p.set_defaults(func=cmd_demo)
     return parser

@@ -13,7 +13,7 @@ import copy
 import math
 from pathlib import Path
 
-import yaml
+from pacekeeper.missionfile import load_yaml
 
 BASE = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
 COLUMN_SPACING_M = 4.0
@@ -24,7 +24,7 @@ def paper_fleet(n_robots: int, *, topology: str = "ring", loss: float = 0.0, del
     """The section-7.2 mission with ``n_robots`` followers (>= 3) as a mission mapping."""
     if n_robots < 3:
         raise ValueError(f"the paper's fleet has at least 3 robots, got {n_robots}")
-    data = yaml.safe_load(BASE.read_text())
+    data = load_yaml(BASE.read_text())
     data["name"] = f"paper-7.2-fleet-{n_robots}-{topology}"
     data["description"] = f"Section 7.2 with {n_robots} robots, {topology} graph"
     robots = data["vehicles"][1:]

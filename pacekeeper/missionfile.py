@@ -5,11 +5,28 @@ from __future__ import annotations
 import copy
 
 import math
+import re
 from pathlib import Path
 
 import yaml
 
 from coordination.mission import Mission, MissionError, mission_from_dict
+
+
+class YamlLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2's floats: ``1e-5``, ``2E3`` and ``.5`` are numbers (YAML
+    1.1, which PyYAML follows, wants a dot before the exponent and read ``1e-5`` as a string)."""
+
+
+# after the int resolver (added before this one), so "5" stays an int
+YamlLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?$"),
+    list("-+0123456789."))
+
+
+def load_yaml(text: str):
+    return yaml.load(text, Loader=YamlLoader)  # noqa: S506 (a SafeLoader subclass)
 
 
 def parse_override(text: str) -> tuple[list[str], object]:
@@ -21,7 +38,7 @@ def parse_override(text: str) -> tuple[list[str], object]:
     if not parts:
         raise MissionError("--set", text, "empty field name")
     try:
-        parsed = yaml.safe_load(value) if value.strip() else None
+        parsed = load_yaml(value) if value.strip() else None
     except yaml.YAMLError as exc:
         raise MissionError("--set", key, f"value is not valid YAML: {exc}") from None
     return parts, parsed
@@ -73,7 +90,7 @@ def read_mission_data(path: str | Path) -> dict:
     except OSError as exc:
         raise MissionError(source, "", f"cannot read: {exc.strerror}") from None
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "YAML"

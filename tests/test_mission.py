@@ -137,3 +137,31 @@ def test_cli_reports_errors_in_one_line(tmp_path, capsys):
     assert main(["check", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"error: {path}: gains.b: must be > 0 (got -3)"]
+
+
+def test_numbers_are_read_as_yaml_12_in_files_and_overrides(tmp_path, mission_72_data):
+    """Issue: what the user sees. ``1e-5`` is a number (PyYAML's YAML 1.1 reads it as a string);
+    ``5`` stays an integer."""
+    import yaml
+
+    from pacekeeper.missionfile import load_mission, parse_override
+
+    assert parse_override("network.faults.default.loss.p=1e-5")[1] == 1e-5
+    assert parse_override("seed=5")[1] == 5 and isinstance(parse_override("seed=5")[1], int)
+    text = yaml.safe_dump(mission_72_data).replace("d_safe_m: 0.4", "d_safe_m: 4e-1")
+    assert "4e-1" in text
+    path = tmp_path / "m.yaml"
+    path.write_text(text)
+    m = load_mission(str(path), ["network.faults.default.loss.p=1e-5", "network.faults.default.loss.model=bernoulli"])
+    assert m.d_safe_m == 0.4 and m.network.faults.default.loss.p == 1e-5 and m.seed == 2
+
+
+def test_every_option_of_every_command_says_what_it_does():
+    import argparse
+
+    from pacekeeper.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    silent = [(name, a.option_strings or a.dest) for name, p in sub.choices.items() for a in p._actions
+              if not isinstance(a, argparse._HelpAction) and a.help != argparse.SUPPRESS and not a.help]
+    assert silent == []
