@@ -1,0 +1,132 @@
+"""Ground-station tick cost: milliseconds per tick of ``GroundStation.step`` on the paper-7.2
+mission, over the in-memory link (so the figure is the station's own work: the avoidance law,
+the proxies and the safe state on the vehicles' telemetry, codec, records), with the robots on
+their plan and the obstacle reported on the sensor key every tick. A second pass runs with the
+sensor suspect (a spoofer's doing), when the station also checks every protected vehicle's
+path against the obstacle's whole reach; a third with one robot 1 s behind its plan, an
+obstacle to the others in the pace law.
+
+    python3 bench/ground_station_tick.py [--ticks 2000] [--profile]
+
+Prints a table (and with --profile the top functions) and writes
+bench/results/ground_station_tick.json. At speed-up 4 and dt 0.02 s a tick has 5 ms of real time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import logging
+import platform
+import pstats
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from pacekeeper.missionfile import load_mission  # noqa: E402
+from fleetlink.runtime import MissionClock  # noqa: E402
+from fleetlink.transport import MemoryBus, MemoryTransport  # noqa: E402
+from fleetlink.wire import DEFAULT_PREFIX, Keys, SensorMsg, StateMsg, encode_sensor, encode_state  # noqa: E402
+from ground_station.station import GroundStation  # noqa: E402
+from ground_station.vehicles import Seen  # noqa: E402
+from sim.obstacle_process import ObstacleSim  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+LAG_S = 1.0  # the third pass: one robot this far behind its plan (off its schedule: the pair look runs)
+
+
+class PlannedVehicles:
+    """Stands in for the MAVLink watch: every vehicle exactly where its plan puts it at gamma = t."""
+
+    def __init__(self, mission, ids, lag_s: float):
+        self.mission, self.ids, self.seen, self.lag_s = mission, ids, {}, lag_s
+
+    def at(self, t_s: float) -> None:
+        for i, vid in enumerate(self.ids):
+            traj = self.mission.vehicle(vid).trajectory
+            g = max(0.0, t_s - (self.lag_s if i == 0 else 0.0))  # the first vehicle lags its plan
+            self.seen[vid] = Seen(traj.position_enu_m(g)[0], traj.velocity_enu_mps(g)[0], t_s)
+
+    def poll(self) -> None:
+        pass
+
+    def truth(self, vid, t_s, max_age_s):
+        return self.seen.get(vid)
+
+    def hold(self, vid):
+        return False
+
+    def give_back(self, vid):
+        return False
+
+    def close(self):
+        pass
+
+
+def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: float = 0.0) -> dict:
+    mission = load_mission(ROOT / "configs" / "paper-7.2-collision-avoidance.yaml")
+    bus = MemoryBus()
+    keys = Keys(DEFAULT_PREFIX, mission.name)
+    now = {"t": 0.0}
+    clock = MissionClock(0.0, 1.0, monotonic=lambda: now["t"])
+    with tempfile.TemporaryDirectory() as tmp:
+        gs = GroundStation(mission, MemoryTransport(bus), keys, clock, Path(tmp))
+        watch = PlannedVehicles(mission, gs.remote, lag_s)
+        gs.vehicles = watch
+        gs._pairs_on = mission.safety.policy == "hold"
+        pub = MemoryTransport(bus)
+        ob = ObstacleSim(mission)
+        dt = mission.dt_s
+        times = []
+        for k in range(ticks):
+            t = k * dt
+            now["t"] = t
+            watch.at(t)
+            for vid in gs.remote:
+                pub.publish(keys.state(vid), encode_state(StateMsg(vid, k, t, t, 1.0, mission.vehicle(vid).role)))
+            pos, vel = ob.measure()
+            pub.publish(keys.sensor(mission.obstacle.id), encode_sensor(SensorMsg(k, t, tuple(pos), tuple(vel))))
+            ob.advance(t)
+            if suspect:
+                gs._suspect_until_s = t + 10.0
+            if profile is not None:
+                profile.enable()
+            t0 = time.perf_counter()
+            gs.step(k, t)
+            times.append(time.perf_counter() - t0)
+            if profile is not None:
+                profile.disable()
+        gs.close()
+    ms = np.array(times) * 1e3
+    return {"sensor": "suspect" if suspect else "trusted", "lag_s": lag_s, "ticks": ticks, "median_ms": float(np.median(ms)),
+            "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=2000, help="ticks per pass (50 per mission second)")
+    ap.add_argument("--profile", action="store_true", help="print the top 25 functions by cumulative time")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    prof = cProfile.Profile() if args.profile else None
+    rows = [run(args.ticks, False, prof), run(args.ticks, True, None), run(args.ticks, False, None, LAG_S)]
+    print(f"{'sensor':10} {'robot lag s':>11} {'median ms':>10} {'p99 ms':>8} {'mean ms':>8}")
+    for r in rows:
+        print(f"{r['sensor']:10} {r['lag_s']:11.1f} {r['median_ms']:10.3f} {r['p99_ms']:8.3f} {r['mean_ms']:8.3f}")
+    if prof is not None:
+        pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
+    out = ROOT / "bench" / "results" / "ground_station_tick.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps({"machine": platform.platform(), "python": platform.python_version(),
+                               "rows": rows}, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
