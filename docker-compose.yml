@@ -3,7 +3,9 @@
 #   docker-compose up                                   # or: docker compose up
 #   LOSS=0.3 DELAY_MS=100 JITTER_MS=20 SPEEDUP=4 docker-compose up
 # The ground station prints the summary and writes ./runs/compose/ when the mission ends; the
-# router and the vehicles keep serving until `docker-compose down -v`.
+# router and the vehicles keep serving until `docker-compose down -v` (run it after Ctrl-C too).
+# Host ports, on loopback: the live view (Foxglove WebSocket) at ${PACEKEEPER_LIVE_PORT:-8765},
+# each vehicle's GCS link at PACEKEEPER_GCS_PORT_<ID>; `pacekeeper compose-run` checks they are free.
 # Secure by default: each service mounts its own ./secrets/<service> (certificates, Zenoh config,
 # MAVLink signing keys), which `pacekeeper compose -o FILE` and `pacekeeper compose-run` make
 # when missing; never commit it (docs/security.md).
@@ -25,7 +27,7 @@ services:
       '30', --run-dir, /data/run, --speedup, '${SPEEDUP:-4}', --ready-timeout, '180', --merge, --traffic-port, '14550', --traffic-bind,
       0.0.0.0, --vehicle-gcs, 'robot1=vehicle-robot1:14561', --vehicle-gcs, 'robot2=vehicle-robot2:14561', --vehicle-gcs,
       'robot3=vehicle-robot3:14561', --signing-key, robot1=/secrets/mavlink-robot1.key, --signing-key, robot2=/secrets/mavlink-robot2.key,
-      --signing-key, robot3=/secrets/mavlink-robot3.key]
+      --signing-key, robot3=/secrets/mavlink-robot3.key, --live, '0.0.0.0:8765']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose}
     volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/ground-station:/secrets:ro']
@@ -34,6 +36,7 @@ services:
     stop_grace_period: 10s
     restart: 'no'
     depends_on: [router]
+    ports: ['127.0.0.1:${PACEKEEPER_LIVE_PORT:-8765}:8765']
   obstacle:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, obstacle, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,
@@ -57,7 +60,7 @@ services:
     init: true
     stop_grace_period: 10s
     restart: 'no'
-    ports: ['127.0.0.1:14571:14561/udp']
+    ports: ['127.0.0.1:${PACEKEEPER_GCS_PORT_ROBOT1:-14571}:14561/udp']
   agent-robot1:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, agent, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,
@@ -81,7 +84,7 @@ services:
     init: true
     stop_grace_period: 10s
     restart: 'no'
-    ports: ['127.0.0.1:14581:14561/udp']
+    ports: ['127.0.0.1:${PACEKEEPER_GCS_PORT_ROBOT2:-14581}:14561/udp']
   agent-robot2:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, agent, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,
@@ -105,7 +108,7 @@ services:
     init: true
     stop_grace_period: 10s
     restart: 'no'
-    ports: ['127.0.0.1:14591:14561/udp']
+    ports: ['127.0.0.1:${PACEKEEPER_GCS_PORT_ROBOT3:-14591}:14561/udp']
   agent-robot3:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, agent, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,

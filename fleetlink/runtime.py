@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import shutil
 import signal
 import time
 from dataclasses import dataclass, field
@@ -186,17 +187,38 @@ def last_recorded_position(parts: Path, vid: str, before_incarnation: int) -> tu
     return None
 
 
+class RunDirError(RuntimeFault):
+    """A run directory that cannot be used: a non-empty directory that holds no earlier run."""
+
+
+RUN_DIR_MARKERS = ("mission.yaml", "parts")  # what tells a run directory from any other directory
+
+
 def clear_run_dir(run_dir: Path, mission_yaml: str, *, keep: tuple[str, ...] = ()) -> Path:
-    """A run directory for a new run: ``parts/`` emptied of an earlier run's records (but files
-    matching a ``keep`` pattern), the resolved mission written beside it. Returns the mission
-    file's path."""
-    parts = Path(run_dir) / "parts"
+    """A run directory for a new run: everything an earlier run left there removed (its summary,
+    figures, logs, records: never a mix of two runs), but files of ``parts/`` matching a ``keep``
+    pattern; the resolved mission written in it. A non-empty directory that is not a run
+    directory is refused rather than emptied. Returns the mission file's path."""
+    run_dir = Path(run_dir)
+    if run_dir.is_dir() and any(run_dir.iterdir()) and not any((run_dir / m).exists() for m in RUN_DIR_MARKERS):
+        raise RunDirError(f"{run_dir} is not empty and holds no earlier run: give a new or empty run directory")
+    parts = run_dir / "parts"
     parts.mkdir(parents=True, exist_ok=True)
+    for old in run_dir.iterdir():
+        if old == parts:
+            continue
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        else:
+            old.unlink()
     for old in parts.glob("*"):
         if any(old.match(pattern) for pattern in keep):
             continue
-        old.unlink()
-    path = Path(run_dir) / "mission.yaml"
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        else:
+            old.unlink()
+    path = run_dir / "mission.yaml"
     path.write_text(mission_yaml, encoding="utf-8")
     return path
 

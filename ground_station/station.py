@@ -12,6 +12,7 @@ import threading
 import time
 from collections import defaultdict
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -40,6 +41,7 @@ from fleetlink.wire import (EpochMsg, Keys, PaceMsg, SafeMsg, StateMsg, decode_s
 
 from .traffic import TrafficReceiver
 from .vehicles import VehicleWatch
+from .view import VIEW_EVERY, FleetFrame
 
 log = logging.getLogger("pacekeeper.ground_station")
 
@@ -73,8 +75,11 @@ class GroundStation:
     def __init__(self, mission: Mission, transport: Transport, keys: Keys, clock: MissionClock,
                  run_dir: Path | None, *, avoidance: bool | None = None, traffic_port: int | None = None,
                  traffic_host: str = "127.0.0.1", vehicle_gcs: dict | None = None,
-                 signing_keys: dict | None = None):
+                 signing_keys: dict | None = None, observer: Callable[[FleetFrame], None] | None = None):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
+        # a live view (the command line's Foxglove server): a frame every VIEW_EVERY ticks
+        self.observer = observer
+        self._events_shown = 0
         signing_keys = mission_signing_keys(mission) if signing_keys is None else signing_keys
         self.run_dir = Path(run_dir) if run_dir else None
         self.avoidance_on = mission.avoidance.enabled if avoidance is None else avoidance
@@ -295,12 +300,41 @@ class GroundStation:
             self.transport.publish(self.keys.state(vid), encode_state(StateMsg(vid, k, *core.published(t_s), core.spec.role)))
             if vid in self.recorders:
                 self.recorders[vid].add(record_row(rec, vid, core.spec.role))
+        if self.observer is not None and k % VIEW_EVERY == 0:
+            self._show(t_s, states)
         if self.gs_rec is not None:
             est = self.estimate
             self.gs_rec.add((k, fmt(t_s), fmt(self.pace.pace), fmt(decision.raw_pace),
                              fmt(est.pace_o if est else math.nan), fmt(est.s_s if est else math.nan),
                              fmt(gamma_leader), int(decision.avoidance_active),
                              *[fmt(decision.gamma_delta_s.get(v, math.nan)) for v in self.conflict_ids]))
+
+    def _show(self, t_s: float, states: dict) -> None:
+        """One frame for the live view: the vehicles where their own telemetry puts them (their
+        plans at their gammas without it), the gammas, the pace, the obstacle, the new events."""
+        mission = self.mission
+        gammas = {vid: float(core.state.gamma[0]) for vid, core in self.cores.items()}
+        for vid, m in states.items():
+            gammas[vid] = m.gamma + m.gamma_dot * (t_s - m.t_s)
+        gammas.update(self._proxy_gamma)
+        pos = {}
+        for vid in self.remote:
+            seen = self.vehicles.truth(vid, t_s, self._truth_age_s()) if self.vehicles is not None else None
+            if seen is not None:
+                pos[vid] = tuple(float(x) for x in seen.pos_enu_m)
+            elif self.vehicles is None and vid in gammas:
+                pos[vid] = tuple(float(x) for x in mission.vehicle(vid).trajectory.position_enu_m(gammas[vid])[0])
+        meas = self._plausible if self.sensor is not None else None
+        with self._events_lock:
+            new, self._events_shown = self.events[self._events_shown:], len(self.events)
+        frame = FleetFrame(t_s, pos, gammas, self.pace.pace, self.estimate.pace_o if self.estimate else None,
+                           tuple(float(x) for x in meas.pos_enu_m) if meas is not None else None, list(new),
+                           truth=self.vehicles is not None)
+        try:
+            self.observer(frame)
+        except Exception:  # a viewer's failure is never the mission's
+            log.exception("live view: a frame was not shown")
+            self.observer = None
 
     def _gammas_off_schedule(self, t_s: float, states: dict, gamma_leader: float) -> dict | None:
         """The virtual time of each protected vehicle that is off the fleet's (by more than

@@ -17,8 +17,25 @@ from agent.vehicle_client import VehicleError
 from pacekeeper.deploy.launcher import LaunchError
 from pacekeeper.report.verify import VerifyError
 from pacekeeper.deploy.containers import ContainerError
+from pacekeeper.sweep import SweepError
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
+DEFAULT_LIVE_PORT = 8765  # Foxglove's own default for a WebSocket connection
+
+
+def live_args(p, default: int | None) -> None:
+    said = f" (default {default}; --no-live to turn it off)" if default else ""
+    p.add_argument("--live", type=int, default=default, metavar="PORT",
+                   help="serve the fleet live on a Foxglove WebSocket at ws://127.0.0.1:PORT while the run goes" + said)
+    p.add_argument("--no-live", dest="live", action="store_const", const=None, help="no live view")
+
+
+def _live_address(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    try:
+        return host or "127.0.0.1", int(port)
+    except ValueError:
+        raise MissionError("--live", text, "expected [HOST:]PORT") from None
 
 
 class Progress:
@@ -63,7 +80,7 @@ def cmd_sim(args) -> int:
     result = simulate(mission, Options(avoidance=False if args.no_avoidance else None, progress=progress))
     out = write_run(args.out or _default_out(mission.name, "sim"), mission, result, plots=not args.no_plots)
     print(format_summary(result.summary))
-    print(f"run directory: {out}  (summary.json, timeseries.csv, mission.yaml, *.png)")
+    print(f"run directory: {out}  (report.html: open it; summary.json, timeseries.csv, run.mcap, mission.yaml, *.png)")
     return 0
 
 
@@ -81,6 +98,23 @@ def cmd_check(args) -> int:
             print(f"{args.mission}: FAILS: {reason}", file=sys.stderr)
         return 1
     print(f"{args.mission}: valid (schema version {mission.version})", file=sys.stderr)
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """A grid over mission fields times seeds, in the simulator (pacekeeper/sweep.py)."""
+    from pacekeeper.sweep import Axis, SweepProgress, format_table, load_sweep_data, run_sweep, write_sweep
+
+    data = load_sweep_data(args.mission)
+    axes = [Axis.parse(g) for g in args.grid]
+    seeds = list(range(args.seed_base, args.seed_base + args.seeds))
+    name = str(data.get("name", "mission"))
+    out = Path(args.out or _default_out(name, "sweep"))
+    progress = None if args.quiet else SweepProgress(sys.stderr)
+    result = run_sweep(data, axes, seeds, scheduler=args.scheduler, progress=progress)
+    write_sweep(out, result, axes, name)
+    print(format_table(result, axes))
+    print(f"sweep directory: {out}  (runs.csv, points.csv, summary.json, violation_probability.png)")
     return 0
 
 
@@ -209,11 +243,18 @@ def cmd_ground_station(args) -> int:
             raise MissionError("--merge", "--run-dir", "merging needs a run directory")
         open_run_dir(run_dir, mission)
     avoidance = False if args.no_avoidance else None
+    live = None
+    if args.live:
+        from pacekeeper.report.foxglove_view import LiveView
+
+        host, port = _live_address(args.live)
+        live = LiveView(mission, host, port)
+        print(f"live view: ws://{host}:{live.port} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         gs = GroundStation(mission, transport, _keys(args, mission), clock, run_dir, avoidance=avoidance,
                            traffic_port=args.traffic_port, traffic_host=args.traffic_bind,
                            vehicle_gcs=_endpoints(args.vehicle_gcs, mission.ids, "--vehicle-gcs"),
-                           signing_keys=_signing_keys(args, mission))
+                           signing_keys=_signing_keys(args, mission), observer=live)
         try:
             if when_ready:
                 gs.wait_for_fleet(args.ready_timeout, args.start_lead)
@@ -225,13 +266,16 @@ def cmd_ground_station(args) -> int:
             return 3
         finally:
             gs.close()
+            if live is not None:
+                live.close()
     if args.merge:
         from pacekeeper.report.output import format_summary
 
         summary = finish_run(run_dir, mission, avoidance=avoidance, extra={"speedup": args.speedup})
         print(format_summary(summary), flush=True)
         shown = os.environ.get("PACEKEEPER_RUN_DIR_ON_HOST") or run_dir  # a container's mount, as its host sees it
-        print(f"run directory: {shown}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png)", flush=True)
+        print(f"run directory: {shown}  (report.html, summary.json, messages.json, timeseries.csv, run.mcap, "
+              "mission.yaml, *.png)", flush=True)
     return 0
 
 
@@ -335,14 +379,32 @@ def cmd_run(args) -> int:
     faults += [ProcessFault(**f) for f in mission.resolved.get("process_faults") or [] if f.get("action") != "clock"]
     out = Path(args.out or _default_out(mission.name, "run"))
     progress = None if args.quiet else Progress(f"run {mission.name} x{args.speedup:g}")
+    live_port = _live_port(args)
+    if live_port is not None:
+        print(f"live view: ws://127.0.0.1:{live_port} (in Foxglove: Open connection, Foxglove WebSocket)", flush=True)
     summary = Launch(mission, out, speedup=args.speedup, faults=faults, clock_faults=clocks,
                      agents_per_process=args.agents_per_process, avoidance=False if args.no_avoidance else None, progress=progress,
                      mavlink=not getattr(args, "no_mavlink", False), insecure=args.insecure,
                      pki_dir=Path(args.pki) if args.pki else None,
-                     external_vehicles=_external_vehicles(args, mission)).run()
+                     external_vehicles=_external_vehicles(args, mission), live_port=live_port).run()
     print(format_summary(summary))
-    print(f"run directory: {out}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/)")
+    print(f"run directory: {out}  (report.html: open it; summary.json, messages.json, timeseries.csv, run.mcap, "
+          "mission.yaml, *.png, logs/)")
     return _exit_with_verdict(summary)
+
+
+def _live_port(args) -> int | None:
+    """The live view's port: the demo's default is given up, with a line saying so, when
+    something else holds it; a port the user asked for must be free (a clash fails the run)."""
+    from pacekeeper.deploy.launcher import LaunchError, port_is_free
+
+    port = getattr(args, "live", None)
+    if port is None or port_is_free(port):
+        return port
+    if getattr(args, "func", None) is cmd_demo and port == DEFAULT_LIVE_PORT:
+        print(f"live view off: 127.0.0.1:{port} is in use (--live PORT to choose another)", file=sys.stderr)
+        return None
+    raise LaunchError(f"live view: 127.0.0.1:{port} is in use; choose another with --live PORT, or --no-live")
 
 
 def _external_vehicles(args, mission) -> dict:
@@ -542,6 +604,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--merge", action="store_true",
                    help="own the run directory: clear it at the start, merge every process's records at the end "
                         "(a deployment without the launcher, such as docker-compose)")
+    p.add_argument("--live", metavar="[HOST:]PORT",
+                   help="serve the fleet live on a Foxglove WebSocket (ws://HOST:PORT; host 127.0.0.1 by default)")
     p.set_defaults(func=cmd_ground_station)
 
     p = sub.add_parser("obstacle", help="the simulated non-cooperative obstacle")
@@ -574,6 +638,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-avoidance", action="store_true", help="fly the schedule without the collision-avoidance law")
     p.add_argument("--seed", type=int, help="override the mission's seed (faults, random topologies)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    live_args(p, default=None)
     security_args(p)
     p.set_defaults(func=cmd_run)
 
@@ -611,10 +676,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bound on each vehicle's distance from its planned p_i(gamma_i), on its true state (default 1 m)")
     p.set_defaults(func=cmd_verify)
 
+    p = sub.add_parser("sweep", help="Monte Carlo: a grid over mission fields times seeds, in the simulator")
+    p.add_argument("mission", help="mission file (YAML)")
+    p.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
+                   help="one axis of the grid, e.g. network.faults.default.loss.p=0,0.1,0.3 (repeat for more)")
+    p.add_argument("--seeds", type=int, default=10, metavar="N", help="seeds per grid point (default 10)")
+    p.add_argument("--seed-base", type=int, default=1, metavar="S", help="the first seed (default 1): S, S+1, ...")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on a Dask distributed cluster at ADDRESS (tcp://host:8786), or 'local' for a "
+                        "two-worker LocalCluster here (docs/sweep.md)")
+    p.add_argument("--out", help="sweep directory (default: runs/<mission>-sweep-<time>)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=cmd_sweep)
+
     p = sub.add_parser("demo", help="run the default mission (paper section 7.2) as a networked fleet, write plots")
     p.add_argument("--out", help="run directory (default: runs/demo)")
     p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    live_args(p, default=DEFAULT_LIVE_PORT)
     security_args(p)
     p.set_defaults(func=cmd_demo)
     return parser
@@ -624,7 +703,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except MissionError as exc:
+    except (MissionError, SweepError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except (LinkError, RuntimeFault, LaunchError, VehicleError, ContainerError, VerifyError) as exc:

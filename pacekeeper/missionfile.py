@@ -136,12 +136,30 @@ def load_mission(path: str | Path, overrides: list[str] | None = None, *, seed: 
     """Read, override and validate a mission file; with ``environ``, its PACEKEEPER_* link faults
     apply first (the command line's ``--set`` wins)."""
     data = read_mission_data(path)
-    apply_overrides(data, (env_fault_overrides(environ) if environ is not None else []) + list(overrides or []))
+    env = env_fault_overrides(environ) if environ is not None else []
+    apply_overrides(data, env + list(overrides or []))
     if seed is not None:
         data["seed"] = seed
-    mission = mission_from_dict(data, source=str(path))
+    try:
+        mission = mission_from_dict(data, source=str(path))
+    except MissionError as exc:
+        raise _blame_override(exc, [("environment", t) for t in env] + [("--set", t) for t in overrides or []],
+                              seed) from None
     check_connections(mission, str(path))
     return mission
+
+
+def _blame_override(exc: MissionError, given: list[tuple[str, str]], seed: int | None) -> MissionError:
+    """A field the command line (or the environment) set is its fault, not the mission file's:
+    the error names the ``--set`` that gave the bad value."""
+    if seed is not None and exc.field == "seed":
+        return MissionError("--seed", "seed", exc.reason)
+    field = re.sub(r"\[(\d+)\]", r".\1", exc.field or "")  # vehicles[1].x as --set writes it: vehicles.1.x
+    for where, text in reversed(given):  # the last one given wins, as in apply_overrides
+        key = ".".join(p for p in text.split("=", 1)[0].strip().split(".") if p)
+        if key and (field == key or field.startswith(key + ".") or key.startswith(field + ".")):
+            return MissionError(f"{where} {text}", exc.field, exc.reason)
+    return exc
 
 
 def mission_connections(mission: Mission, ids: list[str] | None = None) -> dict:

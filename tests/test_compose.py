@@ -378,3 +378,36 @@ def test_the_deployments_secrets_one_directory_per_service(tmp_path):
     cn = x509.load_pem_x509_certificate((dirs["ground-station"] / "cert.pem").read_bytes()).subject.rfc4514_string()
     assert cn == "CN=ground_station"
     assert write_secrets(mission, tmp_path / "again") == tmp_path / "again"
+
+
+def test_host_ports_come_from_the_environment_and_a_clash_is_one_line_before_anything_starts(tmp_path):
+    """Issue: what the user sees. The compose file's host ports are variables with free defaults;
+    a port in use fails compose-run before `up`, in one whole line naming the variable."""
+    import socket
+
+    from pacekeeper.deploy.containers import ContainerError, ComposeProject, check_host_ports, tail_lines
+    from pacekeeper.deploy.launcher import free_port
+
+    spec = compose_spec(load_mission(DEFAULT), "./m.yaml")
+    assert spec["services"]["ground-station"]["ports"] == ["127.0.0.1:${PACEKEEPER_LIVE_PORT:-8765}:8765"]
+    assert spec["services"]["vehicle-robot2"]["ports"] == ["127.0.0.1:${PACEKEEPER_GCS_PORT_ROBOT2:-14581}:14561/udp"]
+    compose_file = tmp_path / "docker-compose.yml"
+    compose_file.write_text(yaml.safe_dump(spec))
+    free_live, free_gcs = free_port(), free_port()
+    env = {"PACEKEEPER_LIVE_PORT": str(free_live), "PACEKEEPER_GCS_PORT_ROBOT1": str(free_port()),
+           "PACEKEEPER_GCS_PORT_ROBOT2": str(free_gcs), "PACEKEEPER_GCS_PORT_ROBOT3": str(free_port())}
+    check_host_ports(compose_file, env)  # all free: nothing said
+    calls = []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", free_gcs))
+        with pytest.raises(ContainerError) as err:
+            ComposeProject(compose_file, "t", env=env, run=lambda *a, **k: calls.append(a)).up()
+    msg = str(err.value)
+    assert msg == (f"host port {free_gcs}/udp of service vehicle-robot2 is in use: set PACEKEEPER_GCS_PORT_ROBOT2 "
+                   "to a free port, then run again")
+    assert calls == []  # nothing started
+    # an engine's long error is cut at a line, never mid-word
+    text = "\n".join(f"line {i} " + " ".join(["word"] * 20) for i in range(100))
+    tail = tail_lines(text, 800)
+    assert len(tail) <= 800 and tail.splitlines()[-1] == text.splitlines()[-1]
+    assert all(line in text.splitlines() for line in tail.splitlines())

@@ -165,3 +165,16 @@ def test_every_option_of_every_command_says_what_it_does():
     silent = [(name, a.option_strings or a.dest) for name, p in sub.choices.items() for a in p._actions
               if not isinstance(a, argparse._HelpAction) and a.help != argparse.SUPPRESS and not a.help]
     assert silent == []
+
+
+def test_a_bad_override_is_blamed_on_the_override_not_the_mission_file(capsys):
+    """Issue: what the user sees. ``--set gains.a=-1`` is the command line's mistake: the error
+    names the --set that gave it (a field the file set wrong still names the file)."""
+    from pacekeeper.cli import main
+
+    path = "configs/paper-7.2-collision-avoidance.yaml"
+    assert main(["check", path, "--set", "gains.a=-1"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --set gains.a=-1: gains.a: must be > 0 (got -1)"
+    assert main(["check", path, "--set", "vehicles.1.trajectory.radius_m=-2"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "error: --set vehicles.1.trajectory.radius_m=-2: vehicles[1].trajectory.radius_m: must be > 0 (got -2)")

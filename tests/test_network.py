@@ -220,16 +220,81 @@ def test_followers_keep_coordinating_when_the_ground_station_stops(tmp_path, mis
     assert ("stopped", "ground_station") in [(e["event"], e["who"]) for e in net["fleet_events"]]
 
 
+def _watch_live(port: int, stop, got: dict) -> None:
+    """A Foxglove WebSocket client (the protocol Foxglove speaks: foxglove.sdk.v1, formerly
+    foxglove.websocket.v1): connect once the server is up, subscribe to every advertised channel,
+    keep the messages by topic."""
+    import struct
+
+    from websockets.exceptions import ConnectionClosed, InvalidHandshake
+    from websockets.sync.client import connect
+
+    while not stop.is_set():
+        try:
+            with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
+                         open_timeout=1.0) as ws:
+                topics = {}
+                while not stop.is_set():
+                    try:
+                        msg = ws.recv(timeout=0.5)
+                    except TimeoutError:
+                        continue
+                    if isinstance(msg, str):
+                        op = json.loads(msg)
+                        if op.get("op") == "advertise":
+                            subs = []
+                            for ch in op["channels"]:
+                                sub_id = len(topics) + 1
+                                topics[sub_id] = ch["topic"]
+                                subs.append({"id": sub_id, "channelId": ch["id"]})
+                            ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    elif msg[0] == 1:  # message data: opcode, subscription id, log time, payload
+                        sub_id, _ = struct.unpack_from("<IQ", msg, 1)
+                        got.setdefault(topics.get(sub_id, "?"), []).append(msg[13:])
+            return
+        except (OSError, InvalidHandshake, TimeoutError):
+            time.sleep(0.1)  # not up yet
+        except ConnectionClosed:
+            return  # the run ended
+
+
 @pytest.mark.mavlink
 @pytest.mark.timeout(240)
-def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
-    """Agents command simulated rovers over MAVLink 2; distances come from the vehicles' reports.
-    The mission's robots are unicycles, the model the simulator flies too (coordination.tracking.Dynamics).
+def test_the_demo_flies_as_the_simulator_and_shows_it_live(tmp_path, mission_72_data):
+    """``pacekeeper demo`` as a user starts it (its own process): the paper-7.2 mission, agents
+    commanding simulated rovers over MAVLink 2, distances from the vehicles' own reports, against
+    the simulator (the robots are unicycles in both: coordination.tracking.Dynamics). While it
+    runs, a Foxglove WebSocket client receives the scene and the gammas; after it, run.mcap reads
+    back with every channel and one message per channel per tick of timeseries.csv.
     The run with the agents moving their own vehicle models (no MAVLink: the link and the law
     alone) is the clock test's below, held to the simulator as well."""
+    import subprocess
+    import sys
+    import threading
+
+    from mcap.reader import make_reader
+
+    from pacekeeper.deploy.launcher import free_port
+    from pacekeeper.report.foxglove_view import TOPICS
+
     mission = mission_from_dict(mission_72_data)
-    launch = Launch(mission, tmp_path / "net", speedup=SPEEDUP)  # MAVLink vehicles are the default
-    net = launch.run()
+    out, port = tmp_path / "demo", free_port()
+    got, stop = {}, threading.Event()
+    watcher = threading.Thread(target=_watch_live, args=(port, stop, got), daemon=True)
+    watcher.start()
+    proc = subprocess.Popen([sys.executable, "-m", "pacekeeper.cli", "demo", "--out", str(out), "--live", str(port),
+                             "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        text, _ = proc.communicate(timeout=200)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        stop.set()
+        watcher.join(timeout=10)
+    assert proc.returncode == 0, text[-2000:]
+    assert f"live view: ws://127.0.0.1:{port}" in (out / "logs" / "ground_station.log").read_text()
+    net = json.loads((out / "summary.json").read_text())
     sim = simulate(mission, Options(baseline=False)).summary
     assert net["failed_processes"] == []
     assert net["collision_free"] and net["record"]["complete"]
@@ -240,17 +305,27 @@ def test_networked_72_through_mavlink_vehicles(tmp_path, mission_72_data):
         assert net["final_coordination_error_s"] < sim["final_coordination_error_s"] + COORD_TOL_S
         assert net["final_pace"] == pytest.approx(sim["final_pace"], abs=PACE_TOL)
         assert net["pace_tracking_error"] < sim["pace_tracking_error"] + PACE_TOL
-    out = tmp_path / "net"
-    for name in ("mission.yaml", "timeseries.csv", "summary.json", "messages.json", "pace.png", "obstacle_distance.png"):
+    for name in ("mission.yaml", "timeseries.csv", "summary.json", "messages.json", "pace.png", "obstacle_distance.png",
+                 "snapshots.png", "report.html", "run.mcap"):
         assert (out / name).exists(), name
     messages = json.loads((out / "messages.json").read_text())
     assert messages["links"]["robot1->robot2"]["delivered"] > 0.95 * messages["links"]["robot1->robot2"]["sent"]
     assert messages["totals"]["rejected"] == 0
-    for pid in launch.pids:
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
-    log = (tmp_path / "net" / "logs" / "agent-robot1.log").read_text()
+    log = (out / "logs" / "agent-robot1.log").read_text()
     assert "vehicle sysid 2 (type 10, autopilot 3) ready" in log  # a ground rover, ArduPilot conventions
+    # live: the scene (every robot, the obstacle) and the gammas, for a good part of the run
+    # (a frame every 0.1 mission seconds: 800 in the whole run)
+    assert len(got.get("/scene", [])) > 100 and len(got.get("/gamma", [])) > 100, {k: len(v) for k, v in got.items()}
+    last = json.loads(got["/gamma"][-1])
+    assert {"leader", "robot1", "robot2", "robot3"} <= set(last)
+    # run.mcap: every channel, one message per tick of timeseries.csv on each per-tick channel
+    t, _ = timeseries(out)
+    with (out / "run.mcap").open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    counts = {c.topic: summary.statistics.channel_message_counts[c.id] for c in summary.channels.values()}
+    assert set(counts) == set(TOPICS)
+    assert all(counts[topic] == t.size for topic in ("/scene", "/gamma", "/pace", "/distances")), (counts, t.size)
+    assert counts["/events"] == 1 + len(net["fleet_events"])  # the start, and every fleet event
 
 
 @pytest.mark.mavlink

@@ -23,6 +23,12 @@ from sim.vehicle import port_for
 ROUTER_PORT = 7447
 TRAFFIC_PORT = 14550  # the ground station's MAVLink traffic (ADSB_VEHICLE) endpoint
 VEHICLE_PORT, VEHICLE_GCS_PORT = 14560, 14561  # each vehicle is its own host: the SITL default ports
+LIVE_PORT, LIVE_PORT_VARIABLE = 8765, "PACEKEEPER_LIVE_PORT"  # the ground station's Foxglove WebSocket
+
+
+def gcs_port_variable(vid: str) -> str:
+    """The environment variable that moves a vehicle's GCS port on the host (default: SITL's layout)."""
+    return "PACEKEEPER_GCS_PORT_" + re.sub(r"[^A-Z0-9]", "_", vid.upper())
 MISSION_IN_CONTAINER = "/mission/mission.yaml"
 RUN_DIR_IN_CONTAINER = "/data/run"
 SECRETS_IN_CONTAINER = "/secrets"
@@ -38,7 +44,9 @@ HEADER = """\
 #   docker-compose up                                   # or: docker compose up
 #   LOSS=0.3 DELAY_MS=100 JITTER_MS=20 SPEEDUP=4 docker-compose up
 # The ground station prints the summary and writes {run_dir}/ when the mission ends; the
-# router and the vehicles keep serving until `docker-compose down -v`.
+# router and the vehicles keep serving until `docker-compose down -v` (run it after Ctrl-C too).
+# Host ports, on loopback: the live view (Foxglove WebSocket) at ${{PACEKEEPER_LIVE_PORT:-8765}},
+# each vehicle's GCS link at PACEKEEPER_GCS_PORT_<ID>; `pacekeeper compose-run` checks they are free.
 # Secure by default: each service mounts its own ./secrets/<service> (certificates, Zenoh config,
 # MAVLink signing keys), which `pacekeeper compose -o FILE` and `pacekeeper compose-run` make
 # when missing; never commit it (docs/security.md).
@@ -159,8 +167,11 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
                                   + [a for vid in simulated
                                      for a in ("--vehicle-gcs", f"{vid}={vehicle_service(vid)}:{VEHICLE_GCS_PORT}")]
                                   + [a for vid in simulated
-                                     for a in signed("--signing-key", f"{vid}={SECRETS_IN_CONTAINER}/mavlink-{vid}.key")],
-                                  ["router"], networks=("fleet", "vehicles")),
+                                     for a in signed("--signing-key", f"{vid}={SECRETS_IN_CONTAINER}/mavlink-{vid}.key")]
+                                  + ["--live", f"0.0.0.0:{LIVE_PORT}"],
+                                  ["router"], networks=("fleet", "vehicles"),
+                                  # the live view (Foxglove WebSocket) on the host's loopback
+                                  ports=[f"127.0.0.1:${{{LIVE_PORT_VARIABLE}:-{LIVE_PORT}}}:{LIVE_PORT}"]),
     }
     if mission.obstacle is not None:
         services["obstacle"] = service("obstacle", ["obstacle", *fleet, "--traffic", f"ground-station:{TRAFFIC_PORT}"],
@@ -186,7 +197,8 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
             + signed("--signing-key", f"{SECRETS_IN_CONTAINER}/mavlink.key",
                      "--signing-state", f"{RUN_DIR_IN_CONTAINER}/signing-{vid}.json"),
             # the GCS endpoint on the host's loopback, where a local SITL's would be: MAVProxy attaches as usual
-            networks=("vehicles",), ports=[f"127.0.0.1:{port_for(index, gcs=True)}:{VEHICLE_GCS_PORT}/udp"])
+            networks=("vehicles",),
+            ports=[f"127.0.0.1:${{{gcs_port_variable(vid)}:-{port_for(index, gcs=True)}}}:{VEHICLE_GCS_PORT}/udp"])
         services[agent_service(vid)] = service(
             agent_service(vid),
             ["agent", *fleet, "--id", vid, "--vehicle", f"{vid}={vehicle_service(vid)}:{VEHICLE_PORT}"]

@@ -11,12 +11,17 @@ vehicle id (its agent) or a service name; times are mission seconds.
 from __future__ import annotations
 
 import json
+import os
+import re
 import shutil
+import socket
 import subprocess
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
+
+import yaml
 
 from coordination.mission import Mission
 from fleetlink.runtime import clear_run_dir
@@ -83,6 +88,45 @@ def compose_command() -> list[str]:
 Runner = Callable[..., subprocess.CompletedProcess]
 
 
+def tail_lines(text: str, max_chars: int = 800) -> str:
+    """The last whole lines of a command's output within ``max_chars`` (never cut mid-word)."""
+    lines, size = [], 0
+    for line in reversed(text.strip().splitlines()):
+        if lines and size + len(line) + 1 > max_chars:
+            break
+        lines.append(line)
+        size += len(line) + 1
+    return "\n".join(reversed(lines))
+
+
+HOST_PORT = re.compile(r"^(?:(?P<host>[0-9.]+):)?(?:\$\{(?P<var>[A-Z0-9_]+):-(?P<default>\d+)\}|(?P<port>\d+))"
+                       r":\d+(?:/(?P<proto>tcp|udp))?$")
+
+
+def check_host_ports(compose_file: str | Path, environ) -> None:
+    """Every host port the compose file publishes is free, checked before anything starts: a
+    clash is one whole line naming the port, its service and the variable that moves it (the
+    engine's own error comes after half the deployment is up)."""
+    try:
+        doc = yaml.safe_load(Path(compose_file).read_text(encoding="utf-8")) or {}
+    except (OSError, yaml.YAMLError):
+        return  # the engine says what is wrong with the file itself
+    for service, spec in (doc.get("services") or {}).items():
+        for entry in spec.get("ports") or []:
+            m = HOST_PORT.match(str(entry))
+            if m is None:
+                continue
+            port = int(environ.get(m["var"]) or m["default"]) if m["var"] else int(m["port"])
+            kind = socket.SOCK_DGRAM if m["proto"] == "udp" else socket.SOCK_STREAM
+            with socket.socket(socket.AF_INET, kind) as sock:
+                try:
+                    sock.bind((m["host"] or "0.0.0.0", port))
+                except OSError:
+                    move = f"set {m['var']} to a free port" if m["var"] else "free it"
+                    raise ContainerError(f"host port {port}/{m['proto'] or 'tcp'} of service {service} is in use: "
+                                         f"{move}, then run again") from None
+
+
 class ComposeProject:
     """One compose project (file + project name) and the engine commands on its containers."""
 
@@ -98,7 +142,7 @@ class ComposeProject:
         except subprocess.TimeoutExpired:
             raise ContainerError(f"`{' '.join(argv)}` did not finish within {timeout_s:g} s") from None
         if check and res.returncode != 0:
-            raise ContainerError(f"`{' '.join(argv)}` failed ({res.returncode}): {(res.stderr or res.stdout).strip()[-800:]}")
+            raise ContainerError(f"`{' '.join(argv)}` failed ({res.returncode}): {tail_lines(res.stderr or res.stdout)}")
         return res.stdout
 
     def cc(self, *args: str, **kw) -> str:
@@ -119,6 +163,7 @@ class ComposeProject:
         return f"{self.project}_fleet"
 
     def up(self) -> None:
+        check_host_ports(self.file, self.env if self.env is not None else os.environ)
         self.cc("up", "-d", "--no-build", timeout_s=300.0)
 
     def down(self) -> None:
@@ -151,7 +196,6 @@ class ComposeProject:
 
 def host_run_dir(compose_file: str | Path) -> Path:
     """Where the ground station's run directory is on the host, from its bind mount."""
-    import yaml
 
     from .compose import RUN_DIR_IN_CONTAINER
 
@@ -171,7 +215,6 @@ def host_run_dir(compose_file: str | Path) -> Path:
 def ensure_secrets(compose_file: str | Path) -> Path | None:
     """Make the deployment's secrets (``compose.write_secrets``) if a service mounts its
     ``secrets/<service>`` directory and one is missing; returns the directory made, if any."""
-    import yaml
 
     from .compose import MISSION_IN_CONTAINER, SECRETS_IN_CONTAINER, write_secrets
 
@@ -265,7 +308,7 @@ class ComposeRun:
                     raise ContainerError(f"the mission did not finish within {self.timeout_s:g} s")
                 self.sleep(0.2)
             if code != 0:
-                raise ContainerError(f"the ground station exited with {code}: {p.logs('ground-station')[-1500:]}")
+                raise ContainerError(f"the ground station exited with {code}: {tail_lines(p.logs('ground-station'), 1500)}")
         finally:
             logs = out / "logs"
             logs.mkdir(parents=True, exist_ok=True)

@@ -151,6 +151,17 @@ def free_port() -> int:
     raise LaunchError("no free loopback port below the ephemeral range")
 
 
+def port_is_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a TCP port can be bound here now (a server the user asked for, checked before
+    anything starts)."""
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
 def _port_open(port: int) -> bool:
     with socket.socket() as s:
         s.settimeout(0.2)
@@ -214,6 +225,7 @@ class Launch:
     # False: the summary and the truth record only, no plots and no simulated run without
     # avoidance beside it (for callers that judge the truth alone: 2-3 s less a run)
     report: bool = True
+    live_port: int | None = None  # the ground station serves the fleet live on a Foxglove WebSocket here
     # where each process listens, once ``run`` has chosen: "router", "traffic" (the ground station's
     # ADS-B port), "vehicle-ID" and "gcs-ID" -> (host, port); for tools and tests that look in
     endpoints: dict = field(default_factory=dict, init=False, repr=False)
@@ -308,6 +320,9 @@ class Launch:
                 self.endpoints["traffic"] = ("127.0.0.1", traffic_port)
             if self.avoidance is False:
                 gs_argv.append("--no-avoidance")
+            if self.live_port is not None:
+                gs_argv += ["--live", f"127.0.0.1:{self.live_port}"]
+                self.endpoints["live"] = ("127.0.0.1", self.live_port)
             stop_gs = [f for f in self.faults if f.action == "stop"]
             if stop_gs:
                 gs_argv += ["--stop-at", repr(stop_gs[0].at_s)]

@@ -22,7 +22,7 @@ from coordination.obstacle import Conflict
 
 from fleetlink.runtime import agent_incarnations
 
-from .output import write_summary, write_timeseries
+from .output import start_event, write_summary, write_timeseries
 
 log = logging.getLogger("pacekeeper.merge")
 
@@ -256,6 +256,10 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     roles = [v.role for v in mission.vehicles]
     write_timeseries(out / "timeseries.csv", ids, roles, record)
     write_summary(out / "summary.json", summary)
+    from .foxglove_view import write_mcap
+
+    write_mcap(out / "run.mcap", mission, ids, record, [start_event(mission), *summary.get("fleet_events", [])],
+               start_unix_s=epoch.get("epoch_unix_s") if epoch else None)
     if plots:
         from .plots import plot_run
 

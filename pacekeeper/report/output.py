@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from coordination.mission import Mission
+from fleetlink.runtime import clear_run_dir
 
 from pacekeeper.missionfile import dump_mission
 
@@ -58,14 +59,22 @@ def write_summary(path: Path, summary: dict) -> None:
     path.write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=False) + "\n", encoding="utf-8")
 
 
+def start_event(mission: Mission) -> dict:
+    """Every run's first event: the mission starts (so a run's event log is never empty)."""
+    return {"t_s": 0.0, "event": "start", "who": mission.name}
+
+
 def write_run(out_dir: str | Path, mission: Mission, result, *, plots: bool = True) -> Path:
     """Write a simulator result in the common run layout; returns the directory."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "mission.yaml").write_text(dump_mission(mission), encoding="utf-8")
+    clear_run_dir(out, dump_mission(mission))  # an earlier run's files go: never a mix of two runs
     if result.record is not None:
         write_timeseries(out / "timeseries.csv", result.ids, result.roles, result.record)
     write_summary(out / "summary.json", result.summary)
+    if result.record is not None:
+        from .foxglove_view import write_mcap
+
+        write_mcap(out / "run.mcap", mission, result.ids, result.record, [start_event(mission)])
     if plots and result.record is not None:
         from .plots import plot_run
 
