@@ -80,8 +80,10 @@ def cmd_sim(args) -> int:
     result = simulate(mission, Options(avoidance=False if args.no_avoidance else None, progress=progress))
     out = write_run(args.out or _default_out(mission.name, "sim"), mission, result, plots=not args.no_plots)
     print(format_summary(result.summary))
-    print(f"run directory: {out}  (report.html: open it; summary.json, timeseries.csv, run.mcap, mission.yaml, *.png)")
-    return 0
+    shown = "report.html: open it; " if not args.no_plots else ""
+    print(f"run directory: {out}  ({shown}summary.json, timeseries.csv, run.mcap, mission.yaml"
+          + (", *.png)" if not args.no_plots else ")"))
+    return _exit_with_verdict(result.summary)  # an unsafe simulated run exits non-zero too
 
 
 def cmd_check(args) -> int:

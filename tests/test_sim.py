@@ -129,6 +129,10 @@ def test_cli_sim_writes_the_run_layout(tmp_path, capsys):
                 "min_obstacle_distance_m", "min_separation_m", "d_safe_m", "bound_violations", "collision_free"):
         assert key in summary
     assert "collision free: yes" in capsys.readouterr().out
+    # an unsafe simulated run says so and exits non-zero, as a networked one does
+    assert main(["sim", "configs/paper-7.2-collision-avoidance.yaml", "--out", str(tmp_path / "unsafe"), "--quiet",
+                 "--no-avoidance", "--no-plots"]) == 3
+    assert "pacekeeper: UNSAFE: robot1 came 0.039 m from the obstacle" in capsys.readouterr().err
 
 
 def test_cli_check_prints_derived_quantities(capsys):
