@@ -468,8 +468,8 @@ def cmd_compose_run(args) -> int:
     progress = None if args.quiet else Progress(f"compose {Path(args.file).name} x{args.speedup:g}")
     summary = ComposeRun(project, run_dir, faults, timeout_s=args.timeout, progress=progress).run()
     print(format_summary(summary))
-    print(f"run directory: {run_dir}  (summary.json, messages.json, timeseries.csv, mission.yaml, *.png, logs/, "
-          "container_faults.json)")
+    print(f"run directory: {run_dir}  (report.html: open it; summary.json, messages.json, timeseries.csv, run.mcap, "
+          "mission.yaml, *.png, logs/, container_faults.json)")
     return _exit_with_verdict(summary)
 
 

@@ -16,6 +16,7 @@ import copy
 import csv
 import itertools
 import json
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -123,9 +124,10 @@ def _on_dask(scheduler: str, data: dict, chunks: list, progress, total: int) -> 
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:
         raise SweepError("--scheduler needs Dask: python3 -m pip install -e '.[cluster]'") from None
+    logging.getLogger("distributed").setLevel(logging.WARNING)  # its start and stop, line by line, are noise here
 
-    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1") \
-        if scheduler == "local" else None
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1",
+                           silence_logs=logging.WARNING) if scheduler == "local" else None
     try:
         with Client(cluster if cluster is not None else scheduler) as client:
             shared = client.scatter(data, broadcast=True)
