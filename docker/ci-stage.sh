@@ -15,6 +15,9 @@ if ! docker compose version >/dev/null 2>&1 && ! command -v docker-compose >/dev
     echo "docker stage: skipped (an engine but no compose tool: neither \`docker compose\` nor docker-compose)"; exit 0
 fi
 PROJECT="pacekeeper-ci-$$"
+# the live view's host port: a free one, not Foxglove's 8765, which a CI host may have in use
+PACEKEEPER_LIVE_PORT="$(python3 -c 'from pacekeeper.deploy.launcher import free_port; print(free_port())')"
+export PACEKEEPER_LIVE_PORT
 PK=(python3 -m pacekeeper.cli)  # the installed project, whether or not its script is on PATH
 COMPOSE=("${PK[@]}" compose-run -f docker-compose.yml -p "$PROJECT" --speedup 4 --timeout 300 --quiet)
 leftovers() {
