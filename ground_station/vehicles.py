@@ -22,7 +22,7 @@ from mavlinkio.peer import MavPeer
 log = logging.getLogger("pacekeeper.ground_station")
 
 GCS_SYSID = 255
-STREAM_HZ = 10.0  # what the ground station asks for if nobody asked for more
+STREAM_HZ = 10.0  # the position rate the ground station asks on its own link [vehicle Hz] (the agent keeps its own)
 HEARTBEAT_EVERY_S = 0.5  # real seconds: the vehicle streams to the peers it hears from
 # ArduPilot custom modes that stop and hold a vehicle: Rover HOLD, Copter BRAKE; PX4 AUTO.LOITER
 HOLD_MODE = {mavlink.MAV_TYPE_GROUND_ROVER: 4, mavlink.MAV_TYPE_QUADROTOR: 17}
@@ -64,7 +64,7 @@ class VehicleWatch:
                 peer.send(peer.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                                     mavlink.MAV_STATE_ACTIVE))
                 if vid not in self._asked and vid in self.sysid:
-                    # position at least at STREAM_HZ on this link too (the stream goes to every peer)
+                    # its position at STREAM_HZ on this link (autopilots keep stream rates per link)
                     peer.send(peer.mav.command_long_encode(self.sysid[vid], 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                                                            1e6 / STREAM_HZ, 0, 0, 0, 0, 0))

@@ -20,7 +20,7 @@ import select
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -390,21 +390,28 @@ class Autopilot:
                 sub = int(p[2]) if math.isfinite(p[2]) else 0
                 return self.set_mode((int(p[1]) << 16) | (sub << 24))
             return self.set_mode(int(p[1]))
-        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            mid, interval_us = int(p[0]), p[1]
-            if mid not in STREAMABLE:
-                return mavlink.MAV_RESULT_UNSUPPORTED
-            if interval_us == -1:
-                self.intervals[mid] = math.inf
-            elif interval_us == 0:
-                self.intervals[mid] = DEFAULT_INTERVALS_S[mid]
-            elif interval_us > 0:
-                self.intervals[mid] = interval_us / 1e6
-            else:
-                return mavlink.MAV_RESULT_DENIED
-            self.next_due[mid] = self.now_s
-            return mavlink.MAV_RESULT_ACCEPTED
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:  # on the vehicle's own rates (a server keeps them per link)
+            result, mid, interval = self.message_interval(p)
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                self.intervals[mid] = DEFAULT_INTERVALS_S[mid] if interval is None else interval
+                self.next_due[mid] = self.now_s
+            return result
         return mavlink.MAV_RESULT_UNSUPPORTED
+
+    def message_interval(self, p: list) -> tuple[int, int | None, float | None]:
+        """MAV_CMD_SET_MESSAGE_INTERVAL's parameters checked: (result, message id, interval in
+        vehicle seconds; inf: off, None: back to the vehicle's own rate)."""
+        mid = int(p[0]) if math.isfinite(p[0]) else -1
+        interval_us = p[1]
+        if mid not in STREAMABLE:
+            return mavlink.MAV_RESULT_UNSUPPORTED, None, None
+        if interval_us == -1:
+            return mavlink.MAV_RESULT_ACCEPTED, mid, math.inf
+        if interval_us == 0:
+            return mavlink.MAV_RESULT_ACCEPTED, mid, None
+        if interval_us > 0:
+            return mavlink.MAV_RESULT_ACCEPTED, mid, interval_us / 1e6
+        return mavlink.MAV_RESULT_DENIED, None, None
 
     def heartbeat_from(self, sysid: int, mav_type: int) -> None:
         """A peer's heartbeat: the GCS's keeps its data-link failsafe from triggering."""
@@ -619,6 +626,11 @@ class Endpoint:
     peer: tuple | None = None
     stream: bool = False  # a TCP client: bytes, not datagrams; ``peer`` is set once it said something valid
     upload: dict | None = None  # a mission upload in progress: {"count": n, "items": [...]}
+    # the rates this link's peer asked for (MAV_CMD_SET_MESSAGE_INTERVAL), over the vehicle's own:
+    # an autopilot keeps stream rates per link, so a ground station asking 10 Hz leaves the
+    # companion computer its 50 Hz
+    intervals: dict = field(default_factory=dict)  # message id -> interval [vehicle seconds]
+    next_due: dict = field(default_factory=dict)
 
 
 class VehicleServer:
@@ -694,10 +706,11 @@ class VehicleServer:
 
     # --- sending ------------------------------------------------------------------------------
 
-    def _send(self, msg, ep: Endpoint | None = None) -> None:
+    def _send(self, msg, ep: Endpoint | list | None = None) -> None:
+        """To one endpoint, to several (packed and signed once), or to every one."""
         stamp(self.mav)
         data = msg.pack(self.mav)
-        for e in ([ep] if ep is not None else list(self.endpoints)):
+        for e in (list(self.endpoints) if ep is None else ep if isinstance(ep, list) else [ep]):
             if e.peer is None:
                 continue
             try:
@@ -713,7 +726,7 @@ class VehicleServer:
                     self._drop(e)  # the TCP client went away
                 # a UDP peer that went away: the next packet from it sets a new one
 
-    def _stream(self, mid: int, ep: Endpoint | None = None) -> None:
+    def _stream(self, mid: int, ep: Endpoint | list | None = None) -> None:
         ap, m = self.ap, self.mav
         t_ms = int(ap.now_s * 1000) & 0xFFFFFFFF
         d = ap.dyn
@@ -832,7 +845,16 @@ class VehicleServer:
         # everything else from the peers: nothing to do
 
     def _command(self, msg, p: list, frame: int, ep: Endpoint) -> None:
-        result = self.ap.command(msg.command, p, frame)
+        if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:  # this link's rate, not the others'
+            result, mid, interval = self.ap.message_interval(p)
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                if interval is None:
+                    ep.intervals.pop(mid, None)
+                else:
+                    ep.intervals[mid] = interval
+                    ep.next_due[mid] = self.ap.now_s
+        else:
+            result = self.ap.command(msg.command, p, frame)
         self._send(self.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
                                                msg.get_srcComponent()), ep)
         if self.ap.status_texts:
@@ -970,8 +992,22 @@ class VehicleServer:
             self.truth.add(self.monotonic(), self.ap)
         if self.ap.status_texts:
             self._flush_status()
-        for mid in self.ap.due_streams(now):
-            self._stream(mid)
+        due = self.ap.due_streams(now)  # on the vehicle's own rates
+        wanted: dict[int, list] = {}  # message id -> the endpoints it is due on now
+        for ep in list(self.endpoints):
+            if ep.peer is None:
+                continue
+            for mid in due:
+                if mid not in ep.intervals:
+                    wanted.setdefault(mid, []).append(ep)
+            for mid, interval in ep.intervals.items():  # the rates this link asked for
+                if math.isfinite(interval) and now >= ep.next_due.get(mid, 0.0):
+                    ep.next_due[mid] = max(ep.next_due.get(mid, now) + interval, now)
+                    if mid in POSITION_MESSAGES and not self.ap.ekf_ready:
+                        continue  # no position before the EKF has one, as on the vehicle's own rates
+                    wanted.setdefault(mid, []).append(ep)
+        for mid, eps in wanted.items():
+            self._stream(mid, eps)  # packed once for all the links it is due on
         if self.signing_key is not None:
             self.signing_state.save(self._codecs())
 

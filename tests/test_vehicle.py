@@ -180,6 +180,34 @@ def test_stream_rates_and_request_message(vehicle):
         assert gp.lat == pytest.approx(473977420, abs=10) and gp.alt == pytest.approx(488000, abs=10)
 
 
+def test_stream_rates_are_kept_per_link(vehicle):
+    """As ArduPilot keeps stream rates per channel: the companion's 50 Hz and the ground
+    station's 10 Hz on the GCS port are each their own (one link's request used to set every
+    link's rate, so a ground station asking after the agent slowed the agent's telemetry)."""
+    R = mavlink
+    with vehicle.peer() as companion, vehicle.peer(gcs=True) as gcs:
+        assert companion.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                                 20000).result == R.MAV_RESULT_ACCEPTED
+        assert gcs.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                           200000).result == R.MAV_RESULT_ACCEPTED
+        for p in (companion, gcs):
+            p.poll(0.2, full=True)
+            p.inbox.clear()
+        t_end = time.monotonic() + 2.0
+        counts = {"companion": 0, "gcs": 0}
+        while time.monotonic() < t_end:
+            for name, p in (("companion", companion), ("gcs", gcs)):
+                counts[name] += sum(m.get_type() == "LOCAL_POSITION_NED" for m in p.poll(0.01, full=True))
+                p.inbox.clear()
+        assert 80 <= counts["companion"] <= 120 and 8 <= counts["gcs"] <= 13, counts  # 50 Hz and 5 Hz for 2 s
+        # back to the vehicle's own rate (10 Hz) on the GCS link alone
+        assert gcs.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0).result == 0
+        gcs.poll(0.2, full=True)
+        gcs.inbox.clear()
+        got = [m for m in gcs.poll(1.0, full=True) if m.get_type() == "LOCAL_POSITION_NED"]
+        assert 7 <= len(got) <= 13
+
+
 def test_parameters(vehicle):
     with vehicle.peer() as p:
         p.send(p.mav.param_request_list_encode(SYS, 1))
