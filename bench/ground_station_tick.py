@@ -78,8 +78,7 @@ def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: floa
     with tempfile.TemporaryDirectory() as tmp:
         gs = GroundStation(mission, MemoryTransport(bus), keys, clock, Path(tmp))
         watch = PlannedVehicles(mission, gs.remote, lag_s)
-        gs.vehicles = watch
-        gs._pairs_on = mission.safety.policy == "hold"
+        gs.vehicles = watch  # the pair look and the safe state follow from it
         pub = MemoryTransport(bus)
         ob = ObstacleSim(mission)
         dt = mission.dt_s

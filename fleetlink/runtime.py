@@ -204,16 +204,8 @@ def clear_run_dir(run_dir: Path, mission_yaml: str, *, keep: tuple[str, ...] = (
         raise RunDirError(f"{run_dir} is not empty and holds no earlier run: give a new or empty run directory")
     parts = run_dir / "parts"
     parts.mkdir(parents=True, exist_ok=True)
-    for old in run_dir.iterdir():
-        if old == parts:
-            continue
-        if old.is_dir() and not old.is_symlink():
-            shutil.rmtree(old)
-        else:
-            old.unlink()
-    for old in parts.glob("*"):
-        if any(old.match(pattern) for pattern in keep):
-            continue
+    for old in [*(p for p in run_dir.iterdir() if p != parts),
+                *(p for p in parts.iterdir() if not any(p.match(pattern) for pattern in keep))]:
         if old.is_dir() and not old.is_symlink():
             shutil.rmtree(old)
         else:

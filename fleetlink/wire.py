@@ -105,6 +105,10 @@ class StateMsg:
     gamma_dot: float
     role: str
 
+    def gamma_at(self, t_s: float) -> float:
+        """The sender's gamma carried on to mission time ``t_s`` at its own rate."""
+        return self.gamma + self.gamma_dot * (t_s - self.t_s)
+
 
 @dataclass(frozen=True)
 class PaceMsg:

@@ -119,9 +119,7 @@ class GroundStation:
             self.sensor = LatestValue(transport, keys.sensor(mission.obstacle.id), decode_sensor, "sensor")
         self.estimate: ObstacleEstimate | None = None
         self._gated_seq = None
-        # vehicles off their schedule as obstacles to the others: with their own telemetry and
-        # the safe state on only
-        self._pairs_on = self.vehicles is not None and mission.safety.policy == "hold"
+        # vehicles off their schedule as obstacles to the others (see _pairs_on)
         self._pair_limiting: set = set()
         self._pair_k, self._pair_last = 0, None
         self.pair_limited_ticks = 0
@@ -265,7 +263,7 @@ class GroundStation:
             gamma_leader = float(self.cores[self.leader].state.gamma[0])
         else:
             m = states.get(self.leader)
-            gamma_leader = m.gamma + m.gamma_dot * (t_s - m.t_s) if m is not None else math.nan
+            gamma_leader = m.gamma_at(t_s) if m is not None else math.nan
         if self.sensor is not None:
             meas = self._plausible_measurement(t_s)
             if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
@@ -315,7 +313,7 @@ class GroundStation:
         mission = self.mission
         gammas = {vid: float(core.state.gamma[0]) for vid, core in self.cores.items()}
         for vid, m in states.items():
-            gammas[vid] = m.gamma + m.gamma_dot * (t_s - m.t_s)
+            gammas[vid] = m.gamma_at(t_s)
         gammas.update(self._proxy_gamma)
         pos = {}
         for vid in self.remote:
@@ -348,12 +346,18 @@ class GroundStation:
                 g = self._proxy_gamma[vid]
             elif vid in states:
                 m = states[vid]
-                g = m.gamma + m.gamma_dot * (t_s - m.t_s)
+                g = m.gamma_at(t_s)
             else:
                 continue
             if abs(g - gamma_leader) > OFF_SCHEDULE_S:
                 out[vid] = g
         return out or None
+
+    @property
+    def _pairs_on(self) -> bool:
+        """Vehicles off their schedule as obstacles to the others: only with their own telemetry
+        and the safe state on."""
+        return self.vehicles is not None and self.mission.safety.policy == "hold"
 
     def _pair_terms(self, t_s: float, states: dict, gamma_leader: float) -> list | None:
         """Every vehicle off the fleet's schedule (by more than ``safety.off_schedule_s``, from
@@ -378,7 +382,7 @@ class GroundStation:
                 continue
             spec = mission.vehicle(vid)
             m = states.get(vid)
-            guess = self._proxy_gamma.get(vid, m.gamma + m.gamma_dot * (t_s - m.t_s) if m is not None else gamma_leader)
+            guess = self._proxy_gamma.get(vid, m.gamma_at(t_s) if m is not None else gamma_leader)
             g, _ = gamma_from_position(spec.trajectory, seen.pos_enu_m, guess, window_s=5.0, gamma_min_s=spec.gamma0_s)
             where[vid] = g
             if abs(g - gamma_leader) > sf.off_schedule_s:
@@ -407,7 +411,7 @@ class GroundStation:
             if m is None or seen is None or self._agent_down(vid):
                 continue
             traj = self.mission.vehicle(vid).trajectory
-            g = m.gamma + m.gamma_dot * (t_s - m.t_s)
+            g = m.gamma_at(t_s)
             out.append(float(along_path_lag_m(traj.velocity_enu_mps(g), traj.position_enu_m(g) - seen.pos_enu_m[None, :],
                                               self.mission.tracking.delta_mps)[0]))
         return out or None
@@ -517,7 +521,7 @@ class GroundStation:
             msg = states.get(vid)
             if vid not in self.remote or msg is None:
                 continue
-            g = self._proxy_gamma.get(vid, msg.gamma + msg.gamma_dot * (t_s - msg.t_s))
+            g = self._proxy_gamma.get(vid, msg.gamma_at(t_s))
             rate = max(msg.gamma_dot, m.bounds.gamma_dot_low)
             flying, standing = hold_clearances_m(m.d_safe_m, m.safety.margin_m, holding=vid in self.hold)
             hold, _, why = hold_without_ground_station(m.vehicle(vid).trajectory, g, rate, ob.trajectory, reach,

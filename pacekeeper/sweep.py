@@ -70,13 +70,19 @@ def wilson_interval(k: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
     return (0.0 if k == 0 else max(0.0, centre - half)), (1.0 if k == n else min(1.0, centre + half))
 
 
+def point_data(data: dict, point: dict) -> dict:
+    """The mission data at one grid point (a copy: ``data`` is shared by every run)."""
+    d = copy.deepcopy(data)
+    apply_overrides(d, [f"{k}={json.dumps(v)}" for k, v in point.items()])
+    return d
+
+
 def one_run(data: dict, point: dict, seed: int) -> dict:
     """The simulator's run of ``data`` at one grid point and seed: its row of runs.csv. Pure in
     its arguments (the seed fixes every fault draw), so any worker gives the same row."""
     from sim.simulator import Options, simulate
 
-    d = copy.deepcopy(data)
-    apply_overrides(d, [f"{k}={json.dumps(v)}" for k, v in point.items()])
+    d = point_data(data, point)
     d["seed"] = seed
     mission = mission_from_dict(d, "<sweep>")
     s = simulate(mission, Options(baseline=False, record=False)).summary
@@ -101,9 +107,7 @@ def run_sweep(data: dict, axes: list[Axis], seeds: list[int], *, scheduler: str 
         raise SweepError("--seeds: at least one seed")
     points = grid_points(axes) if axes else [{}]
     for p in points:  # a bad value fails here, once, naming the field, not in a worker
-        d = copy.deepcopy(data)
-        apply_overrides(d, [f"{k}={json.dumps(v)}" for k, v in p.items()])
-        mission_from_dict(d, f"--grid {', '.join(f'{k}={v}' for k, v in p.items())}")
+        mission_from_dict(point_data(data, p), f"--grid {', '.join(f'{k}={v}' for k, v in p.items())}")
     jobs = [(i, p, seed) for i, p in enumerate(points) for seed in seeds]
     chunks = [jobs[i:i + chunk_runs] for i in range(0, len(jobs), chunk_runs)]
     rows: list[dict] = []

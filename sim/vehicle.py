@@ -4,7 +4,7 @@ a second endpoint for a ground control station. Every byte goes through pymavlin
 It presents itself as ArduPilot (Copter for the multirotor model, Rover for the ground robot):
 honest HEARTBEAT (type, autopilot, base mode, custom mode, system status), SYS_STATUS, ATTITUDE,
 LOCAL_POSITION_NED and GLOBAL_POSITION_INT streams whose rates MAV_CMD_SET_MESSAGE_INTERVAL
-changes, MAV_CMD_REQUEST_MESSAGE (AUTOPILOT_VERSION included), arming rules, takeoff, mode
+changes for the link it came on, MAV_CMD_REQUEST_MESSAGE (AUTOPILOT_VERSION included), arming rules, takeoff, mode
 changes, SET_POSITION_TARGET_LOCAL_NED honouring type_mask and frame, parameters, a failsafe on
 lost setpoints, and optional MAVLink 2 signing. Bad input is counted, never acted on.
 
@@ -390,12 +390,6 @@ class Autopilot:
                 sub = int(p[2]) if math.isfinite(p[2]) else 0
                 return self.set_mode((int(p[1]) << 16) | (sub << 24))
             return self.set_mode(int(p[1]))
-        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:  # on the vehicle's own rates (a server keeps them per link)
-            result, mid, interval = self.message_interval(p)
-            if result == mavlink.MAV_RESULT_ACCEPTED:
-                self.intervals[mid] = DEFAULT_INTERVALS_S[mid] if interval is None else interval
-                self.next_due[mid] = self.now_s
-            return result
         return mavlink.MAV_RESULT_UNSUPPORTED
 
     def message_interval(self, p: list) -> tuple[int, int | None, float | None]:

@@ -180,32 +180,49 @@ def test_stream_rates_and_request_message(vehicle):
         assert gp.lat == pytest.approx(473977420, abs=10) and gp.alt == pytest.approx(488000, abs=10)
 
 
-def test_stream_rates_are_kept_per_link(vehicle):
+def test_stream_rates_are_kept_per_link():
     """As ArduPilot keeps stream rates per channel: the companion's 50 Hz and the ground
-    station's 10 Hz on the GCS port are each their own (one link's request used to set every
-    link's rate, so a ground station asking after the agent slowed the agent's telemetry)."""
+    station's 5 Hz on the GCS port are each their own (one link's request used to set every
+    link's rate, so a ground station asking after the agent slowed the agent's telemetry).
+    The vehicle's loop is stepped by hand on an injected clock: 3 vehicle seconds, no waiting."""
     R = mavlink
-    with vehicle.peer() as companion, vehicle.peer(gcs=True) as gcs:
-        assert companion.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                                 20000).result == R.MAV_RESULT_ACCEPTED
-        assert gcs.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                           200000).result == R.MAV_RESULT_ACCEPTED
-        for p in (companion, gcs):
-            p.poll(0.2, full=True)
-            p.inbox.clear()
-        t_end = time.monotonic() + 2.0
-        counts = {"companion": 0, "gcs": 0}
-        while time.monotonic() < t_end:
-            for name, p in (("companion", companion), ("gcs", gcs)):
-                counts[name] += sum(m.get_type() == "LOCAL_POSITION_NED" for m in p.poll(0.01, full=True))
+    clock = {"t": 0.0}
+    ap = Autopilot(SYS, "multirotor", Limits(2.0, 2.0, 2.84), 47.397742, 8.545594, 488.0)
+    srv = VehicleServer(ap, 0, 0, monotonic=lambda: clock["t"])
+
+    def ask(p, interval_us):
+        p.send(p.mav.command_long_encode(SYS, 1, R.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                         R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us, 0, 0, 0, 0, 0))
+        srv.receive(0.5)
+        return p.wait_for("COMMAND_ACK", 1.0).result
+
+    def reports(seconds: float, peers: dict) -> dict:
+        counts = dict.fromkeys(peers, 0)
+        for _ in range(int(round(seconds / 0.01))):
+            clock["t"] += 0.01
+            srv.poll(0.0)
+            for name, p in peers.items():  # loopback datagrams are there as soon as sent
+                counts[name] += sum(m.get_type() == "LOCAL_POSITION_NED" for m in p.poll(0.0))
                 p.inbox.clear()
-        assert 80 <= counts["companion"] <= 120 and 8 <= counts["gcs"] <= 13, counts  # 50 Hz and 5 Hz for 2 s
-        # back to the vehicle's own rate (10 Hz) on the GCS link alone
-        assert gcs.command(SYS, R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0).result == 0
-        gcs.poll(0.2, full=True)
-        gcs.inbox.clear()
-        got = [m for m in gcs.poll(1.0, full=True) if m.get_type() == "LOCAL_POSITION_NED"]
-        assert 7 <= len(got) <= 13
+        return counts
+
+    try:
+        with MavPeer("127.0.0.1", srv.port) as companion, MavPeer("127.0.0.1", srv.gcs_port) as gcs:
+            for p in (companion, gcs):  # each link learns its peer from its first packet
+                p.send(p.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+            assert ask(companion, 20000) == R.MAV_RESULT_ACCEPTED
+            assert ask(gcs, 200000) == R.MAV_RESULT_ACCEPTED
+            links = {"companion": companion, "gcs": gcs}
+            reports(0.2, links)
+            counts = reports(2.0, links)
+            assert 98 <= counts["companion"] <= 102 and 9 <= counts["gcs"] <= 11, counts  # 50 Hz and 5 Hz for 2 s
+            # back to the vehicle's own rate (10 Hz) on the GCS link alone
+            assert ask(gcs, 0) == R.MAV_RESULT_ACCEPTED
+            reports(0.2, links)
+            counts = reports(1.0, links)
+            assert 49 <= counts["companion"] <= 51 and 9 <= counts["gcs"] <= 11, counts
+    finally:
+        srv.close()
 
 
 def test_parameters(vehicle):

@@ -28,6 +28,7 @@ from fleetlink.runtime import clear_run_dir
 from pacekeeper.missionfile import dump_mission, load_mission
 
 from .compose import agent_service
+from .launcher import port_is_free
 
 ACTIONS = {"kill": "restart", "pause": "resume", "disconnect": "reconnect"}
 
@@ -118,13 +119,10 @@ def check_host_ports(compose_file: str | Path, environ) -> None:
                 continue
             port = int(environ.get(m["var"]) or m["default"]) if m["var"] else int(m["port"])
             kind = socket.SOCK_DGRAM if m["proto"] == "udp" else socket.SOCK_STREAM
-            with socket.socket(socket.AF_INET, kind) as sock:
-                try:
-                    sock.bind((m["host"] or "0.0.0.0", port))
-                except OSError:
-                    move = f"set {m['var']} to a free port" if m["var"] else "free it"
-                    raise ContainerError(f"host port {port}/{m['proto'] or 'tcp'} of service {service} is in use: "
-                                         f"{move}, then run again") from None
+            if not port_is_free(port, m["host"] or "0.0.0.0", kind):
+                move = f"set {m['var']} to a free port" if m["var"] else "free it"
+                raise ContainerError(f"host port {port}/{m['proto'] or 'tcp'} of service {service} is in use: "
+                                     f"{move}, then run again")
 
 
 class ComposeProject:

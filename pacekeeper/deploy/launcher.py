@@ -151,10 +151,10 @@ def free_port() -> int:
     raise LaunchError("no free loopback port below the ephemeral range")
 
 
-def port_is_free(port: int, host: str = "127.0.0.1") -> bool:
-    """Whether a TCP port can be bound here now (a server the user asked for, checked before
-    anything starts)."""
-    with socket.socket() as s:
+def port_is_free(port: int, host: str = "127.0.0.1", kind: int = socket.SOCK_STREAM) -> bool:
+    """Whether a port (TCP, or UDP with ``kind=SOCK_DGRAM``) can be bound here now: a server the
+    user asked for, checked before anything starts."""
+    with socket.socket(socket.AF_INET, kind) as s:
         try:
             s.bind((host, port))
         except OSError:

@@ -86,20 +86,18 @@ class FleetChannels:
         self._paths_at = -math.inf
 
     def _path_lines(self) -> list[LinePrimitive]:
+        """Every planned path, and the obstacle's, as a line (sampled every PATH_STEP_S)."""
         m = self.mission
-        end = m.duration_s * (1 + m.bounds.gamma_dot_max)
-        g = np.arange(0.0, end + PATH_STEP_S / 2, PATH_STEP_S)
-        out = []
-        for v in m.vehicles:
-            pts = v.trajectory.position_enu_m(g)
-            out.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=_pose(0.0, 0.0, 0.0), thickness=0.02,
-                                     scale_invariant=False, points=[Point3(x=p[0], y=p[1], z=p[2]) for p in pts],
-                                     color=_colour(self.colour[v.id], 0.5)))
+
+        def line(trajectory, end_s: float, rgb) -> LinePrimitive:
+            pts = trajectory.position_enu_m(np.arange(0.0, end_s + PATH_STEP_S / 2, PATH_STEP_S))
+            return LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=_pose(0.0, 0.0, 0.0), thickness=0.02,
+                                 scale_invariant=False, points=[Point3(x=p[0], y=p[1], z=p[2]) for p in pts],
+                                 color=_colour(rgb, 0.5))
+
+        out = [line(v.trajectory, m.duration_s * (1 + m.bounds.gamma_dot_max), self.colour[v.id]) for v in m.vehicles]
         if m.obstacle is not None:
-            pts = m.obstacle.trajectory.position_enu_m(np.arange(0.0, m.obstacle.horizon_s + 0.1, PATH_STEP_S))
-            out.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=_pose(0.0, 0.0, 0.0), thickness=0.02,
-                                     scale_invariant=False, points=[Point3(x=p[0], y=p[1], z=p[2]) for p in pts],
-                                     color=_colour(OBSTACLE, 0.5)))
+            out.append(line(m.obstacle.trajectory, m.obstacle.horizon_s, OBSTACLE))
         return out
 
     def log(self, t_s: float, log_time_ns: int, positions: dict, gammas: dict, pace: float, pace_o,
