@@ -20,14 +20,16 @@ class AvoidanceError(ValueError):
     """Invalid avoidance parameters."""
 
 
-def rho(omega, eta: float, case: int):
+def rho(omega, eta, case):
     """C1 blend on ``[1 - eta, 1]`` (case 1) or ``[1, 1 + eta]`` (case 2), 1 at omega = 1, 0 at the far end.
 
     Case 1: rho(1-eta)=0, rho'(1-eta)=0, rho(1)=1, rho'(1)=0 (paper's example polynomial).
     Case 2: rho(1)=1, rho'(1)=0, rho(1+eta)=0, rho'(1+eta)=0.
+    Elementwise: ``omega``, ``eta`` and ``case`` may be arrays (one entry per conflict).
     """
     x = (np.asarray(omega, dtype=float) - 1.0) / eta
-    x = np.clip(x, -1.0, 0.0) if case == 1 else np.clip(x, 0.0, 1.0)
+    one = np.asarray(case) == 1
+    x = np.clip(x, np.where(one, -1.0, 0.0), np.where(one, 0.0, 1.0))
     ax = np.abs(x)
     return np.clip(1.0 - 3.0 * ax**2 + 2.0 * ax**3, 0.0, 1.0)  # clip: rounding at the ends
 
@@ -42,29 +44,36 @@ def rho_derivative(omega, eta: float, case: int):
     return np.where(inside, (-6.0 * ax + 6.0 * ax**2) * sign / eta, 0.0)
 
 
-def omega(gamma_delta_s, pace_o, gamma_safe_s: float, epsilon_s: float, case: int):
-    """``omega(t)`` of eq. 22 (case 1) or of section 5.2.2 (case 2)."""
+def omega(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, case):
+    """``omega(t)`` of eq. 22 (case 1) or of section 5.2.2 (case 2), elementwise."""
     gd = np.asarray(gamma_delta_s, dtype=float)
-    if case == 1:
-        # As the paper writes it: gamma_delta < 0 gives omega < 0 and so the nominal pace (the law
-        # asks nothing once the vehicle is behind the obstacle's point; the safe state, not the
-        # pace, acts then). gamma_delta = 0, where the formula divides by zero, is taken from
-        # below: any omega <= 0 gives the same pace 1.
-        safe = np.where(gd != 0.0, gd, 1.0)
-        return np.where(gd != 0.0, (gamma_safe_s + epsilon_s) / safe * pace_o, -1.0)
-    return gd / (gamma_safe_s - epsilon_s) * pace_o
+    one = np.asarray(case) == 1
+    # As the paper writes it, case 1: gamma_delta < 0 gives omega < 0 and so the nominal pace (the
+    # law asks nothing once the vehicle is behind the obstacle's point; the safe state, not the
+    # pace, acts then). gamma_delta = 0, where the formula divides by zero, is taken from below:
+    # any omega <= 0 gives the same pace 1. Both cases are evaluated and one kept per entry, so
+    # the other's division may meet a zero that is never used.
+    safe = np.where(gd != 0.0, gd, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        case1 = np.where(gd != 0.0, (gamma_safe_s + epsilon_s) / safe * pace_o, -1.0)
+        case2 = gd / (gamma_safe_s - epsilon_s) * pace_o
+    return np.where(one, case1, case2)
 
 
 def avoidance_pace(gamma_delta_s, pace_o, gamma_safe_s: float, epsilon_s: float, eta: float, case: int):
     """Raw mission pace ``gamma_dot_d`` before the eq. 19-20 limits."""
     check_parameters(gamma_safe_s, epsilon_s, eta, case)
+    return avoidance_paces(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, eta, case)
+
+
+def avoidance_paces(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, eta, case):
+    """``avoidance_pace`` elementwise over conflicts (arrays of cases and parameters, already
+    checked): the batched simulator's, entry for entry the same numbers."""
     w = omega(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, case)
     r = rho(w, eta, case)
-    if case == 1:
-        extra = np.where(w < 1.0 - eta, 0.0, np.where(w <= 1.0, (w - 1.0) * r, w - 1.0))
-    else:
-        extra = np.where(w < 1.0, w - 1.0, np.where(w <= 1.0 + eta, (w - 1.0) * r, 0.0))
-    return 1.0 + extra
+    extra1 = np.where(w < 1.0 - eta, 0.0, np.where(w <= 1.0, (w - 1.0) * r, w - 1.0))
+    extra2 = np.where(w < 1.0, w - 1.0, np.where(w <= 1.0 + eta, (w - 1.0) * r, 0.0))
+    return 1.0 + np.where(np.asarray(case) == 1, extra1, extra2)
 
 
 def check_parameters(gamma_safe_s: float, epsilon_s: float, eta: float, case: int) -> None:
@@ -92,12 +101,17 @@ def limit_pace(prev: PaceState, raw_pace: float, bounds: Bounds, dt_s: float) ->
     A rate-limited pace never asks the followers for a jump, so a commanded step (1 -> 0.9) is
     flown as a ramp of ``0.1 / pace_ddot_max`` seconds.
     """
-    if not np.isfinite(raw_pace):
-        raw_pace = prev.pace  # hold: a NaN estimate must not move the mission
-    target = float(np.clip(raw_pace, 1.0 - bounds.pace_dot_max, 1.0 + bounds.pace_dot_max))
-    max_change = bounds.pace_ddot_max * dt_s
-    change = float(np.clip(target - prev.pace, -max_change, max_change))
-    return PaceState(pace=prev.pace + change, pace_dot=change / dt_s)
+    pace, pace_dot = limit_paces(prev.pace, raw_pace, bounds.pace_dot_max, bounds.pace_ddot_max, dt_s)
+    return PaceState(pace=float(pace), pace_dot=float(pace_dot))
+
+
+def limit_paces(prev_pace, raw_pace, pace_dot_max, pace_ddot_max, dt_s: float):
+    """``limit_pace`` elementwise (one pace per run of a batch): (pace, pace_dot)."""
+    raw = np.where(np.isfinite(raw_pace), raw_pace, prev_pace)  # hold: a NaN estimate must not move the mission
+    target = np.clip(raw, 1.0 - np.asarray(pace_dot_max), 1.0 + np.asarray(pace_dot_max))
+    max_change = np.asarray(pace_ddot_max) * dt_s
+    change = np.clip(target - prev_pace, -max_change, max_change)
+    return prev_pace + change, change / dt_s
 
 
 def combine_paces(paces: list[float], cases: list[int]) -> float:

@@ -92,12 +92,19 @@ class FaultSpec:
         return bool(self.down or self.partitions or any(f.loss.active or f.delay.mean_s > 0 or f.delay.jitter_s > 0 for f in faults))
 
 
+# Uniform draws are taken this many messages at a time per link (one generator call per block,
+# not per message): the stream per seed is then the same whether a model samples alone or as
+# one run of a batch (``LinkFaultModel.combined``), which draws each run's block from its own
+# generator at the same ticks.
+BLOCK_MESSAGES = 256
+
+
 class LinkFaultModel:
     """Fault state of a set of directed links (``src[e] -> dst[e]``, vehicle ids)."""
 
     def __init__(self, src_ids: list[str], dst_ids: list[str], spec: FaultSpec, rng: np.random.Generator):
         self.src_ids, self.dst_ids = list(src_ids), list(dst_ids)
-        self.spec, self.rng = spec, rng
+        self.spec = spec
         n = len(self.src_ids)
         self.n_links = n
         faults = [spec.link(s, d) for s, d in zip(self.src_ids, self.dst_ids)]
@@ -118,6 +125,40 @@ class LinkFaultModel:
         self.max_delay_s = float(np.max(self._delay + self._jitter)) if n else 0.0
         self._windows = [(w.start_s, w.end_s, self._window_mask(w)) for w in spec.down]
         self._windows += [(p.start_s, p.end_s, self._partition_mask(p)) for p in spec.partitions]
+        # (generator, first link, end link, draws loss, draws Gilbert-Elliott flips, draws jitter)
+        self._sources = [(rng, 0, n, self.has_loss, bool(np.any(self._ge)), self.has_jitter)]
+        self._row = BLOCK_MESSAGES  # next row of the current block; a block is drawn on first use
+        self._u = self._flip = self._jit = None
+
+    @classmethod
+    def combined(cls, models: list["LinkFaultModel"]) -> "LinkFaultModel":
+        """One model over the links of several independent ones, end to end (the runs of a
+        batched simulation): each keeps its own generator and draws exactly the numbers it would
+        alone, so every run's fate is bit for bit the same as when it samples by itself."""
+        out = cls.__new__(cls)
+        out.src_ids = [s for m in models for s in m.src_ids]
+        out.dst_ids = [d for m in models for d in m.dst_ids]
+        out.spec = None
+        out.n_links = sum(m.n_links for m in models)
+        for name in ("_bern", "_ge", "_p", "_g2b", "_b2g", "_lg", "_lb", "_bad", "_delay", "_jitter"):
+            setattr(out, name, np.concatenate([getattr(m, name) for m in models]) if models else np.zeros(0))
+        out.has_loss = any(m.has_loss for m in models)
+        out.has_jitter = any(m.has_jitter for m in models)
+        out.has_delay = any(m.has_delay for m in models)
+        out.max_delay_s = max((m.max_delay_s for m in models), default=0.0)
+        windows: dict = {}  # windows over the same span merged, so a tick checks each span once
+        out._sources, first = [], 0
+        for m in models:
+            for start, end, mask in m._windows:
+                full = windows.setdefault((start, end), np.zeros(out.n_links, dtype=bool))
+                full[first:first + m.n_links] |= mask
+            for rng, lo, hi, loss, ge, jit in m._sources:
+                out._sources.append((rng, first + lo, first + hi, loss, ge, jit))
+            first += m.n_links
+        out._windows = [(start, end, mask) for (start, end), mask in windows.items()]
+        out._row = BLOCK_MESSAGES
+        out._u = out._flip = out._jit = None
+        return out
 
     def _window_mask(self, w: DownWindow) -> np.ndarray:
         src, dst = np.array(self.src_ids, dtype=object), np.array(self.dst_ids, dtype=object)
@@ -147,13 +188,34 @@ class LinkFaultModel:
                 cut = mask.copy() if cut is None else (cut | mask)
         return cut
 
+    def _draw_block(self) -> None:
+        """The next ``BLOCK_MESSAGES`` messages' uniforms on every link, each source from its own
+        generator, loss draws first, then flips, then jitter (a fixed order per source)."""
+        shape = (BLOCK_MESSAGES, self.n_links)
+        self._u = np.zeros(shape, dtype=np.float32) if self.has_loss else None
+        self._flip = np.zeros(shape, dtype=np.float32) if np.any(self._ge) else None
+        self._jit = np.zeros(shape) if self.has_jitter else None
+        for rng, lo, hi, loss, ge, jit in self._sources:
+            width = (BLOCK_MESSAGES, hi - lo)
+            if loss:
+                self._u[:, lo:hi] = rng.random(width, dtype=np.float32)  # 2^-24 resolution is plenty
+            if ge:
+                self._flip[:, lo:hi] = rng.random(width, dtype=np.float32)
+            if jit:
+                self._jit[:, lo:hi] = rng.random(width)
+        self._row = 0
+
     def sample(self, t_s: float):
         """Fate of one message sent on every link at ``t_s``: (delivered mask, delay in seconds)."""
+        if self._row == BLOCK_MESSAGES:
+            self._draw_block()
+        row = self._row
+        self._row += 1
         if self.has_loss:
-            u = self.rng.random(self.n_links, dtype=np.float32)  # 2^-24 resolution is plenty
+            u = self._u[row]
             lost = self._bern & (u < self._p)
-            if np.any(self._ge):
-                flip = self.rng.random(self.n_links, dtype=np.float32)
+            if self._flip is not None:
+                flip = self._flip[row]
                 self._bad = np.where(self._bad, flip >= self._b2g, flip < self._g2b) & self._ge
                 lost |= self._ge & (u < np.where(self._bad, self._lb, self._lg))
             delivered = ~lost
@@ -163,7 +225,7 @@ class LinkFaultModel:
         if cut is not None:
             delivered &= ~cut
         if self.has_jitter:
-            delay = np.maximum(0.0, self._delay + self._jitter * (2.0 * self.rng.random(self.n_links) - 1.0))
+            delay = np.maximum(0.0, self._delay + self._jitter * (2.0 * self._jit[row] - 1.0))
         else:
             delay = self._delay
         return delivered, delay

@@ -116,30 +116,60 @@ def pe_mu(laplacians: np.ndarray, dt_s: float, window_s: float) -> float:
     return float(eig[:, 0].min())
 
 
+def laplacians_from_counts(n: int, src: np.ndarray, dst: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``directed_laplacian`` of each row of ``counts`` (how many ticks each link was up, one row per
+    bin): the sum of the bin's per-tick Laplacians, exactly (the entries are halves of integers)."""
+    counts = np.asarray(counts, dtype=float)
+    out = np.zeros((counts.shape[0], n, n))
+    w = 0.5 * counts
+    every = slice(None)
+    np.add.at(out, (every, dst, src), -w)
+    np.add.at(out, (every, src, dst), -w)
+    np.add.at(out, (every, dst, dst), w)
+    np.add.at(out, (every, src, src), w)
+    return out
+
+
 class LinkSchedule:
-    """The links that were actually up, averaged over bins of ``bin_s``, for eq. 10's ``mu``."""
+    """The links that were actually up, averaged over bins of ``bin_s``, for eq. 10's ``mu``.
+
+    It keeps per bin how many ticks each link was up (the batched simulator keeps the same
+    counts for all its runs at once and hands each run's to ``from_counts``)."""
 
     def __init__(self, n: int, src: np.ndarray, dst: np.ndarray, dt_s: float, bin_s: float = 0.1):
         self.n, self.src, self.dst, self.bin_s = n, src, dst, bin_s
-        self.per_bin = max(1, int(round(bin_s / dt_s)))
-        self.bins: list[np.ndarray] = []
-        self._acc = np.zeros((n, n))
+        self.per_bin = bin_ticks(dt_s, bin_s)
+        self.bins: list[np.ndarray] = []  # per bin, ticks up per link
+        self._acc = np.zeros(len(src), dtype=np.int64)
         self._count = 0
+
+    @classmethod
+    def from_counts(cls, n: int, src: np.ndarray, dst: np.ndarray, dt_s: float, bin_s: float,
+                    bins: np.ndarray) -> "LinkSchedule":
+        out = cls(n, src, dst, dt_s, bin_s)
+        out.bins = list(bins)
+        return out
 
     def add(self, up: np.ndarray) -> None:
         """One control tick: ``up[e]`` says whether directed link ``src[e] -> dst[e]`` was fresh."""
-        self._acc += directed_laplacian(self.n, self.src, self.dst, up)
+        self._acc += up
         self._count += 1
         if self._count == self.per_bin:
-            self.bins.append(self._acc / self.per_bin)
-            self._acc = np.zeros((self.n, self.n))
+            self.bins.append(self._acc)
+            self._acc = np.zeros(len(self.src), dtype=np.int64)
             self._count = 0
 
     def mu(self, window_s: float) -> float | None:
         """Eq. 10's ``mu`` for windows of ``window_s``, or None if the schedule is shorter."""
         if len(self.bins) * self.bin_s < window_s:
             return None
-        return pe_mu(np.array(self.bins), self.bin_s, window_s)
+        laplacians = laplacians_from_counts(self.n, self.src, self.dst, np.array(self.bins)) / self.per_bin
+        return pe_mu(laplacians, self.bin_s, window_s)
+
+
+def bin_ticks(dt_s: float, bin_s: float) -> int:
+    """Control ticks per bin of a ``LinkSchedule``."""
+    return max(1, int(round(bin_s / dt_s)))
 
 
 def theorem1_rate_bound(a: float, b: float, n: int, n_leaders: int, mu: float, window_s: float) -> float:

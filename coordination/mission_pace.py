@@ -1,13 +1,17 @@
 """The ground station's pace decision for one tick: schedule, avoidance law, eq. 19-20 limits.
 
-Shared by the single-process simulator and the networked ground station so the two cannot drift.
+``decide_pace`` is the networked ground station's, one tick of one mission; ``decide_paces`` is
+the same decision for every run of a batched simulation at once (arrays, one entry per run or
+per conflict). The two are tested against each other entry for entry.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .avoidance import PaceState, avoidance_pace, combine_paces, limit_pace
+import numpy as np
+
+from .avoidance import PaceState, avoidance_pace, avoidance_paces, check_parameters, combine_paces, limit_pace
 from .law import pace_reduction
 from .mission import Mission
 from .obstacle import Conflict, ObstacleEstimate, gamma_delta_s
@@ -75,3 +79,56 @@ def next_pace(mission: Mission, prev: PaceState, decision: PaceDecision, ticks: 
     """The pace ``ticks`` periods after ``prev`` (more than one after skipped ticks: the rate
     limit of eq. 20 is on time, so a ground station that skips does not also ramp slower)."""
     return limit_pace(prev, decision.raw_pace, mission.bounds, mission.dt_s * ticks)
+
+
+@dataclass(frozen=True)
+class ConflictTable:
+    """The guarded conflicts of several runs, flattened: entry ``j`` is run ``run[j]``'s conflict
+    for the vehicle at ``vehicle[j]`` (an index into the batch's vehicles)."""
+
+    run: np.ndarray  # int
+    vehicle: np.ndarray  # int
+    gamma_o0_s: np.ndarray  # gamma_* - t_* (eq. 14)
+    gamma_safe_s: np.ndarray
+    case: np.ndarray  # 1 or 2
+
+    @classmethod
+    def build(cls, entries: list[tuple[int, int, Conflict, float, float]]) -> "ConflictTable":
+        """From ``(run, vehicle index, conflict, epsilon_s, eta)`` (each conflict's parameters checked
+        here, as ``avoidance_pace`` checks them on every call)."""
+        for _, _, c, eps, eta in entries:
+            check_parameters(c.gamma_safe_s, eps, eta, c.case)
+        return cls(np.array([e[0] for e in entries], dtype=np.int64), np.array([e[1] for e in entries], dtype=np.int64),
+                   np.array([e[2].gamma_o0_s for e in entries]), np.array([e[2].gamma_safe_s for e in entries]),
+                   np.array([e[2].case for e in entries], dtype=np.int64))
+
+
+def decide_paces(table: ConflictTable, schedule_pace, gamma_leader_s, s_obstacle_s, pace_o, active, epsilon_s, eta):
+    """``decide_pace`` for many runs at once, without pair terms or per-vehicle gammas (the
+    simulator's fleets keep to their schedule). Per run: ``schedule_pace``, the leader's gamma,
+    the obstacle estimate (``s_obstacle_s``, ``pace_o``), whether the law is ``active`` (avoidance
+    on and before its switch-off), ``epsilon_s`` and ``eta``. Returns (raw pace per run,
+    gamma_delta per conflict, whether the law acted per run)."""
+    schedule_pace = np.asarray(schedule_pace, dtype=float)
+    n_runs = schedule_pace.shape[0]
+    run = table.run
+    deltas = gamma_leader_s[run] - (s_obstacle_s[run] + table.gamma_o0_s)  # eq. 13, as gamma_delta_s
+    on = active[run]
+    paces = avoidance_paces(deltas, pace_o[run], table.gamma_safe_s, epsilon_s[run], eta[run], table.case)
+    asking = on & (paces != 1.0)  # a conflict whose pace is 1 asks for nothing (combine_paces)
+
+    def reduce(mask, ufunc, empty):
+        out = np.full(n_runs, empty)
+        ufunc.at(out, run[mask], paces[mask])
+        return out, np.bincount(run[mask], minlength=n_runs) > 0
+
+    slowest2, any2 = reduce(asking & (table.case == 2), np.minimum, np.inf)
+    fastest1, any1 = reduce(asking & (table.case == 1), np.maximum, -np.inf)
+    slow, any_slow = reduce(asking & (table.case == 2) & (paces < 1.0), np.minimum, np.inf)
+    fast, any_fast = reduce(asking & (table.case == 1) & (paces > 1.0), np.maximum, -np.inf)
+    both = np.where(any_slow, slow, np.where(any_fast, fast, 1.0))  # slow-down wins, then speed-up
+    adjust = np.where(any2 & ~any1, slowest2, np.where(any1 & ~any2, fastest1, np.where(any1 & any2, both, 1.0)))
+    raw = np.where(adjust < 1.0, np.minimum(schedule_pace, adjust),
+                   np.where(adjust > 1.0, np.maximum(schedule_pace, adjust), schedule_pace))
+    law_active = np.bincount(run[on], minlength=n_runs) > 0
+    return raw, deltas, law_active

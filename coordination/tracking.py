@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geo import enu_to_ned, ned_to_enu
 
 
 def clip_norm(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
@@ -89,25 +88,49 @@ class Dynamics:  # shared by the MAVLink vehicle and the simulator's unicycle
                 self.yaw = math.atan2(self.vel[1], self.vel[0])
             return
         # ground robot: unicycle in the horizontal plane
-        speed = float(np.linalg.norm(self.vel[:2]))
         if sp is None:
             want = np.zeros(2)
         else:
             want = sp.vel_ned_mps[:2].copy() if sp.vel_ned_mps is not None else np.zeros(2)
             if sp.pos_ned_m is not None:
                 want += 1.0 * (sp.pos_ned_m[:2] - self.pos[:2])
-        want_speed = float(np.linalg.norm(want))
-        if want_speed > 1e-3:
-            err = _wrap(math.atan2(want[1], want[0]) - self.yaw)
-            self.yaw_rate = float(np.clip(4.0 * err, -lim.max_yaw_rate_radps, lim.max_yaw_rate_radps))
-            target_speed = min(want_speed * max(math.cos(err), 0.0), lim.max_speed_mps)
-        else:
-            self.yaw_rate, target_speed = 0.0, 0.0
-        speed += float(np.clip(target_speed - speed, -lim.max_accel_mps2 * dt, lim.max_accel_mps2 * dt))
-        self.yaw = _wrap(self.yaw + self.yaw_rate * dt)
-        self.vel = np.array([speed * math.cos(self.yaw), speed * math.sin(self.yaw), 0.0])
-        self.pos = self.pos + self.vel * dt
-        self.pos[2] = 0.0
+        pos, vel, yaw, yaw_rate = unicycle_step(self.pos[None], self.vel[None], np.array([self.yaw]), want[None],
+                                                np.array([lim.max_speed_mps]), np.array([lim.max_accel_mps2]),
+                                                np.array([lim.max_yaw_rate_radps]), dt)
+        self.pos, self.vel, self.yaw, self.yaw_rate = pos[0], vel[0], float(yaw[0]), float(yaw_rate[0])
+
+
+def unicycle_step(pos_ned: np.ndarray, vel_ned: np.ndarray, yaw_rad: np.ndarray, want_ne_mps: np.ndarray,
+                  vmax: np.ndarray, amax: np.ndarray, wmax: np.ndarray, dt: float):
+    """One step of ground robots as unicycles, vectorised over robots: turn toward the wanted
+    horizontal velocity (yaw rate 4/s per radian of error, limited), drive at its speed times
+    the cosine of the heading error (never backwards), speed- and acceleration-limited.
+    The MAVLink rover (one robot) and the simulator (every robot of every run) step this one
+    function, elementwise, so a robot moves the same whichever runs it. Returns (pos, vel, yaw,
+    yaw_rate); the robot stays on the ground (down = 0)."""
+    speed = np.sqrt(vel_ned[:, 0] * vel_ned[:, 0] + vel_ned[:, 1] * vel_ned[:, 1])
+    want_speed = np.sqrt(want_ne_mps[:, 0] * want_ne_mps[:, 0] + want_ne_mps[:, 1] * want_ne_mps[:, 1])
+    moving = want_speed > 1e-3
+    err = _wrap_many(np.arctan2(want_ne_mps[:, 1], want_ne_mps[:, 0]) - yaw_rad)
+    yaw_rate = np.where(moving, np.clip(4.0 * err, -wmax, wmax), 0.0)
+    target_speed = np.where(moving, np.minimum(want_speed * np.maximum(np.cos(err), 0.0), vmax), 0.0)
+    step = amax * dt
+    speed = speed + np.clip(target_speed - speed, -step, step)
+    yaw = _wrap_many(yaw_rad + yaw_rate * dt)
+    vel = np.zeros_like(pos_ned)
+    vel[:, 0] = speed * np.cos(yaw)
+    vel[:, 1] = speed * np.sin(yaw)
+    pos = pos_ned + vel * dt
+    pos[:, 2] = 0.0
+    return pos, vel, yaw, yaw_rate
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _wrap_many(a: np.ndarray) -> np.ndarray:
+    return np.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
 def _clip(v: np.ndarray, limit: float) -> np.ndarray:
@@ -115,28 +138,31 @@ def _clip(v: np.ndarray, limit: float) -> np.ndarray:
     return v * (limit / n) if n > limit else v
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 
 class UnicycleGroup:
-    """Ground robots as unicycles with the MAVLink rover's own dynamics and controller, fed the
-    same position+velocity setpoint the agent would send, so the simulator can fly the model
-    the networked vehicles fly."""
+    """Ground robots as unicycles with the MAVLink rover's own dynamics and controller
+    (``unicycle_step``), fed the same position+velocity setpoint the agent would send, so the
+    simulator flies the model the networked vehicles fly; vectorised over robots."""
 
     def __init__(self, pos_enu: np.ndarray, path_vel_enu: np.ndarray, vmax, amax, wmax):
-        self.dyn = []
-        for p, v, s, a, w in zip(pos_enu, path_vel_enu, vmax, amax, wmax):
-            d = Dynamics("ground", Limits(float(s), float(a), float(w)), enu_to_ned(p))
-            if np.linalg.norm(v[:2]) > 0:
-                d.yaw = math.atan2(v[0], v[1])  # NED heading from north: along the path
-            self.dyn.append(d)
+        pos_enu, path_vel_enu = np.asarray(pos_enu, dtype=float), np.asarray(path_vel_enu, dtype=float)
+        self.pos_ned = _enu_ned(pos_enu)
+        self.vel_ned = np.zeros_like(self.pos_ned)
+        along = np.hypot(path_vel_enu[:, 0], path_vel_enu[:, 1]) > 0
+        # NED heading from north, along the path where it moves
+        self.yaw = np.where(along, np.arctan2(path_vel_enu[:, 0], path_vel_enu[:, 1]), 0.0)
+        self.vmax, self.amax, self.wmax = (np.asarray(x, dtype=float) for x in (vmax, amax, wmax))
 
     def step(self, target_enu: np.ndarray, ff_enu: np.ndarray, dt: float):
-        pos, vel = np.empty_like(target_enu), np.empty_like(target_enu)
-        for i, d in enumerate(self.dyn):
-            d.step(Setpoint(enu_to_ned(target_enu[i]), enu_to_ned(ff_enu[i]), None, None), dt)
-            pos[i], vel[i] = ned_to_enu(d.pos), ned_to_enu(d.vel)
-            pos[i, 2] = target_enu[i, 2]  # a ground robot stays on its path's plane
+        target_ned, ff_ned = _enu_ned(target_enu), _enu_ned(ff_enu)
+        want = ff_ned[:, :2] + 1.0 * (target_ned[:, :2] - self.pos_ned[:, :2])
+        self.pos_ned, self.vel_ned, self.yaw, _ = unicycle_step(self.pos_ned, self.vel_ned, self.yaw, want,
+                                                                self.vmax, self.amax, self.wmax, dt)
+        pos, vel = _enu_ned(self.pos_ned), _enu_ned(self.vel_ned)
+        pos[:, 2] = target_enu[:, 2]  # a ground robot stays on its path's plane
         return pos, vel
+
+
+def _enu_ned(v: np.ndarray) -> np.ndarray:
+    """ENU <-> NED for rows of vectors (the swap is its own inverse): north = y, east = x, down = -z."""
+    return np.stack([v[:, 1], v[:, 0], -v[:, 2]], axis=1)

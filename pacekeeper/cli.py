@@ -113,7 +113,7 @@ def cmd_sweep(args) -> int:
     name = str(data.get("name", "mission"))
     out = Path(args.out or _default_out(name, "sweep"))
     progress = None if args.quiet else SweepProgress(sys.stderr)
-    result = run_sweep(data, axes, seeds, scheduler=args.scheduler, progress=progress)
+    result = run_sweep(data, axes, seeds, scheduler=args.scheduler, progress=progress, chunk_runs=args.batch)
     write_sweep(out, result, axes, name)
     print(format_table(result, axes))
     print(f"sweep directory: {out}  (runs.csv, points.csv, summary.json, violation_probability.png)")
@@ -687,6 +687,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on a Dask distributed cluster at ADDRESS (tcp://host:8786), or 'local' for a "
                         "two-worker LocalCluster here (docs/sweep.md)")
+    p.add_argument("--batch", type=int, metavar="N",
+                   help="runs advanced together in one vectorised step (default 500 here; on a cluster an "
+                        "eighth of the runs, at most 500, per task); every run's result is the same at any N")
     p.add_argument("--out", help="sweep directory (default: runs/<mission>-sweep-<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=cmd_sweep)

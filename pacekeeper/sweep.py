@@ -6,7 +6,8 @@ single-process simulator's, reproducible from its grid point and seed alone.
 
 Writes ``runs.csv`` (one row per run), ``points.csv`` and ``summary.json`` (per grid point: runs,
 violations of d_safe, the violation probability with its Wilson 95 % interval) and
-``violation_probability.png``. With ``--scheduler ADDRESS`` the runs go to a Dask distributed
+``violation_probability.png``. The runs go through the batched simulator (``simulate_batch``), many
+runs in one vectorised step, each bit for bit what it gives alone. With ``--scheduler ADDRESS`` the runs go to a Dask distributed
 cluster (``--scheduler local``: a LocalCluster on this machine), and come back in order.
 """
 
@@ -77,43 +78,67 @@ def point_data(data: dict, point: dict) -> dict:
     return d
 
 
-def one_run(data: dict, point: dict, seed: int) -> dict:
-    """The simulator's run of ``data`` at one grid point and seed: its row of runs.csv. Pure in
-    its arguments (the seed fixes every fault draw), so any worker gives the same row."""
-    from sim.simulator import Options, simulate
-
+def run_mission(data: dict, point: dict, seed: int):
+    """The mission of one run: ``data`` at a grid point, with its seed."""
     d = point_data(data, point)
     d["seed"] = seed
-    mission = mission_from_dict(d, "<sweep>")
-    s = simulate(mission, Options(baseline=False, record=False)).summary
-    obstacle = [v for v in (s.get("min_obstacle_distance_m") or {}).values() if v is not None]
+    return mission_from_dict(d, "<sweep>")
+
+
+def run_row(summary: dict, seed: int) -> dict:
+    """A run's row of runs.csv from its summary."""
+    obstacle = [v for v in (summary.get("min_obstacle_distance_m") or {}).values() if v is not None]
     return {"seed": seed, "min_obstacle_distance_m": min(obstacle) if obstacle else None,
-            "min_separation_m": s.get("min_separation_m"), "max_coordination_error_s": s.get("max_coordination_error_s"),
-            "collision_free": bool(s.get("collision_free")),
-            "safe_state_engagements": int((s.get("safe_state") or {}).get("engagements", 0))}
+            "min_separation_m": summary.get("min_separation_m"),
+            "max_coordination_error_s": summary.get("max_coordination_error_s"),
+            "collision_free": bool(summary.get("collision_free")),
+            "safe_state_engagements": int((summary.get("safe_state") or {}).get("engagements", 0))}
 
 
+def one_run(data: dict, point: dict, seed: int) -> dict:
+    """The simulator's run of ``data`` at one grid point and seed, alone: its row of runs.csv.
+    Pure in its arguments (the seed fixes every fault draw), so any worker gives the same row."""
+    from sim.simulator import Options, simulate
+
+    return run_row(simulate(run_mission(data, point, seed), Options(baseline=False, record=False)).summary, seed)
 
 
-def _chunk(data: dict, jobs: list) -> list[dict]:
-    return [{"point": i, **one_run(data, p, seed)} for i, p, seed in jobs]
+def _chunk(data: dict, jobs: list, progress: Callable[[float], None] | None = None) -> list[dict]:
+    """One batch of the batched simulator: every job's run advanced together, each bit for bit
+    what it gives alone (``one_run``)."""
+    from sim.simulator import simulate_batch
+
+    results = simulate_batch([run_mission(data, p, seed) for _, p, seed in jobs], progress=progress)
+    return [{"point": i, **run_row(r.summary, seed)} for (i, p, seed), r in zip(jobs, results)]
+
+
+BATCH_RUNS = 500  # runs per batch: ~1 s of set-up per 1,000 runs, and memory grows with it
 
 
 def run_sweep(data: dict, axes: list[Axis], seeds: list[int], *, scheduler: str | None = None,
-              progress: Callable[[int, int], None] | None = None, chunk_runs: int = 4) -> dict:
+              progress: Callable[[int, int], None] | None = None, chunk_runs: int | None = None) -> dict:
     """Every run of the grid times the seeds, in order (grid point, then seed), in this process
-    or on a Dask cluster; and the statistics per grid point."""
+    or on a Dask cluster, in batches of ``chunk_runs`` runs (default ``BATCH_RUNS`` here, an
+    eighth of the runs each on a cluster, so its workers share them); and the statistics per
+    grid point."""
     if not seeds:
         raise SweepError("--seeds: at least one seed")
     points = grid_points(axes) if axes else [{}]
     for p in points:  # a bad value fails here, once, naming the field, not in a worker
         mission_from_dict(point_data(data, p), f"--grid {', '.join(f'{k}={v}' for k, v in p.items())}")
     jobs = [(i, p, seed) for i, p in enumerate(points) for seed in seeds]
+    if chunk_runs is None:
+        chunk_runs = BATCH_RUNS if scheduler is None else max(1, min(BATCH_RUNS, math.ceil(len(jobs) / 8)))
+    if chunk_runs < 1:
+        raise SweepError(f"--batch: at least one run per batch (got {chunk_runs})")
     chunks = [jobs[i:i + chunk_runs] for i in range(0, len(jobs), chunk_runs)]
     rows: list[dict] = []
     if scheduler is None:
         for c in chunks:
-            rows += _chunk(data, c)
+            done = len(rows)
+            inner = None if progress is None else (
+                lambda f, done=done, size=len(c): progress(min(done + int(f * size), done + size - 1), len(jobs)))
+            rows += _chunk(data, c, inner)
             if progress is not None:
                 progress(len(rows), len(jobs))
     else:

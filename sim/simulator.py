@@ -1,4 +1,5 @@
-"""Fast deterministic single-process simulator of a whole mission, vectorised over vehicles.
+"""Fast deterministic single-process simulator of whole missions, vectorised over vehicles and
+over runs.
 
 Simulated time only; the clock is the tick counter. Each tick (length ``dt = 1 / rate_hz``):
 
@@ -15,6 +16,14 @@ Simulated time only; the clock is the tick counter. Each tick (length ``dt = 1 /
 5. vehicle models track ``p_i(gamma_i)`` with feed-forward ``p_i'(gamma_i) gamma_dot_i``
    (ideal, or first/second-order trackers with speed/acceleration limits, explicit Euler).
 
+Batching (``simulate_batch``): the runs of a batch are one block-diagonal fleet. Their vehicles
+and links sit end to end in the same arrays, so one numpy operation steps every run; each run
+keeps its own seed (its own generator, ``LinkFaultModel.combined``), faults, graph, obstacle,
+pace schedule, gains and avoidance switch. Every operation is elementwise or reduces within one
+run, so a run's numbers are bit for bit those it has alone (``simulate`` is a batch of one, two
+with the run without avoidance). Work that is the same for runs sharing an obstacle or a pace
+schedule (the obstacle's motion and estimate, the conflicts) is done once for them.
+
 Per-receiver neighbour sums use a CSR matrix over the directed links (sparse for large N).
 """
 
@@ -27,19 +36,22 @@ import numpy as np
 import scipy.sparse as sp
 
 from coordination import law
-from coordination.avoidance import PaceState, limit_pace
-from coordination.mission_pace import decide_pace
-from coordination.faults import LinkFaultModel
+from coordination.avoidance import limit_paces
 from coordination.conflicts import conflicts_for
-from coordination.graph import PE_BIN_S, PE_MAX_N, LinkSchedule
+from coordination.faults import LinkFaultModel
+from coordination.graph import PE_BIN_S, PE_MAX_N, LinkSchedule, bin_ticks
 from coordination.mission import Mission
+from coordination.mission_pace import ConflictTable, decide_paces
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle
-from coordination.trajectories import TrajectoryBank
-
 from coordination.tracking import UnicycleGroup, track
+from coordination.trajectories import TrajectoryBank
 
 # Above this many vehicles pairwise separation is not computed every tick (O(N^2)).
 SEPARATION_MAX_N = 300
+TRACK_LINKS_MAX = 400  # per-link counters in the summary for fleets up to this many links
+TOL = 1e-9
+
+
 @dataclass
 class Options:
     avoidance: bool | None = None  # None: as the mission says
@@ -78,32 +90,24 @@ class SimResult:
     baseline: "SimResult | None" = None
 
 
-class _Links:
-    """Directed links sorted by (receiver, sender) so CSR data order is link order."""
-
-    def __init__(self, mission: Mission, index: dict[str, int]):
-        pairs = [(index[a], index[b]) for a, b in mission.network.edges]
-        directed = [(i, j) for i, j in pairs] + [(j, i) for i, j in pairs]
-        directed.sort(key=lambda e: (e[1], e[0]))
-        n = len(index)
-        self.src = np.array([e[0] for e in directed], dtype=np.int64)
-        self.dst = np.array([e[1] for e in directed], dtype=np.int64)
-        self.n_links = len(directed)
-        self.matrix = sp.csr_matrix(
-            (np.ones(self.n_links), (self.dst, self.src)), shape=(n, n)
-        )
-        self.matrix.sort_indices()
-        self.unit = np.ones(self.n_links)
-        self.counts = np.bincount(self.dst, minlength=n)
-        self.degree = self.counts.astype(float)
+class BatchError(ValueError):
+    """Runs that cannot share a batch were given to one."""
 
 
 def simulate(mission: Mission, options: Options | None = None) -> SimResult:
-    """Run ``mission`` to ``duration_s``; deterministic for a given mission (and seed)."""
+    """Run ``mission`` to ``duration_s``; deterministic for a given mission (and seed). With a
+    conflict and avoidance on, the run without avoidance (``baseline``) flies in the same batch."""
     options = options or Options()
-    result = _simulate(mission, options, avoidance_on=mission.avoidance.enabled if options.avoidance is None else options.avoidance)
-    if options.baseline and result.conflicts and mission.avoidance.enabled and options.avoidance is not False:
-        result.baseline = _simulate(mission, Options(progress=None, record=options.record, baseline=False), avoidance_on=False)
+    avoid = mission.avoidance.enabled if options.avoidance is None else options.avoidance
+    cache: dict = {}
+    with_baseline = bool(options.baseline and _conflicts(mission, cache) and mission.avoidance.enabled
+                         and options.avoidance is not False)
+    runs = [mission, mission] if with_baseline else [mission]
+    results = simulate_batch(runs, avoidance=[avoid, False][:len(runs)], record=options.record,
+                             progress=options.progress, _cache=cache)
+    result = results[0]
+    if with_baseline:
+        result.baseline = results[1]
         result.summary["without_avoidance"] = {
             "min_obstacle_distance_m": result.baseline.summary["min_obstacle_distance_m"],
             "collision_free": result.baseline.summary["collision_free"],
@@ -111,314 +115,550 @@ def simulate(mission: Mission, options: Options | None = None) -> SimResult:
     return result
 
 
-def _simulate(mission: Mission, options: Options, avoidance_on: bool) -> SimResult:
-    ids = mission.ids
-    n = len(ids)
-    index = {vid: i for i, vid in enumerate(ids)}
-    dt = mission.dt_s
-    steps = int(round(mission.duration_s / dt))
-    rec_every = max(1, int(round(mission.rate_hz / mission.record_hz)))
-    gains, bounds = mission.gains, mission.bounds
-    vehicles = mission.vehicles
-    is_leader = np.array([v.role == "leader" for v in vehicles])
-    virtual = np.array([v.virtual for v in vehicles])
-    real = ~virtual
-    state = law.CoordState(
-        gamma=np.array([v.gamma0_s for v in vehicles], dtype=float),
-        gamma_dot=np.array([v.gamma_dot0 for v in vehicles], dtype=float),
-        chi_i=np.array([v.chi_i0 for v in vehicles], dtype=float),
-        is_leader=is_leader,
-    )
-    leader_idx = int(np.flatnonzero(is_leader)[0])
+def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = None, record: bool = False,
+                   progress: Callable[[float], None] | None = None, _cache: dict | None = None) -> list[SimResult]:
+    """Every mission's run (in order), advanced together: runs with the same tick length,
+    duration, record rate and anti-wind-up form one batch; each result is the one ``simulate``
+    gives that mission alone with ``baseline=False``. ``avoidance``: per run, None as the mission
+    says."""
+    if avoidance is None:
+        avoidance = [m.avoidance.enabled for m in missions]
+    if len(avoidance) != len(missions):
+        raise BatchError(f"{len(missions)} missions but {len(avoidance)} avoidance switches")
+    cache = {} if _cache is None else _cache
+    groups: dict = {}
+    for i, m in enumerate(missions):
+        groups.setdefault((m.rate_hz, m.duration_s, m.record_hz, m.anti_windup), []).append(i)
+    results: list[SimResult | None] = [None] * len(missions)
+    done = 0
+    for members in groups.values():
+        def part(f, first=done, size=len(members)):
+            if progress is not None:
+                progress((first + f * size) / len(missions))
+        batch = _Batch([missions[i] for i in members], [bool(avoidance[i]) for i in members], cache)
+        for i, r in zip(members, batch.run(record, part if progress is not None else None)):
+            results[i] = r
+        done += len(members)
+    return results
 
-    # --- links and faults -------------------------------------------------------------------
-    links = _Links(mission, index)
-    rng = np.random.default_rng(mission.seed)
-    faults = LinkFaultModel([ids[i] for i in links.src], [ids[i] for i in links.dst], mission.network.faults, rng)
-    ideal_net = not mission.network.faults.any
-    fresh_ticks = mission.network.freshness_s / dt
-    compensate = mission.network.delay_compensation
-    delay_ticks_max = int(np.ceil(faults.max_delay_s / dt - 1e-9)) if faults.has_delay else 0
-    hist_len = delay_ticks_max + 2
-    hist_gamma = np.zeros((hist_len, n))
-    hist_gdot = np.zeros((hist_len, n))
-    pending = np.full((delay_ticks_max + 1, links.n_links), -1, dtype=np.int64)
-    last_stamp = np.full(links.n_links, -(10**9), dtype=np.int64)
-    last_gamma = np.zeros(links.n_links)
-    last_gdot = np.zeros(links.n_links)
-    counters = {"sent": 0, "delivered": 0, "dropped": 0, "stale_ticks": 0}
-    ones = np.ones(n)
-    track_links = links.n_links <= 400  # per-link counters in the summary for small fleets
-    link_delivered = np.zeros(links.n_links, dtype=np.int64)
-    link_dropped = np.zeros(links.n_links, dtype=np.int64)
-    schedule = LinkSchedule(n, links.src, links.dst, dt, PE_BIN_S) if 1 < n <= PE_MAX_N else None
-    all_up = np.ones(links.n_links, dtype=bool)
 
-    # --- paths, vehicles, obstacle -----------------------------------------------------------
-    bank = TrajectoryBank([v.trajectory for v in vehicles])
-    target = np.zeros((n, 3))
-    dpdg = np.zeros((n, 3))
-    bank.evaluate(state.gamma, target, dpdg)
-    pos = target.copy()
-    vel = dpdg * state.gamma_dot[:, None]
-    model_type = np.array([v.model.type for v in vehicles])
-    vmax = np.array([v.model.max_speed_mps for v in vehicles])
-    amax = np.array([v.model.max_accel_mps2 for v in vehicles])
-    kp = np.array([v.model.kp for v in vehicles])
-    kd = np.array([v.model.kd for v in vehicles])
-    m_ideal = model_type == "ideal"
-    all_ideal = bool(np.all(m_ideal))
-    model_groups = [(kind, np.flatnonzero(model_type == kind)) for kind in ("ideal", "first_order", "second_order")
-                    if np.any(model_type == kind)]
-    uni_idx = np.flatnonzero(model_type == "unicycle")
-    unicycles = None
-    if uni_idx.size:
-        wmax = np.array([v.model.max_yaw_rate_radps for v in vehicles])
-        unicycles = UnicycleGroup(pos[uni_idx], dpdg[uni_idx] * state.gamma_dot[uni_idx, None], vmax[uni_idx],
-                                  amax[uni_idx], wmax[uni_idx])
+def _conflicts(mission: Mission, cache: dict) -> dict[str, Conflict]:
+    """``conflicts_for`` once per geometry: the runs of a sweep share it, and it is the costliest
+    part of a run's set-up."""
+    if mission.obstacle is None or not mission.avoidance.protect:
+        return {}
+    key = ("conflicts", repr((mission.obstacle, mission.avoidance, mission.d_safe_m, mission.duration_s,
+                              mission.bounds.gamma_dot_max, [(v.id, v.trajectory) for v in mission.vehicles])))
+    if key not in cache:
+        cache[key] = conflicts_for(mission)
+    return cache[key]
 
-    ob = mission.obstacle
-    conflicts = conflicts_for(mission) if (ob is not None and mission.avoidance.protect) else {}
-    conflict_ids = [vid for vid in ids if vid in conflicts]
-    conflict_idx = np.array([index[v] for v in conflict_ids], dtype=int)
-    ob_s, ob_pace = 0.0, (ob.pace.target(0.0) if ob else 1.0)
-    est = ObstacleEstimate(0.0, 1.0)
-    ob_pos = ob.trajectory.position_enu_m(0.0)[0] if ob else np.full(3, np.nan)
-    ob_vel = np.zeros(3)
 
-    pace = PaceState(mission.pace.target(0.0), 0.0)
-    switch_off = mission.avoidance.switch_off_s
+@dataclass(frozen=True)
+class _VehicleGains:
+    """``law.Gains`` per vehicle (each run of a batch its own): what ``law.step`` reads."""
 
-    # --- recording and metrics ----------------------------------------------------------------
-    n_rec = steps // rec_every + 1
-    rec = None
-    if options.record:
-        rec = Record(
-            t_s=np.zeros(n_rec), gamma=np.zeros((n_rec, n)), gamma_dot=np.zeros((n_rec, n)),
-            gamma_ddot=np.zeros((n_rec, n)), chi_i=np.zeros((n_rec, n)), pace=np.zeros(n_rec),
-            pos_enu_m=np.zeros((n_rec, n, 3)), target_enu_m=np.zeros((n_rec, n, 3)),
-            obstacle_distance_m=np.full((n_rec, n), np.nan), gamma_delta_s=np.full((n_rec, n), np.nan),
-            obstacle_enu_m=np.full((n_rec, 3), np.nan), pace_o=np.full(n_rec, np.nan),
+    a: np.ndarray
+    b: np.ndarray
+    k: np.ndarray
+
+
+@dataclass(frozen=True)
+class _VehicleBounds:
+    """The vehicle bounds of ``law.Bounds`` (eq. 5-6) per vehicle, as ``law.step`` reads them."""
+
+    gamma_dot_max: np.ndarray
+    gamma_ddot_max: np.ndarray
+
+    @property
+    def gamma_dot_low(self) -> np.ndarray:
+        return 1.0 - self.gamma_dot_max
+
+    @property
+    def gamma_dot_high(self) -> np.ndarray:
+        return 1.0 + self.gamma_dot_max
+
+
+def _segments(sizes) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+
+def _per_run(values: np.ndarray, run_of: np.ndarray, n_runs: int) -> np.ndarray:
+    return np.bincount(run_of, weights=values, minlength=n_runs)
+
+
+class _Batch:
+    """The block-diagonal fleet of one batch and everything a tick needs, laid out once."""
+
+    def __init__(self, missions: list[Mission], avoidance: list[bool], cache: dict):
+        self.missions, self.avoid = missions, np.array(avoidance, dtype=bool)
+        m0 = missions[0]
+        self.R = R = len(missions)
+        self.dt = dt = m0.dt_s
+        self.steps = int(round(m0.duration_s / dt))
+        self.rec_every = max(1, int(round(m0.rate_hz / m0.record_hz)))
+        self.anti_windup = m0.anti_windup
+
+        # --- vehicles, end to end --------------------------------------------------------------
+        vehicles = [v for m in missions for v in m.vehicles]
+        self.n_of = np.array([len(m.vehicles) for m in missions])
+        self.voff = _segments(self.n_of)
+        self.V = V = int(self.voff[-1])
+        self.run_v = np.repeat(np.arange(R), self.n_of)
+        self.is_leader = np.array([v.role == "leader" for v in vehicles])
+        self.virtual = np.array([v.virtual for v in vehicles])
+        self.state = law.CoordState(
+            gamma=np.array([v.gamma0_s for v in vehicles], dtype=float),
+            gamma_dot=np.array([v.gamma_dot0 for v in vehicles], dtype=float),
+            chi_i=np.array([v.chi_i0 for v in vehicles], dtype=float),
+            is_leader=self.is_leader,
         )
-    max_coord_err = 0.0
-    min_ob_dist = np.full(n, np.inf)
-    track_err_max, track_err_sum, track_err_ticks = np.zeros(n), np.zeros(n), 0  # |p_i(gamma_i) - p_i|
-    min_sep = np.inf
-    min_sep_pair = None
-    bound_violations = 0
-    saturated_ticks = 0
-    pace_err_last10 = 0.0
-    gd_active = {vid: [] for vid in conflicts}  # gamma_delta while the law acts (its worst goes in the summary)
-    gdd = np.zeros(n)
-    gamma_delta = np.full(n, np.nan)
-    real_idx = np.flatnonzero(real)
-    sep_pairs = None
-    if 1 < real_idx.size <= SEPARATION_MAX_N:
-        iu, ju = np.triu_indices(real_idx.size, 1)
-        sep_pairs = (real_idx[iu], real_idx[ju])
-    positions_each_tick = (not all_ideal) or ob is not None or sep_pairs is not None
-    tol = 1e-9
-    progress_every = max(1, steps // 50)
-    track_lag = mission.tracking.on and positions_each_tick and not all_ideal  # Remark 4's term
+        self.leader = np.array([o + int(np.flatnonzero([v.role == "leader" for v in m.vehicles])[0])
+                                for m, o in zip(missions, self.voff)])
+        per_v = lambda f: np.array([f(m) for m in missions], dtype=float)[self.run_v]  # noqa: E731
+        self.gains = _VehicleGains(per_v(lambda m: m.gains.a), per_v(lambda m: m.gains.b), per_v(lambda m: m.gains.k))
+        self.bounds = _VehicleBounds(per_v(lambda m: m.bounds.gamma_dot_max), per_v(lambda m: m.bounds.gamma_ddot_max))
+        self.pace_dot_max = np.array([m.bounds.pace_dot_max for m in missions])
+        self.pace_ddot_max = np.array([m.bounds.pace_ddot_max for m in missions])
 
-    for k in range(steps + 1):
-        t = k * dt
-        # 1-2. exchange of states over the faulty network
-        if ideal_net:
-            links.matrix.data = links.unit
-            disagreement = links.degree * state.gamma - links.matrix @ state.gamma
-            counters["sent"] += links.n_links
-            counters["delivered"] += links.n_links
+        # --- links, faults ---------------------------------------------------------------------
+        src, dst, models = [], [], []
+        for m, o in zip(missions, self.voff):
+            index = {vid: i for i, vid in enumerate(m.ids)}
+            pairs = [(index[a], index[b]) for a, b in m.network.edges]
+            directed = sorted(pairs + [(j, i) for i, j in pairs], key=lambda e: (e[1], e[0]))
+            s_loc = np.array([e[0] for e in directed], dtype=np.int64)
+            d_loc = np.array([e[1] for e in directed], dtype=np.int64)
+            models.append(LinkFaultModel([m.ids[i] for i in s_loc], [m.ids[i] for i in d_loc], m.network.faults,
+                                         np.random.default_rng(m.seed)))
+            src.append(s_loc + o)
+            dst.append(d_loc + o)
+        self.L_of = np.array([len(s) for s in src])
+        self.loff = _segments(self.L_of)
+        self.E = E = int(self.loff[-1])
+        self.src = np.concatenate(src) if E else np.zeros(0, dtype=np.int64)
+        self.dst = np.concatenate(dst) if E else np.zeros(0, dtype=np.int64)
+        self.run_l = np.repeat(np.arange(R), self.L_of)
+        # sorted by (receiver, sender) within each run, and runs in order: CSR data order is link order
+        self.matrix = sp.csr_matrix((np.ones(E), (self.dst, self.src)), shape=(V, V))
+        self.matrix.sort_indices()
+        self.unit = np.ones(E)
+        self.counts = np.bincount(self.dst, minlength=V)
+        self.degree = self.counts.astype(float)
+        self.faults = LinkFaultModel.combined(models)
+        self.ideal = np.array([not m.network.faults.any for m in missions])
+        self.ideal_v = self.ideal[self.run_v]
+        self.fresh_ticks = np.array([m.network.freshness_s / dt for m in missions])[self.run_l]
+        self.compensate = np.array([m.network.delay_compensation for m in missions])[self.run_l]
+        self.delay_ticks_max = int(np.ceil(self.faults.max_delay_s / dt - 1e-9)) if self.faults.has_delay else 0
+        self.pe_runs = (self.n_of > 1) & (self.n_of <= PE_MAX_N)
+
+        # --- paths, vehicle models -------------------------------------------------------------
+        self.bank = TrajectoryBank([v.trajectory for v in vehicles])
+        self.target = np.zeros((V, 3))
+        self.dpdg = np.zeros((V, 3))
+        self.bank.evaluate(self.state.gamma, self.target, self.dpdg)
+        self.pos = self.target.copy()
+        self.vel = self.dpdg * self.state.gamma_dot[:, None]
+        model_type = np.array([v.model.type for v in vehicles])
+        self.vmax = np.array([v.model.max_speed_mps for v in vehicles])
+        self.amax = np.array([v.model.max_accel_mps2 for v in vehicles])
+        self.kp = np.array([v.model.kp for v in vehicles])
+        self.kd = np.array([v.model.kd for v in vehicles])
+        self.all_ideal = bool(np.all(model_type == "ideal"))
+        self.model_groups = [(kind, np.flatnonzero(model_type == kind)) for kind in ("ideal", "first_order", "second_order")
+                             if np.any(model_type == kind)]
+        self.uni_idx = np.flatnonzero(model_type == "unicycle")
+        self.unicycles = None
+        if self.uni_idx.size:
+            wmax = np.array([v.model.max_yaw_rate_radps for v in vehicles])
+            u = self.uni_idx
+            self.unicycles = UnicycleGroup(self.pos[u], self.dpdg[u] * self.state.gamma_dot[u, None], self.vmax[u],
+                                           self.amax[u], wmax[u])
+        ideal_run = np.array([all(v.model.type == "ideal" for v in m.vehicles) for m in missions])
+
+        # --- obstacles (one track per distinct obstacle), conflicts, pace schedules ------------
+        keys: dict = {}
+        self.ob_group = np.array([-1 if m.obstacle is None else keys.setdefault(repr(m.obstacle), len(keys))
+                                  for m in missions])
+        self.obstacles = [None] * len(keys)
+        for m, g in zip(missions, self.ob_group):
+            if g >= 0:
+                self.obstacles[g] = m.obstacle
+        self.has_ob = self.ob_group >= 0
+        self.conflicts = [_conflicts(m, cache) for m in missions]
+        entries = []
+        for r, (m, cs) in enumerate(zip(missions, self.conflicts)):
+            index = {vid: i for i, vid in enumerate(m.ids)}
+            entries += [(r, int(self.voff[r]) + index[vid], c, m.avoidance.epsilon_s, m.avoidance.eta)
+                        for vid, c in cs.items()]
+        self.table = ConflictTable.build(entries)
+        self.conflict_keys = [(r, vid) for r, cs in enumerate(self.conflicts) for vid in cs]
+        self.epsilon = np.array([m.avoidance.epsilon_s for m in missions])
+        self.eta = np.array([m.avoidance.eta for m in missions])
+        self.switch_off = np.array([np.inf if m.avoidance.switch_off_s is None else m.avoidance.switch_off_s
+                                    for m in missions])
+        pace_keys: dict = {}
+        self.pace_group = np.array([pace_keys.setdefault(repr(m.pace), len(pace_keys)) for m in missions])
+        self.paces = [None] * len(pace_keys)
+        for m, g in zip(missions, self.pace_group):
+            self.paces[g] = m.pace
+
+        # --- metrics layout ------------------------------------------------------------------
+        self.real_idx = np.flatnonzero(~self.virtual)
+        self.run_real = self.run_v[self.real_idx]
+        pairs_a, pairs_b, self.sep_runs, pair_sizes = [], [], [], []
+        for r in range(R):
+            mine = self.real_idx[self.run_real == r]
+            if 1 < mine.size <= SEPARATION_MAX_N:
+                iu, ju = np.triu_indices(mine.size, 1)
+                pairs_a.append(mine[iu])
+                pairs_b.append(mine[ju])
+                self.sep_runs.append(r)
+                pair_sizes.append(iu.size)
+        self.sep_runs = np.array(self.sep_runs, dtype=np.int64)
+        self.sep = (np.concatenate(pairs_a), np.concatenate(pairs_b)) if pairs_a else None
+        self.pair_off = _segments(pair_sizes)
+        self.pairs_uniform = len(set(pair_sizes)) == 1
+        sep_run = np.zeros(R, dtype=bool)
+        sep_run[self.sep_runs] = True
+        self.positions_each_tick_run = ~ideal_run | self.has_ob | sep_run
+        self.positions_each_tick = bool(np.any(self.positions_each_tick_run))
+        self.track_lag = np.array([m.tracking.on for m in missions]) & self.positions_each_tick_run & ~ideal_run
+        self.lag_delta = np.array([m.tracking.delta_mps for m in missions])[self.run_real]
+        self.lag_gain = np.array([m.tracking.gain_per_m for m in missions])
+        self.lag_deadband = np.array([m.tracking.deadband_m for m in missions])
+
+    # ------------------------------------------------------------------------------------------
+    def run(self, record: bool, progress) -> list[SimResult]:
+        R, V, E, dt, steps = self.R, self.V, self.E, self.dt, self.steps
+        state, faults = self.state, self.faults
+        any_faulty = not bool(np.all(self.ideal))
+        mixed = any_faulty and bool(np.any(self.ideal))
+        hist_len = self.delay_ticks_max + 2
+        hist_gamma, hist_gdot = np.zeros((hist_len, V)), np.zeros((hist_len, V))
+        pending = np.full((self.delay_ticks_max + 1, E), -1, dtype=np.int64)
+        last_stamp = np.full(E, -(10**9), dtype=np.int64)
+        last_gamma, last_gdot = np.zeros(E), np.zeros(E)
+        link_delivered = np.zeros(E, dtype=np.int64)
+        link_stale = np.zeros(E, dtype=np.int64)
+        ones = np.ones(V)
+        per_bin = bin_ticks(dt, PE_BIN_S)
+        pe_acc, pe_bins, pe_count = np.zeros(E, dtype=np.int64), [], 0
+        all_up = np.ones(E, dtype=bool)
+        any_pe = bool(np.any(self.pe_runs)) and steps * dt >= 2.0
+
+        obs = self.obstacles
+        ob_s = [0.0] * len(obs)
+        ob_pace = [o.pace.target(0.0) for o in obs]
+        est = [ObstacleEstimate(0.0, 1.0) for _ in obs]
+        ob_pos_g = np.full((len(obs), 3), np.nan)
+        ob_pos_r = np.full((R, 3), np.nan)
+        est_s, est_pace_o = np.zeros(R), np.ones(R)
+        has_ob, ob_group = self.has_ob, self.ob_group
+        pace = np.array([p.target(0.0) for p in self.paces])[self.pace_group]
+        pace_targets = np.zeros(len(self.paces))
+        table = self.table
+
+        n_rec = steps // self.rec_every + 1
+        rec = None
+        if record:
+            rec = Record(
+                t_s=np.zeros(n_rec), gamma=np.zeros((n_rec, V)), gamma_dot=np.zeros((n_rec, V)),
+                gamma_ddot=np.zeros((n_rec, V)), chi_i=np.zeros((n_rec, V)), pace=np.zeros((n_rec, R)),
+                pos_enu_m=np.zeros((n_rec, V, 3)), target_enu_m=np.zeros((n_rec, V, 3)),
+                obstacle_distance_m=np.full((n_rec, V), np.nan), gamma_delta_s=np.full((n_rec, V), np.nan),
+                obstacle_enu_m=np.full((n_rec, R, 3), np.nan), pace_o=np.full((n_rec, R), np.nan),
+            )
+        max_coord_err = np.zeros(R)
+        min_ob_dist = np.full(V, np.inf)
+        track_err_max, track_err_sum, track_err_ticks = np.zeros(V), np.zeros(V), 0
+        min_sep = np.full(R, np.inf)
+        min_sep_pair = np.full(R, -1, dtype=np.int64)  # index into the pair arrays
+        bound_violations, saturated_ticks = np.zeros(R, dtype=np.int64), np.zeros(R, dtype=np.int64)
+        pace_err_last10 = np.zeros(R)
+        worst = np.full(len(table.run), np.nan)  # gamma_delta's worst while the law acts, per conflict
+        case2 = table.case == 2
+        gdd = np.zeros(V)
+        gamma_delta = np.full(V, np.nan)
+        ob_vehicle = has_ob[self.run_v] & ~self.virtual
+        progress_every = max(1, steps // 50)
+        any_lag = bool(np.any(self.track_lag))
+        real_idx, run_real = self.real_idx, self.run_real
+        duration = self.missions[0].duration_s
+
+        for k in range(steps + 1):
+            t = k * dt
+            # 1-2. exchange of states over the faulty network
+            if not any_faulty or mixed:
+                self.matrix.data = self.unit
+                dis_ideal = self.degree * state.gamma - self.matrix @ state.gamma
             up = None
-        else:
-            delivered, delay_s = faults.sample(t)
-            counters["sent"] += links.n_links
-            n_del = int(np.count_nonzero(delivered))
-            counters["delivered"] += n_del
-            counters["dropped"] += links.n_links - n_del
-            if track_links:
+            if any_faulty:
+                delivered, delay_s = faults.sample(t)
                 link_delivered += delivered
-                link_dropped += ~delivered
-            if faults.has_delay:
-                slot = k % hist_len
-                hist_gamma[slot] = state.gamma
-                hist_gdot[slot] = state.gamma_dot
-                d_ticks = np.ceil(delay_s / dt - 1e-9).astype(np.int64)
-                arrive_now = delivered & (d_ticks == 0)
-                later = np.flatnonzero(delivered & (d_ticks > 0))
-                if later.size:
-                    slots = (k + d_ticks[later]) % pending.shape[0]
-                    pending[slots, later] = np.maximum(pending[slots, later], k)
-                row = pending[k % pending.shape[0]]
-                # messages sent on earlier ticks that arrive at this one, if newer than what is held
-                upd = (row >= 0) & (row > last_stamp)
-                if np.any(upd):
-                    stamps = row[upd]
-                    g_sent = hist_gamma[stamps % hist_len, links.src[upd]]
-                    gd_sent = hist_gdot[stamps % hist_len, links.src[upd]]
-                    last_gamma[upd] = g_sent - gd_sent * (stamps * dt) if compensate else g_sent
-                    last_gdot[upd] = gd_sent
-                    last_stamp[upd] = stamps
-                row[:] = -1
+                if faults.has_delay:
+                    slot = k % hist_len
+                    hist_gamma[slot] = state.gamma
+                    hist_gdot[slot] = state.gamma_dot
+                    d_ticks = np.ceil(delay_s / dt - 1e-9).astype(np.int64)
+                    arrive_now = delivered & (d_ticks == 0)
+                    later = np.flatnonzero(delivered & (d_ticks > 0))
+                    if later.size:
+                        slots = (k + d_ticks[later]) % pending.shape[0]
+                        pending[slots, later] = np.maximum(pending[slots, later], k)
+                    row = pending[k % pending.shape[0]]
+                    # messages sent on earlier ticks that arrive at this one, if newer than what is held
+                    upd = (row >= 0) & (row > last_stamp)
+                    if np.any(upd):
+                        stamps = row[upd]
+                        g_sent = hist_gamma[stamps % hist_len, self.src[upd]]
+                        gd_sent = hist_gdot[stamps % hist_len, self.src[upd]]
+                        last_gamma[upd] = np.where(self.compensate[upd], g_sent - gd_sent * (stamps * dt), g_sent)
+                        last_gdot[upd] = gd_sent
+                        last_stamp[upd] = stamps
+                    row[:] = -1
+                else:
+                    arrive_now = delivered
+                # Held copy per link as a line in time, gamma_j(t) ~ intercept + gamma_dot_j t, so delay
+                # compensation (extrapolating the copy by its age) costs one multiply-add per link.
+                sent = state.gamma[self.src]
+                sent_rate = state.gamma_dot[self.src]
+                np.copyto(last_gdot, sent_rate, where=arrive_now & self.compensate)
+                sent = np.where(self.compensate, sent - sent_rate * t, sent)
+                np.copyto(last_gamma, sent, where=arrive_now)
+                np.copyto(last_stamp, k, where=arrive_now)
+                up = last_stamp >= k - self.fresh_ticks
+                link_stale += ~up
+                value = np.where(self.compensate, last_gamma + last_gdot * t, last_gamma)
+                # sum over fresh links of (gamma_i - gamma_j), links grouped by receiver (CSR order)
+                contrib = np.repeat(state.gamma, self.counts) - value
+                contrib *= up
+                self.matrix.data = contrib
+                dis_faulty = self.matrix @ ones  # segment sum per receiver
+                if mixed:
+                    up = np.where(self.ideal[self.run_l], True, up)
+            disagreement = (dis_faulty if not mixed else np.where(self.ideal_v, dis_ideal, dis_faulty)) \
+                if any_faulty else dis_ideal
+            if any_pe:
+                pe_acc += all_up if up is None else up
+                pe_count += 1
+            if any_pe and pe_count == per_bin:
+                pe_bins.append(pe_acc.astype(np.uint16))
+                pe_acc[:] = 0
+                pe_count = 0
+
+            # 3. obstacles and mission pace (the ground station of every run)
+            for g, ob in enumerate(obs):
+                ob_pos_g[g] = ob.trajectory.position_enu_m(ob_s[g])[0]
+                ob_vel = ob.trajectory.velocity_enu_mps(ob_s[g])[0] * ob_pace[g]
+                if k == 0:
+                    est[g] = ObstacleEstimate(ob_s[g], ob_pace[g])
+                est[g] = estimate_obstacle(ob.trajectory, ob_pos_g[g], ob_vel, est[g])
+            if obs:
+                sel = ob_group[has_ob]
+                ob_pos_r[has_ob] = ob_pos_g[sel]
+                est_s[has_ob] = np.array([e.s_s for e in est])[sel]
+                est_pace_o[has_ob] = np.array([e.pace_o for e in est])[sel]
+            for g, p in enumerate(self.paces):
+                pace_targets[g] = p.target(t)
+            schedule_pace = pace_targets[self.pace_group]
+            if any_lag:
+                lag = law.along_path_lag_m(self.dpdg[real_idx], self.target[real_idx] - self.pos[real_idx],
+                                           self.lag_delta)
+                worst_lag = np.full(R, -np.inf)
+                np.maximum.at(worst_lag, run_real, np.where(np.isfinite(lag), lag, -np.inf))
+                beyond = worst_lag - self.lag_deadband
+                schedule_pace = schedule_pace - np.where(self.track_lag & (beyond > 0.0), self.lag_gain * beyond, 0.0)
+            active = self.avoid & (t < self.switch_off)
+            raw_pace, deltas, _ = decide_paces(table, schedule_pace, state.gamma[self.leader], est_s, est_pace_o,
+                                               active, self.epsilon, self.eta)
+            gamma_delta[table.vehicle] = deltas
+            if k > 0:
+                pace, _ = limit_paces(pace, raw_pace, self.pace_dot_max, self.pace_ddot_max, dt)
+
+            # metrics on the state at time t
+            if k * dt >= 1.0 - TOL:
+                err = np.maximum.reduceat(state.gamma, self.voff[:-1]) - np.minimum.reduceat(state.gamma, self.voff[:-1])
+                np.maximum(max_coord_err, err, out=max_coord_err)
+            if t >= duration - 10.0 - TOL:
+                np.maximum(pace_err_last10, np.maximum.reduceat(np.abs(state.gamma_dot - pace[self.run_v]),
+                                                                self.voff[:-1]), out=pace_err_last10)
+            if self.positions_each_tick:
+                te = np.linalg.norm(self.pos - self.target, axis=1)
+                np.fmax(track_err_max, te, out=track_err_max)
+                track_err_sum += te
+                track_err_ticks += 1
+            if obs:
+                ob_dist = np.linalg.norm(self.pos - ob_pos_r[self.run_v], axis=1)
+                ob_dist[~ob_vehicle] = np.nan
+                np.fmin(min_ob_dist, ob_dist, out=min_ob_dist)
             else:
-                arrive_now = delivered
-            # Held copy per link as a line in time, gamma_j(t) ~ intercept + gamma_dot_j t, so delay
-            # compensation (extrapolating the copy by its age) costs one multiply-add per link.
-            sent = state.gamma[links.src]
-            if compensate:
-                sent_rate = state.gamma_dot[links.src]
-                np.copyto(last_gdot, sent_rate, where=arrive_now)
-                sent -= sent_rate * t
-            np.copyto(last_gamma, sent, where=arrive_now)
-            np.copyto(last_stamp, k, where=arrive_now)
-            up = last_stamp >= k - fresh_ticks
-            counters["stale_ticks"] += links.n_links - int(np.count_nonzero(up))
-            value = last_gamma + last_gdot * t if compensate else last_gamma
-            # sum over fresh links of (gamma_i - gamma_j), links grouped by receiver (CSR order)
-            contrib = np.repeat(state.gamma, links.counts) - value
-            contrib *= up
-            links.matrix.data = contrib
-            disagreement = links.matrix @ ones  # segment sum per receiver
-        if schedule is not None:
-            schedule.add(all_up if up is None else up)
+                ob_dist = None
+            if self.sep is not None:
+                d = np.linalg.norm(self.pos[self.sep[0]] - self.pos[self.sep[1]], axis=1)
+                seg_min = np.minimum.reduceat(d, self.pair_off[:-1])
+                better = seg_min < min_sep[self.sep_runs]
+                if np.any(better):
+                    which = np.flatnonzero(better)
+                    if self.pairs_uniform:
+                        first = np.argmin(d.reshape(len(self.sep_runs), -1)[which], axis=1)
+                    else:
+                        first = np.array([np.argmin(d[self.pair_off[i]:self.pair_off[i + 1]]) for i in which])
+                    runs = self.sep_runs[which]
+                    min_sep[runs] = seg_min[which]
+                    min_sep_pair[runs] = self.pair_off[which] + first
+            if worst.size:
+                acting = active[table.run]
+                gd_now = gamma_delta[table.vehicle]
+                worst = np.where(acting, np.where(case2, np.fmax(worst, gd_now), np.fmin(worst, gd_now)), worst)
 
-        # 3. obstacle and mission pace (the ground station)
-        if ob is not None:
-            ob_pos = ob.trajectory.position_enu_m(ob_s)[0]
-            ob_vel = ob.trajectory.velocity_enu_mps(ob_s)[0] * ob_pace
-            if k == 0:
-                est = ObstacleEstimate(ob_s, ob_pace)
-            est = estimate_obstacle(ob.trajectory, ob_pos, ob_vel, est)
-        lag = (law.along_path_lag_m(dpdg[real_idx], target[real_idx] - pos[real_idx], mission.tracking.delta_mps)
-               if track_lag else None)
-        decision = decide_pace(mission, conflicts, t, float(state.gamma[leader_idx]),
-                               est if ob is not None else None, avoidance_on, lag_m=lag)
-        for vid, value in decision.gamma_delta_s.items():
-            gamma_delta[index[vid]] = value
-        raw_pace = decision.raw_pace
-        pace = limit_pace(pace, raw_pace, bounds, dt) if k > 0 else pace
+            if rec is not None and k % self.rec_every == 0:
+                r = k // self.rec_every
+                rec.t_s[r] = t
+                rec.gamma[r] = state.gamma
+                rec.gamma_dot[r] = state.gamma_dot
+                rec.gamma_ddot[r] = gdd
+                rec.chi_i[r] = np.where(self.is_leader, np.nan, state.chi_i)
+                rec.pace[r] = pace
+                rec.pos_enu_m[r] = self.pos
+                rec.target_enu_m[r] = self.target
+                if ob_dist is not None:
+                    rec.obstacle_distance_m[r] = ob_dist
+                    rec.obstacle_enu_m[r] = ob_pos_r
+                    rec.pace_o[r] = np.where(has_ob, est_pace_o, np.nan)
+                rec.gamma_delta_s[r] = gamma_delta
+            if progress is not None and k % progress_every == 0:
+                progress(k / steps)
+            if k == steps:
+                break
 
-        # metrics on the state at time t
-        if k * dt >= 1.0 - tol:
-            err = float(state.gamma.max() - state.gamma.min()) if n > 1 else 0.0
-            max_coord_err = max(max_coord_err, err)
-        if t >= mission.duration_s - 10.0 - tol:
-            pace_err_last10 = max(pace_err_last10, float(np.max(np.abs(state.gamma_dot - pace.pace))))
-        if positions_each_tick:
-            te = np.linalg.norm(pos - target, axis=1)
-            np.fmax(track_err_max, te, out=track_err_max)
-            track_err_sum += te
-            track_err_ticks += 1
-        if ob is not None:
-            ob_dist = np.linalg.norm(pos - ob_pos, axis=1)
-            ob_dist[virtual] = np.nan
-            np.fmin(min_ob_dist, ob_dist, out=min_ob_dist)
+            # 4. coordination law
+            res = law.step(state, disagreement, pace[self.run_v], self.gains, self.bounds, dt, self.anti_windup)
+            gdd = res.gamma_ddot
+            gd_new = res.state.gamma_dot
+            bad = (np.abs(gd_new - 1.0) > self.bounds.gamma_dot_max + TOL) | (np.abs(gdd) > self.bounds.gamma_ddot_max + TOL)
+            if np.any(bad):
+                bound_violations += np.bincount(self.run_v[bad], minlength=R)
+            if np.any(res.saturated):
+                saturated_ticks += np.bincount(self.run_v[res.saturated], minlength=R)
+            state = res.state
+
+            # obstacles move at their actual (unknown to the fleet) pace
+            for g, ob in enumerate(obs):
+                ob_target = ob.pace.target(t)
+                step_max = ob.pace_ddot_max * dt
+                ob_s[g] += ob_pace[g] * dt
+                ob_pace[g] += float(np.clip(ob_target - ob_pace[g], -step_max, step_max))
+
+            # 5. vehicles track their virtual targets (an ideal fleet with nothing to measure each
+            # tick is only placed on its paths when it is recorded)
+            if not self.positions_each_tick and (k + 1) % self.rec_every != 0 and k + 1 != steps:
+                continue
+            self.bank.evaluate(state.gamma, self.target, self.dpdg)
+            ff = self.dpdg * state.gamma_dot[:, None]
+            if self.all_ideal:
+                self.pos[:] = self.target
+                self.vel[:] = ff
+            else:
+                for kind, idx in self.model_groups:
+                    self.pos[idx], self.vel[idx] = track(kind, self.pos[idx], self.vel[idx], self.target[idx], ff[idx],
+                                                         self.kp[idx], self.kd[idx], self.vmax[idx], self.amax[idx], dt)
+                if self.unicycles is not None:
+                    u = self.uni_idx
+                    self.pos[u], self.vel[u] = self.unicycles.step(self.target[u], ff[u], dt)
+
+        if progress is not None:
+            progress(1.0)
+        self.state = state
+        pe_counts = np.array(pe_bins) if pe_bins else np.zeros((0, E), dtype=np.uint16)
+        metrics = dict(max_coord_err=max_coord_err, min_ob_dist=min_ob_dist, track_err_max=track_err_max,
+                       track_err_mean=track_err_sum / max(track_err_ticks, 1), min_sep=min_sep,
+                       min_sep_pair=min_sep_pair, bound_violations=bound_violations, saturated=saturated_ticks,
+                       pace_err_last10=pace_err_last10, worst=worst, pace=pace, link_delivered=link_delivered,
+                       link_stale=link_stale, pe_counts=pe_counts, per_bin=per_bin)
+        return [self._result(r, rec, metrics) for r in range(R)]
+
+    # ------------------------------------------------------------------------------------------
+    def _result(self, r: int, rec: Record | None, mx: dict) -> SimResult:
+        m = self.missions[r]
+        ids = m.ids
+        v0, v1 = int(self.voff[r]), int(self.voff[r + 1])
+        l0, l1 = int(self.loff[r]), int(self.loff[r + 1])
+        n, n_links, steps, dt = v1 - v0, l1 - l0, self.steps, self.dt
+        gamma = self.state.gamma[v0:v1]
+        index = {vid: i for i, vid in enumerate(ids)}
+        real = ~self.virtual[v0:v1]
+        real_ids = [vid for vid, ok in zip(ids, real) if ok]
+        has_ob = bool(self.has_ob[r])
+        pe = None
+        if self.pe_runs[r] and steps * dt >= 2.0:
+            sched = LinkSchedule.from_counts(n, self.src[l0:l1] - v0, self.dst[l0:l1] - v0, dt, PE_BIN_S,
+                                             mx["pe_counts"][:, l0:l1].astype(np.int64))
+            pe = sched.mu(1.0)
+        sent = n_links * (steps + 1)
+        if self.ideal[r]:
+            delivered, dropped_per_link, stale = sent, np.zeros(n_links, dtype=np.int64), 0
         else:
-            ob_dist = None
-        if sep_pairs is not None:
-            d = np.linalg.norm(pos[sep_pairs[0]] - pos[sep_pairs[1]], axis=1)
-            j = int(np.argmin(d))
-            if d[j] < min_sep:
-                min_sep, min_sep_pair = float(d[j]), (ids[sep_pairs[0][j]], ids[sep_pairs[1][j]])
-        if conflict_ids and avoidance_on and (switch_off is None or t < switch_off):
-            for vid, i in zip(conflict_ids, conflict_idx):
-                gd_active[vid].append(float(gamma_delta[i]))
+            per_link = mx["link_delivered"][l0:l1]
+            delivered = int(per_link.sum())
+            dropped_per_link = (steps + 1) - per_link
+            stale = int(mx["link_stale"][l0:l1].sum())
+        min_sep = float(mx["min_sep"][r])
+        pair = None
+        if np.isfinite(min_sep):
+            j = int(mx["min_sep_pair"][r])
+            pair = [ids[int(self.sep[0][j]) - v0], ids[int(self.sep[1][j]) - v0]]
+        worst = {vid: mx["worst"][j] for j, (rr, vid) in enumerate(self.conflict_keys) if rr == r}
+        conflicts = self.conflicts[r]
+        summary = {
+            "mission": m.name,
+            "runner": "sim",
+            "seed": m.seed,
+            "avoidance": bool(self.avoid[r]),
+            "duration_s": m.duration_s,
+            "rate_hz": m.rate_hz,
+            "vehicles": n,
+            "max_coordination_error_s": float(mx["max_coord_err"][r]),
+            "final_coordination_error_s": float(gamma.max() - gamma.min()) if n > 1 else 0.0,
+            "pace_tracking_error": float(mx["pace_err_last10"][r]),
+            "final_pace": float(mx["pace"][r]),
+            "d_safe_m": m.d_safe_m,
+            "min_obstacle_distance_m": (
+                {vid: float(mx["min_ob_dist"][v0 + index[vid]]) for vid in real_ids} if has_ob else {}
+            ),
+            "min_separation_m": min_sep if np.isfinite(min_sep) else None,
+            "min_separation_pair": pair,
+            "tracking_error_m": {vid: {"max": float(mx["track_err_max"][v0 + index[vid]]),
+                                       "mean": float(mx["track_err_mean"][v0 + index[vid]])}
+                                 for vid in real_ids},
+            # the simulator's vehicle models are the truth, and it records them on every tick
+            "record": {"complete": True, "truth": {vid: "model" for vid in real_ids}, "missing_ticks": {}},
+            "bound_violations": int(mx["bound_violations"][r]),
+            "saturated_steps": int(mx["saturated"][r]),
+            "conflicts": {vid: c.summary(None if np.isnan(worst[vid]) else float(worst[vid]))
+                          for vid, c in conflicts.items()},
+            "pe_mu_measured": pe,
+            "messages": {"sent": sent, "delivered": delivered, "dropped": sent - delivered, "stale_ticks": stale,
+                         "links": n_links},
+        }
+        ob_ok = all(summary["min_obstacle_distance_m"][v] >= m.d_safe_m for v in real_ids) if has_ob else True
+        sep_ok = summary["min_separation_m"] is None or summary["min_separation_m"] >= m.d_safe_m
+        summary["collision_free"] = bool(ob_ok and sep_ok)
+        summary["link_counters"] = {
+            f"{ids[s - v0]}->{ids[d - v0]}": {"sent": int(steps + 1), "delivered": int(steps + 1 - dropped_per_link[e]),
+                                              "dropped": int(dropped_per_link[e])}
+            for e, (s, d) in enumerate(zip(self.src[l0:l1], self.dst[l0:l1]))
+        } if n_links <= TRACK_LINKS_MAX else None
+        return SimResult(m, ids, [v.role for v in m.vehicles], self.virtual[v0:v1].copy(),
+                         _run_record(rec, r, v0, v1) if rec is not None else None, summary, conflicts)
 
-        if rec is not None and k % rec_every == 0:
-            r = k // rec_every
-            rec.t_s[r] = t
-            rec.gamma[r] = state.gamma
-            rec.gamma_dot[r] = state.gamma_dot
-            rec.gamma_ddot[r] = gdd
-            rec.chi_i[r] = np.where(is_leader, np.nan, state.chi_i)
-            rec.pace[r] = pace.pace
-            rec.pos_enu_m[r] = pos
-            rec.target_enu_m[r] = target
-            if ob_dist is not None:
-                rec.obstacle_distance_m[r] = ob_dist
-                rec.obstacle_enu_m[r] = ob_pos
-                rec.pace_o[r] = est.pace_o
-            rec.gamma_delta_s[r] = gamma_delta
-        if options.progress is not None and k % progress_every == 0:
-            options.progress(k / steps)
-        if k == steps:
-            break
 
-        # 4. coordination law
-        res = law.step(state, disagreement, pace.pace, gains, bounds, dt, mission.anti_windup)
-        gdd = res.gamma_ddot
-        gd_new = res.state.gamma_dot
-        if (gd_new.max() > bounds.gamma_dot_high + tol or gd_new.min() < bounds.gamma_dot_low - tol
-                or max(gdd.max(), -gdd.min()) > bounds.gamma_ddot_max + tol):
-            bound_violations += int(np.count_nonzero(
-                (np.abs(gd_new - 1.0) > bounds.gamma_dot_max + tol) | (np.abs(gdd) > bounds.gamma_ddot_max + tol)))
-        saturated_ticks += int(np.count_nonzero(res.saturated))
-        state = res.state
-
-        # obstacle moves at its actual (unknown to the fleet) pace
-        if ob is not None:
-            ob_target = ob.pace.target(t)
-            step_max = ob.pace_ddot_max * dt
-            ob_s += ob_pace * dt
-            ob_pace += float(np.clip(ob_target - ob_pace, -step_max, step_max))
-
-        # 5. vehicles track their virtual targets (an ideal fleet with nothing to measure each
-        # tick is only placed on its paths when it is recorded)
-        if not positions_each_tick and (k + 1) % rec_every != 0 and k + 1 != steps:
-            continue
-        bank.evaluate(state.gamma, target, dpdg)
-        ff = dpdg * state.gamma_dot[:, None]
-        if all_ideal:
-            pos[:] = target
-            vel[:] = ff
-        else:
-            for kind, idx in model_groups:
-                pos[idx], vel[idx] = track(kind, pos[idx], vel[idx], target[idx], ff[idx],
-                                           kp[idx], kd[idx], vmax[idx], amax[idx], dt)
-            if unicycles is not None:
-                pos[uni_idx], vel[uni_idx] = unicycles.step(target[uni_idx], ff[uni_idx], dt)
-
-    if options.progress is not None:
-        options.progress(1.0)
-
-    pe = schedule.mu(1.0) if schedule is not None and steps * dt >= 2.0 else None
-    final_err = float(state.gamma.max() - state.gamma.min()) if n > 1 else 0.0
-    real_ids = [ids[i] for i in real_idx]
-    summary = {
-        "mission": mission.name,
-        "runner": "sim",
-        "seed": mission.seed,
-        "avoidance": bool(avoidance_on),
-        "duration_s": mission.duration_s,
-        "rate_hz": mission.rate_hz,
-        "vehicles": n,
-        "max_coordination_error_s": max_coord_err,
-        "final_coordination_error_s": final_err,
-        "pace_tracking_error": pace_err_last10,
-        "final_pace": pace.pace,
-        "d_safe_m": mission.d_safe_m,
-        "min_obstacle_distance_m": (
-            {vid: float(min_ob_dist[index[vid]]) for vid in real_ids} if ob is not None else {}
-        ),
-        "min_separation_m": float(min_sep) if np.isfinite(min_sep) else None,
-        "min_separation_pair": list(min_sep_pair) if min_sep_pair else None,
-        "tracking_error_m": {vid: {"max": float(track_err_max[index[vid]]),
-                                   "mean": float(track_err_sum[index[vid]] / max(track_err_ticks, 1))}
-                             for vid in real_ids},
-        # the simulator's vehicle models are the truth, and it records them on every tick
-        "record": {"complete": True, "truth": {vid: "model" for vid in real_ids}, "missing_ticks": {}},
-        "bound_violations": bound_violations,
-        "saturated_steps": saturated_ticks,
-        "conflicts": {vid: c.summary(c.worst(gd_active[vid])) for vid, c in conflicts.items()},
-        "pe_mu_measured": pe,
-        "messages": {**counters, "links": links.n_links},
-    }
-    ob_ok = all(summary["min_obstacle_distance_m"][v] >= mission.d_safe_m for v in real_ids) if ob is not None else True
-    sep_ok = summary["min_separation_m"] is None or summary["min_separation_m"] >= mission.d_safe_m
-    summary["collision_free"] = bool(ob_ok and sep_ok)
-    summary["link_counters"] = {
-        f"{ids[s]}->{ids[d]}": {"sent": int(steps + 1), "delivered": int(link_delivered[e]) if not ideal_net else int(steps + 1),
-                                "dropped": int(link_dropped[e])}
-        for e, (s, d) in enumerate(zip(links.src, links.dst))
-    } if track_links else None
-    return SimResult(mission, ids, [v.role for v in vehicles], virtual, rec, summary, conflicts)
+def _run_record(rec: Record, r: int, v0: int, v1: int) -> Record:
+    return Record(
+        t_s=rec.t_s, gamma=rec.gamma[:, v0:v1].copy(), gamma_dot=rec.gamma_dot[:, v0:v1].copy(),
+        gamma_ddot=rec.gamma_ddot[:, v0:v1].copy(), chi_i=rec.chi_i[:, v0:v1].copy(), pace=rec.pace[:, r].copy(),
+        pos_enu_m=rec.pos_enu_m[:, v0:v1].copy(), target_enu_m=rec.target_enu_m[:, v0:v1].copy(),
+        obstacle_distance_m=rec.obstacle_distance_m[:, v0:v1].copy(), gamma_delta_s=rec.gamma_delta_s[:, v0:v1].copy(),
+        obstacle_enu_m=rec.obstacle_enu_m[:, r].copy(), pace_o=rec.pace_o[:, r].copy(),
+    )
