@@ -108,9 +108,10 @@ def limit_pace(prev: PaceState, raw_pace: float, bounds: Bounds, dt_s: float) ->
 def limit_paces(prev_pace, raw_pace, pace_dot_max, pace_ddot_max, dt_s: float):
     """``limit_pace`` elementwise (one pace per run of a batch): (pace, pace_dot)."""
     raw = np.where(np.isfinite(raw_pace), raw_pace, prev_pace)  # hold: a NaN estimate must not move the mission
-    target = np.clip(raw, 1.0 - np.asarray(pace_dot_max), 1.0 + np.asarray(pace_dot_max))
+    # np.minimum(np.maximum(...)) is np.clip to the bit (NaN passes through both), at a fraction of its call cost
+    target = np.minimum(np.maximum(raw, 1.0 - np.asarray(pace_dot_max)), 1.0 + np.asarray(pace_dot_max))
     max_change = np.asarray(pace_ddot_max) * dt_s
-    change = np.clip(target - prev_pace, -max_change, max_change)
+    change = np.minimum(np.maximum(target - prev_pace, -max_change), max_change)
     return prev_pace + change, change / dt_s
 
 

@@ -190,32 +190,49 @@ class LinkFaultModel:
 
     def _draw_block(self) -> None:
         """The next ``BLOCK_MESSAGES`` messages' uniforms on every link, each source from its own
-        generator, loss draws first, then flips, then jitter (a fixed order per source)."""
-        shape = (BLOCK_MESSAGES, self.n_links)
-        self._u = np.zeros(shape, dtype=np.float32) if self.has_loss else None
-        self._flip = np.zeros(shape, dtype=np.float32) if np.any(self._ge) else None
-        self._jit = np.zeros(shape) if self.has_jitter else None
+        generator, loss draws first, then flips, then jitter (a fixed order per source). The
+        buffers are kept from block to block (first-touch page faults cost more than the draws)."""
+        if self._u is None:
+            shape = (BLOCK_MESSAGES, self.n_links)
+            self._u = np.zeros(shape, dtype=np.float32) if self.has_loss else None
+            self._flip = np.zeros(shape, dtype=np.float32) if np.any(self._ge) else None
+            self._jit = np.zeros(shape) if self.has_jitter else None
+        whole = len(self._sources) == 1
         for rng, lo, hi, loss, ge, jit in self._sources:
-            width = (BLOCK_MESSAGES, hi - lo)
-            if loss:
-                self._u[:, lo:hi] = rng.random(width, dtype=np.float32)  # 2^-24 resolution is plenty
-            if ge:
-                self._flip[:, lo:hi] = rng.random(width, dtype=np.float32)
-            if jit:
-                self._jit[:, lo:hi] = rng.random(width)
+            for wanted, block in ((loss, self._u), (ge, self._flip), (jit, self._jit)):
+                if not wanted:
+                    continue
+                if whole:
+                    rng.random(block.shape, dtype=block.dtype, out=block)
+                else:
+                    block[:, lo:hi] = rng.random((BLOCK_MESSAGES, hi - lo), dtype=block.dtype)
         self._row = 0
 
-    def sample(self, t_s: float):
-        """Fate of one message sent on every link at ``t_s``: (delivered mask, delay in seconds)."""
+    @property
+    def link_parameters(self) -> tuple:
+        """Per link: (bernoulli, gilbert_elliott, p, p_good_to_bad, p_bad_to_good, loss_good,
+        loss_bad, delay mean, jitter), and the Gilbert-Elliott state (stepped in place), for a
+        compiled kernel that computes ``sample``'s fates itself."""
+        return (self._bern, self._ge, self._p, self._g2b, self._b2g, self._lg, self._lb, self._delay, self._jitter,
+                self._bad)
+
+    def next_uniforms(self):
+        """The uniforms of the next message on every link: (loss, flip, jitter) rows, each None
+        where no link draws it. ``sample`` turns them into fates; so does the simulator's
+        compiled kernel (sim/kernels.py), the same way."""
         if self._row == BLOCK_MESSAGES:
             self._draw_block()
         row = self._row
         self._row += 1
+        return (None if self._u is None else self._u[row], None if self._flip is None else self._flip[row],
+                None if self._jit is None else self._jit[row])
+
+    def sample(self, t_s: float):
+        """Fate of one message sent on every link at ``t_s``: (delivered mask, delay in seconds)."""
+        u, flip, jit = self.next_uniforms()
         if self.has_loss:
-            u = self._u[row]
             lost = self._bern & (u < self._p)
-            if self._flip is not None:
-                flip = self._flip[row]
+            if flip is not None:
                 self._bad = np.where(self._bad, flip >= self._b2g, flip < self._g2b) & self._ge
                 lost |= self._ge & (u < np.where(self._bad, self._lb, self._lg))
             delivered = ~lost
@@ -225,7 +242,7 @@ class LinkFaultModel:
         if cut is not None:
             delivered &= ~cut
         if self.has_jitter:
-            delay = np.maximum(0.0, self._delay + self._jitter * (2.0 * self._jit[row] - 1.0))
+            delay = np.maximum(0.0, self._delay + self._jitter * (2.0 * jit - 1.0))
         else:
             delay = self._delay
         return delivered, delay

@@ -688,8 +688,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run on a Dask distributed cluster at ADDRESS (tcp://host:8786), or 'local' for a "
                         "two-worker LocalCluster here (docs/sweep.md)")
     p.add_argument("--batch", type=int, metavar="N",
-                   help="runs advanced together in one vectorised step (default 500 here; on a cluster an "
-                        "eighth of the runs, at most 500, per task); every run's result is the same at any N")
+                   help="runs advanced together in one vectorised step (default 1000 here; on a cluster four "
+                        "batches per worker, at most 1000 runs each); every run's result is the same at any N")
     p.add_argument("--out", help="sweep directory (default: runs/<mission>-sweep-<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=cmd_sweep)

@@ -112,29 +112,25 @@ def _chunk(data: dict, jobs: list, progress: Callable[[float], None] | None = No
     return [{"point": i, **run_row(r.summary, seed)} for (i, p, seed), r in zip(jobs, results)]
 
 
-BATCH_RUNS = 500  # runs per batch: ~1 s of set-up per 1,000 runs, and memory grows with it
+BATCH_RUNS = 1000  # runs per batch: the per-tick cost is shared by more runs, memory grows with them
 
 
 def run_sweep(data: dict, axes: list[Axis], seeds: list[int], *, scheduler: str | None = None,
               progress: Callable[[int, int], None] | None = None, chunk_runs: int | None = None) -> dict:
     """Every run of the grid times the seeds, in order (grid point, then seed), in this process
-    or on a Dask cluster, in batches of ``chunk_runs`` runs (default ``BATCH_RUNS`` here, an
-    eighth of the runs each on a cluster, so its workers share them); and the statistics per
-    grid point."""
+    or on a Dask cluster, in batches of ``chunk_runs`` runs (default ``BATCH_RUNS`` here; on a
+    cluster, see ``_on_dask``); and the statistics per grid point."""
     if not seeds:
         raise SweepError("--seeds: at least one seed")
     points = grid_points(axes) if axes else [{}]
     for p in points:  # a bad value fails here, once, naming the field, not in a worker
         mission_from_dict(point_data(data, p), f"--grid {', '.join(f'{k}={v}' for k, v in p.items())}")
     jobs = [(i, p, seed) for i, p in enumerate(points) for seed in seeds]
-    if chunk_runs is None:
-        chunk_runs = BATCH_RUNS if scheduler is None else max(1, min(BATCH_RUNS, math.ceil(len(jobs) / 8)))
-    if chunk_runs < 1:
+    if chunk_runs is not None and chunk_runs < 1:
         raise SweepError(f"--batch: at least one run per batch (got {chunk_runs})")
-    chunks = [jobs[i:i + chunk_runs] for i in range(0, len(jobs), chunk_runs)]
     rows: list[dict] = []
     if scheduler is None:
-        for c in chunks:
+        for c in _chunks(jobs, chunk_runs or BATCH_RUNS):
             done = len(rows)
             inner = None if progress is None else (
                 lambda f, done=done, size=len(c): progress(min(done + int(f * size), done + size - 1), len(jobs)))
@@ -142,13 +138,18 @@ def run_sweep(data: dict, axes: list[Axis], seeds: list[int], *, scheduler: str 
             if progress is not None:
                 progress(len(rows), len(jobs))
     else:
-        rows = _on_dask(scheduler, data, chunks, progress, len(jobs))
+        rows = _on_dask(scheduler, data, jobs, chunk_runs, progress)
     return {"points": points, "seeds": seeds, "runs": rows, "stats": point_stats(points, rows)}
 
 
-def _on_dask(scheduler: str, data: dict, chunks: list, progress, total: int) -> list[dict]:
-    """The chunks on a Dask distributed cluster (``local``: a LocalCluster of two workers), merged
-    back in their order whatever order they finish in."""
+def _chunks(jobs: list, size: int) -> list[list]:
+    return [jobs[i:i + size] for i in range(0, len(jobs), size)]
+
+
+def _on_dask(scheduler: str, data: dict, jobs: list, chunk_runs: int | None, progress) -> list[dict]:
+    """The jobs in batches on a Dask distributed cluster (``local``: a LocalCluster of two
+    workers), merged back in their order whatever order they finish in. Without ``chunk_runs``,
+    four batches per worker (so a slow worker does not hold the end), at most ``BATCH_RUNS``."""
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:
@@ -159,6 +160,9 @@ def _on_dask(scheduler: str, data: dict, chunks: list, progress, total: int) -> 
                            silence_logs=logging.WARNING) if scheduler == "local" else None
     try:
         with Client(cluster if cluster is not None else scheduler) as client:
+            workers = max(1, len(client.scheduler_info().get("workers", {})))
+            chunks = _chunks(jobs, chunk_runs or max(1, min(BATCH_RUNS, math.ceil(len(jobs) / (4 * workers)))))
+            total = len(jobs)
             shared = client.scatter(data, broadcast=True)
             futures = [client.submit(_chunk, shared, c, pure=False) for c in chunks]
             order = {f.key: i for i, f in enumerate(futures)}

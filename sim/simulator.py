@@ -29,6 +29,7 @@ Per-receiver neighbour sums use a CSR matrix over the directed links (sparse for
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -50,6 +51,7 @@ from coordination.trajectories import TrajectoryBank
 SEPARATION_MAX_N = 300
 TRACK_LINKS_MAX = 400  # per-link counters in the summary for fleets up to this many links
 TOL = 1e-9
+KERNELS = ("auto", "numba", "numpy")
 
 
 @dataclass
@@ -58,6 +60,7 @@ class Options:
     progress: Callable[[float], None] | None = None  # called with the fraction done
     record: bool = True
     baseline: bool = True  # also run without avoidance, for the paper's light-blue line
+    kernel: str = "auto"  # numba (sim/kernels.py), numpy (the reference), auto: numba when installed
 
 
 @dataclass
@@ -99,12 +102,11 @@ def simulate(mission: Mission, options: Options | None = None) -> SimResult:
     conflict and avoidance on, the run without avoidance (``baseline``) flies in the same batch."""
     options = options or Options()
     avoid = mission.avoidance.enabled if options.avoidance is None else options.avoidance
-    cache: dict = {}
-    with_baseline = bool(options.baseline and _conflicts(mission, cache) and mission.avoidance.enabled
+    with_baseline = bool(options.baseline and _conflicts(mission) and mission.avoidance.enabled
                          and options.avoidance is not False)
     runs = [mission, mission] if with_baseline else [mission]
     results = simulate_batch(runs, avoidance=[avoid, False][:len(runs)], record=options.record,
-                             progress=options.progress, _cache=cache)
+                             progress=options.progress, kernel=options.kernel)
     result = results[0]
     if with_baseline:
         result.baseline = results[1]
@@ -116,16 +118,20 @@ def simulate(mission: Mission, options: Options | None = None) -> SimResult:
 
 
 def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = None, record: bool = False,
-                   progress: Callable[[float], None] | None = None, _cache: dict | None = None) -> list[SimResult]:
+                   progress: Callable[[float], None] | None = None, kernel: str = "auto") -> list[SimResult]:
     """Every mission's run (in order), advanced together: runs with the same tick length,
     duration, record rate and anti-wind-up form one batch; each result is the one ``simulate``
     gives that mission alone with ``baseline=False``. ``avoidance``: per run, None as the mission
-    says."""
+    says. ``kernel``: as ``Options.kernel``."""
+    if kernel not in KERNELS:
+        raise BatchError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
+    if kernel == "numba" and not kernels_available():
+        raise BatchError('kernel "numba" needs numba: python3 -m pip install -e ".[fast]"')
+    fast = kernel == "numba" or (kernel == "auto" and kernels_available())
     if avoidance is None:
         avoidance = [m.avoidance.enabled for m in missions]
     if len(avoidance) != len(missions):
         raise BatchError(f"{len(missions)} missions but {len(avoidance)} avoidance switches")
-    cache = {} if _cache is None else _cache
     groups: dict = {}
     for i, m in enumerate(missions):
         groups.setdefault((m.rate_hz, m.duration_s, m.record_hz, m.anti_windup), []).append(i)
@@ -135,23 +141,36 @@ def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = No
         def part(f, first=done, size=len(members)):
             if progress is not None:
                 progress((first + f * size) / len(missions))
-        batch = _Batch([missions[i] for i in members], [bool(avoidance[i]) for i in members], cache)
+        batch = _Batch([missions[i] for i in members], [bool(avoidance[i]) for i in members], fast)
         for i, r in zip(members, batch.run(record, part if progress is not None else None)):
             results[i] = r
         done += len(members)
     return results
 
 
-def _conflicts(mission: Mission, cache: dict) -> dict[str, Conflict]:
+def kernels_available() -> bool:
+    """Whether the compiled kernels can run (numba installed); they are imported only when used,
+    so a process that never simulates never loads the compiler."""
+    return importlib.util.find_spec("numba") is not None
+
+
+_CONFLICTS_KEPT = 32  # geometries whose conflicts a process keeps between batches (a sweep's tasks)
+_conflicts_seen: dict[str, dict[str, Conflict]] = {}
+
+
+def _conflicts(mission: Mission) -> dict[str, Conflict]:
     """``conflicts_for`` once per geometry: the runs of a sweep share it, and it is the costliest
-    part of a run's set-up."""
+    part of a run's set-up. It is pure in the fields of the key, so a process keeps the last few
+    (each task of a sweep on a cluster is a batch of its own)."""
     if mission.obstacle is None or not mission.avoidance.protect:
         return {}
-    key = ("conflicts", repr((mission.obstacle, mission.avoidance, mission.d_safe_m, mission.duration_s,
-                              mission.bounds.gamma_dot_max, [(v.id, v.trajectory) for v in mission.vehicles])))
-    if key not in cache:
-        cache[key] = conflicts_for(mission)
-    return cache[key]
+    key = repr((mission.obstacle, mission.avoidance, mission.d_safe_m, mission.duration_s,
+                mission.bounds.gamma_dot_max, [(v.id, v.trajectory) for v in mission.vehicles]))
+    if key not in _conflicts_seen:
+        if len(_conflicts_seen) >= _CONFLICTS_KEPT:
+            _conflicts_seen.pop(next(iter(_conflicts_seen)))
+        _conflicts_seen[key] = conflicts_for(mission)
+    return dict(_conflicts_seen[key])
 
 
 @dataclass(frozen=True)
@@ -190,8 +209,8 @@ def _per_run(values: np.ndarray, run_of: np.ndarray, n_runs: int) -> np.ndarray:
 class _Batch:
     """The block-diagonal fleet of one batch and everything a tick needs, laid out once."""
 
-    def __init__(self, missions: list[Mission], avoidance: list[bool], cache: dict):
-        self.missions, self.avoid = missions, np.array(avoidance, dtype=bool)
+    def __init__(self, missions: list[Mission], avoidance: list[bool], fast: bool):
+        self.missions, self.avoid, self.fast = missions, np.array(avoidance, dtype=bool), fast
         m0 = missions[0]
         self.R = R = len(missions)
         self.dt = dt = m0.dt_s
@@ -224,12 +243,13 @@ class _Batch:
         # --- links, faults ---------------------------------------------------------------------
         src, dst, models = [], [], []
         for m, o in zip(missions, self.voff):
-            index = {vid: i for i, vid in enumerate(m.ids)}
+            ids = m.ids
+            index = {vid: i for i, vid in enumerate(ids)}
             pairs = [(index[a], index[b]) for a, b in m.network.edges]
             directed = sorted(pairs + [(j, i) for i, j in pairs], key=lambda e: (e[1], e[0]))
             s_loc = np.array([e[0] for e in directed], dtype=np.int64)
             d_loc = np.array([e[1] for e in directed], dtype=np.int64)
-            models.append(LinkFaultModel([m.ids[i] for i in s_loc], [m.ids[i] for i in d_loc], m.network.faults,
+            models.append(LinkFaultModel([ids[i] for i in s_loc], [ids[i] for i in d_loc], m.network.faults,
                                          np.random.default_rng(m.seed)))
             src.append(s_loc + o)
             dst.append(d_loc + o)
@@ -286,7 +306,7 @@ class _Batch:
             if g >= 0:
                 self.obstacles[g] = m.obstacle
         self.has_ob = self.ob_group >= 0
-        self.conflicts = [_conflicts(m, cache) for m in missions]
+        self.conflicts = [_conflicts(m) for m in missions]
         entries = []
         for r, (m, cs) in enumerate(zip(missions, self.conflicts)):
             index = {vid: i for i, vid in enumerate(m.ids)}
@@ -332,17 +352,8 @@ class _Batch:
     # ------------------------------------------------------------------------------------------
     def run(self, record: bool, progress) -> list[SimResult]:
         R, V, E, dt, steps = self.R, self.V, self.E, self.dt, self.steps
-        state, faults = self.state, self.faults
-        any_faulty = not bool(np.all(self.ideal))
-        mixed = any_faulty and bool(np.any(self.ideal))
-        hist_len = self.delay_ticks_max + 2
-        hist_gamma, hist_gdot = np.zeros((hist_len, V)), np.zeros((hist_len, V))
-        pending = np.full((self.delay_ticks_max + 1, E), -1, dtype=np.int64)
-        last_stamp = np.full(E, -(10**9), dtype=np.int64)
-        last_gamma, last_gdot = np.zeros(E), np.zeros(E)
-        link_delivered = np.zeros(E, dtype=np.int64)
-        link_stale = np.zeros(E, dtype=np.int64)
-        ones = np.ones(V)
+        state = self.state
+        net = _Network(self)
         per_bin = bin_ticks(dt, PE_BIN_S)
         pe_acc, pe_bins, pe_count = np.zeros(E, dtype=np.int64), [], 0
         all_up = np.ones(E, dtype=bool)
@@ -390,56 +401,7 @@ class _Batch:
         for k in range(steps + 1):
             t = k * dt
             # 1-2. exchange of states over the faulty network
-            if not any_faulty or mixed:
-                self.matrix.data = self.unit
-                dis_ideal = self.degree * state.gamma - self.matrix @ state.gamma
-            up = None
-            if any_faulty:
-                delivered, delay_s = faults.sample(t)
-                link_delivered += delivered
-                if faults.has_delay:
-                    slot = k % hist_len
-                    hist_gamma[slot] = state.gamma
-                    hist_gdot[slot] = state.gamma_dot
-                    d_ticks = np.ceil(delay_s / dt - 1e-9).astype(np.int64)
-                    arrive_now = delivered & (d_ticks == 0)
-                    later = np.flatnonzero(delivered & (d_ticks > 0))
-                    if later.size:
-                        slots = (k + d_ticks[later]) % pending.shape[0]
-                        pending[slots, later] = np.maximum(pending[slots, later], k)
-                    row = pending[k % pending.shape[0]]
-                    # messages sent on earlier ticks that arrive at this one, if newer than what is held
-                    upd = (row >= 0) & (row > last_stamp)
-                    if np.any(upd):
-                        stamps = row[upd]
-                        g_sent = hist_gamma[stamps % hist_len, self.src[upd]]
-                        gd_sent = hist_gdot[stamps % hist_len, self.src[upd]]
-                        last_gamma[upd] = np.where(self.compensate[upd], g_sent - gd_sent * (stamps * dt), g_sent)
-                        last_gdot[upd] = gd_sent
-                        last_stamp[upd] = stamps
-                    row[:] = -1
-                else:
-                    arrive_now = delivered
-                # Held copy per link as a line in time, gamma_j(t) ~ intercept + gamma_dot_j t, so delay
-                # compensation (extrapolating the copy by its age) costs one multiply-add per link.
-                sent = state.gamma[self.src]
-                sent_rate = state.gamma_dot[self.src]
-                np.copyto(last_gdot, sent_rate, where=arrive_now & self.compensate)
-                sent = np.where(self.compensate, sent - sent_rate * t, sent)
-                np.copyto(last_gamma, sent, where=arrive_now)
-                np.copyto(last_stamp, k, where=arrive_now)
-                up = last_stamp >= k - self.fresh_ticks
-                link_stale += ~up
-                value = np.where(self.compensate, last_gamma + last_gdot * t, last_gamma)
-                # sum over fresh links of (gamma_i - gamma_j), links grouped by receiver (CSR order)
-                contrib = np.repeat(state.gamma, self.counts) - value
-                contrib *= up
-                self.matrix.data = contrib
-                dis_faulty = self.matrix @ ones  # segment sum per receiver
-                if mixed:
-                    up = np.where(self.ideal[self.run_l], True, up)
-            disagreement = (dis_faulty if not mixed else np.where(self.ideal_v, dis_ideal, dis_faulty)) \
-                if any_faulty else dis_ideal
+            disagreement, up = net.exchange(k, t, state)
             if any_pe:
                 pe_acc += all_up if up is None else up
                 pe_count += 1
@@ -471,9 +433,12 @@ class _Batch:
                 beyond = worst_lag - self.lag_deadband
                 schedule_pace = schedule_pace - np.where(self.track_lag & (beyond > 0.0), self.lag_gain * beyond, 0.0)
             active = self.avoid & (t < self.switch_off)
-            raw_pace, deltas, _ = decide_paces(table, schedule_pace, state.gamma[self.leader], est_s, est_pace_o,
-                                               active, self.epsilon, self.eta)
-            gamma_delta[table.vehicle] = deltas
+            if table.run.size:
+                raw_pace, deltas, _ = decide_paces(table, schedule_pace, state.gamma[self.leader], est_s, est_pace_o,
+                                                   active, self.epsilon, self.eta)
+                gamma_delta[table.vehicle] = deltas
+            else:
+                raw_pace = schedule_pace  # no conflict: the schedule (decide_pace's first return)
             if k > 0:
                 pace, _ = limit_paces(pace, raw_pace, self.pace_dot_max, self.pace_ddot_max, dt)
 
@@ -534,15 +499,7 @@ class _Batch:
                 break
 
             # 4. coordination law
-            res = law.step(state, disagreement, pace[self.run_v], self.gains, self.bounds, dt, self.anti_windup)
-            gdd = res.gamma_ddot
-            gd_new = res.state.gamma_dot
-            bad = (np.abs(gd_new - 1.0) > self.bounds.gamma_dot_max + TOL) | (np.abs(gdd) > self.bounds.gamma_ddot_max + TOL)
-            if np.any(bad):
-                bound_violations += np.bincount(self.run_v[bad], minlength=R)
-            if np.any(res.saturated):
-                saturated_ticks += np.bincount(self.run_v[res.saturated], minlength=R)
-            state = res.state
+            state, gdd = net.law_step(state, disagreement, pace[self.run_v], bound_violations, saturated_ticks)
 
             # obstacles move at their actual (unknown to the fleet) pace
             for g, ob in enumerate(obs):
@@ -575,8 +532,7 @@ class _Batch:
         metrics = dict(max_coord_err=max_coord_err, min_ob_dist=min_ob_dist, track_err_max=track_err_max,
                        track_err_mean=track_err_sum / max(track_err_ticks, 1), min_sep=min_sep,
                        min_sep_pair=min_sep_pair, bound_violations=bound_violations, saturated=saturated_ticks,
-                       pace_err_last10=pace_err_last10, worst=worst, pace=pace, link_delivered=link_delivered,
-                       link_stale=link_stale, pe_counts=pe_counts, per_bin=per_bin)
+                       pace_err_last10=pace_err_last10, worst=worst, pace=pace, net=net, pe_counts=pe_counts, per_bin=per_bin)
         return [self._result(r, rec, metrics) for r in range(R)]
 
     # ------------------------------------------------------------------------------------------
@@ -600,10 +556,8 @@ class _Batch:
         if self.ideal[r]:
             delivered, dropped_per_link, stale = sent, np.zeros(n_links, dtype=np.int64), 0
         else:
-            per_link = mx["link_delivered"][l0:l1]
-            delivered = int(per_link.sum())
-            dropped_per_link = (steps + 1) - per_link
-            stale = int(mx["link_stale"][l0:l1].sum())
+            delivered, stale, per_link = mx["net"].counts(r)
+            dropped_per_link = None if per_link is None else (steps + 1) - per_link
         min_sep = float(mx["min_sep"][r])
         pair = None
         if np.isfinite(min_sep):
@@ -649,12 +603,185 @@ class _Batch:
             f"{ids[s - v0]}->{ids[d - v0]}": {"sent": int(steps + 1), "delivered": int(steps + 1 - dropped_per_link[e]),
                                               "dropped": int(dropped_per_link[e])}
             for e, (s, d) in enumerate(zip(self.src[l0:l1], self.dst[l0:l1]))
-        } if n_links <= TRACK_LINKS_MAX else None
+        } if n_links <= TRACK_LINKS_MAX and dropped_per_link is not None else None
         return SimResult(m, ids, [v.role for v in m.vehicles], self.virtual[v0:v1].copy(),
-                         _run_record(rec, r, v0, v1) if rec is not None else None, summary, conflicts)
+                         _run_record(rec, r, v0, v1, self.R == 1) if rec is not None else None, summary, conflicts)
 
 
-def _run_record(rec: Record, r: int, v0: int, v1: int) -> Record:
+class _Network:
+    """The links of a batch between ticks (copies held per link, messages in flight, counters) and
+    the two steps that touch every link and every vehicle: the exchange and the law. ``fast``:
+    the compiled kernels (sim/kernels.py); otherwise numpy, the reference they are tested against."""
+
+    def __init__(self, b: "_Batch"):
+        self.b = b
+        V, E = b.V, b.E
+        self.any_faulty = not bool(np.all(b.ideal))
+        self.mixed = self.any_faulty and bool(np.any(b.ideal))
+        self.hist_len = b.delay_ticks_max + 2
+        self.hist_gamma, self.hist_gdot = np.zeros((self.hist_len, V)), np.zeros((self.hist_len, V))
+        self.pending = np.full((b.delay_ticks_max + 1, E), -1, dtype=np.int64)
+        self.last_stamp = np.full(E, -(10**9), dtype=np.int64)
+        self.last_gamma, self.last_gdot = np.zeros(E), np.zeros(E)
+        # per-link counts, for the summary's per-link counters of small fleets (and, in the numpy
+        # path and with delays, the totals); per-run totals where the direct kernel keeps them
+        self.link_delivered = np.zeros(E, dtype=np.int64)
+        self.link_stale = np.zeros(E, dtype=np.int64)
+        self.run_delivered, self.run_stale = np.zeros(b.R, dtype=np.int64), np.zeros(b.R, dtype=np.int64)
+        self.direct = b.fast and not b.faults.has_delay
+        self.per_link = bool(np.any(b.L_of <= TRACK_LINKS_MAX))
+        self.want_up = bool(np.any(b.pe_runs)) and b.steps * b.dt >= 2.0
+        self.ones = np.ones(V)
+        self.ideal_link = b.ideal[b.run_l]
+        if b.fast:
+            from sim import kernels
+
+            self.kernels = kernels
+            self.row_start = b.matrix.indptr.astype(np.int64)
+            self.delivered, self.delay = np.ones(E, dtype=bool), np.zeros(E)
+            self.no_cut = np.zeros(E, dtype=bool)
+            self.empty_f32, self.empty_f64 = np.zeros(E, dtype=np.float32), np.zeros(E)
+            self.compensate_v = np.array([m.network.delay_compensation for m in b.missions])[b.run_v]
+            self.fresh_v = np.array([m.network.freshness_s / b.dt for m in b.missions])[b.run_v]
+            self.up = np.ones(E, dtype=bool)
+            bern, ge, p = b.faults.link_parameters[:3]
+            # the specialised kernel's case: nothing but Bernoulli loss and down windows, no ideal run
+            # beside faulty ones, no per-link counts or fresh flags wanted
+            self.bernoulli = (self.direct and self.any_faulty and not self.mixed and not np.any(ge)
+                              and bool(np.all(bern | (p == 0.0))) and not self.per_link and not self.want_up)
+        else:
+            self.bernoulli = False
+
+    def counts(self, r: int):
+        """Run ``r``'s messages delivered and stale link-ticks, and its per-link deliveries (None
+        where only totals were kept)."""
+        b = self.b
+        l0, l1 = int(b.loff[r]), int(b.loff[r + 1])
+        if self.direct:
+            return int(self.run_delivered[r]), int(self.run_stale[r]), \
+                (self.link_delivered[l0:l1] if self.per_link else None)
+        return int(self.link_delivered[l0:l1].sum()), int(self.link_stale[l0:l1].sum()), self.link_delivered[l0:l1]
+
+    def exchange(self, k: int, t: float, state: law.CoordState):
+        """(disagreement per vehicle, which links were fresh: None when every link was)."""
+        return self._exchange_fast(k, t, state) if self.b.fast else self._exchange_numpy(k, t, state)
+
+    def _exchange_numpy(self, k: int, t: float, state: law.CoordState):
+        b, faults = self.b, self.b.faults
+        if not self.any_faulty or self.mixed:
+            b.matrix.data = b.unit
+            dis_ideal = b.degree * state.gamma - b.matrix @ state.gamma
+            if not self.any_faulty:
+                return dis_ideal, None
+        delivered, delay_s = faults.sample(t)
+        self.link_delivered += delivered
+        last_stamp, last_gamma, last_gdot = self.last_stamp, self.last_gamma, self.last_gdot
+        if faults.has_delay:
+            hist_len, pending = self.hist_len, self.pending
+            slot = k % hist_len
+            self.hist_gamma[slot] = state.gamma
+            self.hist_gdot[slot] = state.gamma_dot
+            d_ticks = np.ceil(delay_s / b.dt - 1e-9).astype(np.int64)
+            arrive_now = delivered & (d_ticks == 0)
+            later = np.flatnonzero(delivered & (d_ticks > 0))
+            if later.size:
+                slots = (k + d_ticks[later]) % pending.shape[0]
+                pending[slots, later] = np.maximum(pending[slots, later], k)
+            row = pending[k % pending.shape[0]]
+            # messages sent on earlier ticks that arrive at this one, if newer than what is held
+            upd = (row >= 0) & (row > last_stamp)
+            if np.any(upd):
+                stamps = row[upd]
+                g_sent = self.hist_gamma[stamps % hist_len, b.src[upd]]
+                gd_sent = self.hist_gdot[stamps % hist_len, b.src[upd]]
+                last_gamma[upd] = np.where(b.compensate[upd], g_sent - gd_sent * (stamps * b.dt), g_sent)
+                last_gdot[upd] = gd_sent
+                last_stamp[upd] = stamps
+            row[:] = -1
+        else:
+            arrive_now = delivered
+        # Held copy per link as a line in time, gamma_j(t) ~ intercept + gamma_dot_j t, so delay
+        # compensation (extrapolating the copy by its age) costs one multiply-add per link.
+        sent = state.gamma[b.src]
+        sent_rate = state.gamma_dot[b.src]
+        np.copyto(last_gdot, sent_rate, where=arrive_now & b.compensate)
+        sent = np.where(b.compensate, sent - sent_rate * t, sent)
+        np.copyto(last_gamma, sent, where=arrive_now)
+        np.copyto(last_stamp, k, where=arrive_now)
+        up = last_stamp >= k - b.fresh_ticks
+        self.link_stale += ~up
+        value = np.where(b.compensate, last_gamma + last_gdot * t, last_gamma)
+        # sum over fresh links of (gamma_i - gamma_j), links grouped by receiver (CSR order)
+        contrib = np.repeat(state.gamma, b.counts) - value
+        contrib *= up
+        b.matrix.data = contrib
+        dis = b.matrix @ self.ones  # segment sum per receiver
+        if self.mixed:
+            return np.where(b.ideal_v, dis_ideal, dis), np.where(self.ideal_link, True, up)
+        return dis, up
+
+    def _exchange_fast(self, k: int, t: float, state: law.CoordState):
+        b, faults = self.b, self.b.faults
+        dis = np.empty(b.V)
+        if not self.any_faulty:
+            self.kernels.exchange_ideal(self.row_start, b.src, state.gamma, b.degree, dis)
+            return dis, None
+        u, flip, jit = faults.next_uniforms()
+        cut = faults.down_at(t)
+        bern, ge, p, g2b, b2g, lg, lb, delay_mean, jitter, bad = faults.link_parameters
+        if self.bernoulli:
+            self.kernels.exchange_bernoulli(k, t, self.row_start, b.src, state.gamma, state.gamma_dot, self.compensate_v,
+                                       self.fresh_v, self.empty_f32 if u is None else u, p,
+                                       self.no_cut if cut is None else cut, self.last_stamp, self.last_gamma,
+                                       self.last_gdot, b.run_v, self.run_delivered, self.run_stale, dis)
+            return dis, None
+        if self.direct:
+            self.kernels.exchange_direct(k, t, self.row_start, b.src, state.gamma, state.gamma_dot, b.degree, b.ideal_v,
+                                    self.compensate_v, self.fresh_v, self.empty_f32 if u is None else u, u is not None,
+                                    self.empty_f32 if flip is None else flip, flip is not None, bern, ge, p, g2b, b2g,
+                                    lg, lb, bad, self.no_cut if cut is None else cut, cut is not None,
+                                    self.last_stamp, self.last_gamma, self.last_gdot, self.per_link,
+                                    self.link_delivered, self.link_stale, b.run_v, self.run_delivered, self.run_stale,
+                                    self.want_up, self.up, dis)
+            return dis, (self.up if self.want_up else None)
+        self.kernels.fates(self.empty_f32 if u is None else u, self.empty_f32 if flip is None else flip,
+                      self.empty_f64 if jit is None else jit, u is not None, flip is not None, jit is not None,
+                      bern, ge, p, g2b, b2g, lg, lb, bad, delay_mean, jitter,
+                      self.no_cut if cut is None else cut, cut is not None, self.delivered, self.delay)
+        up = np.empty(b.E, dtype=bool)
+        self.kernels.exchange(k, t, b.dt, self.row_start, b.src, state.gamma, state.gamma_dot, b.degree, b.ideal_v,
+                         self.delivered, self.delay, faults.has_delay, b.compensate, b.fresh_ticks, self.hist_gamma,
+                         self.hist_gdot, self.pending, self.last_stamp, self.last_gamma, self.last_gdot,
+                         self.link_delivered, self.link_stale, up, dis)
+        return dis, up
+
+    def law_step(self, state: law.CoordState, disagreement, pace_v, bound_violations, saturated_ticks):
+        """Eq. 18 for every vehicle; counts bound violations and saturated steps per run in place.
+        Returns (new state, the acceleration applied)."""
+        b = self.b
+        if b.fast:
+            V = b.V
+            out = law.CoordState(np.empty(V), np.empty(V), np.empty(V), state.is_leader)
+            gdd, saturated, bad = np.empty(V), np.empty(V, dtype=bool), np.empty(V, dtype=bool)
+            self.kernels.law_step(state.gamma, state.gamma_dot, state.chi_i, state.is_leader, disagreement, pace_v,
+                             b.gains.a, b.gains.b, b.gains.k, b.bounds.gamma_dot_max, b.bounds.gamma_ddot_max, b.dt,
+                             b.anti_windup, TOL, out.gamma, out.gamma_dot, out.chi_i, gdd, saturated, bad)
+        else:
+            res = law.step(state, disagreement, pace_v, b.gains, b.bounds, b.dt, b.anti_windup)
+            out, gdd, saturated = res.state, res.gamma_ddot, res.saturated
+            bad = (np.abs(out.gamma_dot - 1.0) > b.bounds.gamma_dot_max + TOL) | (np.abs(gdd) > b.bounds.gamma_ddot_max + TOL)
+        for flags, counts in ((bad, bound_violations), (saturated, saturated_ticks)):
+            if flags.any():
+                counts += np.bincount(b.run_v[flags], minlength=b.R)
+        return out, gdd
+
+
+def _run_record(rec: Record, r: int, v0: int, v1: int, whole: bool) -> Record:
+    """Run ``r``'s series: the batch's own arrays for a batch of one, contiguous copies otherwise."""
+    if whole:
+        return Record(rec.t_s, rec.gamma, rec.gamma_dot, rec.gamma_ddot, rec.chi_i, rec.pace[:, 0], rec.pos_enu_m,
+                      rec.target_enu_m, rec.obstacle_distance_m, rec.gamma_delta_s, rec.obstacle_enu_m[:, 0],
+                      rec.pace_o[:, 0])
     return Record(
         t_s=rec.t_s, gamma=rec.gamma[:, v0:v1].copy(), gamma_dot=rec.gamma_dot[:, v0:v1].copy(),
         gamma_ddot=rec.gamma_ddot[:, v0:v1].copy(), chi_i=rec.chi_i[:, v0:v1].copy(), pace=rec.pace[:, r].copy(),
