@@ -1,9 +1,10 @@
 """Simulator throughput in ns per agent-step, beside a naive numpy implementation of the bare law.
 
 For each fleet size N and topology (ring, random), the full simulator runs with the bounds,
-a seeded 10 % Bernoulli loss on every link and recording at the mission's record rate; the
-floor is the bare eq. 18 with a fixed scipy CSR Laplacian (no bounds, no faults, no record).
-Setup is excluded by timing two run lengths and dividing the difference by the extra steps.
+a seeded 10 % Bernoulli loss on every link and recording at the mission's record rate, once
+with the compiled kernels (sim/kernels.py) and once on the numpy path; the floor is the bare
+eq. 18 with a fixed scipy CSR Laplacian (no bounds, no faults, no record). Setup is excluded
+by timing two run lengths and dividing the difference by the extra steps.
 
     python3 bench/sim_throughput.py [--sizes 10,100,1000,10000,100000] [--out bench/results/sim_throughput.json]
 """
@@ -25,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from coordination.graph import topology_edges  # noqa: E402
 from coordination.mission import mission_from_dict  # noqa: E402
-from sim.simulator import Options, simulate  # noqa: E402
+from sim.simulator import Options, kernels_available, simulate  # noqa: E402
 
 RATE_HZ = 50.0
 
@@ -55,14 +56,14 @@ def fleet_mission(n: int, topology: str, steps: int, loss: float = 0.1) -> dict:
 REPEATS = 3  # best of, against the noise of a shared machine
 
 
-def time_full(n: int, topology: str, steps: int) -> float:
+def time_full(n: int, topology: str, steps: int, kernel: str) -> float:
     """Seconds per step of the full simulator (setup excluded), best of REPEATS."""
     missions = {s: mission_from_dict(fleet_mission(n, topology, s), source="bench") for s in (steps, 2 * steps)}
     best = {s: float("inf") for s in missions}
     for _ in range(REPEATS):
         for s, mission in missions.items():
             t0 = time.perf_counter()
-            simulate(mission, Options(record=True, baseline=False))
+            simulate(mission, Options(record=True, baseline=False, kernel=kernel))
             best[s] = min(best[s], time.perf_counter() - t0)
     return max(best[2 * steps] - best[steps], 1e-12) / steps
 
@@ -111,19 +112,23 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "sim_throughput.json"))
     args = parser.parse_args(argv)
     sizes = [int(x) for x in args.sizes.split(",")]
+    kernels = ["numba", "numpy"] if kernels_available() else ["numpy"]
     rows = []
-    print(f"{'topology':>8} {'N':>7} {'steps':>6} {'full ns/agent-step':>19} {'floor ns/agent-step':>20} {'ratio':>6}")
+    print(f"{'topology':>8} {'N':>7} {'steps':>6} " + " ".join(f"{k + ' ns':>10} {'ratio':>6}" for k in kernels)
+          + f" {'floor ns':>9}   (ns per agent-step)")
     for topology in args.topologies.split(","):
         for n in sizes:
             steps = steps_for(n)
-            full = time_full(n, topology, steps)
             floor = time_floor(n, topology, steps)
-            row = {"topology": topology, "n": n, "steps": steps,
-                   "full_ns_per_agent_step": full / n * 1e9, "floor_ns_per_agent_step": floor / n * 1e9,
-                   "ratio": full / floor}
+            row = {"topology": topology, "n": n, "steps": steps, "floor_ns_per_agent_step": floor / n * 1e9}
+            for kernel in kernels:
+                full = time_full(n, topology, steps, kernel)
+                row[f"{kernel}_ns_per_agent_step"] = full / n * 1e9
+                row[f"{kernel}_ratio"] = full / floor
             rows.append(row)
-            print(f"{topology:>8} {n:>7} {steps:>6} {row['full_ns_per_agent_step']:>19.1f} "
-                  f"{row['floor_ns_per_agent_step']:>20.1f} {row['ratio']:>6.2f}", flush=True)
+            print(f"{topology:>8} {n:>7} {steps:>6} " + " ".join(
+                f"{row[k + '_ns_per_agent_step']:>10.1f} {row[k + '_ratio']:>6.2f}" for k in kernels)
+                + f" {row['floor_ns_per_agent_step']:>9.1f}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
@@ -131,8 +136,8 @@ def main(argv=None) -> int:
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": {"python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
                     "processor": platform.processor() or platform.machine()},
-        "conditions": "full: bounds eq. 5-6, 10 % Bernoulli loss per link, freshness, recording at 10 Hz; "
-                      "floor: bare eq. 18 with a fixed CSR Laplacian",
+        "conditions": "full: bounds eq. 5-6, 10 % Bernoulli loss per link, freshness, recording at 10 Hz, "
+                      "compiled kernels (numba) and numpy path; floor: bare eq. 18 with a fixed CSR Laplacian",
         "results": rows,
     }, indent=2) + "\n")
     print(f"written {out}")

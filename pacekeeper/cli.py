@@ -18,6 +18,7 @@ from pacekeeper.deploy.launcher import LaunchError
 from pacekeeper.report.verify import VerifyError
 from pacekeeper.deploy.containers import ContainerError
 from pacekeeper.sweep import SweepError
+from sim.errors import BatchError
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
 DEFAULT_LIVE_PORT = 8765  # Foxglove's own default for a WebSocket connection
@@ -77,7 +78,8 @@ def cmd_sim(args) -> int:
 
     mission = load_mission(args.mission, args.set, seed=args.seed)
     progress = None if args.quiet else Progress(f"sim {mission.name}")
-    result = simulate(mission, Options(avoidance=False if args.no_avoidance else None, progress=progress))
+    result = simulate(mission, Options(avoidance=False if args.no_avoidance else None, progress=progress,
+                                       kernel=args.kernel))
     out = write_run(args.out or _default_out(mission.name, "sim"), mission, result, plots=not args.no_plots)
     print(format_summary(result.summary))
     shown = "report.html: open it; " if not args.no_plots else ""
@@ -113,7 +115,8 @@ def cmd_sweep(args) -> int:
     name = str(data.get("name", "mission"))
     out = Path(args.out or _default_out(name, "sweep"))
     progress = None if args.quiet else SweepProgress(sys.stderr)
-    result = run_sweep(data, axes, seeds, scheduler=args.scheduler, progress=progress, chunk_runs=args.batch)
+    result = run_sweep(data, axes, seeds, scheduler=args.scheduler, progress=progress, chunk_runs=args.batch,
+                       kernel=args.kernel)
     write_sweep(out, result, axes, name)
     print(format_table(result, axes))
     print(f"sweep directory: {out}  (runs.csv, points.csv, summary.json, violation_probability.png)")
@@ -511,6 +514,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                        help="override a mission field, e.g. --set gains.a=2 --set vehicles.0.model.type=ideal")
 
+    def kernel_arg(p):
+        p.add_argument("--kernel", choices=("auto", "numba", "numpy"), default="auto",
+                       help="the simulator's per-link loops: compiled (numba, the fast extra), numpy (the reference), "
+                            "or auto: numba when installed; the results are the same to the bit")
+
     p = sub.add_parser("sim", help="run a mission in the fast single-process simulator")
     mission_args(p)
     p.add_argument("--out", help="run directory (default: runs/<mission>-sim-<time>)")
@@ -518,6 +526,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="override the mission's seed")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    kernel_arg(p)
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("check", help="validate a mission and print its derived quantities")
@@ -692,6 +701,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "batches per worker, at most 1000 runs each); every run's result is the same at any N")
     p.add_argument("--out", help="sweep directory (default: runs/<mission>-sweep-<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    kernel_arg(p)
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("demo", help="run the default mission (paper section 7.2) as a networked fleet, write plots")
@@ -708,7 +718,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (MissionError, SweepError) as exc:
+    except (MissionError, SweepError, BatchError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except (LinkError, RuntimeFault, LaunchError, VehicleError, ContainerError, VerifyError) as exc:

@@ -103,12 +103,12 @@ def one_run(data: dict, point: dict, seed: int) -> dict:
     return run_row(simulate(run_mission(data, point, seed), Options(baseline=False, record=False)).summary, seed)
 
 
-def _chunk(data: dict, jobs: list, progress: Callable[[float], None] | None = None) -> list[dict]:
+def _chunk(data: dict, jobs: list, progress: Callable[[float], None] | None = None, kernel: str = "auto") -> list[dict]:
     """One batch of the batched simulator: every job's run advanced together, each bit for bit
     what it gives alone (``one_run``)."""
     from sim.simulator import simulate_batch
 
-    results = simulate_batch([run_mission(data, p, seed) for _, p, seed in jobs], progress=progress)
+    results = simulate_batch([run_mission(data, p, seed) for _, p, seed in jobs], progress=progress, kernel=kernel)
     return [{"point": i, **run_row(r.summary, seed)} for (i, p, seed), r in zip(jobs, results)]
 
 
@@ -116,7 +116,8 @@ BATCH_RUNS = 1000  # runs per batch: the per-tick cost is shared by more runs, m
 
 
 def run_sweep(data: dict, axes: list[Axis], seeds: list[int], *, scheduler: str | None = None,
-              progress: Callable[[int, int], None] | None = None, chunk_runs: int | None = None) -> dict:
+              progress: Callable[[int, int], None] | None = None, chunk_runs: int | None = None,
+              kernel: str = "auto") -> dict:
     """Every run of the grid times the seeds, in order (grid point, then seed), in this process
     or on a Dask cluster, in batches of ``chunk_runs`` runs (default ``BATCH_RUNS`` here; on a
     cluster, see ``_on_dask``); and the statistics per grid point."""
@@ -134,11 +135,11 @@ def run_sweep(data: dict, axes: list[Axis], seeds: list[int], *, scheduler: str 
             done = len(rows)
             inner = None if progress is None else (
                 lambda f, done=done, size=len(c): progress(min(done + int(f * size), done + size - 1), len(jobs)))
-            rows += _chunk(data, c, inner)
+            rows += _chunk(data, c, inner, kernel)
             if progress is not None:
                 progress(len(rows), len(jobs))
     else:
-        rows = _on_dask(scheduler, data, jobs, chunk_runs, progress)
+        rows = _on_dask(scheduler, data, jobs, chunk_runs, progress, kernel)
     return {"points": points, "seeds": seeds, "runs": rows, "stats": point_stats(points, rows)}
 
 
@@ -146,7 +147,7 @@ def _chunks(jobs: list, size: int) -> list[list]:
     return [jobs[i:i + size] for i in range(0, len(jobs), size)]
 
 
-def _on_dask(scheduler: str, data: dict, jobs: list, chunk_runs: int | None, progress) -> list[dict]:
+def _on_dask(scheduler: str, data: dict, jobs: list, chunk_runs: int | None, progress, kernel: str) -> list[dict]:
     """The jobs in batches on a Dask distributed cluster (``local``: a LocalCluster of two
     workers), merged back in their order whatever order they finish in. Without ``chunk_runs``,
     four batches per worker (so a slow worker does not hold the end), at most ``BATCH_RUNS``."""
@@ -164,7 +165,7 @@ def _on_dask(scheduler: str, data: dict, jobs: list, chunk_runs: int | None, pro
             chunks = _chunks(jobs, chunk_runs or max(1, min(BATCH_RUNS, math.ceil(len(jobs) / (4 * workers)))))
             total = len(jobs)
             shared = client.scatter(data, broadcast=True)
-            futures = [client.submit(_chunk, shared, c, pure=False) for c in chunks]
+            futures = [client.submit(_chunk, shared, c, None, kernel, pure=False) for c in chunks]
             order = {f.key: i for i, f in enumerate(futures)}
             done: dict[int, list] = {}
             for fut in as_completed(futures):

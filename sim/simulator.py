@@ -46,6 +46,7 @@ from coordination.mission_pace import ConflictTable, decide_paces
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle
 from coordination.tracking import UnicycleGroup, track
 from coordination.trajectories import TrajectoryBank
+from sim.errors import BatchError
 
 # Above this many vehicles pairwise separation is not computed every tick (O(N^2)).
 SEPARATION_MAX_N = 300
@@ -91,10 +92,6 @@ class SimResult:
     summary: dict
     conflicts: dict[str, Conflict] = field(default_factory=dict)
     baseline: "SimResult | None" = None
-
-
-class BatchError(ValueError):
-    """Runs that cannot share a batch were given to one."""
 
 
 def simulate(mission: Mission, options: Options | None = None) -> SimResult:
