@@ -95,8 +95,19 @@ class FaultSpec:
 # Uniform draws are taken this many messages at a time per link (one generator call per block,
 # not per message): the stream per seed is then the same whether a model samples alone or as
 # one run of a batch (``LinkFaultModel.combined``), which draws each run's block from its own
-# generator at the same ticks.
+# generator at the same ticks. A large fleet draws fewer messages a block (``block_rows``).
 BLOCK_MESSAGES = 256
+BLOCK_DRAWS_MAX = 1 << 21  # uniforms of one kind in a block: 8 MB of float32
+
+
+def block_rows(n_links: int) -> int:
+    """Messages per block for a model of ``n_links`` links: ``BLOCK_MESSAGES``, halved until a
+    block holds at most ``BLOCK_DRAWS_MAX`` uniforms (8 at the least). A function of the link
+    count alone, since a seed's stream depends on it (loss, flip and jitter blocks interleave)."""
+    rows = BLOCK_MESSAGES
+    while rows > 8 and rows * n_links > BLOCK_DRAWS_MAX:
+        rows //= 2
+    return rows
 
 
 class LinkFaultModel:
@@ -127,7 +138,8 @@ class LinkFaultModel:
         self._windows += [(p.start_s, p.end_s, self._partition_mask(p)) for p in spec.partitions]
         # (generator, first link, end link, draws loss, draws Gilbert-Elliott flips, draws jitter)
         self._sources = [(rng, 0, n, self.has_loss, bool(np.any(self._ge)), self.has_jitter)]
-        self._row = BLOCK_MESSAGES  # next row of the current block; a block is drawn on first use
+        self.block = block_rows(n)
+        self._row = self.block  # next row of the current block; a block is drawn on first use
         self._u = self._flip = self._jit = None
 
     @classmethod
@@ -156,7 +168,12 @@ class LinkFaultModel:
                 out._sources.append((rng, first + lo, first + hi, loss, ge, jit))
             first += m.n_links
         out._windows = [(start, end, mask) for (start, end), mask in windows.items()]
-        out._row = BLOCK_MESSAGES
+        blocks = {m.block for m in models}
+        if len(blocks) > 1:
+            raise ValueError(f"models drawing blocks of {sorted(blocks)} messages cannot be combined "
+                             "(a seed's stream depends on its block): batch them apart")
+        out.block = blocks.pop() if blocks else BLOCK_MESSAGES
+        out._row = out.block
         out._u = out._flip = out._jit = None
         return out
 
@@ -189,11 +206,11 @@ class LinkFaultModel:
         return cut
 
     def _draw_block(self) -> None:
-        """The next ``BLOCK_MESSAGES`` messages' uniforms on every link, each source from its own
+        """The next ``block`` messages' uniforms on every link, each source from its own
         generator, loss draws first, then flips, then jitter (a fixed order per source). The
         buffers are kept from block to block (first-touch page faults cost more than the draws)."""
         if self._u is None:
-            shape = (BLOCK_MESSAGES, self.n_links)
+            shape = (self.block, self.n_links)
             self._u = np.zeros(shape, dtype=np.float32) if self.has_loss else None
             self._flip = np.zeros(shape, dtype=np.float32) if np.any(self._ge) else None
             self._jit = np.zeros(shape) if self.has_jitter else None
@@ -205,7 +222,7 @@ class LinkFaultModel:
                 if whole:
                     rng.random(block.shape, dtype=block.dtype, out=block)
                 else:
-                    block[:, lo:hi] = rng.random((BLOCK_MESSAGES, hi - lo), dtype=block.dtype)
+                    block[:, lo:hi] = rng.random((self.block, hi - lo), dtype=block.dtype)
         self._row = 0
 
     @property
@@ -220,7 +237,7 @@ class LinkFaultModel:
         """The uniforms of the next message on every link: (loss, flip, jitter) rows, each None
         where no link draws it. ``sample`` turns them into fates; so does the simulator's
         compiled kernel (sim/kernels.py), the same way."""
-        if self._row == BLOCK_MESSAGES:
+        if self._row == self.block:
             self._draw_block()
         row = self._row
         self._row += 1

@@ -39,7 +39,7 @@ import scipy.sparse as sp
 from coordination import law
 from coordination.avoidance import limit_paces
 from coordination.conflicts import conflicts_for
-from coordination.faults import LinkFaultModel
+from coordination.faults import LinkFaultModel, block_rows
 from coordination.graph import PE_BIN_S, PE_MAX_N, LinkSchedule, bin_ticks
 from coordination.mission import Mission
 from coordination.mission_pace import ConflictTable, decide_paces
@@ -117,7 +117,7 @@ def simulate(mission: Mission, options: Options | None = None) -> SimResult:
 def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = None, record: bool = False,
                    progress: Callable[[float], None] | None = None, kernel: str = "auto") -> list[SimResult]:
     """Every mission's run (in order), advanced together: runs with the same tick length,
-    duration, record rate and anti-wind-up form one batch; each result is the one ``simulate``
+    duration, record rate, anti-wind-up and fault-draw block (``faults.block_rows``) form one batch; each result is the one ``simulate``
     gives that mission alone with ``baseline=False``. ``avoidance``: per run, None as the mission
     says. ``kernel``: as ``Options.kernel``."""
     if kernel not in KERNELS:
@@ -131,18 +131,36 @@ def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = No
         raise BatchError(f"{len(missions)} missions but {len(avoidance)} avoidance switches")
     groups: dict = {}
     for i, m in enumerate(missions):
-        groups.setdefault((m.rate_hz, m.duration_s, m.record_hz, m.anti_windup), []).append(i)
+        # runs of a batch share the tick, the length, the record and the fault draws' block size
+        key = (m.rate_hz, m.duration_s, m.record_hz, m.anti_windup, block_rows(2 * len(m.network.edges)))
+        groups.setdefault(key, []).append(i)
     results: list[SimResult | None] = [None] * len(missions)
     done = 0
-    for members in groups.values():
-        def part(f, first=done, size=len(members)):
-            if progress is not None:
+    for (*_, block), group in groups.items():
+        for members in _split(group, [2 * len(missions[i].network.edges) * block for i in group]):
+            def part(f, first=done, size=len(members)):
                 progress((first + f * size) / len(missions))
-        batch = _Batch([missions[i] for i in members], [bool(avoidance[i]) for i in members], fast)
-        for i, r in zip(members, batch.run(record, part if progress is not None else None)):
-            results[i] = r
-        done += len(members)
+            batch = _Batch([missions[i] for i in members], [bool(avoidance[i]) for i in members], fast)
+            for i, r in zip(members, batch.run(record, part if progress is not None else None)):
+                results[i] = r
+            done += len(members)
     return results
+
+
+BATCH_DRAWS_MAX = 1 << 24  # uniforms of one kind a batch's block may hold (64 MB of float32)
+
+
+def _split(members: list[int], draws: list[int]) -> list[list[int]]:
+    """Consecutive runs of a group in batches whose fault-draw blocks stay within BATCH_DRAWS_MAX
+    (a run larger than that alone is a batch of its own)."""
+    out, current, total = [], [], 0
+    for i, d in zip(members, draws):
+        if current and total + d > BATCH_DRAWS_MAX:
+            out.append(current)
+            current, total = [], 0
+        current.append(i)
+        total += d
+    return out + ([current] if current else [])
 
 
 def kernels_available() -> bool:
