@@ -94,10 +94,24 @@ class Dynamics:  # shared by the MAVLink vehicle and the simulator's unicycle
             want = sp.vel_ned_mps[:2].copy() if sp.vel_ned_mps is not None else np.zeros(2)
             if sp.pos_ned_m is not None:
                 want += 1.0 * (sp.pos_ned_m[:2] - self.pos[:2])
-        pos, vel, yaw, yaw_rate = unicycle_step(self.pos[None], self.vel[None], np.array([self.yaw]), want[None],
-                                                np.array([lim.max_speed_mps]), np.array([lim.max_accel_mps2]),
-                                                np.array([lim.max_yaw_rate_radps]), dt)
-        self.pos, self.vel, self.yaw, self.yaw_rate = pos[0], vel[0], float(yaw[0]), float(yaw_rate[0])
+        # unicycle_step for one robot in scalar arithmetic (a third of its cost on arrays of one): the
+        # same operations in the same order, so the same numbers (tests/test_batch.py holds them equal)
+        vx, vy = float(self.vel[0]), float(self.vel[1])
+        wx, wy = float(want[0]), float(want[1])
+        speed = math.sqrt(vx * vx + vy * vy)
+        want_speed = math.sqrt(wx * wx + wy * wy)
+        if want_speed > 1e-3:
+            err = _wrap(float(np.arctan2(wy, wx)) - self.yaw)  # numpy's atan2 (its SIMD one differs from libm's)
+            self.yaw_rate = min(max(4.0 * err, -lim.max_yaw_rate_radps), lim.max_yaw_rate_radps)
+            target_speed = min(want_speed * max(math.cos(err), 0.0), lim.max_speed_mps)
+        else:
+            self.yaw_rate, target_speed = 0.0, 0.0
+        step = lim.max_accel_mps2 * dt
+        speed = speed + min(max(target_speed - speed, -step), step)
+        self.yaw = _wrap(self.yaw + self.yaw_rate * dt)
+        self.vel = np.array([speed * math.cos(self.yaw), speed * math.sin(self.yaw), 0.0])
+        self.pos = self.pos + self.vel * dt
+        self.pos[2] = 0.0
 
 
 def unicycle_step(pos_ned: np.ndarray, vel_ned: np.ndarray, yaw_rad: np.ndarray, want_ne_mps: np.ndarray,
@@ -105,8 +119,8 @@ def unicycle_step(pos_ned: np.ndarray, vel_ned: np.ndarray, yaw_rad: np.ndarray,
     """One step of ground robots as unicycles, vectorised over robots: turn toward the wanted
     horizontal velocity (yaw rate 4/s per radian of error, limited), drive at its speed times
     the cosine of the heading error (never backwards), speed- and acceleration-limited.
-    The MAVLink rover (one robot) and the simulator (every robot of every run) step this one
-    function, elementwise, so a robot moves the same whichever runs it. Returns (pos, vel, yaw,
+    The simulator steps every robot of every run with it, elementwise; the MAVLink rover steps
+    ``Dynamics``, its scalar twin, with the same operations in the same order. Returns (pos, vel, yaw,
     yaw_rate); the robot stays on the ground (down = 0)."""
     speed = np.sqrt(vel_ned[:, 0] * vel_ned[:, 0] + vel_ned[:, 1] * vel_ned[:, 1])
     want_speed = np.sqrt(want_ne_mps[:, 0] * want_ne_mps[:, 0] + want_ne_mps[:, 1] * want_ne_mps[:, 1])
