@@ -11,6 +11,12 @@ Three loops replace the numpy passes that dominate a tick of a large fleet:
 - ``law_step``: eq. 18 with the bounds of eq. 5-6, the saturation direction and the
   anti-wind-up.
 
+The exchange kernels repeat their few lines of loss, copy and sum logic rather than share
+helpers: a compiled call per link that takes arrays costs reference counting on each of them,
+measured 4x the whole loop (755 against 178 us a tick at N = 10,000). tests/test_kernels.py
+holds every one of them to the numpy path, so a change to one that is not made in the others
+fails there.
+
 The numpy code stays the reference: ``LinkFaultModel.sample``, the simulator's numpy exchange
 and ``coordination.law.step``. Each kernel does the same floating-point operations in the
 same order (no fast-math, no fused multiply-add), so ``kernel="numba"`` and ``kernel="numpy"``
