@@ -52,9 +52,9 @@ def omega(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, case):
     # law asks nothing once the vehicle is behind the obstacle's point; the safe state, not the
     # pace, acts then). gamma_delta = 0, where the formula divides by zero, is taken from below:
     # any omega <= 0 gives the same pace 1. Both cases are evaluated and one kept per entry, so
-    # the other's division may meet a zero that is never used.
+    # the other's division may meet a zero, or overflow on a subnormal gamma_delta, never used.
     safe = np.where(gd != 0.0, gd, 1.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         case1 = np.where(gd != 0.0, (gamma_safe_s + epsilon_s) / safe * pace_o, -1.0)
         case2 = gd / (gamma_safe_s - epsilon_s) * pace_o
     return np.where(one, case1, case2)

@@ -132,3 +132,11 @@ def test_one_conflict_alone_gives_the_papers_pace_band_included():
     w = np.linspace(0.95, 1.15, 401)
     p = [av.combine_paces([float(av.avoidance_pace(x * (gs - eps), 1.0, gs, eps, eta, 2)), 1.0], [2, 1]) for x in w]
     assert np.max(np.abs(np.diff(p))) < 2e-3
+
+
+def test_a_subnormal_gamma_delta_warns_nothing_in_either_case():
+    """Found by hypothesis: both cases' omega are evaluated and one kept, so the case-1 division
+    by a subnormal gamma_delta overflowed (a RuntimeWarning) for a case-2 conflict."""
+    tiny = 1.1125369292536007e-308
+    assert float(av.avoidance_pace(tiny, 1.0, -3.0, 1.0, 0.5, 2)) == pytest.approx(0.0, abs=1e-300)
+    assert float(av.avoidance_pace(-tiny, 1.0, 3.0, 1.0, 0.5, 1)) == 1.0  # behind the point: nominal
