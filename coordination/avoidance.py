@@ -71,8 +71,11 @@ def avoidance_paces(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, eta, case):
     checked): the batched simulator's, entry for entry the same numbers."""
     w = omega(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, case)
     r = rho(w, eta, case)
-    extra1 = np.where(w < 1.0 - eta, 0.0, np.where(w <= 1.0, (w - 1.0) * r, w - 1.0))
-    extra2 = np.where(w < 1.0, w - 1.0, np.where(w <= 1.0 + eta, (w - 1.0) * r, 0.0))
+    # every branch is evaluated and one kept: an infinite omega (a subnormal gamma_delta) makes
+    # (w - 1) rho = inf * 0 in a branch it never takes
+    with np.errstate(invalid="ignore"):
+        extra1 = np.where(w < 1.0 - eta, 0.0, np.where(w <= 1.0, (w - 1.0) * r, w - 1.0))
+        extra2 = np.where(w < 1.0, w - 1.0, np.where(w <= 1.0 + eta, (w - 1.0) * r, 0.0))
     return 1.0 + np.where(np.asarray(case) == 1, extra1, extra2)
 
 
