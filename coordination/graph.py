@@ -71,13 +71,7 @@ def directed_laplacian(n: int, src: np.ndarray, dst: np.ndarray, up: np.ndarray)
 
     Eq. 10 is stated for bidirectional links; a one-way loss is half a link.
     """
-    L = np.zeros((n, n))
-    w = 0.5 * np.asarray(up, dtype=float)
-    np.add.at(L, (dst, src), -w)
-    np.add.at(L, (src, dst), -w)
-    np.add.at(L, (dst, dst), w)
-    np.add.at(L, (src, src), w)
-    return L
+    return laplacians_from_counts(n, src, dst, np.asarray(up, dtype=float)[None, :])[0]
 
 
 def q_matrix(n: int) -> np.ndarray:
@@ -118,7 +112,8 @@ def pe_mu(laplacians: np.ndarray, dt_s: float, window_s: float) -> float:
 
 def laplacians_from_counts(n: int, src: np.ndarray, dst: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """``directed_laplacian`` of each row of ``counts`` (how many ticks each link was up, one row per
-    bin): the sum of the bin's per-tick Laplacians, exactly (the entries are halves of integers)."""
+    bin, or 0/1 for one tick): the sum of the bin's per-tick Laplacians, exactly (the entries are
+    halves of integers)."""
     counts = np.asarray(counts, dtype=float)
     out = np.zeros((counts.shape[0], n, n))
     w = 0.5 * counts
@@ -133,31 +128,33 @@ def laplacians_from_counts(n: int, src: np.ndarray, dst: np.ndarray, counts: np.
 class LinkSchedule:
     """The links that were actually up, averaged over bins of ``bin_s``, for eq. 10's ``mu``.
 
-    It keeps per bin how many ticks each link was up (the batched simulator keeps the same
-    counts for all its runs at once and hands each run's to ``from_counts``)."""
+    It keeps per bin how many ticks each link was up. The batched simulator keeps one over the
+    links of all its runs and takes each run's with ``links``."""
 
     def __init__(self, n: int, src: np.ndarray, dst: np.ndarray, dt_s: float, bin_s: float = 0.1):
-        self.n, self.src, self.dst, self.bin_s = n, src, dst, bin_s
-        self.per_bin = bin_ticks(dt_s, bin_s)
+        self.n, self.src, self.dst, self.dt_s, self.bin_s = n, src, dst, dt_s, bin_s
+        self.per_bin = max(1, int(round(bin_s / dt_s)))
+        self._dtype = np.uint16 if self.per_bin <= np.iinfo(np.uint16).max else np.int64  # a bin's counts, compact
         self.bins: list[np.ndarray] = []  # per bin, ticks up per link
         self._acc = np.zeros(len(src), dtype=np.int64)
         self._count = 0
-
-    @classmethod
-    def from_counts(cls, n: int, src: np.ndarray, dst: np.ndarray, dt_s: float, bin_s: float,
-                    bins: np.ndarray) -> "LinkSchedule":
-        out = cls(n, src, dst, dt_s, bin_s)
-        out.bins = list(bins)
-        return out
 
     def add(self, up: np.ndarray) -> None:
         """One control tick: ``up[e]`` says whether directed link ``src[e] -> dst[e]`` was fresh."""
         self._acc += up
         self._count += 1
         if self._count == self.per_bin:
-            self.bins.append(self._acc)
-            self._acc = np.zeros(len(self.src), dtype=np.int64)
+            self.bins.append(self._acc.astype(self._dtype))
+            self._acc[:] = 0
             self._count = 0
+
+    def links(self, first: int, end: int, first_vehicle: int, n: int) -> "LinkSchedule":
+        """The schedule of links ``first:end`` alone, among vehicles ``first_vehicle`` to
+        ``first_vehicle + n`` (one run of a batch), renumbered from 0."""
+        out = LinkSchedule(n, self.src[first:end] - first_vehicle, self.dst[first:end] - first_vehicle, self.dt_s,
+                           self.bin_s)
+        out.bins = [b[first:end] for b in self.bins]
+        return out
 
     def mu(self, window_s: float) -> float | None:
         """Eq. 10's ``mu`` for windows of ``window_s``, or None if the schedule is shorter."""
@@ -165,11 +162,6 @@ class LinkSchedule:
             return None
         laplacians = laplacians_from_counts(self.n, self.src, self.dst, np.array(self.bins)) / self.per_bin
         return pe_mu(laplacians, self.bin_s, window_s)
-
-
-def bin_ticks(dt_s: float, bin_s: float) -> int:
-    """Control ticks per bin of a ``LinkSchedule``."""
-    return max(1, int(round(bin_s / dt_s)))
 
 
 def theorem1_rate_bound(a: float, b: float, n: int, n_leaders: int, mu: float, window_s: float) -> float:

@@ -40,7 +40,7 @@ from coordination import law
 from coordination.avoidance import limit_paces
 from coordination.conflicts import conflicts_for
 from coordination.faults import LinkFaultModel, block_rows
-from coordination.graph import PE_BIN_S, PE_MAX_N, LinkSchedule, bin_ticks
+from coordination.graph import PE_BIN_S, PE_MAX_N, LinkSchedule
 from coordination.mission import Mission
 from coordination.mission_pace import ConflictTable, decide_paces
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle
@@ -117,8 +117,8 @@ def simulate(mission: Mission, options: Options | None = None) -> SimResult:
 def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = None, record: bool = False,
                    progress: Callable[[float], None] | None = None, kernel: str = "auto") -> list[SimResult]:
     """Every mission's run (in order), advanced together: runs with the same tick length,
-    duration, record rate, anti-wind-up and fault-draw block (``faults.block_rows``) form one batch; each result is the one ``simulate``
-    gives that mission alone with ``baseline=False``. ``avoidance``: per run, None as the mission
+    duration, record rate, anti-wind-up and fault-draw block (``faults.block_rows``) form one
+    batch; each result is the one ``simulate`` gives that mission alone with ``baseline=False``. ``avoidance``: per run, None as the mission
     says. ``kernel``: as ``Options.kernel``."""
     if kernel not in KERNELS:
         raise BatchError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
@@ -130,14 +130,15 @@ def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = No
     if len(avoidance) != len(missions):
         raise BatchError(f"{len(missions)} missions but {len(avoidance)} avoidance switches")
     groups: dict = {}
+    links = [2 * len(m.network.edges) for m in missions]  # directed links per run
     for i, m in enumerate(missions):
         # runs of a batch share the tick, the length, the record and the fault draws' block size
-        key = (m.rate_hz, m.duration_s, m.record_hz, m.anti_windup, block_rows(2 * len(m.network.edges)))
+        key = (m.rate_hz, m.duration_s, m.record_hz, m.anti_windup, block_rows(links[i]))
         groups.setdefault(key, []).append(i)
     results: list[SimResult | None] = [None] * len(missions)
     done = 0
     for (*_, block), group in groups.items():
-        for members in _split(group, [2 * len(missions[i].network.edges) * block for i in group]):
+        for members in _split(group, [links[i] * block for i in group]):
             def part(f, first=done, size=len(members)):
                 progress((first + f * size) / len(missions))
             batch = _Batch([missions[i] for i in members], [bool(avoidance[i]) for i in members], fast)
@@ -217,10 +218,6 @@ def _segments(sizes) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
 
 
-def _per_run(values: np.ndarray, run_of: np.ndarray, n_runs: int) -> np.ndarray:
-    return np.bincount(run_of, weights=values, minlength=n_runs)
-
-
 class _Batch:
     """The block-diagonal fleet of one batch and everything a tick needs, laid out once."""
 
@@ -286,7 +283,8 @@ class _Batch:
         self.fresh_ticks = np.array([m.network.freshness_s / dt for m in missions])[self.run_l]
         self.compensate = np.array([m.network.delay_compensation for m in missions])[self.run_l]
         self.delay_ticks_max = int(np.ceil(self.faults.max_delay_s / dt - 1e-9)) if self.faults.has_delay else 0
-        self.pe_runs = (self.n_of > 1) & (self.n_of <= PE_MAX_N)
+        # eq. 10's mu is measured for runs of 2 to PE_MAX_N vehicles lasting 2 s or more
+        self.pe_runs = (self.n_of > 1) & (self.n_of <= PE_MAX_N) & (self.steps * dt >= 2.0)
 
         # --- paths, vehicle models -------------------------------------------------------------
         self.bank = TrajectoryBank([v.trajectory for v in vehicles])
@@ -328,7 +326,10 @@ class _Batch:
             entries += [(r, int(self.voff[r]) + index[vid], c, m.avoidance.epsilon_s, m.avoidance.eta)
                         for vid, c in cs.items()]
         self.table = ConflictTable.build(entries)
-        self.conflict_keys = [(r, vid) for r, cs in enumerate(self.conflicts) for vid in cs]
+        # each run's conflicts as (vehicle id, entry of the table)
+        self.conflict_entries: list[list] = [[] for _ in range(R)]
+        for j, (r, vid) in enumerate((r, vid) for r, cs in enumerate(self.conflicts) for vid in cs):
+            self.conflict_entries[r].append((vid, j))
         self.epsilon = np.array([m.avoidance.epsilon_s for m in missions])
         self.eta = np.array([m.avoidance.eta for m in missions])
         self.switch_off = np.array([np.inf if m.avoidance.switch_off_s is None else m.avoidance.switch_off_s
@@ -369,10 +370,8 @@ class _Batch:
         R, V, E, dt, steps = self.R, self.V, self.E, self.dt, self.steps
         state = self.state
         net = _Network(self)
-        per_bin = bin_ticks(dt, PE_BIN_S)
-        pe_acc, pe_bins, pe_count = np.zeros(E, dtype=np.int64), [], 0
+        schedule = LinkSchedule(V, self.src, self.dst, dt, PE_BIN_S) if net.want_up else None
         all_up = np.ones(E, dtype=bool)
-        any_pe = bool(np.any(self.pe_runs)) and steps * dt >= 2.0
 
         obs = self.obstacles
         ob_s = [0.0] * len(obs)
@@ -417,13 +416,8 @@ class _Batch:
             t = k * dt
             # 1-2. exchange of states over the faulty network
             disagreement, up = net.exchange(k, t, state)
-            if any_pe:
-                pe_acc += all_up if up is None else up
-                pe_count += 1
-            if any_pe and pe_count == per_bin:
-                pe_bins.append(pe_acc.astype(np.uint16))
-                pe_acc[:] = 0
-                pe_count = 0
+            if schedule is not None:
+                schedule.add(all_up if up is None else up)
 
             # 3. obstacles and mission pace (the ground station of every run)
             for g, ob in enumerate(obs):
@@ -543,11 +537,10 @@ class _Batch:
         if progress is not None:
             progress(1.0)
         self.state = state
-        pe_counts = np.array(pe_bins) if pe_bins else np.zeros((0, E), dtype=np.uint16)
         metrics = dict(max_coord_err=max_coord_err, min_ob_dist=min_ob_dist, track_err_max=track_err_max,
                        track_err_mean=track_err_sum / max(track_err_ticks, 1), min_sep=min_sep,
                        min_sep_pair=min_sep_pair, bound_violations=bound_violations, saturated=saturated_ticks,
-                       pace_err_last10=pace_err_last10, worst=worst, pace=pace, net=net, pe_counts=pe_counts, per_bin=per_bin)
+                       pace_err_last10=pace_err_last10, worst=worst, pace=pace, net=net, schedule=schedule)
         return [self._result(r, rec, metrics) for r in range(R)]
 
     # ------------------------------------------------------------------------------------------
@@ -556,17 +549,13 @@ class _Batch:
         ids = m.ids
         v0, v1 = int(self.voff[r]), int(self.voff[r + 1])
         l0, l1 = int(self.loff[r]), int(self.loff[r + 1])
-        n, n_links, steps, dt = v1 - v0, l1 - l0, self.steps, self.dt
+        n, n_links, steps = v1 - v0, l1 - l0, self.steps
         gamma = self.state.gamma[v0:v1]
         index = {vid: i for i, vid in enumerate(ids)}
         real = ~self.virtual[v0:v1]
         real_ids = [vid for vid, ok in zip(ids, real) if ok]
         has_ob = bool(self.has_ob[r])
-        pe = None
-        if self.pe_runs[r] and steps * dt >= 2.0:
-            sched = LinkSchedule.from_counts(n, self.src[l0:l1] - v0, self.dst[l0:l1] - v0, dt, PE_BIN_S,
-                                             mx["pe_counts"][:, l0:l1].astype(np.int64))
-            pe = sched.mu(1.0)
+        pe = mx["schedule"].links(l0, l1, v0, n).mu(1.0) if self.pe_runs[r] else None
         sent = n_links * (steps + 1)
         if self.ideal[r]:
             delivered, dropped_per_link, stale = sent, np.zeros(n_links, dtype=np.int64), 0
@@ -578,7 +567,7 @@ class _Batch:
         if np.isfinite(min_sep):
             j = int(mx["min_sep_pair"][r])
             pair = [ids[int(self.sep[0][j]) - v0], ids[int(self.sep[1][j]) - v0]]
-        worst = {vid: mx["worst"][j] for j, (rr, vid) in enumerate(self.conflict_keys) if rr == r}
+        worst = {vid: mx["worst"][j] for vid, j in self.conflict_entries[r]}
         conflicts = self.conflicts[r]
         summary = {
             "mission": m.name,
@@ -645,7 +634,7 @@ class _Network:
         self.run_delivered, self.run_stale = np.zeros(b.R, dtype=np.int64), np.zeros(b.R, dtype=np.int64)
         self.direct = b.fast and not b.faults.has_delay
         self.per_link = bool(np.any(b.L_of <= TRACK_LINKS_MAX))
-        self.want_up = bool(np.any(b.pe_runs)) and b.steps * b.dt >= 2.0
+        self.want_up = bool(np.any(b.pe_runs))  # which links were fresh, for eq. 10's mu
         self.ones = np.ones(V)
         self.ideal_link = b.ideal[b.run_l]
         if b.fast:
@@ -745,29 +734,30 @@ class _Network:
         cut = faults.down_at(t)
         bern, ge, p, g2b, b2g, lg, lb, delay_mean, jitter, bad = faults.link_parameters
         if self.bernoulli:
-            self.kernels.exchange_bernoulli(k, t, self.row_start, b.src, state.gamma, state.gamma_dot, self.compensate_v,
-                                       self.fresh_v, self.empty_f32 if u is None else u, p,
-                                       self.no_cut if cut is None else cut, self.last_stamp, self.last_gamma,
-                                       self.last_gdot, b.run_v, self.run_delivered, self.run_stale, dis)
+            self.kernels.exchange_bernoulli(k, t, self.row_start, b.src, state.gamma, state.gamma_dot,
+                                            self.compensate_v, self.fresh_v, self.empty_f32 if u is None else u, p,
+                                            self.no_cut if cut is None else cut, self.last_stamp, self.last_gamma,
+                                            self.last_gdot, b.run_v, self.run_delivered, self.run_stale, dis)
             return dis, None
         if self.direct:
-            self.kernels.exchange_direct(k, t, self.row_start, b.src, state.gamma, state.gamma_dot, b.degree, b.ideal_v,
-                                    self.compensate_v, self.fresh_v, self.empty_f32 if u is None else u, u is not None,
-                                    self.empty_f32 if flip is None else flip, flip is not None, bern, ge, p, g2b, b2g,
-                                    lg, lb, bad, self.no_cut if cut is None else cut, cut is not None,
-                                    self.last_stamp, self.last_gamma, self.last_gdot, self.per_link,
-                                    self.link_delivered, self.link_stale, b.run_v, self.run_delivered, self.run_stale,
-                                    self.want_up, self.up, dis)
+            self.kernels.exchange_direct(k, t, self.row_start, b.src, state.gamma, state.gamma_dot, b.degree,
+                                         b.ideal_v, self.compensate_v, self.fresh_v,
+                                         self.empty_f32 if u is None else u, u is not None,
+                                         self.empty_f32 if flip is None else flip, flip is not None, bern, ge, p, g2b,
+                                         b2g, lg, lb, bad, self.no_cut if cut is None else cut, cut is not None,
+                                         self.last_stamp, self.last_gamma, self.last_gdot, self.per_link,
+                                         self.link_delivered, self.link_stale, b.run_v, self.run_delivered,
+                                         self.run_stale, self.want_up, self.up, dis)
             return dis, (self.up if self.want_up else None)
         self.kernels.fates(self.empty_f32 if u is None else u, self.empty_f32 if flip is None else flip,
-                      self.empty_f64 if jit is None else jit, u is not None, flip is not None, jit is not None,
-                      bern, ge, p, g2b, b2g, lg, lb, bad, delay_mean, jitter,
-                      self.no_cut if cut is None else cut, cut is not None, self.delivered, self.delay)
+                           self.empty_f64 if jit is None else jit, u is not None, flip is not None, jit is not None,
+                           bern, ge, p, g2b, b2g, lg, lb, bad, delay_mean, jitter,
+                           self.no_cut if cut is None else cut, cut is not None, self.delivered, self.delay)
         up = np.empty(b.E, dtype=bool)
         self.kernels.exchange(k, t, b.dt, self.row_start, b.src, state.gamma, state.gamma_dot, b.degree, b.ideal_v,
-                         self.delivered, self.delay, faults.has_delay, b.compensate, b.fresh_ticks, self.hist_gamma,
-                         self.hist_gdot, self.pending, self.last_stamp, self.last_gamma, self.last_gdot,
-                         self.link_delivered, self.link_stale, up, dis)
+                              self.delivered, self.delay, faults.has_delay, b.compensate, b.fresh_ticks,
+                              self.hist_gamma, self.hist_gdot, self.pending, self.last_stamp, self.last_gamma,
+                              self.last_gdot, self.link_delivered, self.link_stale, up, dis)
         return dis, up
 
     def law_step(self, state: law.CoordState, disagreement, pace_v, bound_violations, saturated_ticks):
@@ -779,8 +769,8 @@ class _Network:
             out = law.CoordState(np.empty(V), np.empty(V), np.empty(V), state.is_leader)
             gdd, saturated, bad = np.empty(V), np.empty(V, dtype=bool), np.empty(V, dtype=bool)
             self.kernels.law_step(state.gamma, state.gamma_dot, state.chi_i, state.is_leader, disagreement, pace_v,
-                             b.gains.a, b.gains.b, b.gains.k, b.bounds.gamma_dot_max, b.bounds.gamma_ddot_max, b.dt,
-                             b.anti_windup, TOL, out.gamma, out.gamma_dot, out.chi_i, gdd, saturated, bad)
+                                  b.gains.a, b.gains.b, b.gains.k, b.bounds.gamma_dot_max, b.bounds.gamma_ddot_max,
+                                  b.dt, b.anti_windup, TOL, out.gamma, out.gamma_dot, out.chi_i, gdd, saturated, bad)
         else:
             res = law.step(state, disagreement, pace_v, b.gains, b.bounds, b.dt, b.anti_windup)
             out, gdd, saturated = res.state, res.gamma_ddot, res.saturated
