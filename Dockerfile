@@ -12,9 +12,11 @@ COPY pyproject.toml README.md /src/
 COPY coordination /src/coordination
 COPY fleetlink /src/fleetlink
 COPY mavlinkio /src/mavlinkio
+COPY records /src/records
 COPY agent /src/agent
 COPY ground_station /src/ground_station
 COPY sim /src/sim
+COPY world /src/world
 COPY pacekeeper /src/pacekeeper
 COPY configs /src/configs
 RUN python3 -m venv /opt/venv \

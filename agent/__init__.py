@@ -1,1 +1,3 @@
-"""Agent: the companion computer of one vehicle (networked runner, see DESIGN.md)."""
+"""Agent: the companion computer of one or more vehicles. Each tick it runs the law
+(``coordination.agent_core``) for its vehicles, drives their autopilots over MAVLink 2 and
+publishes their states on the fleet link (docs/architecture.md)."""

@@ -41,6 +41,8 @@ PX4_SUB_LOITER = 3
 FLYING_TYPES = (mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_TYPE_OCTOROTOR,
                 mavlink.MAV_TYPE_TRICOPTER, mavlink.MAV_TYPE_COAXIAL, mavlink.MAV_TYPE_HELICOPTER)
 EKF_HORIZ_POS = mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_HORIZ_REL
+START_TOLERANCE_M = 0.15  # how near the start of its path a vehicle must be before it is ready
+TO_START_S = 30.0  # real seconds it may take to get there before it starts from where it is
 POSITION_FRESH_S = 1.0  # real seconds: a position older than this is not "arriving"
 IN_AIR_ALT_M = 0.5  # without EXTENDED_SYS_STATE: above this, airborne
 RETRY_S = 1.0  # between two tries of a refused step
@@ -201,6 +203,7 @@ class Flight:
         step = "position"
         above = np.array(start_enu_m, dtype=float)
         above[2] = take_off_alt_m
+        to_start_until = None
         while True:
             self.link.poll()
             st, now = self.state, self.monotonic()
@@ -243,7 +246,7 @@ class Flight:
                 continue
             if step == "arm":
                 if st.armed:
-                    step = "take-off" if climb and not st.in_air() else "done"
+                    step = "take-off" if climb and not st.in_air() else "to-start"
                     continue
                 result = self.link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
                 if result == mavlink.MAV_RESULT_ACCEPTED:
@@ -275,7 +278,7 @@ class Flight:
             if step == "climb":
                 alt = st.altitude_m()
                 if alt is not None and alt >= take_off_alt_m - max(0.1, 0.05 * take_off_alt_m):
-                    step = "done"
+                    step = "to-start"
                     continue
                 if not st.armed:
                     step = "arm"
@@ -285,6 +288,38 @@ class Flight:
                     self._stream_for(0.1, above)
                 else:
                     self.sleep(0.1)  # no targets during ArduCopter's take-off: one would end it on the ground
+                continue
+            if step == "to-start":
+                # A real autopilot starts where it was switched on (SITL: at home), not where its
+                # path does: two SITL copters at one home met at 0.07 m at mission time 0. It
+                # goes to the start before it says it is ready (a simulated vehicle is there).
+                # A vehicle joined in flight rejoins from where it is instead.
+                if self.joined_in_flight or st.pos_enu_m is None:
+                    step = "done"
+                    continue
+                # horizontally: the climb has seen to the height, and a rover's EKF height wanders
+                # (ArduRover SITL: 0.2 m below its start, never "there" in 3D)
+                off = float(np.linalg.norm(np.asarray(st.pos_enu_m)[:2] - np.asarray(start_enu_m)[:2]))
+                if to_start_until is None:
+                    to_start_until = now + TO_START_S
+                if off <= START_TOLERANCE_M:
+                    step = "done"
+                    continue
+                if now > to_start_until:
+                    # a car-like rover circles a point inside its turning circle: it starts from
+                    # where it got to, said, and the fleet's safe state watches it as any other
+                    log.warning("%s: %.2f m from the start of its path after %.0f s: starting from there",
+                                self.name, off, TO_START_S)
+                    step = "done"
+                    continue
+                why = f"going to the start of its path ({off:.2f} m away)"
+                if "to-start" not in self._said:  # once, not every 0.1 s
+                    self._said.add("to-start")
+                    log.info("%s: %s", self.name, why)
+                if not st.armed:
+                    step = "arm"
+                    continue
+                self._stream_for(0.1, start_enu_m)
                 continue
             self.phase = "ready"
             self._guided_seen_s = self.monotonic()

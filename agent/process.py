@@ -16,12 +16,15 @@ from fleetlink.inbox import Inbox, LatestValue
 from fleetlink.transport import Transport
 from coordination.agent_core import AgentCore, step_agents
 from coordination.conflicts import conflicts_for
-from coordination.safety import hold_clearances_m, hold_without_ground_station, obstacle_s_bounds
-from fleetlink.runtime import (AGENT_COLUMNS, CsvRecorder, MissionClock, TickStats, agent_incarnations,
-                               agent_record_path, first_tick, frozen_s, last_recorded_position, record_row,
-                               wait_for)
+from coordination.safety import hold_for_uncertain_obstacle
+from fleetlink.runtime import MissionClock, TickStats, first_tick, frozen_s, wait_for
+from records.run_dir import (AGENT_COLUMNS, CsvRecorder, agent_incarnations, agent_record_path,
+                             last_recorded_position, record_row)
 from fleetlink.clock import SYNC_TIMEOUT_S, ClockFault, ClockSync, utc_clock
+from fleetlink.lockstep import (CountedTransport, LockstepClock, Owed, SentSince, arrivals, on_key, to_port,
+                                to_vehicle)
 from fleetlink.wire import Keys, StateMsg, decode_epoch, decode_obstacle, decode_safe, encode_map, encode_state
+from .flight import POSITION_FRESH_S
 
 log = logging.getLogger("pacekeeper.agent")
 
@@ -29,8 +32,13 @@ EPOCH_TIMEOUT_S = 30.0
 READY_TIMEOUT_S = 300.0  # real seconds a ready agent waits for the mission to start (the whole fleet coming up)
 TELEMETRY_EVERY = 5
 GS_LOSS_EVERY = 5  # ticks between two looks at the obstacle without the ground station
-GS_LOSS_LOOK_AHEAD_S = 20.0  # virtual seconds of its own path a protected vehicle checks then
 LATE_START_S = 0.5  # mission seconds: an agent that starts later than this rejoins
+# A realtime agent more than this many ticks behind its schedule and falling further behind (too
+# slow for its ticks) has lost real time: counted and said, which makes the run DEGRADED beyond
+# 1 % of its ticks. It does not hold its vehicles for it: holding costs the ramp out of the hold
+# (8 s), and at speed-up 4 on a 2-core machine the holds took robot1 0.32 m from the obstacle
+# (d_safe 0.4 m) where the same run without them kept 0.51 m (docs/law.md, safe state)
+BEHIND_TICKS = 2
 CONNECT_TIMEOUT_S = 60.0  # real seconds for a vehicle's first heartbeat (an autopilot still booting)
 PREPARE_TIMEOUT_S = 180.0  # real seconds for position, mode, arming and take-off (a slow EKF, a GPS fix)
 
@@ -73,12 +81,16 @@ class AgentHost:
         }
         self._gs_loss_hold: dict[str, bool] = {}
         self._regained: dict[str, int] = {}
+        # vehicles whose autopilot went quiet: lost, no gamma published for them until it speaks again
+        self._silent: set[str] = set()
         self._standing_clear: dict[str, bool] = {}
         # sender -> the hosted agents that have it as a neighbour (handed its state directly)
         self._local_receivers = {vid: [r for r in ids if vid in mission.neighbours(r)] for vid in ids}
         # liveliness: "ready, holding its vehicle"; run_agents declares it before the epoch exists
         self.tokens = tokens if tokens is not None else [transport.declare_token(keys.alive(vid)) for vid in ids]
         self.stats = TickStats(lag_threshold_s=mission.safety.max_lag_s)
+        self._behind = False  # running behind its schedule and falling further behind (realtime)
+        self._behind_s: float | None = None  # how far behind the tick before was
         self.run_dir = run_dir
         self.incarnation = incarnation
         self._own_state_at_s: dict[str, float] = {}  # after a freeze: what to fall back on
@@ -166,10 +178,29 @@ class AgentHost:
             vc = self.vehicles.get(vid)
             if vc is not None:
                 vc.poll()
-                if vc.pos_enu_m is not None:  # the record is what the vehicle reports, not the plan
+                if vc.position_fresh():  # the record is what the vehicle reports, not the plan
                     rec.pos_enu_m = vc.pos_enu_m[None, :].copy()
                     rec.vel_enu_mps = vc.vel_enu_mps[None, :].copy()
+                    if vid in self._silent:  # it speaks again: take gamma up from where it is
+                        self._silent.discard(vid)
+                        core.joined = False
+                        log.warning("%s: its autopilot is heard again at t=%.2f s: rejoining", vid, t_s)
+                elif vc.pos_enu_m is not None:
+                    # silent (dead, unplugged): its last word is not where it is; the record
+                    # says it does not know, and the run is not called complete. It is lost:
+                    # no gamma is published for a vehicle that may no longer exist (the ground
+                    # station then takes its last position as an obstacle to the others)
+                    rec.pos_enu_m = np.full((1, 3), np.nan)
+                    rec.vel_enu_mps = np.full((1, 3), np.nan)
+                    if vid not in self._silent:
+                        self._silent.add(vid)
+                        log.warning("%s: lost: no position from its autopilot for %.1f s at t=%.2f s: its truth "
+                                    "is missing, and no gamma is published for it", vid, POSITION_FRESH_S, t_s)
                 vc.send_setpoint(*core.setpoint())
+            if vid in self._silent:
+                if vid in self.recorders:
+                    self.recorders[vid].add(record_row(rec, vid, core.spec.role))
+                continue
             key, payload = self.keys.state(vid), encode_state(StateMsg(vid, k, *core.published(t_s), core.spec.role))
             if not clock_stale:  # a state stamped on a clock nobody can vouch for is not sent
                 self.transport.publish(key, payload)  # for the other processes and the ground station
@@ -202,19 +233,11 @@ class AgentHost:
         if vid in self.conflicts and k % GS_LOSS_EVERY == 0:
             est = inbox.from_ground_station("obstacle", t_s)
             if est is not None:
-                m, ob = self.mission, self.mission.obstacle
-                age = t_s - est.t_s
-
-                def reach(tau):
-                    return obstacle_s_bounds(est.s_s, est.pace_o, age + tau, ob.pace_ddot_max, 1.0 + ob.pace_dev_max)
-
-                core = self.cores[vid]
-                rate = max(float(core.state.gamma_dot[0]), m.bounds.gamma_dot_low)  # held: as it would resume
+                m, core = self.mission, self.cores[vid]
                 was = self._gs_loss_hold.get(vid, False)
-                clearance, standing = hold_clearances_m(m.d_safe_m, m.safety.margin_m, holding=was)
-                verdict, d_here, why = hold_without_ground_station(
-                    core.spec.trajectory, float(core.state.gamma[0]), rate, ob.trajectory, reach,
-                    clearance_m=clearance, look_ahead_s=GS_LOSS_LOOK_AHEAD_S, standing_clearance_m=standing)
+                verdict, d_here, why = hold_for_uncertain_obstacle(
+                    m, vid, float(core.state.gamma[0]), float(core.state.gamma_dot[0]), (est.t_s, est.s_s, est.pace_o),
+                    t_s, holding=was)
                 self._standing_clear[vid] = d_here >= m.d_safe_m + m.safety.margin_m
                 if verdict != was:
                     log.warning("%s: ground station lost at t=%.2f s: %s", vid, t_s, why)
@@ -235,7 +258,44 @@ class AgentHost:
             # never past tick 0: an agent's rows are the record of a vehicle that keeps none itself
             time.sleep(max(0.0, min(0.05, (-self.mission.dt_s - self.clock.now_s()) / self.clock.speedup)))
 
+    def _lockstep_links(self) -> list:
+        """Lockstep, at the first tick: each vehicle link read by count only, timed on mission time."""
+        links = []
+        for vc in self.vehicles.values():
+            addr, sysid = vc.peer.local_address, vc.state.sysid
+            vc.use_clock(self.clock.now_s, gated=True)
+            if addr is not None and sysid is not None:
+                links.append(Owed(to_port(f"mav{sysid}", addr[1]), vc.take))
+        for inbox in self.inboxes.values():  # and what the fleet published on the keys it hears
+            links += [arrivals(on_key(key), lambda key=key, ib=inbox: ib.arrived(key)) for key in inbox.subscribed_keys()]
+        return links
+
+    def _count_sent(self) -> None:
+        for vid, vc in self.vehicles.items():
+            sysid, addr = vc.state.sysid, vc.peer.local_address
+            # a restarted agent's setpoints are taken by its vehicle as they come (not counted)
+            known = sysid is not None and addr is not None and self.clock.counted
+            self._sent_since.add(self.clock.sent, to_vehicle(sysid, "companion", addr[1]) if known else None,
+                                 vid, vc.peer.sent)
+
     def run(self, k_end: int) -> None:
+        lockstep = isinstance(self.clock, LockstepClock)
+        links = None
+        if lockstep:  # the vehicles froze at the epoch: no setpoint stream to keep alive
+            self._sent_since = SentSince()
+            for vid, vc in self.vehicles.items():  # what was sent before the mission is not counted
+                self._sent_since.add(self.clock.sent, None, vid, vc.peer.sent)
+
+            def drain():
+                nonlocal links
+                links = self._lockstep_links()
+                for link in links:
+                    link.drain()
+                for vid, vc in self.vehicles.items():  # counting starts now
+                    self._sent_since.add(self.clock.sent, None, vid, vc.peer.sent)
+
+            self.clock.on_drain = drain
+            self.clock.before_report = self._count_sent
         self.hold_until_start()
         dt = self.mission.dt_s
         k = first_tick(self.clock.now_s(), dt)
@@ -245,15 +305,41 @@ class AgentHost:
             for core in self.cores.values():
                 if core.joined and core.rejoined_at_s is None:
                     core.carry_forward(k * dt)
-        while k <= k_end:
-            late = self.clock.sleep_until(k * dt)
-            behind_s = self.clock.now_s() - k * dt
-            if self.stats.note(late, behind_s, k * dt):
-                log.warning("%s: lagging %.2f s behind the mission clock at t=%.2f s", ",".join(self.cores), behind_s, k * dt)
-            if behind_s > frozen_s(self.mission):
-                k = self.skip_ahead(k, behind_s)
-            self.step(k, k * dt)
-            k += 1
+        try:
+            while k <= k_end:
+                late = self.clock.sleep_until(k * dt)
+                behind_s = self.clock.now_s() - k * dt
+                if self.stats.note(late, behind_s, k * dt):
+                    log.warning("%s: lagging %.2f s behind the mission clock at t=%.2f s", ",".join(self.cores),
+                                behind_s, k * dt)
+                if behind_s > frozen_s(self.mission):
+                    k = self.skip_ahead(k, behind_s)
+                elif not lockstep:
+                    self._watchdog(behind_s, k * dt)
+                if lockstep:
+                    self.clock.settle(links or [], k)
+                self.step(k, k * dt)
+                k += 1
+            if lockstep:
+                self.clock.finish(k_end)
+        finally:
+            if lockstep:  # however the loop ended: the end's own waits (landing, say) are in real time
+                for vc in self.vehicles.values():
+                    vc.use_clock(time.monotonic, gated=False)
+
+    def _watchdog(self, behind_s: float, t_s: float) -> None:
+        """Real time lost: more than ``BEHIND_TICKS`` behind the schedule and falling no less behind
+        than the tick before (too slow for its ticks, not running its late ticks back to back after
+        a hiccup); counted, and said."""
+        before, self._behind_s = self._behind_s, behind_s
+        limit = BEHIND_TICKS * self.mission.dt_s + 1e-9
+        behind = behind_s > limit and before is not None and before > limit and behind_s >= before - 1e-9
+        if behind != self._behind:
+            log.warning("%s: %s at t=%.2f s (%.3f s behind its schedule)", ",".join(self.cores),
+                        "falling behind its schedule" if behind else "no longer falling behind", t_s, behind_s)
+        if behind:
+            self.stats.note_behind(t_s, starts=not self._behind)
+        self._behind = behind
 
     def skip_ahead(self, k: int, behind_s: float) -> int:
         """Woken after a freeze (a paused container, a suspended laptop): replaying the missed
@@ -320,8 +406,7 @@ class AgentHost:
 
 def vehicle_at_end(mission: Mission, vid: str) -> str:
     """What the vehicle does when its agent is done: ``hold`` or ``land`` (its ``mavlink.at_end``)."""
-    cfg = mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {}
-    return str(cfg.get("at_end") or "hold")
+    return str(mission.mavlink(vid).get("at_end") or "hold")
 
 
 def hold_vehicles(mission: Mission, vehicles: dict) -> None:
@@ -375,7 +460,8 @@ def connect_vehicles(mission: Mission, endpoints: dict, signing_keys: dict | Non
     clients = {}
     try:
         for vid, url in endpoints.items():
-            vc = VehicleClient(url, signing_key=(signing_keys or {}).get(vid), name=vid)
+            vc = VehicleClient(url, signing_key=(signing_keys or {}).get(vid), name=vid,
+                               rover_velocity=mission.mavlink(vid).get("rover_targets") == "velocity")
             clients[vid] = vc
             info = vc.connect(timeout_s=CONNECT_TIMEOUT_S)
             start = mission.vehicle(vid).trajectory.position_enu_m(mission.vehicle(vid).gamma0_s)[0]
@@ -400,7 +486,8 @@ def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Key
     if clock_fault is not None:
         own_clock = clock_fault.apply(own_clock)
         log.warning("%s: clock fault injected: %s", ",".join(ids), clock_fault.spec())
-    sync = ClockSync(transport, keys, ids[0], own_clock)
+    # lockstep: mission time is granted, no clock of this host's is read for it, nothing to exchange
+    sync = None if mission.clock.lockstep else ClockSync(transport, keys, ids[0], own_clock)
     # the heavy part of the host (its vehicles' conflicts, about a second for six) before it says
     # it is ready: after the epoch it made a packed process start nine ticks late
     conflicts = dict(conflicts_for(mission, only=set(ids))) if mission.obstacle is not None else {}
@@ -409,24 +496,32 @@ def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Key
         # from arming on, a vehicle needs a setpoint stream, or its failsafe brakes it
         # the ground station answers the clock exchange from its start: an agent that gets no
         # answer does not start, rather than fly on a clock nobody has checked
-        sync.wait_ready(clock_timeout_s, while_waiting=lambda: hold_vehicles(mission, vehicles))
+        if sync is not None:
+            sync.wait_ready(clock_timeout_s, while_waiting=lambda: hold_vehicles(mission, vehicles))
         ep = wait_for_epoch(transport, keys, READY_TIMEOUT_S, while_waiting=lambda: hold_vehicles(mission, vehicles))
     except BaseException:
-        sync.close()
+        if sync is not None:
+            sync.close()
         for tok in tokens:
             tok.undeclare()
         for vc in vehicles.values():
             vc.close()
         raise
-    report = sync.report()
-    log.info("%s: offset to the ground station's clock %+.4f s (uncertainty %.4f s, %d samples)", ",".join(ids),
-             report["offset_s"], report["uncertainty_s"], report["samples"])
-    clock = MissionClock(ep.epoch_utc_s, ep.speedup, monotonic=own_clock, offset=sync.offset_s)
+    if sync is not None:
+        report = sync.report()
+        log.info("%s: offset to the ground station's clock %+.4f s (uncertainty %.4f s, %d samples)", ",".join(ids),
+                 report["offset_s"], report["uncertainty_s"], report["samples"])
+    if mission.clock.lockstep:
+        clock = LockstepClock(transport, keys, "agent-" + process_name(ids), mission.dt_s,
+                              step_timeout_s=mission.clock.step_timeout_s)
+    else:
+        clock = MissionClock(ep.epoch_utc_s, ep.speedup, monotonic=own_clock, offset=sync.offset_s)
     if clock.now_s() > LATE_START_S:
         rejoin = True  # the fleet is already flying: starting from gamma(0) would drag it back
     if incarnation is None:
         incarnation = next_incarnation(run_dir, ids)
-    host = AgentHost(mission, ids, transport, keys, clock, run_dir, rejoin=rejoin, incarnation=incarnation,
+    host = AgentHost(mission, ids, CountedTransport(transport, clock.sent) if isinstance(clock, LockstepClock)
+                     else transport, keys, clock, run_dir, rejoin=rejoin, incarnation=incarnation,
                      vehicles=vehicles, tokens=tokens, clock_sync=sync,
                      clock_fault=own_clock if clock_fault is not None else None, conflicts=conflicts)
     try:
@@ -435,5 +530,8 @@ def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Key
         try:
             host.close()
         finally:
-            sync.close()
+            if sync is not None:
+                sync.close()
+            if isinstance(clock, LockstepClock):
+                clock.close()
     return host.stats.as_dict()

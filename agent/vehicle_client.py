@@ -20,11 +20,16 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from coordination.geo import enu_to_ned, ned_to_enu
 from mavlinkio.connection import LinkUrl, MavConnection
 
-from .flight import Flight, VehicleError, VehicleState  # noqa: F401  (VehicleError: re-exported)
+from .flight import POSITION_FRESH_S, Flight, VehicleError, VehicleState  # noqa: F401  (VehicleError: re-exported)
 
 log = logging.getLogger("pacekeeper.vehicle_client")
 
 POS_VEL_MASK = 0b110111000000  # use position and velocity; ignore acceleration, yaw, yaw rate
+VEL_MASK = 0b110111000111  # velocity only (ArduRover steers to its direction at its speed)
+POS_MASK = 0b110111111000  # position only (ArduRover drives there and stops)
+ROVER_GAIN_PER_S = 1.0  # ArduRover: how fast the agent's correction closes the gap to the target
+ROVER_STILL_MPS = 0.02  # below this a rover's target is a place to stop at, not a heading to drive
+ROVER_APPROACH_MPS = 0.5  # a rover's speed cap when far from a still target (going to its start)
 LINK_LOST_S = 3.0  # real seconds without a heartbeat
 HEARTBEAT_EVERY_S = 1.0  # the companion computer's own heartbeat
 MAX_TEXTS = 20
@@ -43,11 +48,13 @@ class VehicleInfo:
 
 class VehicleClient:
     def __init__(self, url: str | LinkUrl, port: int | None = None, *, signing_key: bytes | None = None,
-                 stream_hz: float = 20.0, name: str | None = None, monotonic=time.monotonic, sleep=time.sleep):
+                 stream_hz: float = 20.0, name: str | None = None, monotonic=time.monotonic, sleep=time.sleep,
+                 rover_velocity: bool = False):
         if port is not None:  # the old (host, port) form: a UDP endpoint
             url = LinkUrl("udpout", host=str(url), port=int(port))
         self.peer = MavConnection(url, sysid=250, compid=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
                                   signing_key=signing_key, monotonic=monotonic)
+        self.rover_velocity = rover_velocity  # vehicles[].mavlink.rover_targets: velocity
         self.monotonic = monotonic
         self.stream_hz = stream_hz
         self.state = VehicleState()
@@ -67,6 +74,11 @@ class VehicleClient:
     @property
     def vel_enu_mps(self) -> np.ndarray | None:
         return self.state.vel_enu_mps
+
+    def position_fresh(self) -> bool:
+        """Whether the autopilot's position is current (a LOCAL_POSITION_NED within
+        ``POSITION_FRESH_S``): a dead or silent autopilot's last position is not where it is."""
+        return self.state.pos_enu_m is not None and self.monotonic() - self.state.position_s <= POSITION_FRESH_S
 
     @property
     def in_control(self) -> bool:
@@ -114,6 +126,26 @@ class VehicleClient:
         elif kind == "COMMAND_ACK":
             self._acks[m.command] = m.result
 
+    def take(self, limit: int | None) -> int:
+        """Lockstep's counted read: at most ``limit`` messages (None: all there are), taken in."""
+        got = self.peer.take(limit)
+        for m in got:
+            self._take(m)
+        self.peer.inbox.clear()
+        return len(got)
+
+    def use_clock(self, clock, *, gated: bool) -> None:
+        """Time the link's watch on ``clock`` (lockstep: mission time, so a slow host is no lost
+        link; real time again after the mission), every timer restarted now; ``gated``: only
+        ``take`` reads the link."""
+        now = clock()
+        self.monotonic = self.flight.monotonic = clock
+        st = self.state
+        st.heartbeat_s = now if st.heartbeat_s > -math.inf else st.heartbeat_s
+        st.position_s = now if st.position_s > -math.inf else st.position_s
+        self._hb_sent = now
+        self.peer.gated = gated
+
     def poll(self) -> None:
         """Read what has arrived, then let the flight logic look at it; a lost link is
         reported and retried, never raised."""
@@ -138,13 +170,14 @@ class VehicleClient:
         self._acks.pop(cmd, None)
         self.peer.send(self.peer.mav.command_long_encode(self.state.sysid or 0, 1, cmd, 0, *p))
         deadline = self.monotonic() + timeout_s
+        real_deadline = time.monotonic() + timeout_s  # also in real time: a clock that stands still ends it too
         while timeout_s > 0:
             for m in self.peer.poll(min(0.05, max(0.0, deadline - self.monotonic()))):
                 self._take(m)
             self.peer.inbox.clear()
             if cmd in self._acks:
                 return self._acks.pop(cmd)
-            if self.monotonic() >= deadline:
+            if self.monotonic() >= deadline or time.monotonic() >= real_deadline:
                 break
         return None
 
@@ -183,11 +216,35 @@ class VehicleClient:
     # --- targets ------------------------------------------------------------------------------
 
     def send_target(self, pos_enu_m, vel_enu_mps) -> None:
-        """One SET_POSITION_TARGET_LOCAL_NED (position and velocity), whatever the phase."""
+        """One SET_POSITION_TARGET_LOCAL_NED (position and velocity), whatever the phase.
+
+        ArduRover drops the velocity of a target that carries a position too
+        (Rover/GCS_MAVLink_Rover.cpp) and drives to the point at its cruise speed, so a moving
+        target is always ahead of it (1.7 m behind its plan on paper 7.2): a rover is sent
+        what it executes, a velocity (the plan's feed-forward plus the agent's correction
+        toward the target), and a place to stop at when the target stands still, when the
+        mission says so for it (``vehicles[].mavlink.rover_targets: velocity``; not the default:
+        on the simulated rover, which flies position and velocity, the kill-and-restart scenario
+        came 0.398 m from the obstacle with it against 0.678 m without)."""
+        mask = POS_VEL_MASK
+        if self.rover_velocity and self._ardurover() and self.position_fresh():
+            here = np.asarray(self.state.pos_enu_m, dtype=float)
+            ff = np.asarray(vel_enu_mps, dtype=float)
+            cmd = ff + ROVER_GAIN_PER_S * (np.asarray(pos_enu_m, dtype=float) - here)
+            cmd[2] = 0.0
+            speed, top = float(np.linalg.norm(cmd)), max(2.0 * float(np.linalg.norm(ff[:2])), ROVER_APPROACH_MPS)
+            if speed < ROVER_STILL_MPS:
+                mask = POS_MASK  # there and not moving: stop (its own WP_RADIUS would stop it 2 m short)
+            else:
+                mask, vel_enu_mps = VEL_MASK, cmd * min(1.0, top / speed)
         p, v = enu_to_ned(pos_enu_m), enu_to_ned(vel_enu_mps)
         self.peer.send(self.peer.mav.set_position_target_local_ned_encode(
-            0, self.state.sysid or 0, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_VEL_MASK, *p, *v, 0, 0, 0, 0, 0))
+            0, self.state.sysid or 0, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, *p, *v, 0, 0, 0, 0, 0))
         self.setpoints_sent += 1
+
+    def _ardurover(self) -> bool:
+        st = self.state
+        return st.mav_type == mavlink.MAV_TYPE_GROUND_ROVER and not st.px4
 
     def send_setpoint(self, pos_enu_m, vel_enu_mps) -> None:
         """The mission's target, only while the vehicle is the agent's to command."""

@@ -6,7 +6,7 @@ sensor suspect (a spoofer's doing), when the station also checks every protected
 path against the obstacle's whole reach; a third with one robot 1 s behind its plan, an
 obstacle to the others in the pace law.
 
-    python3 bench/ground_station_tick.py [--ticks 2000] [--profile]
+    python3 bench/ground_station_tick.py [--ticks 2000] [--fleets 12,48,100] [--profile]
 
 Prints a table (and with --profile the top functions) and writes
 bench/results/ground_station_tick.json. At speed-up 4 and dt 0.02 s a tick has 5 ms of real time.
@@ -35,7 +35,7 @@ from fleetlink.transport import MemoryBus, MemoryTransport  # noqa: E402
 from fleetlink.wire import DEFAULT_PREFIX, Keys, SensorMsg, StateMsg, encode_sensor, encode_state  # noqa: E402
 from ground_station.station import GroundStation  # noqa: E402
 from ground_station.vehicles import Seen  # noqa: E402
-from sim.obstacle_process import ObstacleSim  # noqa: E402
+from world.obstacle import ObstacleSim  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 LAG_S = 1.0  # the third pass: one robot this far behind its plan (off its schedule: the pair look runs)
@@ -46,6 +46,7 @@ class PlannedVehicles:
 
     def __init__(self, mission, ids, lag_s: float):
         self.mission, self.ids, self.seen, self.lag_s = mission, ids, {}, lag_s
+        self.received = {vid: 0 for vid in ids}  # the station's counters read it
 
     def at(self, t_s: float) -> None:
         for i, vid in enumerate(self.ids):
@@ -69,8 +70,14 @@ class PlannedVehicles:
         pass
 
 
-def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: float = 0.0) -> dict:
-    mission = load_mission(ROOT / "configs" / "paper-7.2-collision-avoidance.yaml")
+def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: float = 0.0, robots: int = 3) -> dict:
+    if robots == 3:
+        mission = load_mission(ROOT / "configs" / "paper-7.2-collision-avoidance.yaml")
+    else:  # section 7.2 with a column of further robots (pacekeeper.fleets)
+        from coordination.mission import mission_from_dict
+        from pacekeeper.fleets import paper_fleet
+
+        mission = mission_from_dict(paper_fleet(robots))
     bus = MemoryBus()
     keys = Keys(DEFAULT_PREFIX, mission.name)
     now = {"t": 0.0}
@@ -79,6 +86,7 @@ def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: floa
         gs = GroundStation(mission, MemoryTransport(bus), keys, clock, Path(tmp))
         watch = PlannedVehicles(mission, gs.remote, lag_s)
         gs.vehicles = watch  # the pair look and the safe state follow from it
+        gs.core.watching = True
         pub = MemoryTransport(bus)
         ob = ObstacleSim(mission)
         dt = mission.dt_s
@@ -93,7 +101,7 @@ def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: floa
             pub.publish(keys.sensor(mission.obstacle.id), encode_sensor(SensorMsg(k, t, tuple(pos), tuple(vel))))
             ob.advance(t)
             if suspect:
-                gs._suspect_until_s = t + 10.0
+                gs.trust._suspect_until_s = t + 10.0
             if profile is not None:
                 profile.enable()
             t0 = time.perf_counter()
@@ -103,7 +111,8 @@ def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: floa
                 profile.disable()
         gs.close()
     ms = np.array(times) * 1e3
-    return {"sensor": "suspect" if suspect else "trusted", "lag_s": lag_s, "ticks": ticks, "median_ms": float(np.median(ms)),
+    return {"robots": robots, "sensor": "suspect" if suspect else "trusted", "lag_s": lag_s, "ticks": ticks,
+            "median_ms": float(np.median(ms)),
             "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean())}
 
 
@@ -111,13 +120,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=2000, help="ticks per pass (50 per mission second)")
     ap.add_argument("--profile", action="store_true", help="print the top 25 functions by cumulative time")
+    ap.add_argument("--fleets", type=lambda t: [int(x) for x in t.split(",") if x], default=[12, 48, 100],
+                    metavar="N,N", help="further fleet sizes to time (default 12,48,100)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     prof = cProfile.Profile() if args.profile else None
     rows = [run(args.ticks, False, prof), run(args.ticks, True, None), run(args.ticks, False, None, LAG_S)]
-    print(f"{'sensor':10} {'robot lag s':>11} {'median ms':>10} {'p99 ms':>8} {'mean ms':>8}")
+    # larger fleets (fewer ticks: the figure is per tick), trusted sensor, everyone on plan
+    rows += [run(max(200, args.ticks // 4), False, None, robots=n) for n in args.fleets]
+    print(f"{'robots':>6} {'sensor':10} {'robot lag s':>11} {'median ms':>10} {'p99 ms':>8} {'mean ms':>8}")
     for r in rows:
-        print(f"{r['sensor']:10} {r['lag_s']:11.1f} {r['median_ms']:10.3f} {r['p99_ms']:8.3f} {r['mean_ms']:8.3f}")
+        print(f"{r['robots']:6d} {r['sensor']:10} {r['lag_s']:11.1f} {r['median_ms']:10.3f} {r['p99_ms']:8.3f} "
+              f"{r['mean_ms']:8.3f}")
     if prof is not None:
         pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
     out = ROOT / "bench" / "results" / "ground_station_tick.json"

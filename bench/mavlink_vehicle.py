@@ -28,7 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from mavlinkio.peer import MavPeer  # noqa: E402
-from sim.vehicle import Autopilot, Limits, VehicleServer, mavlink  # noqa: E402
+from world.vehicle import Autopilot, Limits, VehicleServer, mavlink  # noqa: E402
 
 POS_ONLY = 0b110111111000
 

@@ -116,9 +116,11 @@ def feasibility(mission: Mission, conflicts: dict) -> dict:
             "binding": [lo_by, hi_by], "conflicts": per, "feasible": not problems, "problems": problems}
 
 
-def loop_report(mission: Mission, propose: bool = True) -> dict | None:
+def loop_report(mission: Mission, propose: bool | None = True) -> dict | None:
     """The closed loop of eq. 21 on the nominal graph for the mission's gains, and the gains
-    ``coordination.tuning`` proposes for it."""
+    ``coordination.tuning`` proposes for it (``propose=None``: only if the mission's own gains
+    leave the loop unstable or the leaders without authority; the search is most of
+    ``check``'s time)."""
     n = len(mission.ids)
     if n < 2:
         return None
@@ -133,6 +135,8 @@ def loop_report(mission: Mission, propose: bool = True) -> dict | None:
            "damping": here.damping, "pace_lag_s": here.pace_lag_s, "stiffness": here.stiffness,
            "slowest_modes": [[float(e.real), float(e.imag)] for e in slow], "modes": int(here.eigenvalues.size),
            "proposed": None}
+    if propose is None:  # only where the mission needs it: an unstable loop, leaders without authority
+        propose = not here.stable or here.pace_lag_s > PACE_LAG_MAX_S
     if propose and not out["auto"]:
         try:
             t = tune(n, edges, leaders, mission.bounds, mission.dt_s, freshness_s=mission.network.freshness_s)
@@ -144,12 +148,16 @@ def loop_report(mission: Mission, propose: bool = True) -> dict | None:
     return out
 
 
-def analyse(mission: Mission, window_s: float = 1.0, propose: bool = True) -> dict:
+def analyse(mission: Mission, window_s: float = 1.0, propose: bool | None = True) -> dict:
     ids = mission.ids
     n = len(ids)
     real = [v for v in mission.vehicles if not v.virtual]
     # eq. 1 over the plan, t in [0, t_f]: the mission's own times, nothing past its end
     d_min, pair, t_at = min_pairwise_distance_m([v.trajectory for v in real], mission.duration_s)
+    starts = [v.trajectory.position_enu_m(v.gamma0_s)[0] for v in real]
+    overlapping = [(real[i].id, real[j].id, float(np.linalg.norm(starts[i] - starts[j])))
+                   for i in range(len(real)) for j in range(i + 1, len(real))
+                   if np.linalg.norm(starts[i] - starts[j]) < mission.d_safe_m]
     index = {v: i for i, v in enumerate(ids)}
     L = laplacian(n, [(index[a], index[b]) for a, b in mission.network.edges])
     eig = np.linalg.eigvalsh(L)
@@ -185,6 +193,8 @@ def analyse(mission: Mission, window_s: float = 1.0, propose: bool = True) -> di
             "at_gamma_s": t_at,
             "margin_m": (d_min - mission.d_safe_m) if np.isfinite(d_min) else None,
             "eq1_holds": bool(not np.isfinite(d_min) or d_min >= mission.d_safe_m),
+            "d_safe_m": mission.d_safe_m,
+            "overlapping_starts": overlapping,
         },
         "graph": {"lambda2": lambda2, "connected": lambda2 > 1e-9 or n == 1},
         "pe": {"window_s": window_s, "mu_nominal": mu_nominal, "mu_with_faults": mu_faults, "mu_theorem": mu_theorem},
@@ -264,16 +274,60 @@ def format_analysis(a: dict) -> str:
     return "\n".join(line for line in lines if line)
 
 
-def verdict(a: dict) -> list[str]:
-    """Why ``check`` fails the mission (empty: it passes): a loop that diverges or conflicts the
-    avoidance cannot all keep. Theorem 1's conservative constants do not fail a mission."""
-    out = []
+def findings(a: dict) -> tuple[list[str], list[str]]:
+    """``(errors, warnings)`` of ``analyse``'s report, in plain words. An error is a mission that
+    cannot fly as planned: vehicles that collide by plan (eq. 1), overlapping starts, a graph
+    that cannot coordinate, a loop that diverges, conflicts the avoidance cannot all keep. A
+    warning is a guarantee of the paper that does not apply: the law may still work, and the
+    simulator (``pacekeeper sim``) shows whether it does."""
+    errors, warnings = [], []
+    d = a["deconfliction"]
+    for i, j, dist in d.get("overlapping_starts", []):
+        errors.append(f"{i} and {j} start {dist:.3f} m apart, inside d_safe {d['d_safe_m']:g} m")
+    if not d["eq1_holds"] and not (d["at_gamma_s"] == 0.0 and d.get("overlapping_starts")):
+        i, j = d["pair"]
+        errors.append(f"{i} and {j} collide by plan: {d['min_planned_separation_m']:.3f} m apart at gamma "
+                      f"{d['at_gamma_s']:.2f} s, inside d_safe {d['d_safe_m']:g} m (eq. 1): separate their paths "
+                      "or their start times")
+    if not a["graph"]["connected"]:
+        errors.append("the communication graph is not connected: some vehicles never hear the others and "
+                      "cannot coordinate (network.edges or network.topology)")
     loop = a.get("loop")
     if loop and not loop["stable"]:
         g = loop["gains"]
-        out.append(f"the coordination loop is unstable with a = {g['a']:g}, b = {g['b']:g}, k = {g['k']:g} "
-                   "(try gains: auto)")
+        errors.append(f"the coordination loop is unstable with a = {g['a']:g}, b = {g['b']:g}, k = {g['k']:g}: "
+                      "the virtual times diverge under any loss (try gains: auto)")
     f = a.get("feasibility")
     if f and not f["feasible"]:
-        out.append("the avoidance cannot keep every conflict: " + "; ".join(f["problems"]))
-    return out
+        errors.append("the avoidance cannot keep every conflict: " + "; ".join(f["problems"]))
+    th1 = a.get("theorem1")
+    if th1 and not th1["pace_bound_ok"]:
+        warnings.append("Theorem 1's convergence guarantee does not apply: eq. 24 asks pace_dot_max below "
+                        "gamma_dot_max (bounds); the fleet may still converge, the simulator shows it")
+    if th1 and not th1["eq25_ok"]:
+        warnings.append(f"Theorem 1 does not cover this start (eq. 25, initial error {th1['x_tc0_norm']:.3g} with "
+                        f"its constants): no guaranteed rate; the fleet may still converge")
+    if loop and loop["stable"] and loop["pace_lag_s"] > PACE_LAG_SHOWN_MAX_S:
+        warnings.append(f"the leaders need {loop['pace_lag_s']:.1f} s of virtual time to move the fleet to a new pace "
+                        f"(more than {PACE_LAG_SHOWN_MAX_S:g} s): the avoidance may come late (try gains: auto)")
+    for vid, t2 in a.get("theorem2", {}).items():
+        if not t2.get("deviation_ok", True):
+            warnings.append(f"{vid}: the obstacle may stray {t2['pace_o_dev_declared']:.3f} from its nominal pace; "
+                            f"Theorem 2 keeps d_safe only up to {t2['pace_o_max_allowed']:.3f}: beyond it the "
+                            "avoidance is not guaranteed (the safe state still watches)")
+        if not (t2["epsilon_ok"] and t2["eq27_ok"]):
+            warnings.append(f"{vid}: Theorem 2's conditions on epsilon and eta (eq. 27) do not hold: its avoidance "
+                            "is not guaranteed")
+    return errors, warnings
+
+
+def verdict_line(name: str, errors: list, warnings: list) -> str:
+    """``check``'s last line: ``OK``, ``OK with N warnings`` or ``N errors``."""
+    if errors:
+        return f"{name}: {len(errors)} error{'s' if len(errors) != 1 else ''}" + (
+            f" and {len(warnings)} warning{'s' if len(warnings) != 1 else ''}" if warnings else "")
+    if warnings:
+        return f"{name}: OK with {len(warnings)} warning{'s' if len(warnings) != 1 else ''}"
+    return f"{name}: OK"
+
+

@@ -118,8 +118,9 @@ def limit_paces(prev_pace, raw_pace, pace_dot_max, pace_ddot_max, dt_s: float):
     return prev_pace + change, change / dt_s
 
 
-def combine_paces(paces: list[float], cases: list[int]) -> float:
-    """One mission pace from several threatened vehicles.
+def combine_paces_by_run(paces, cases, run, n_runs: int) -> np.ndarray:
+    """One mission pace per run from its threatened vehicles (entry ``j`` of ``paces`` and
+    ``cases`` belongs to run ``run[j]``).
 
     A conflict whose pace is 1 asks for nothing and takes no part. When the conflicts that ask
     are all of one kind, the most cautious decides: the least pace of the case-2 ones (they keep
@@ -128,17 +129,27 @@ def combine_paces(paces: list[float], cases: list[int]) -> float:
     (a case-2 pace of 1.0259 in the band is kept, not cut to 1). Both kinds asking: the slow-down
     wins (stopping short is recoverable, rushing is not), then the speed-up, else 1.
     """
-    asking = [(float(p), c) for p, c in zip(paces, cases) if p != 1.0]
-    if not asking:
+    paces = np.asarray(paces, dtype=float)
+    cases = np.asarray(cases)
+    run = np.asarray(run, dtype=np.int64)
+    asking = paces != 1.0
+
+    def reduce(mask, ufunc, empty):
+        out = np.full(n_runs, empty)
+        ufunc.at(out, run[mask], paces[mask])
+        return out, np.bincount(run[mask], minlength=n_runs) > 0
+
+    slowest2, any2 = reduce(asking & (cases == 2), np.minimum, np.inf)
+    fastest1, any1 = reduce(asking & (cases == 1), np.maximum, -np.inf)
+    slow, any_slow = reduce(asking & (cases == 2) & (paces < 1.0), np.minimum, np.inf)
+    fast, any_fast = reduce(asking & (cases == 1) & (paces > 1.0), np.maximum, -np.inf)
+    both = np.where(any_slow, slow, np.where(any_fast, fast, 1.0))  # slow-down wins, then speed-up
+    return np.where(any2 & ~any1, slowest2, np.where(any1 & ~any2, fastest1, np.where(any1 & any2, both, 1.0)))
+
+
+def combine_paces(paces: list[float], cases: list[int]) -> float:
+    """``combine_paces_by_run`` for one run (the networked ground station's tick): the same
+    code, not a twin of it."""
+    if len(paces) == 0:
         return 1.0
-    kinds = {c for _, c in asking}
-    if len(kinds) == 1:
-        values = [p for p, _ in asking]
-        return min(values) if kinds == {2} else max(values)
-    slow = [p for p, c in asking if c == 2 and p < 1.0]
-    fast = [p for p, c in asking if c == 1 and p > 1.0]
-    if slow:
-        return min(slow)
-    if fast:
-        return max(fast)
-    return 1.0
+    return float(combine_paces_by_run(paces, cases, np.zeros(len(paces), dtype=np.int64), 1)[0])

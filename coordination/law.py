@@ -198,16 +198,23 @@ def along_path_lag_m(tangent_enu: np.ndarray, tracking_error_enu_m: np.ndarray, 
     return along / (np.linalg.norm(tangent, axis=1) + delta_mps)
 
 
+def pace_reductions(worst_lag_m, on, gain_per_m, deadband_m) -> np.ndarray:
+    """``gain * dz(worst lag)`` per run: how much the worst lag beyond the dead zone takes off the
+    mission pace (a vehicle ahead of its target never speeds the fleet up; ``-inf``: no lag
+    known). 0 where every vehicle is in the dead zone, and the pace law is then the paper's to
+    the bit."""
+    beyond = np.asarray(worst_lag_m, dtype=float) - deadband_m
+    return np.where(np.asarray(on) & (beyond > 0.0), np.asarray(gain_per_m) * beyond, 0.0)
+
+
 def pace_reduction(lag_m, term: TrackingTerm) -> float:
-    """``gain * max_i dz(lag_i)``: how much the worst lag beyond the dead zone takes off the mission
-    pace (a vehicle ahead of its target never speeds the fleet up). 0 when every vehicle is in
-    the dead zone, and the pace law is then the paper's to the bit."""
+    """``pace_reductions`` for one run (the networked ground station's), from each vehicle's lag."""
     if not term.on or lag_m is None:
         return 0.0
     lag = np.asarray(lag_m, dtype=float)
     lag = lag[np.isfinite(lag)]
-    beyond = float(lag.max()) - term.deadband_m if lag.size else 0.0
-    return term.gain_per_m * beyond if beyond > 0.0 else 0.0
+    worst = float(lag.max()) if lag.size else -np.inf
+    return float(pace_reductions(np.array([worst]), np.array([True]), term.gain_per_m, term.deadband_m)[0])
 
 
 def coordination_error_s(gamma: np.ndarray) -> float:

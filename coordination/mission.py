@@ -10,6 +10,7 @@ directory's ``mission.yaml`` says everything the run used.
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 from dataclasses import dataclass
 
@@ -52,7 +53,9 @@ class _Reader:
         self._seen.add(key)
         if key not in self.data or self.data[key] is None:
             if default is _MISSING:
-                self.fail(key, "missing required field")
+                near = difflib.get_close_matches(str(key), [str(k) for k in self.data if k != key], n=1, cutoff=0.75)
+                self.fail(key, "missing required field" + (f" (there is {near[0]!r}: did you mean {str(key)!r}?)"
+                                                           if near else ""))
             self.data[key] = copy.deepcopy(default)
         return self.data[key]
 
@@ -122,7 +125,9 @@ class _Reader:
     def done(self) -> None:
         unknown = sorted(str(k) for k in self.data if k not in self._seen)
         if unknown:
-            self.fail(unknown[0], "unknown field (check the spelling; see docs/mission.md)")
+            near = difflib.get_close_matches(unknown[0], sorted(str(k) for k in self._seen), n=1, cutoff=0.6)
+            self.fail(unknown[0], f"unknown field (did you mean {near[0]!r}?)" if near else
+                      "unknown field (check the spelling; see docs/mission.md)")
 
 
 def _tname(value) -> str:
@@ -230,6 +235,28 @@ class SafetySpec:
     max_lag_s: float | None = None
 
 
+CLOCK_MODES = ("auto", "lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class ClockSpec:
+    """How a networked run keeps mission time (docs/network.md, time): ``lockstep`` (every
+    participant does each tick before the next is granted, so a slow host slows the run and
+    never changes it) or ``realtime`` (each process on its own clock, ``--speedup`` times real
+    time: real autopilots, tests of real-time behaviour). ``auto``: ``pacekeeper run`` and
+    ``demo`` choose lockstep when every vehicle is simulated, realtime otherwise; a process
+    started on its own (a deployment) runs realtime.
+    ``step_timeout_s``: real seconds a lockstep participant may take for a tick before it
+    misses it, as a frozen process would."""
+
+    mode: str = "auto"
+    step_timeout_s: float = 10.0
+
+    @property
+    def lockstep(self) -> bool:
+        return self.mode == "lockstep"
+
+
 @dataclass(frozen=True)
 class Mission:
     version: int
@@ -251,6 +278,7 @@ class Mission:
     safety: SafetySpec = SafetySpec()
     tracking: TrackingTerm = TrackingTerm()
     anti_windup: bool = True  # law.anti_windup: false runs eq. 18 exactly as the paper writes it
+    clock: ClockSpec = ClockSpec()
 
     @property
     def ids(self) -> list[str]:
@@ -269,6 +297,10 @@ class Mission:
             if v.id == vid:
                 return v
         raise KeyError(vid)
+
+    def mavlink(self, vid: str) -> dict:
+        """Vehicle ``vid``'s resolved ``mavlink`` section (defaults filled in), a copy."""
+        return dict(self.resolved["vehicles"][self.ids.index(vid)].get("mavlink") or {})
 
     def neighbours(self, vid: str) -> list[str]:
         out = [b for a, b in self.network.edges if a == vid] + [a for a, b in self.network.edges if b == vid]
@@ -471,9 +503,15 @@ def _mavlink_section(m: _Reader) -> None:
     m.string("autopilot", "ardupilot", choices=("ardupilot", "px4"))
     m.number("ekf_init_s", 1.0, ge=0)
     m.string("at_end", "hold", choices=("hold", "land"))
-    if m.has("connection"):  # an external autopilot (its syntax is checked where the file is loaded)
-        if not m.string("connection").strip():
-            m.fail("connection", "must be a MAVLink connection string such as tcp:127.0.0.1:5760")
+    # what the agent sends an ArduPilot rover: position and velocity (the default), or velocity
+    # only with its own correction (ArduRover drops the velocity of a target with a position)
+    m.string("rover_targets", "position", choices=("position", "velocity"))
+    for name, example in (("connection", "tcp:127.0.0.1:5760"), ("gcs_connection", "tcp:127.0.0.1:5762")):
+        # an external autopilot, and the ground station's own link to it (syntax checked at load)
+        if m.has(name) and not m.string(name).strip():
+            m.fail(name, f"must be a MAVLink connection string such as {example}")
+    if m.has("gcs_connection") and not m.has("connection"):
+        m.fail("gcs_connection", "is the ground station's link to an external autopilot: give its connection too")
     m.done()
 
 
@@ -661,6 +699,9 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     tr_r.done()
     anti_windup = lr.boolean("anti_windup", True)
     lr.done()
+    cr = r.sub("clock", {})
+    clock = ClockSpec(cr.string("mode", "auto", choices=CLOCK_MODES), cr.number("step_timeout_s", 10.0, gt=0))
+    cr.done()
     for item in r.items("process_faults", []):
         action = item.string("action", choices=("kill", "stop", "pause", "clock"))
         target = item.string("target")
@@ -689,4 +730,4 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
         item.done()
     r.done()
     return Mission(version, name, source, duration, rate, record, seed, d_safe, gains, bounds, pace,
-                   tuple(vehicles), network, obstacle, avoidance, data, safety, tracking, anti_windup)
+                   tuple(vehicles), network, obstacle, avoidance, data, safety, tracking, anti_windup, clock)

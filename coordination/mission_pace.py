@@ -1,8 +1,8 @@
 """The ground station's pace decision for one tick: schedule, avoidance law, eq. 19-20 limits.
 
-``decide_pace`` is the networked ground station's, one tick of one mission; ``decide_paces`` is
-the same decision for every run of a batched simulation at once (arrays, one entry per run or
-per conflict). The two are tested against each other entry for entry.
+``decide_paces`` is the decision for every run of a batched simulation at once (arrays, one
+entry per run or per conflict); ``decide_pace``, the networked ground station's, one tick of one
+mission, is the same function on one run.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .avoidance import PaceState, avoidance_pace, avoidance_paces, check_parameters, combine_paces, limit_pace
+from .avoidance import PaceState, avoidance_paces, check_parameters, combine_paces_by_run, limit_pace
 from .law import pace_reduction
 from .mission import Mission
 from .obstacle import Conflict, ObstacleEstimate, gamma_delta_s
@@ -36,6 +36,7 @@ def decide_pace(
     pair_terms=None,
 ) -> PaceDecision:
     """Raw mission pace at ``t_s``: the schedule, capped (case 2) or floored (case 1) by avoidance.
+    ``decide_paces`` on one run: the same code, not a twin of it.
 
     ``gamma_by_vehicle_s``: where each protected vehicle really is in virtual time, when that is
     known and may differ from the leader's (a vehicle that rejoined behind the fleet meets the
@@ -46,33 +47,24 @@ def decide_pace(
     ``pair_terms``: the vehicles off their schedule, as obstacles to the others
     (``vehicle_conflicts.pair_terms``); the most restrictive of them and the obstacle's wins."""
     schedule_pace = mission.pace.target(t_s) - pace_reduction(lag_m, mission.tracking)
-    deltas: dict[str, float] = {}
     pair_terms = list(pair_terms or ())
     if (estimate is None or not conflicts) and not pair_terms:
-        return PaceDecision(schedule_pace, deltas, False)
+        return PaceDecision(schedule_pace, {}, False)
     av = mission.avoidance
     active = avoidance_on and (av.switch_off_s is None or t_s < av.switch_off_s)
-    paces, cases = [], []
-    for vid, c in (conflicts.items() if estimate is not None else ()):
-        gamma = gamma_leader_s if gamma_by_vehicle_s is None else gamma_by_vehicle_s.get(vid, gamma_leader_s)
-        deltas[vid] = gamma_delta_s(gamma, estimate.s_s, c)
-        if active:
-            paces.append(float(avoidance_pace(deltas[vid], estimate.pace_o, c.gamma_safe_s, av.epsilon_s, av.eta, c.case)))
-            cases.append(c.case)
-    law_active = bool(paces)  # the obstacle's law is on (whatever it asks for)
-    limiting = [t for t in pair_terms if t.pace != 1.0]  # a pair that asks for nothing changes nothing
-    paces += [t.pace for t in limiting]
-    cases += [t.case for t in limiting]
-    if not paces:
-        return PaceDecision(schedule_pace, deltas, False)
-    adjust = combine_paces(paces, cases)
-    if adjust < 1.0:
-        raw = min(schedule_pace, adjust)
-    elif adjust > 1.0:
-        raw = max(schedule_pace, adjust)
-    else:
-        raw = schedule_pace
-    return PaceDecision(raw, deltas, law_active or bool(limiting))
+    vids = list(conflicts) if estimate is not None else []
+    table = ConflictTable.build([(0, i, conflicts[v], av.epsilon_s, av.eta) for i, v in enumerate(vids)])
+    gammas = np.array([gamma_leader_s if gamma_by_vehicle_s is None else gamma_by_vehicle_s.get(v, gamma_leader_s)
+                       for v in vids], dtype=float)
+    one = np.zeros(1, dtype=np.int64)
+    raw, deltas, law_active = decide_paces(
+        table, np.array([schedule_pace]), np.array([gamma_leader_s], dtype=float),
+        np.array([estimate.s_s if estimate is not None else 0.0]),
+        np.array([estimate.pace_o if estimate is not None else 1.0]), np.array([active]),
+        np.array([av.epsilon_s]), np.array([av.eta]), gamma_entry_s=gammas,
+        extra=(np.repeat(one, len(pair_terms)), np.array([t.pace for t in pair_terms], dtype=float),
+               np.array([t.case for t in pair_terms], dtype=np.int64)))
+    return PaceDecision(float(raw[0]), {v: float(d) for v, d in zip(vids, deltas)}, bool(law_active[0]))
 
 
 def next_pace(mission: Mission, prev: PaceState, decision: PaceDecision, ticks: int = 1) -> PaceState:
@@ -103,32 +95,30 @@ class ConflictTable:
                    np.array([e[2].case for e in entries], dtype=np.int64))
 
 
-def decide_paces(table: ConflictTable, schedule_pace, gamma_leader_s, s_obstacle_s, pace_o, active, epsilon_s, eta):
-    """``decide_pace`` for many runs at once, without pair terms or per-vehicle gammas (the
-    simulator's fleets keep to their schedule). Per run: ``schedule_pace``, the leader's gamma,
-    the obstacle estimate (``s_obstacle_s``, ``pace_o``), whether the law is ``active`` (avoidance
-    on and before its switch-off), ``epsilon_s`` and ``eta``. Returns (raw pace per run,
-    gamma_delta per conflict, whether the law acted per run)."""
+def decide_paces(table: ConflictTable, schedule_pace, gamma_leader_s, s_obstacle_s, pace_o, active, epsilon_s, eta,
+                 *, gamma_entry_s=None, extra=None):
+    """The pace decision for many runs at once (the simulator's batch; ``decide_pace`` is one
+    run of it). Per run: ``schedule_pace``, the leader's gamma, the obstacle estimate
+    (``s_obstacle_s``, ``pace_o``), whether the law is ``active`` (avoidance on and before its
+    switch-off), ``epsilon_s`` and ``eta``. ``gamma_entry_s``: each conflict's vehicle's own
+    gamma (default: its run's leader's, as for a coordinated fleet). ``extra``: further limiting
+    terms ``(run, pace, case)`` (vehicles off their schedule, ``vehicle_conflicts.pair_terms``).
+    Returns (raw pace per run, gamma_delta per conflict, whether a law acted per run)."""
     schedule_pace = np.asarray(schedule_pace, dtype=float)
     n_runs = schedule_pace.shape[0]
     run = table.run
-    deltas = gamma_leader_s[run] - (s_obstacle_s[run] + table.gamma_o0_s)  # eq. 13, as gamma_delta_s
+    gamma = gamma_leader_s[run] if gamma_entry_s is None else np.asarray(gamma_entry_s, dtype=float)
+    deltas = gamma - (s_obstacle_s[run] + table.gamma_o0_s)  # eq. 13, as gamma_delta_s
     on = active[run]
     paces = avoidance_paces(deltas, pace_o[run], table.gamma_safe_s, epsilon_s[run], eta[run], table.case)
-    asking = on & (paces != 1.0)  # a conflict whose pace is 1 asks for nothing (combine_paces)
-
-    def reduce(mask, ufunc, empty):
-        out = np.full(n_runs, empty)
-        ufunc.at(out, run[mask], paces[mask])
-        return out, np.bincount(run[mask], minlength=n_runs) > 0
-
-    slowest2, any2 = reduce(asking & (table.case == 2), np.minimum, np.inf)
-    fastest1, any1 = reduce(asking & (table.case == 1), np.maximum, -np.inf)
-    slow, any_slow = reduce(asking & (table.case == 2) & (paces < 1.0), np.minimum, np.inf)
-    fast, any_fast = reduce(asking & (table.case == 1) & (paces > 1.0), np.maximum, -np.inf)
-    both = np.where(any_slow, slow, np.where(any_fast, fast, 1.0))  # slow-down wins, then speed-up
-    adjust = np.where(any2 & ~any1, slowest2, np.where(any1 & ~any2, fastest1, np.where(any1 & any2, both, 1.0)))
+    # a conflict whose law is off asks for nothing, as one whose pace is 1
+    paces, cases = np.where(on, paces, 1.0), table.case
+    law_active = np.bincount(run[on], minlength=n_runs) > 0  # the obstacle's law is on, whatever it asks
+    if extra is not None and len(extra[0]):
+        x_run, x_pace, x_case = (np.asarray(a) for a in extra)
+        run, paces, cases = np.concatenate([run, x_run]), np.concatenate([paces, x_pace]), np.concatenate([cases, x_case])
+        law_active = law_active | (np.bincount(x_run[x_pace != 1.0], minlength=n_runs) > 0)
+    adjust = combine_paces_by_run(paces, cases, run, n_runs)
     raw = np.where(adjust < 1.0, np.minimum(schedule_pace, adjust),
                    np.where(adjust > 1.0, np.maximum(schedule_pace, adjust), schedule_pace))
-    law_active = np.bincount(run[on], minlength=n_runs) > 0
     return raw, deltas, law_active

@@ -54,10 +54,11 @@ def vehicles_to_hold(ids: list[str], pos_enu_m: np.ndarray, vel_enu_mps: np.ndar
 
 
 def vehicles_to_hold_for_obstacle(ids: list[str], pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, obstacle_pos_enu_m,
-                                  obstacle_vel_enu_mps, *, horizon_s: float, threshold_m: float) -> dict[str, str]:
+                                  obstacle_vel_enu_mps, *, horizon_s: float, threshold_m) -> dict[str, str]:
     """The same rule against the non-cooperative obstacle, which never holds: a vehicle holds if
-    its predicted closest approach to the obstacle is below ``threshold_m`` and its own motion
-    closes the gap (an obstacle coming at a vehicle that stands still is not helped by holding)."""
+    its predicted closest approach to the obstacle is below ``threshold_m`` (one for all, or one
+    per vehicle) and its own motion closes the gap (an obstacle coming at a vehicle that stands
+    still is not helped by holding)."""
     pos = np.asarray(pos_enu_m, dtype=float)
     vel = np.asarray(vel_enu_mps, dtype=float)
     ob_p = np.asarray(obstacle_pos_enu_m, dtype=float)
@@ -66,8 +67,9 @@ def vehicles_to_hold_for_obstacle(ids: list[str], pos_enu_m: np.ndarray, vel_enu
     if ok.size == 0 or not (np.all(np.isfinite(ob_p)) and np.all(np.isfinite(ob_v))):
         return {}
     d = closest_approach_m(ob_p[None, :] - pos[ok], ob_v[None, :] - vel[ok], horizon_s)
+    threshold = np.broadcast_to(np.asarray(threshold_m, dtype=float), (len(ids),))[ok]
     out = {}
-    for k in np.flatnonzero(d < threshold_m):
+    for k in np.flatnonzero(d < threshold):
         i = int(ok[k])
         if float(np.dot(vel[i], ob_p - pos[i])) > 1e-9:
             out[ids[i]] = f"the obstacle predicted {d[k]:.2f} m away within {horizon_s:g} s"
@@ -123,6 +125,38 @@ def hold_without_ground_station(path, gamma_s: float, rate: float, obstacle_path
     if d_here < standing:
         return False, d_here, f"already {d_here:.2f} m from where the obstacle can be: going on through"
     return True, d_here, f"flying on could come {d_on:.2f} m from the obstacle: holding {d_here:.2f} m clear"
+
+
+UNCERTAIN_LOOK_AHEAD_S = 20.0  # virtual seconds of its own path a protected vehicle checks against the reach
+
+
+def hold_for_uncertain_obstacle(mission, vid: str, gamma_s: float, gamma_dot: float, last, t_s: float, *,
+                                holding: bool, look_ahead_s: float = UNCERTAIN_LOOK_AHEAD_S) -> tuple[bool, float, str]:
+    """The one rule for a protected vehicle when the obstacle is not known now: the ground
+    station lost (the agent's rule) or its sensor suspect (the station's). ``last`` is the last
+    trusted ``(t_s, s_s, pace_o)`` of the obstacle, or None: then it is where its declaration
+    lets it be since ``s = 0`` at mission time 0, its pace anywhere in eq. 15's band. The
+    obstacle's reach grows with the age of ``last`` (``obstacle_s_bounds``); the vehicle is
+    judged on the motion it would fly on with (at least eq. 5's floor: a held vehicle as it
+    would resume), with ``hold_clearances_m``'s hysteresis. Returns
+    ``hold_without_ground_station``'s ``(hold, standing_m, why)``."""
+    ob, bounds = mission.obstacle, mission.bounds
+    pace_max = 1.0 + ob.pace_dev_max
+    if last is None:
+        def reach(tau):
+            return (obstacle_s_bounds(0.0, 1.0 - ob.pace_dev_max, t_s + tau, ob.pace_ddot_max, pace_max)[0],
+                    obstacle_s_bounds(0.0, pace_max, t_s + tau, ob.pace_ddot_max, pace_max)[1])
+    else:
+        t_last, s_last, pace_last = last
+        age = t_s - t_last
+
+        def reach(tau):
+            return obstacle_s_bounds(s_last, pace_last, age + tau, ob.pace_ddot_max, pace_max)
+
+    flying, standing = hold_clearances_m(mission.d_safe_m, mission.safety.margin_m, holding=holding)
+    return hold_without_ground_station(mission.vehicle(vid).trajectory, gamma_s, max(gamma_dot, bounds.gamma_dot_low),
+                                       ob.trajectory, reach, clearance_m=flying, look_ahead_s=look_ahead_s,
+                                       standing_clearance_m=standing)
 
 
 def flying_on_and_standing_m(path, gamma_s: float, rate: float, obstacle_path, reach, *, look_ahead_s: float,

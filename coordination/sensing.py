@@ -10,7 +10,9 @@ faster, turning or jumping in pace is refused with a reason, and the estimate is
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -18,6 +20,7 @@ from .obstacle import project_on_path
 from .safety import obstacle_s_bounds
 
 PACE_TOLERANCE = 0.1  # measurement quantisation (ADS-B velocities are in cm/s)
+SUSPECT_S = 10.0  # mission seconds of caution after an implausible obstacle report
 
 
 @dataclass(frozen=True)
@@ -76,3 +79,74 @@ def check_report(obstacle, t_s: float, pos_enu_m, vel_enu_mps, last: PlausibleRe
     if last is not None and abs(pace - ref.pace_o) > obstacle.pace_ddot_max * dt_hi + PACE_TOLERANCE:
         return None, "pace_jump"
     return PlausibleReport(t_s, s, pace, None if t_earliest_s is None else first), None
+
+
+@dataclass
+class SensorTrust:
+    """Whether the obstacle sensor is believed, report by report (pure: the ground station
+    feeds it what it read and acts on what it says).
+
+    Trusted, each report must be one the declared obstacle could produce after the last
+    (``check_report``). The first that is not makes the sensor *suspect*: from then on the
+    estimate is not moved, and the obstacle is taken to be anywhere the last trusted report
+    lets it be by now (``coordination.safety.hold_for_uncertain_obstacle``). Trust returns only
+    after ``suspect_s`` without a report that is implausible from there or conflicts with the
+    one before it (two streams, one spoofed, take turns), and then from the newest report.
+
+    A measurement is anything with ``t_s``, ``pos_enu_m`` and ``vel_enu_mps``."""
+
+    obstacle: object  # the mission's ObstacleSpec
+    suspect_s: float = SUSPECT_S
+    trusted: object = None  # the newest trusted measurement
+    trusted_report: PlausibleReport | None = None  # and where it put the obstacle
+    implausible: dict = field(default_factory=lambda: defaultdict(int))  # refused reports, by reason
+    _suspect_until_s: float = -math.inf
+    _last_report: PlausibleReport | None = None  # the newest report that passed (for the conflict check)
+    _candidate: tuple | None = None  # what trust resumes from
+
+    def suspect(self, t_s: float) -> bool:
+        return t_s < self._suspect_until_s
+
+    def update(self, t_s: float, reports: list) -> tuple[object, list[tuple[str, str]]]:
+        """Take ``reports``, ``[(measurement, t_earliest_s)]`` in the order they were taken, at
+        mission time ``t_s``; returns the newest trusted measurement (None: none yet) and the
+        events, ``[(kind, why)]`` with kind ``sensor_suspect`` or ``sensor_trusted``."""
+        events = []
+        if not self.suspect(t_s) and self._candidate is not None:
+            self.trusted, self.trusted_report = self._candidate
+            self._candidate = None
+            events.append(("sensor_trusted", f"no implausible report for {self.suspect_s:g} s"))
+        ob = self.obstacle
+
+        def check(meas, earliest_s, after):
+            return check_report(ob, meas.t_s, meas.pos_enu_m, meas.vel_enu_mps, after,
+                                tolerance_m=ob.sensor_tolerance_m, t_earliest_s=earliest_s)
+
+        for meas, earliest_s in reports:
+            report, why = check(meas, earliest_s, self.trusted_report)
+            if not self.suspect(t_s):
+                if report is not None:
+                    self.trusted, self.trusted_report = meas, report
+                    self._last_report = report
+                    continue
+                self._doubt(t_s, why, events)
+                self._last_report = self.trusted_report
+                continue
+            if report is None:
+                self._doubt(t_s, why, events)
+                continue
+            _, conflict = check(meas, earliest_s, self._last_report)
+            self._last_report = report
+            if conflict is not None:
+                self._doubt(t_s, "conflicting", events)
+                continue
+            self._candidate = (meas, report)
+        return self.trusted, events
+
+    def _doubt(self, t_s: float, why: str, events: list) -> None:
+        self.implausible[why] += 1
+        if not self.suspect(t_s):
+            events.append(("sensor_suspect",
+                           f"an implausible obstacle report ({why}): the estimate stays, the obstacle is uncertain"))
+        self._suspect_until_s = t_s + self.suspect_s
+        self._candidate = None

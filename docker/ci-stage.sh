@@ -19,7 +19,9 @@ PROJECT="pacekeeper-ci-$$"
 PACEKEEPER_LIVE_PORT="$(python3 -c 'from pacekeeper.deploy.launcher import free_port; print(free_port())')"
 export PACEKEEPER_LIVE_PORT
 PK=(python3 -m pacekeeper.cli)  # the installed project, whether or not its script is on PATH
-COMPOSE=("${PK[@]}" compose-run -f docker-compose.yml -p "$PROJECT" --speedup 4 --timeout 300 --quiet)
+# compose runs on the lockstep clock, as the local launcher does: a busy CI machine slows it and
+# never changes it (in realtime at speed-up 1 it skipped 140 of 4,001 ticks and was rightly DEGRADED)
+COMPOSE=("${PK[@]}" compose-run -f docker-compose.yml -p "$PROJECT" --timeout 600 --quiet)
 leftovers() {
     docker ps -aq --filter "label=com.docker.compose.project=$PROJECT"
     docker network ls -q --filter "label=com.docker.compose.project=$PROJECT"
@@ -57,9 +59,9 @@ echo "== docker stage: compose, agent-robot3 killed at 20 s and started again at
 rm -rf runs/ci-compose-kill && cp -r runs/compose runs/ci-compose-kill
 # its rover stood still while its agent was down: the agent takes up gamma from where the rover
 # is and the lag closes at most gamma_dot_max per second, so the coordination bounds are loose
-# (the largest error is the lag at the rejoin: 10 s down plus the container's start-up, times the
-# fleet's pace; 12.5 and 14.2 s measured on 2 cores); safety and completeness on the vehicles'
-# true states are what this run must show
+# (the largest error is the lag at the rejoin: 10 s down plus the container's start-up, the
+# fleet flying on meanwhile, times the fleet's pace; 12.2-14.2 s measured on 2 cores); safety and
+# completeness on the vehicles' true states are what this run must show
 check runs/ci-compose-kill --max-coordination-error 25 --max-final-coordination-error 10 \
     --max-tracking-error 5 --rejoined robot3
 echo "== docker stage: compose, LOSS=0.3 DELAY_MS=100 JITTER_MS=20 from the environment"
@@ -78,8 +80,10 @@ m["process_faults"] = [{"action": "clock", "target": "robot1", "offset_s": 0.5},
                        {"action": "clock", "target": "robot3", "drift_ppm": 200}]
 yaml.safe_dump(m, open("runs/ci-clock-src/mission.yaml", "w"), sort_keys=False)
 PY
-"${PK[@]}" compose runs/ci-clock-src/mission.yaml -o runs/ci-clock-src/docker-compose.yml
-"${PK[@]}" compose-run -f runs/ci-clock-src/docker-compose.yml -p "$PROJECT" --speedup 4 --timeout 300 --quiet
+# a clock fault makes the deployment realtime (lockstep reads no host clock): at speed-up 1, which a
+# 2-core CI machine keeps
+"${PK[@]}" compose runs/ci-clock-src/mission.yaml -o runs/ci-clock-src/docker-compose.yml --force
+"${PK[@]}" compose-run -f runs/ci-clock-src/docker-compose.yml -p "$PROJECT" --speedup 1 --timeout 600 --quiet
 rm -rf runs/ci-compose-clock && cp -r runs/ci-clock-src/runs/compose runs/ci-compose-clock
 check runs/ci-compose-clock --max-coordination-error 0.1 --max-clock-error 0.005
 left="$(leftovers)"

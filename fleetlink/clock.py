@@ -164,15 +164,21 @@ class OffsetEstimate:
         return self.fit[3] if self.fit is not None else 0.0
 
     def _drift(self) -> float:
-        """The offset's rate of change (s/s): the least-squares slope of the samples' offsets
-        over the window, or 0 with fewer than three."""
+        """The offset's rate of change (s/s), or 0 with fewer than three samples: the median of
+        the pairwise slopes (Theil-Sen) of the least delayed half of the window. A sample's offset
+        is off by up to half its round trip's asymmetry, so on a loaded host the slow samples
+        carry the error: a least-squares slope over all of them read +118 ppm for a clock
+        running 200 ppm slow, with every offset still within 5 ms."""
         if len(self.samples) < 3:
             return 0.0
-        t = np.array([x.t4 for x in self.samples])
-        y = np.array([x.offset_s for x in self.samples])
-        t -= t.mean()
-        span = float(np.dot(t, t))
-        return float(np.dot(t, y - y.mean()) / span) if span > 0 else 0.0
+        cut = sorted(x.delay_s for x in self.samples)[max(2, (len(self.samples) - 1) // 2)]
+        use = [x for x in self.samples if x.delay_s <= cut]
+        t = np.array([x.t4 for x in use])
+        y = np.array([x.offset_s for x in use])
+        i, j = np.triu_indices(t.size, 1)
+        dt = t[j] - t[i]
+        ok = dt > 0
+        return float(np.median((y[j] - y[i])[ok] / dt[ok])) if ok.any() else 0.0
 
     def offset_s(self, now: float | None = None) -> float:
         """The offset at ``now`` (client clock): the best sample carried on by the measured drift."""

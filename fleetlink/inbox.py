@@ -14,7 +14,7 @@ import logging
 import math
 import threading
 import zlib
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -101,6 +101,7 @@ class Inbox:
         self.rate_burst = RATE_FACTOR * RATE_BURST_S / dt_s if dt_s else math.inf
         self.known = set(known_ids)
         self._lock = threading.Lock()
+        self.arrivals: dict[str, int] = defaultdict(int)  # samples that came on each subscribed key (lockstep)
         self.channels = {nb: _Channel(nb, receiver, faults, seed) for nb in neighbours}
         self.pace_channel = _Channel(GROUND_STATION, receiver, faults, seed) if pace else None
         self._log_budget = 20  # log the first few rejections in full, then only count them
@@ -118,6 +119,7 @@ class Inbox:
         # checks, seq rule and fault model of the ground station -> receiver link as the pace,
         # so a partition that cuts the pace cuts them too.
         self.gs_channels = {}
+        self._gs_keys = {name: key for name, (key, _) in (from_ground_station or {}).items()}
         for name, (key, decode) in (from_ground_station or {}).items():
             self.gs_channels[name] = _Channel(GROUND_STATION, receiver, faults, seed)
             self._subs.append(transport.subscribe(key, self._gs_handler(self.gs_channels[name], key, decode)))
@@ -126,6 +128,18 @@ class Inbox:
         for s in self._subs:
             s.undeclare()
         self._subs = []
+
+    def subscribed_keys(self) -> list[str]:
+        """The keys this inbox hears over the link (not those handed over by its host)."""
+        keys = [self.keys.state(nb) for nb in self.channels if nb not in self._local]
+        keys += [self.keys.proxy(nb) for nb in self.channels]
+        if self.pace_channel is not None:
+            keys.append(self.keys.pace)
+        return keys + [self._gs_keys[name] for name in self.gs_channels]
+
+    def arrived(self, key: str) -> int:
+        with self._lock:
+            return self.arrivals[key]
 
     def deliver(self, sender: str, key: str, payload: bytes) -> None:
         """A co-located neighbour's state, handed over by the host (see ``local_senders``)."""
@@ -154,6 +168,7 @@ class Inbox:
         def handler(key: str, payload: bytes) -> None:
             with self._lock:
                 ch.counters.received += 1
+                self.arrivals[expected_key] += 1
                 if key != expected_key:
                     return self._reject(ch, "wrong_key", key)
                 if self.dt_s is not None and not self._within_rate(ch):
@@ -264,15 +279,26 @@ class Inbox:
 
 
 class LatestValue:
-    """The newest valid message on one exact key (epoch, obstacle sensor)."""
+    """The newest valid message on one exact key (epoch, obstacle sensor).
+
+    ``get(until_s)`` is the newest stamped no later than ``until_s``: in lockstep a fast sender's
+    next message may already be here when the receiver steps (seen: the obstacle's report for
+    tick k+1 read at tick k in one run of two, 1.2e-5 s of gamma apart), and the receiver must
+    step on the one it is owed."""
+
+    KEEP = 8  # messages kept for ``until_s``: a sender is at most one tick ahead in lockstep
 
     def __init__(self, transport: Transport, key: str, decode, name: str):
         self.key, self.decode, self.name = key, decode, name
         self._lock = threading.Lock()
-        self.value = None
+        self._recent: deque = deque(maxlen=self.KEEP)  # newest last
         self.rejected: dict = defaultdict(int)
         self.received = 0
         self._sub = transport.subscribe(key, self._on)
+
+    def arrived(self, key: str | None = None) -> int:
+        with self._lock:
+            return self.received
 
     def _on(self, key: str, payload: bytes) -> None:
         with self._lock:
@@ -285,14 +311,17 @@ class LatestValue:
             except WireError as exc:
                 self.rejected[exc.reason] += 1
                 return
-            if self.value is not None and msg.seq <= self.value.seq:
+            if self._recent and msg.seq <= self._recent[-1].seq:
                 self.rejected["old_seq"] += 1
                 return
-            self.value = msg
+            self._recent.append(msg)
 
-    def get(self):
+    def get(self, until_s: float | None = None):
         with self._lock:
-            return self.value
+            for msg in reversed(self._recent):
+                if until_s is None or msg.t_s <= until_s + 1e-9:
+                    return msg
+            return None
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -20,6 +20,9 @@ from pathlib import Path
 from .wire import Keys
 
 CA_CERT = "ca.pem"
+# The one certificate that may serve: only it carries the router's DNS names and IPs and the
+# server-auth usage, so a stolen process key cannot pose as the router (docs/security.md).
+ROUTER = "router"
 
 
 class SecurityError(RuntimeError):
@@ -61,7 +64,7 @@ class FleetPki:
     and certificates is used as it is."""
 
     root: Path
-    hosts: tuple[str, ...] = ("localhost",)  # DNS names the router's certificate is valid for
+    hosts: tuple[str, ...] = ("localhost",)  # DNS names the router's certificate (alone) is valid for
     ips: tuple[str, ...] = ("127.0.0.1",)
     valid_days: int = 30
     _ca: tuple | None = field(default=None, repr=False)
@@ -87,7 +90,9 @@ class FleetPki:
         from cryptography.hazmat.primitives import serialization
 
         ca_key, ca_cert = self._ca or self._new_ca()
-        key, cert = _leaf(ca_key, ca_cert, name, self.hosts, self.ips, self.valid_days)
+        serves = name == ROUTER
+        key, cert = _leaf(ca_key, ca_cert, name, self.hosts if serves else (), self.ips if serves else (),
+                          self.valid_days, server=serves)
         write_secret(self.root / f"{name}.key", key.private_bytes(
             serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
         (self.root / f"{name}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
@@ -131,7 +136,9 @@ def _ca(cn: str, days: int):
     return key, cert
 
 
-def _leaf(ca_key, ca_cert, cn: str, hosts, ips, days: int):
+def _leaf(ca_key, ca_cert, cn: str, hosts, ips, days: int, *, server: bool):
+    """The router's certificate (``server``: its names, server auth only) or a process's (no
+    names, client auth only: it can prove who it is to the router, and serve nobody)."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -140,15 +147,15 @@ def _leaf(ca_key, ca_cert, cn: str, hosts, ips, days: int):
     key = ec.generate_private_key(ec.SECP256R1())
     start, end = _validity(days)
     names = [x509.DNSName(h) for h in hosts] + [x509.IPAddress(ipaddress.ip_address(i)) for i in ips]
-    cert = (x509.CertificateBuilder().subject_name(_name(cn)).issuer_name(ca_cert.subject)
-            .public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(start).not_valid_after(end)
-            .add_extension(x509.SubjectAlternativeName(names), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
-                           critical=False)
-            .sign(ca_key, hashes.SHA256()))
-    return key, cert
+    usage = ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH
+    builder = (x509.CertificateBuilder().subject_name(_name(cn)).issuer_name(ca_cert.subject)
+               .public_key(key.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(start).not_valid_after(end)
+               .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+               .add_extension(x509.ExtendedKeyUsage([usage]), critical=False))
+    if names:
+        builder = builder.add_extension(x509.SubjectAlternativeName(names), critical=False)
+    return key, builder.sign(ca_key, hashes.SHA256())
 
 
 # --- access control -----------------------------------------------------------------------------
@@ -164,10 +171,12 @@ class Grant:
 
 def fleet_grants(keys: Keys, *, agents: dict[str, list[str]], virtual: list[str], real: list[str],
                  obstacle: str | None, ground_station: str = "ground_station",
-                 obstacle_process: str = "obstacle") -> dict[str, Grant]:
+                 obstacle_process: str = "obstacle", lockstep: tuple | list = ()) -> dict[str, Grant]:
     """Each process's own keys: an agent process its vehicles' state, telemetry, clock requests
     and liveliness; the ground station the pace, obstacle, epoch, safe state, the virtual
-    leader's state, the proxies and the clock replies; the obstacle simulator its sensor."""
+    leader's state, the proxies and the clock replies; the obstacle simulator its sensor.
+    ``lockstep``: the participants of the lockstep clock, each reporting its own ticks (a
+    simulated vehicle only that); only the router, which hosts the clock, grants them."""
     grants = {name: Grant(tuple(k for v in ids for k in (keys.state(v), keys.telemetry(v), keys.clock_request(v))),
                           tuple(keys.alive(v) for v in ids)) for name, ids in agents.items()}
     gs_puts = ([keys.pace, keys.epoch, keys.safe] + [keys.state(v) for v in virtual] + [keys.proxy(v) for v in real]
@@ -176,6 +185,9 @@ def fleet_grants(keys: Keys, *, agents: dict[str, list[str]], virtual: list[str]
         gs_puts.append(keys.obstacle(obstacle))
         grants[obstacle_process] = Grant((keys.sensor(obstacle),), (keys.alive(obstacle),))
     grants[ground_station] = Grant(tuple(gs_puts), tuple([keys.alive(ground_station)] + [keys.alive(v) for v in virtual]))
+    for name in lockstep:
+        g = grants.get(name, Grant((), ()))
+        grants[name] = Grant(g.puts + (keys.clock_done(name),), g.tokens + (keys.clock_member(name),))
     return grants
 
 
@@ -291,6 +303,14 @@ def insecurity(conf) -> list[str]:
             why.append("a router without access control lets every client put any key")
     if (_get(conf, "scouting/multicast") or {}).get("enabled"):
         why.append("multicast scouting is on")
+    if (_get(conf, "scouting/gossip") or {}).get("enabled") is not False:  # zenoh's default is on
+        why.append("gossip scouting is on (zenoh's default; set scouting/gossip/enabled: false): "
+                   "it spreads locators the router does not vouch for")
+    if connect and tls.get("verify_name_on_connect") is False:
+        why.append("verify_name_on_connect is off: any certificate of the CA could pose as the router")
+    acl = _get(conf, "access_control") or {}
+    if acl.get("enabled") and acl.get("default_permission", "deny") != "deny":
+        why.append("the access control allows by default: every client may put any key no rule names")
     return why
 
 

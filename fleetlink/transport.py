@@ -33,6 +33,7 @@ class Transport(Protocol):
     def subscribe(self, key: str, callback: Callback) -> Handle: ...
     def declare_token(self, key: str) -> Handle: ...
     def watch_alive(self, key_expr: str, callback: AliveCallback) -> Handle: ...
+    def lossless(self) -> None: ...  # puts wait for queue space instead of being dropped (lockstep)
     def close(self) -> None: ...
 
 
@@ -86,6 +87,9 @@ class MemoryTransport:
         self.bus = bus
         self.closed = False
         self._handles: list[_MemHandle] = []
+
+    def lossless(self) -> None:
+        """Delivery in memory never drops."""
 
     def publish(self, key: str, payload: bytes) -> None:
         if self.closed:
@@ -230,12 +234,25 @@ class ZenohTransport:
         self._publishers: dict[str, object] = {}
         self._handles: list = []
         self._lock = threading.Lock()
+        self._congestion = None  # zenoh's default for a put: drop what a full queue cannot take
+
+    def lossless(self) -> None:
+        """Every put waits for queue space rather than being dropped (``CongestionControl.BLOCK``):
+        the lockstep clock counts what each receiver is owed, so a message the router drops for a
+        receiver busy for a moment (a process starting, a container sharing the CPU) would leave
+        it waiting out its step budget. In realtime a full queue drops, as a radio does."""
+        with self._lock:
+            self._congestion = self._zenoh.CongestionControl.BLOCK
+            for pub in self._publishers.values():
+                pub.undeclare()
+            self._publishers.clear()
 
     def publish(self, key: str, payload: bytes) -> None:
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
-                pub = self.session.declare_publisher(key)
+                pub = (self.session.declare_publisher(key) if self._congestion is None else
+                       self.session.declare_publisher(key, congestion_control=self._congestion))
                 self._publishers[key] = pub
         pub.put(payload)
 

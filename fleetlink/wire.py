@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import msgpack
 
-SCHEMA = 1
+SCHEMA = 2  # 2: the safe state's hold is one string of ids (a list of them cost a decode per element)
 DEFAULT_PREFIX = "pk"
 
 # Sanity ranges: far outside anything a mission produces, tight enough to stop garbage.
@@ -24,6 +24,35 @@ POS_RANGE_M = 1e7
 # few kB); anything bigger is dropped undecoded. (zenoh 1.10's transport/link/rx/max_message_size
 # did not stop a 10 MB put reaching a subscriber here, so this check is the cap.)
 MAX_PAYLOAD_BYTES = 16 * 1024
+MAX_HOLD_IDS = 10_000
+
+
+# What each kind may cost to decode, checked before and during msgpack's work: its payload size,
+# and msgpack's own caps on container and string lengths (a sender's fields are a flat map; the
+# only arrays are a sensor's two 3-vectors). A within-cap bomb then costs about a real state's
+# decode (bench/wire_rejection.py), not 190 times it.
+@dataclass(frozen=True)
+class KindLimits:
+    max_bytes: int
+    max_array_len: int = 0
+    max_map_len: int = 16
+    max_str_len: int = 128
+
+
+LIMITS = {
+    "state": KindLimits(256),
+    "pace": KindLimits(192),
+    "epoch": KindLimits(192),
+    "clock_req": KindLimits(128),
+    "clock_rep": KindLimits(192),
+    "sensor": KindLimits(256, max_array_len=3),
+    "obstacle": KindLimits(192),
+    # lockstep: channel -> messages sent during the tick before (a few per vehicle and key)
+    "grant": KindLimits(MAX_PAYLOAD_BYTES, max_map_len=MAX_HOLD_IDS),
+    "done": KindLimits(4096, max_map_len=256),
+    # sized by the fleet: one string of ids (written by the ground station alone, router ACL)
+    "safe": KindLimits(MAX_PAYLOAD_BYTES, max_str_len=MAX_PAYLOAD_BYTES),
+}
 
 
 class WireError(ValueError):
@@ -87,6 +116,23 @@ class Keys:
 
     def clock_reply(self, vid: str) -> str:
         return f"{self.root}/clock/rep/{vid}"
+
+    @property
+    def clock_grant(self) -> str:
+        """Lockstep: the clock authority grants tick k (fleetlink/lockstep.py)."""
+        return f"{self.root}/clock/grant"
+
+    def clock_done(self, name: str) -> str:
+        """Lockstep: participant ``name`` has done its tick."""
+        return f"{self.root}/clock/done/{name}"
+
+    def clock_member(self, name: str) -> str:
+        """Lockstep: participant ``name`` is in the barrier (a liveliness token)."""
+        return f"{self.root}/clock/member/{name}"
+
+    @property
+    def clock_member_all(self) -> str:
+        return f"{self.root}/clock/member/*"
 
     def alive(self, name: str) -> str:
         return f"{self.root}/alive/{name}"
@@ -154,8 +200,6 @@ class SafeMsg:
     hold: tuple[str, ...]  # the vehicles that hold now
 
 
-MAX_HOLD_IDS = 10_000
-
 
 def _pack(kind: str, fields: dict) -> bytes:
     return msgpack.packb({"v": SCHEMA, "type": kind, **fields}, use_bin_type=True)
@@ -207,10 +251,13 @@ def encode_map(kind: str, fields: dict) -> bytes:
 
 
 def _unpack(payload: bytes, kind: str) -> dict:
-    if len(payload) > MAX_PAYLOAD_BYTES:  # before msgpack sees it: no time or memory spent on it
-        raise WireError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    lim = LIMITS[kind]
+    if len(payload) > lim.max_bytes:  # before msgpack sees it: no time or memory spent on it
+        raise WireError("oversized", f"{len(payload)} bytes > {lim.max_bytes} for {kind}")
     try:
-        data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=0, max_ext_len=0,
+                               max_array_len=lim.max_array_len, max_map_len=lim.max_map_len,
+                               max_str_len=lim.max_str_len)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise WireError("malformed", type(exc).__name__) from None
     if not isinstance(data, dict):
@@ -251,15 +298,19 @@ def decode_state(payload: bytes) -> StateMsg:
 
 
 def encode_safe(m: SafeMsg) -> bytes:
-    return _pack("safe", {"seq": m.seq, "t": m.t_s, "hold": list(m.hold)})
+    # one string, ids joined by ',' (never in an id, coordination.mission): one object to decode
+    return _pack("safe", {"seq": m.seq, "t": m.t_s, "hold": ",".join(m.hold)})
 
 
 def decode_safe(payload: bytes) -> SafeMsg:
     d = _unpack(payload, "safe")
     hold = d.get("hold")
-    if not isinstance(hold, list) or len(hold) > MAX_HOLD_IDS or not all(isinstance(x, str) for x in hold):
+    if not isinstance(hold, str):
         raise WireError("malformed", "hold")
-    return SafeMsg(_seq(d), _num(d, "t", *TIME_RANGE_S), tuple(hold))
+    ids = tuple(hold.split(",")) if hold else ()
+    if len(ids) > MAX_HOLD_IDS or not all(ids):
+        raise WireError("malformed", "hold")
+    return SafeMsg(_seq(d), _num(d, "t", *TIME_RANGE_S), ids)
 
 
 @dataclass(frozen=True)
@@ -268,6 +319,10 @@ class ObstacleMsg:
     t_s: float
     s_s: float  # the obstacle's estimated virtual time (eq. 13)
     pace_o: float  # and pace (eq. 14)
+
+
+def encode_obstacle(m: ObstacleMsg) -> bytes:
+    return _pack("obstacle", {"seq": m.seq, "t": m.t_s, "s": m.s_s, "pace_o": m.pace_o})
 
 
 def decode_obstacle(payload: bytes) -> ObstacleMsg:
@@ -293,3 +348,60 @@ def decode_sensor(payload: bytes) -> SensorMsg:
     p = tuple(_num({"x": x}, "x", -POS_RANGE_M, POS_RANGE_M) for x in pos)
     v = tuple(_num({"x": x}, "x", -1e3, 1e3) for x in vel)
     return SensorMsg(_seq(d), _num(d, "t", *TIME_RANGE_S), p, v)
+
+
+# --- lockstep (fleetlink/lockstep.py) -------------------------------------------------------------
+
+MAX_COUNT = 2**53
+
+
+@dataclass(frozen=True)
+class GrantMsg:
+    seq: int  # the tick granted, k (mission time k dt; -2 and -1: the start-up's drain and prime)
+    counts: dict  # MAVLink channel -> messages its sender had sent when it reported tick k-1 done
+    end: bool = False  # the mission is over: no more ticks
+
+
+@dataclass(frozen=True)
+class DoneMsg:
+    seq: int  # the tick done (-3 ready, -2 drained, -1 primed: the start-up)
+    name: str
+    sent: dict  # MAVLink channel -> messages sent on it so far
+
+
+def _counts(d: dict, key: str) -> dict:
+    value = d.get(key)
+    if not isinstance(value, dict) or not all(
+            isinstance(c, str) and isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_COUNT
+            for c, n in value.items()):
+        raise WireError("malformed", key)
+    return value
+
+
+def encode_grant(m: GrantMsg) -> bytes:
+    return _pack("grant", {"seq": m.seq, "counts": m.counts, "end": m.end})
+
+
+def decode_grant(payload: bytes) -> GrantMsg:
+    d = _unpack(payload, "grant")
+    seq = d.get("seq")
+    if not _tick(seq):
+        raise WireError("malformed", "seq")
+    return GrantMsg(seq, _counts(d, "counts"), bool(d.get("end")))
+
+
+def encode_done(m: DoneMsg) -> bytes:
+    return _pack("done", {"seq": m.seq, "name": m.name, "sent": m.sent})
+
+
+def decode_done(payload: bytes) -> DoneMsg:
+    d = _unpack(payload, "done")
+    seq, name = d.get("seq"), d.get("name")
+    if not _tick(seq) or not isinstance(name, str):
+        raise WireError("malformed", "seq/name")
+    return DoneMsg(seq, name, _counts(d, "sent"))
+
+
+def _tick(value) -> bool:
+    """A lockstep tick: 0, 1, ... or one of the start-up ticks (-3 ready, -2 drain, -1 prime)."""
+    return isinstance(value, int) and not isinstance(value, bool) and -3 <= value <= MAX_COUNT

@@ -27,6 +27,10 @@ class TrafficReceiver:
         self.received = 0
         self.rejected: dict = {}
         self._seq = 0
+        # lockstep: only ``take`` reads the socket, and ``new_reports`` hands over what it took
+        self.gated = False
+        self._taken: list = []
+        self.counted_source: int | None = None  # lockstep: the port the obstacle's reports come from
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -39,16 +43,31 @@ class TrafficReceiver:
         """Every valid report since the last call, oldest first, each with the earliest mission
         time it can have been taken (the previous call; it is stamped with this call's): each can
         be judged on its own, so a flood of spoofed reports cannot hide the genuine ones."""
-        fresh = []
         since = self.last_read_s
         self.last_read_s = self.now_s()
-        while True:
+        if self.gated:
+            fresh, self._taken = [(m, since) for m in self._taken], []
+            return fresh
+        return [(m, since) for m in self._read(None)]
+
+    def take(self, limit: int | None) -> int:
+        """Lockstep's counted read: datagrams until ``limit`` messages (None: all there are)."""
+        got = self._read(limit)
+        self._taken.extend(got)
+        return self._last_read_count
+
+    def _read(self, limit: int | None) -> list[SensorMsg]:
+        fresh = []
+        self._last_read_count = 0
+        while limit is None or self._last_read_count < limit:
             try:
-                data = self.sock.recv(65535)
+                data, addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError, OSError):
                 break
             self.received += 1
             msgs = self.mav.parse_buffer(data) or []
+            if self.counted_source is None or addr[1] == self.counted_source:
+                self._last_read_count += sum(1 for m in msgs if m.get_type() != "BAD_DATA")
             if drop_partial_frame(self.mav):
                 self._reject("truncated")
             for m in msgs:
@@ -64,7 +83,7 @@ class TrafficReceiver:
                     continue
                 self._seq += 1
                 self.value = SensorMsg(self._seq, self.now_s(), pos, vel)
-                fresh.append((self.value, since))
+                fresh.append(self.value)
         return fresh
 
     def close(self) -> None:

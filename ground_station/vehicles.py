@@ -11,6 +11,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -18,6 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from coordination.geo import ned_to_enu
 from mavlinkio.connection import MavConnection
 from mavlinkio.peer import MavPeer
+from records.run_dir import TRUTH_COLUMNS, CsvRecorder
 
 log = logging.getLogger("pacekeeper.ground_station")
 
@@ -41,8 +43,12 @@ class Seen:
 class VehicleWatch:
     """One GCS link per vehicle (``vid -> URL`` or ``(host, port)``, signed with the vehicle's key if it has one)."""
 
-    def __init__(self, endpoints: dict, now_s, *, signing_keys: dict | None = None, monotonic=time.monotonic):
+    def __init__(self, endpoints: dict, now_s, *, signing_keys: dict | None = None, monotonic=time.monotonic,
+                 truth_paths: dict | None = None):
         self.now_s, self.monotonic = now_s, monotonic
+        # external autopilots keep no record for the run: their truth is what this link hears,
+        # stamped on this host's monotonic clock as a simulated vehicle stamps its own
+        self.truth_records = {vid: CsvRecorder(Path(path), TRUTH_COLUMNS) for vid, path in (truth_paths or {}).items()}
         self.peers: dict[str, MavConnection] = {}
         for vid, where in endpoints.items():
             key = (signing_keys or {}).get(vid)
@@ -69,20 +75,37 @@ class VehicleWatch:
                                                            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                                                            1e6 / STREAM_HZ, 0, 0, 0, 0, 0))
                     self._asked.add(vid)
-        t_s = self.now_s()
         for vid, peer in self.peers.items():
-            for m in peer.poll(0.0):
-                kind = m.get_type()
-                self.received[vid] += 1
-                if kind == "LOCAL_POSITION_NED":
-                    pos, vel = ned_to_enu((m.x, m.y, m.z)), ned_to_enu((m.vx, m.vy, m.vz))
-                    if np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)):
-                        self.seen[vid] = Seen(pos, vel, t_s)
-                elif kind == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
-                    self.mav_type[vid] = m.type
-                    self.autopilot[vid] = m.autopilot
-                    self.sysid[vid] = m.get_srcSystem()
-            peer.inbox.clear()
+            self._absorb(vid, peer.poll(0.0))
+
+    def take(self, vid: str, limit: int | None) -> int:
+        """Lockstep's counted read of one vehicle's link: at most ``limit`` messages (None: all)."""
+        got = self.peers[vid].take(limit)
+        self._absorb(vid, got)
+        return len(got)
+
+    def gate(self, clock) -> None:
+        """Lockstep: the links are read by ``take`` only, and heartbeats follow mission time."""
+        self.monotonic, self._last_hb = clock, -math.inf
+        for peer in self.peers.values():
+            peer.gated = True
+
+    def _absorb(self, vid: str, msgs: list) -> None:
+        t_s = self.now_s()
+        for m in msgs:
+            kind = m.get_type()
+            self.received[vid] += 1
+            if kind == "LOCAL_POSITION_NED":
+                pos, vel = ned_to_enu((m.x, m.y, m.z)), ned_to_enu((m.vx, m.vy, m.vz))
+                if np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)):
+                    self.seen[vid] = Seen(pos, vel, t_s)
+                    if vid in self.truth_records:
+                        self.truth_records[vid].add((f"{self.monotonic():.6f}", *(f"{x:.6f}" for x in (*pos, *vel))))
+            elif kind == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                self.mav_type[vid] = m.type
+                self.autopilot[vid] = m.autopilot
+                self.sysid[vid] = m.get_srcSystem()
+        self.peers[vid].inbox.clear()
 
     def truth(self, vid: str, t_s: float, max_age_s: float) -> Seen | None:
         s = self.seen.get(vid)
@@ -119,3 +142,5 @@ class VehicleWatch:
     def close(self) -> None:
         for peer in self.peers.values():
             peer.close()
+        for rec in self.truth_records.values():
+            rec.close()

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .signing import signed_codec, stamp
+from .signing import signed_codec, stamp, wall_ticks
 
 log = logging.getLogger("pacekeeper.mavlink")
 
@@ -102,6 +102,10 @@ class MavConnection:
         self.last_send_error: str | None = None
         self.opens = 0
         self._last_open_try = -math.inf
+        # lockstep (fleetlink/lockstep.py): while gated, ``poll`` reads nothing from the link and
+        # only ``take`` does, so a step sees exactly the messages its tick is owed
+        self.gated = False
+        self.sent = 0  # messages written (lockstep counts them per tick)
         self._open()
 
     # --- the link -----------------------------------------------------------------------------
@@ -166,6 +170,7 @@ class MavConnection:
             return
         try:
             self.conn.write(data)
+            self.sent += 1
         except OSError as exc:  # no route for now: counted; the missing heartbeats report the loss
             self.send_errors += 1
             self.last_send_error = exc.strerror or str(exc)
@@ -174,11 +179,13 @@ class MavConnection:
 
     # --- receiving ----------------------------------------------------------------------------
 
-    def _drain(self) -> list:
+    def _drain(self, limit: int | None = None) -> list:
         out = []
         if not self._ensure_open():
             return out
         for _ in range(MAX_READ_PER_POLL):
+            if limit is not None and len(out) >= limit:
+                break
             try:
                 m = self.conn.recv_msg()  # (not wrapped per message: redirecting stdout is process-wide)
             except Exception as exc:  # a reset TCP link, an unplugged radio, garbage pymavlink chokes on
@@ -205,9 +212,17 @@ class MavConnection:
         except (OSError, ValueError):
             time.sleep(timeout_s)
 
+    def take(self, limit: int | None) -> list:
+        """At most ``limit`` valid messages (None: all that are there), at once, gated or not."""
+        got = self._drain(limit)
+        self.inbox.extend(got)
+        return got
+
     def poll(self, timeout_s: float = 0.0, *, full: bool = False) -> list:
         """What has arrived: returns as soon as something has (after draining the link), or after
-        ``timeout_s``; ``full=True`` collects for the whole ``timeout_s``."""
+        ``timeout_s``; ``full=True`` collects for the whole ``timeout_s``. Gated: nothing."""
+        if self.gated:
+            return []
         out = []
         deadline = self.monotonic() + timeout_s
         while True:
@@ -258,3 +273,28 @@ class MavConnection:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class SetupError(RuntimeError):
+    """An autopilot could not be given its signing key."""
+
+
+def setup_signing(url: str, key: bytes, *, timeout_s: float = 30.0, sysid: int = 255) -> int:
+    """Give an autopilot its MAVLink 2 signing key (SETUP_SIGNING, as MAVProxy's ``signing
+    setup`` sends it) over ``url``, a link the user trusts; the autopilot's system id. Nothing
+    acknowledges SETUP_SIGNING: it is sent a few times, and the link then checked signed (an
+    AUTOPILOT_VERSION asked for with the key must come back)."""
+    with MavConnection(url, sysid=sysid) as plain:
+        hb = plain.wait_for("HEARTBEAT", timeout_s, lambda m: m.autopilot != mavlink.MAV_AUTOPILOT_INVALID)
+        if hb is None:
+            raise SetupError(f"{url}: no autopilot heartbeat within {timeout_s:g} s")
+        target = hb.get_srcSystem()
+        for _ in range(3):
+            plain.send(plain.mav.setup_signing_encode(target, hb.get_srcComponent(), list(key), wall_ticks()))
+            time.sleep(0.1)
+    with MavConnection(url, sysid=sysid, signing_key=key) as signed:
+        for _ in range(3):
+            ack = signed.command(target, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            if ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED:
+                return target
+    raise SetupError(f"{url}: the autopilot does not answer a link signed with the new key")

@@ -82,11 +82,22 @@ class SignedMAVLink(mavlink.MAVLink):
     floor_ticks: int = 0  # nothing stamped at or before this is accepted from a new stream
 
 
-def signed_codec(sysid: int, compid: int, key: bytes | None, *, floor_ticks: int = 0) -> mavlink.MAVLink:
+def signed_codec(sysid: int, compid: int, key: bytes | None, *, floor_ticks: int = 0,
+                 share: mavlink.MAVLink | None = None) -> mavlink.MAVLink:
     """A robust MAVLink 2 codec; with ``key``, it signs everything it sends and accepts only
-    packets signed with ``key`` (nothing unsigned), stamped after ``floor_ticks``."""
+    packets signed with ``key`` (nothing unsigned), stamped after ``floor_ticks``.
+
+    ``share``: another codec of the same key (another port of the same vehicle) whose signing
+    state this one uses: one timestamp and one table of streams per key, as ArduPilot keeps them
+    (GCS_Signing.cpp), so a packet seen on one port is a replay on every other."""
     mav = SignedMAVLink(None, srcSystem=sysid, srcComponent=compid)
     mav.robust_parsing = True
+    if share is not None and key is not None:
+        if share.signing.secret_key != key:
+            raise SigningError("a signing state can only be shared by codecs of the same key")
+        mav.signing = share.signing
+        mav.floor_ticks = floor_ticks
+        return mav
     if key is not None:
         mav.signing.secret_key = key
         mav.signing.sign_outgoing = True

@@ -10,16 +10,6 @@ import sys
 import time
 from pathlib import Path
 
-from coordination.mission import MissionError
-from fleetlink.transport import LinkError
-from fleetlink.runtime import RuntimeFault
-from agent.vehicle_client import VehicleError
-from pacekeeper.deploy.launcher import LaunchError
-from pacekeeper.report.verify import VerifyError
-from pacekeeper.deploy.containers import ContainerError
-from pacekeeper.sweep import SweepError
-from sim.errors import BatchError
-
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
 DEFAULT_LIVE_PORT = 8765  # Foxglove's own default for a WebSocket connection
 
@@ -32,6 +22,7 @@ def live_args(p, default: int | None) -> None:
 
 
 def _live_address(text: str) -> tuple[str, int]:
+    from coordination.mission import MissionError
     host, _, port = text.rpartition(":")
     try:
         return host or "127.0.0.1", int(port)
@@ -56,7 +47,7 @@ class Progress:
                 self.stream.write(f"{self.label}: {100 * fraction:3.0f}% ({now - self._start:.1f} s)\n")
                 self.stream.flush()
             return
-        if fraction < 1.0 and now - self._last < 0.2:
+        if fraction < 1.0 and now - self._last < 0.2 and fraction > 0.0:
             return
         self._last = now
         width = 30
@@ -64,7 +55,17 @@ class Progress:
         end = "\n" if fraction >= 1.0 else ""
         self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {100 * fraction:5.1f}% "
                           f"{now - self._start:5.1f} s{end}")
+        self._drawn = fraction < 1.0
         self.stream.flush()
+
+
+    def note(self, text: str) -> None:
+        """A named step (start-up, merge, figures) on its own line, with the time so far."""
+        now = time.monotonic()
+        lead = "\n" if self.stream.isatty() and getattr(self, "_drawn", False) else ""
+        self.stream.write(f"{lead}{self.label}: {text} ({now - self._start:.1f} s)\n")
+        self.stream.flush()
+        self._drawn = False
 
 
 def _default_out(mission_name: str, runner: str) -> Path:
@@ -89,20 +90,29 @@ def cmd_sim(args) -> int:
 
 
 def cmd_check(args) -> int:
+    """Errors (a mission that cannot fly as planned) exit 1; warnings (a guarantee of the paper
+    that does not apply) are said in plain words; the last line is the verdict."""
     from pacekeeper.missionfile import load_mission
-    from coordination.analysis import analyse, format_analysis, verdict
+    from coordination.analysis import analyse, findings, format_analysis, verdict_line
 
     mission = load_mission(args.mission, args.set)
-    report = analyse(mission, window_s=args.window)
-    failures = verdict(report)
-    report["verdict"] = {"ok": not failures, "failures": failures}
-    print(json.dumps(report, indent=2, default=str) if args.json else format_analysis(report), flush=True)
-    if failures:
-        for reason in failures:
-            print(f"{args.mission}: FAILS: {reason}", file=sys.stderr)
-        return 1
-    print(f"{args.mission}: valid (schema version {mission.version})", file=sys.stderr)
-    return 0
+    report = analyse(mission, window_s=args.window, propose=True if args.detail else None)
+    errors, warnings = findings(report)
+    report["verdict"] = {"ok": not errors, "errors": errors, "warnings": warnings}
+    if args.json:
+        print(json.dumps(report, indent=2, default=str), flush=True)
+        return 1 if errors else 0
+    lines = [format_analysis(report), ""]
+    lines += [f"error: {e}" for e in errors] + [f"warning: {w}" for w in warnings]
+    if not args.detail and report.get("loop") and report["loop"].get("proposed") is None and not report["loop"]["auto"]:
+        lines.append("(the gains gains: auto would choose: pacekeeper check --detail)")
+    if args.sitl:
+        from pacekeeper.deploy.sitl import format_sitl_plan
+
+        lines += ["", format_sitl_plan(mission, args.mission), ""]
+    lines.append(verdict_line(f"{args.mission}", errors, warnings))
+    print("\n".join(lines), flush=True)
+    return 1 if errors else 0
 
 
 def cmd_sweep(args) -> int:
@@ -158,14 +168,48 @@ def cmd_router(args) -> int:
     opts = ZenohOptions(args.zenoh_config, tuple(args.connect), tuple(listen), "router", insecure=args.insecure)
     with ZenohTransport(opts) as router:
         print(f"zenoh router listening on {', '.join(router.listening())}", flush=True)
+        authority = None
+        mission = None
+        if args.lockstep:
+            from pacekeeper.missionfile import load_mission
+
+            mission = load_mission(args.mission, environ=os.environ)
+            if not mission.clock.lockstep:  # a deployment started with CLOCK=realtime: no clock to host
+                print(f"clock: {mission.clock.mode} (each process on its own clock): no lockstep clock here", flush=True)
+                mission = None
+        if mission is not None:  # the fleet's clock: the router outlives every process it waits for
+            from fleetlink.lockstep import TickAuthority
+
+            members = [m for m in args.lockstep.split(",") if m]
+            holds = tuple(int(k) for k in (args.hold_at or "").split(",") if k)
+            authority = TickAuthority(router, _keys(args, mission), mission.dt_s,
+                                      int(round(mission.duration_s / mission.dt_s)), members,
+                                      step_timeout_s=mission.clock.step_timeout_s, start_timeout_s=args.start_timeout,
+                                      note_dir=Path(args.run_dir) / "parts" if args.run_dir else None, hold_at=holds)
+            threading.Thread(target=_grant_ticks, args=(authority,), name="lockstep", daemon=True).start()
+            print(f"lockstep clock: {len(members)} participants, tick {mission.dt_s:g} s", flush=True)
         try:
             threading.Event().wait()
         except KeyboardInterrupt:
             pass
+        finally:
+            if authority is not None:
+                authority.close()
     return 0
 
 
+def _grant_ticks(authority) -> None:
+    from fleetlink.lockstep import LockstepError
+
+    try:
+        stats = authority.run()
+        print(f"lockstep clock: done: {stats}", flush=True)
+    except LockstepError as exc:
+        print(f"lockstep clock: {exc}", file=sys.stderr, flush=True)
+
+
 def cmd_agent(args) -> int:
+    from coordination.mission import MissionError
     from agent.process import run_agents
     from fleetlink.transport import ZenohTransport, zenoh_options_from_args
     from pacekeeper.missionfile import load_mission
@@ -209,6 +253,7 @@ def cmd_agent(args) -> int:
 def _endpoints(specs: list[str], ids: list[str], option: str) -> dict:
     """``ID=URL`` options (any MAVLink connection string: ``tcp:H:P``, ``udpout:H:P``,
     ``udpin:H:P``, ``tcpin:H:P``, ``H:P``, a serial ``DEVICE[,BAUD]``) as ``{id: url}``."""
+    from coordination.mission import MissionError
     from mavlinkio.connection import LinkUrlError, parse_link_url
 
     out = {}
@@ -224,6 +269,7 @@ def _endpoints(specs: list[str], ids: list[str], option: str) -> dict:
 
 
 def cmd_ground_station(args) -> int:
+    from coordination.mission import MissionError
     from ground_station.station import FleetNotReady, GroundStation
     from pacekeeper.deploy.containers import open_run_dir
     from pacekeeper.report.merge import finish_run
@@ -253,13 +299,24 @@ def cmd_ground_station(args) -> int:
         from pacekeeper.report.foxglove_view import LiveView
 
         host, port = _live_address(args.live)
-        live = LiveView(mission, host, port)
+        # the token from the environment, not the command line, which every local user can read
+        live = LiveView(mission, host, port, origins=tuple(args.live_origin) or None,
+                        token=os.environ.get("PACEKEEPER_LIVE_TOKEN") or None)
         print(f"live view: ws://{host}:{live.port} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
-        gs = GroundStation(mission, transport, _keys(args, mission), clock, run_dir, avoidance=avoidance,
+        if mission.clock.lockstep:  # mission time granted tick by tick (the router hosts the authority)
+            from fleetlink.lockstep import LockstepClock
+
+            from fleetlink.lockstep import CountedTransport
+
+            clock = LockstepClock(transport, _keys(args, mission), "ground_station", mission.dt_s,
+                                  step_timeout_s=mission.clock.step_timeout_s)
+        fleet = CountedTransport(transport, clock.sent) if mission.clock.lockstep else transport
+        gs = GroundStation(mission, fleet, _keys(args, mission), clock, run_dir, avoidance=avoidance,
                            traffic_port=args.traffic_port, traffic_host=args.traffic_bind,
                            vehicle_gcs=_endpoints(args.vehicle_gcs, mission.ids, "--vehicle-gcs"),
-                           signing_keys=_signing_keys(args, mission), observer=live)
+                           signing_keys=_signing_keys(args, mission), observer=live,
+                           record_truth=[v for v in args.record_truth.split(",") if v])
         try:
             if when_ready:
                 gs.wait_for_fleet(args.ready_timeout, args.start_lead)
@@ -267,8 +324,10 @@ def cmd_ground_station(args) -> int:
         except KeyboardInterrupt:
             return 130
         except FleetNotReady as exc:
+            from pacekeeper.report.verify import EXIT_NOT_STARTED
+
             print(f"pacekeeper ground-station: the mission did not start: {exc}", file=sys.stderr, flush=True)
-            return 3
+            return EXIT_NOT_STARTED
         finally:
             gs.close()
             if live is not None:
@@ -276,7 +335,9 @@ def cmd_ground_station(args) -> int:
     if args.merge:
         from pacekeeper.report.output import format_summary
 
-        summary = finish_run(run_dir, mission, avoidance=avoidance, extra={"speedup": args.speedup})
+        summary = finish_run(run_dir, mission, avoidance=avoidance,
+                             extra={"clock": "lockstep" if mission.clock.lockstep else "realtime",
+                                    "speedup": None if mission.clock.lockstep else args.speedup})
         print(format_summary(summary), flush=True)
         shown = os.environ.get("PACEKEEPER_RUN_DIR_ON_HOST") or run_dir  # a container's mount, as its host sees it
         print(f"run directory: {shown}  (report.html, summary.json, messages.json, timeseries.csv, run.mcap, "
@@ -285,12 +346,13 @@ def cmd_ground_station(args) -> int:
 
 
 def cmd_obstacle(args) -> int:
+    from coordination.mission import MissionError
     from agent.process import READY_TIMEOUT_S, wait_for_epoch
     from fleetlink.transport import ZenohTransport, zenoh_options_from_args
     from pacekeeper.missionfile import load_mission
     from fleetlink.clock import utc_clock
     from fleetlink.runtime import MissionClock, install_stop_signals
-    from sim.obstacle_process import run_obstacle
+    from world.obstacle import run_obstacle
 
     _setup_logging(args.verbose)
     install_stop_signals()
@@ -303,28 +365,40 @@ def cmd_obstacle(args) -> int:
         ep = wait_for_epoch(transport, keys, READY_TIMEOUT_S)
         traffic = None
         if args.traffic:
-            from sim.traffic import TrafficSender
-            from sim.vehicle import DEFAULT_HOME
+            from world.traffic import TrafficSender
+            from world.vehicle import DEFAULT_HOME
 
             host, _, port = args.traffic.rpartition(":")
             traffic = TrafficSender(host or "127.0.0.1", int(port), DEFAULT_HOME,
                                     icao_address=mission.obstacle.icao_address)
+        if mission.clock.lockstep:
+            from fleetlink.lockstep import LockstepClock
+
+            from fleetlink.lockstep import CountedTransport
+
+            clock = LockstepClock(transport, keys, "obstacle", mission.dt_s, step_timeout_s=mission.clock.step_timeout_s)
+            fleet = CountedTransport(transport, clock.sent)
+        else:
+            clock = MissionClock(ep.epoch_utc_s, ep.speedup, monotonic=utc_clock())
+            fleet = transport
         try:
-            run_obstacle(mission, transport, keys, MissionClock(ep.epoch_utc_s, ep.speedup, monotonic=utc_clock()),
-                         Path(args.run_dir) if args.run_dir else None, traffic)
+            run_obstacle(mission, fleet, keys, clock, Path(args.run_dir) if args.run_dir else None, traffic)
         except KeyboardInterrupt:
             return 130
         finally:
             if traffic is not None:
                 traffic.close()
+            if mission.clock.lockstep:
+                clock.close()
             ready.undeclare()
     return 0
 
 
 def cmd_vehicle(args) -> int:
+    from coordination.mission import MissionError
     from pacekeeper.missionfile import load_mission
     from fleetlink.runtime import install_stop_signals
-    from sim.vehicle import port_for, vehicle_from_mission
+    from world.vehicle import port_for, vehicle_from_mission
 
     install_stop_signals()
     mission = load_mission(args.mission, args.set, environ=os.environ)
@@ -346,27 +420,51 @@ def cmd_vehicle(args) -> int:
     tcp = f", TCP {server.tcp_port}" if server.tcp_port is not None else ""
     print(f"vehicle {args.id}: sysid {server.ap.sysid}, {server.ap.model} ({server.ap.flavour}), UDP {server.port} "
           f"(companion), {server.gcs_port} (GCS){tcp}", flush=True)
+    transport = clock = epoch = None
     try:
+        if mission.clock.lockstep:  # a participant of the fleet's clock: its physics steps on granted ticks
+            from fleetlink.inbox import LatestValue
+            from fleetlink.lockstep import LockstepClock
+            from fleetlink.transport import ZenohTransport, zenoh_options_from_args
+            from fleetlink.wire import decode_epoch
+
+            transport = ZenohTransport(zenoh_options_from_args(args))
+            keys = _keys(args, mission)
+            clock = LockstepClock(transport, keys, f"vehicle-{args.id}", mission.dt_s,
+                                  step_timeout_s=mission.clock.step_timeout_s)
+            epoch = LatestValue(transport, keys.epoch, decode_epoch, "epoch")
+            server.use_lockstep(clock, lambda: epoch.get() is not None)
         server.serve()
     except KeyboardInterrupt:
         pass
     finally:
         server.close()
+        for part in (epoch, clock, transport):
+            if part is not None:
+                part.close()
     return 0
+
+
+def _key_files(specs: list[str], ids, source: str) -> dict:
+    """``--signing-key ID=FILE`` options as ``{id: FILE}``, each id one of ``ids``."""
+    from coordination.mission import MissionError
+
+    files = {}
+    for spec in specs or []:
+        vid, sep, path = spec.partition("=")
+        if not sep or vid not in ids:
+            raise MissionError(source, "--signing-key", f"{spec!r}: expected ID=FILE with one of {', '.join(ids)}")
+        files[vid] = path
+    return files
 
 
 def _signing_keys(args, mission) -> dict:
     """--signing-key ID=FILE (repeatable) over the mission's own signing_key_hex."""
+    from coordination.mission import MissionError
     from mavlinkio.signing import SigningError, mission_signing_keys
 
-    files = {}
-    for spec in args.signing_key:
-        vid, sep, path = spec.partition("=")
-        if not sep or vid not in mission.ids:
-            raise MissionError(args.mission, "--signing-key", f"{spec!r}: expected ID=FILE with a vehicle id")
-        files[vid] = path
     try:
-        return mission_signing_keys(mission, files)
+        return mission_signing_keys(mission, _key_files(args.signing_key, mission.ids, args.mission))
     except SigningError as exc:
         raise MissionError(args.mission, "--signing-key", str(exc)) from None
 
@@ -383,19 +481,24 @@ def cmd_run(args) -> int:
     faults = [ProcessFault.parse(f, mission) for f in args.fault if not f.startswith("clock:")]
     faults += [ProcessFault(**f) for f in mission.resolved.get("process_faults") or [] if f.get("action") != "clock"]
     out = Path(args.out or _default_out(mission.name, "run"))
-    progress = None if args.quiet else Progress(f"run {mission.name} x{args.speedup:g}")
     live_port = _live_port(args)
     if live_port is not None:
         print(f"live view: ws://127.0.0.1:{live_port} (in Foxglove: Open connection, Foxglove WebSocket)", flush=True)
-    summary = Launch(mission, out, speedup=args.speedup, faults=faults, clock_faults=clocks,
-                     agents_per_process=args.agents_per_process, avoidance=False if args.no_avoidance else None, progress=progress,
-                     mavlink=not getattr(args, "no_mavlink", False), insecure=args.insecure,
-                     pki_dir=Path(args.pki) if args.pki else None,
-                     external_vehicles=_external_vehicles(args, mission), live_port=live_port).run()
+    launch = Launch(mission, out, speedup=args.speedup, faults=faults, clock_faults=clocks,
+                    agents_per_process=args.agents_per_process, avoidance=False if args.no_avoidance else None,
+                    mavlink=not getattr(args, "no_mavlink", False), insecure=args.insecure,
+                    pki_dir=Path(args.pki) if args.pki else None,
+                    external_vehicles=(external := _external_vehicles(args, mission)),
+                    external_gcs=_external_gcs(args, mission, external), live_port=live_port, clock=args.clock,
+                    external_keys=_external_keys(args, mission, external))
+    mode = launch.clock_mode()  # the launcher's own choice, so the label never says another
+    if not args.quiet:
+        launch.progress = Progress(f"run {mission.name} " + ("lockstep" if mode == "lockstep" else f"x{args.speedup:g}"))
+    summary = launch.run()
     print(format_summary(summary))
     print(f"run directory: {out}  (report.html: open it; summary.json, messages.json, timeseries.csv, run.mcap, "
           "mission.yaml, *.png, logs/)")
-    return _exit_with_verdict(summary)
+    return _exit_with_verdict(summary)  # an interrupted run's is EXIT_INTERRUPTED
 
 
 def _live_port(args) -> int | None:
@@ -415,12 +518,44 @@ def _live_port(args) -> int | None:
 def _external_vehicles(args, mission) -> dict:
     """``run --vehicle ID=URL`` over the mission's ``mavlink.connection``: autopilots the run uses
     instead of spawning its own simulated vehicle."""
+    from coordination.mission import MissionError
     from pacekeeper.missionfile import mission_connections
 
     real = [v.id for v in mission.vehicles if not v.virtual]
     out = {**mission_connections(mission, real), **_endpoints(getattr(args, "vehicle", []) or [], real, "--vehicle")}
     if out and getattr(args, "no_mavlink", False):
         raise MissionError("--vehicle", ", ".join(out), "an external autopilot needs MAVLink: drop --no-mavlink")
+    return out
+
+
+def _external_keys(args, mission, external: dict) -> dict:
+    """``run --signing-key ID=FILE`` for the vehicles given with ``--vehicle`` (the run makes its
+    own keys for the simulated ones): read here, so a bad file fails the run before anything
+    starts; the processes get the file, never the key."""
+    from coordination.mission import MissionError
+    from mavlinkio.signing import SigningError, mission_signing_keys
+
+    files = _key_files(getattr(args, "signing_key", []), list(external), args.mission)
+    try:
+        mission_signing_keys(mission, files)
+    except SigningError as exc:
+        raise MissionError(args.mission, "--signing-key", str(exc)) from None
+    return {vid: str(Path(path).resolve()) for vid, path in files.items()}
+
+
+def _external_gcs(args, mission, external: dict) -> dict:
+    """``run --vehicle-gcs ID=URL`` over the mission's ``mavlink.gcs_connection``: the ground
+    station's own link to an external autopilot (SITL's second serial port, a telemetry router)."""
+    from coordination.mission import MissionError
+    from pacekeeper.missionfile import mission_connections
+
+    real = [v.id for v in mission.vehicles if not v.virtual]
+    out = {**mission_connections(mission, real, field="gcs_connection"),
+           **_endpoints(getattr(args, "vehicle_gcs", []) or [], real, "--vehicle-gcs")}
+    alone = [vid for vid in out if vid not in external]
+    if alone:
+        raise MissionError("--vehicle-gcs", ", ".join(alone), "is the ground station's link to an external autopilot: "
+                           "give that vehicle's --vehicle too (a simulated one is watched already)")
     return out
 
 
@@ -441,12 +576,21 @@ def cmd_compose(args) -> int:
     from pacekeeper.deploy.compose import SECRETS_DIR, write_secrets
 
     mission = load_mission(args.mission)
-    out = Path(args.output) if args.output else Path("docker-compose.yml")
+    # beside nothing committed by default: the repository's own docker-compose.yml (the default
+    # mission's) and its secrets/ are replaced only when asked (-o docker-compose.yml --force)
+    out = Path(args.output) if args.output else Path("deploy") / mission.name / "docker-compose.yml"
     text = render(mission, relative_mission_path(args.mission, out), args.run_dir, insecure=args.insecure)
     if args.output == "-":
         sys.stdout.write(text)
     else:
+        there = [p for p in (out, out.parent / SECRETS_DIR) if p.exists()]
+        if there and not args.force:
+            print(f"error: {' and '.join(map(str, there))} already exist{'s' if len(there) == 1 else ''}: "
+                  "--force replaces them (or choose another place with -o)", file=sys.stderr)
+            return 2
+        out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text, encoding="utf-8")
+        os.chmod(out, 0o644)  # whatever the umask: readable, written by its owner only
         real = sum(not v.virtual for v in mission.vehicles)
         secrets = "" if args.insecure else \
             f"; secrets in {write_secrets(mission, out.resolve().parent / SECRETS_DIR)} (never commit them)"
@@ -456,7 +600,8 @@ def cmd_compose(args) -> int:
 
 
 def cmd_compose_run(args) -> int:
-    from pacekeeper.deploy.containers import ComposeProject, ComposeRun, ContainerFault, host_run_dir
+    from pacekeeper.deploy.containers import (ComposeProject, ComposeRun, ContainerFault, deployment_clock,
+                                              host_run_dir, lockstep_holds)
     from pacekeeper.report.output import format_summary
 
     from pacekeeper.deploy.containers import ensure_secrets
@@ -465,18 +610,64 @@ def cmd_compose_run(args) -> int:
     if made:
         print(f"compose-run: made the deployment's secrets in {made}", file=sys.stderr)
     env = {**os.environ, "SPEEDUP": repr(args.speedup)}
+    if args.clock:
+        env["CLOCK"] = args.clock
     project = ComposeProject(args.file, args.project_name, env=env)
     faults = [ContainerFault.parse(f, project.services()) for f in args.fault]
+    mode, dt_s = deployment_clock(args.file, env)
+    if mode == "lockstep":  # the clock holds at each fault's tick while compose-run applies it
+        env["HOLD_AT"] = ",".join(str(k) for k in lockstep_holds(faults, dt_s))
     run_dir = host_run_dir(args.file)
-    progress = None if args.quiet else Progress(f"compose {Path(args.file).name} x{args.speedup:g}")
-    summary = ComposeRun(project, run_dir, faults, timeout_s=args.timeout, progress=progress).run()
+    label = "lockstep" if mode == "lockstep" else f"x{args.speedup:g}"
+    progress = None if args.quiet else Progress(f"compose {Path(args.file).name} {label}")
+    summary = ComposeRun(project, run_dir, faults, timeout_s=args.timeout, progress=progress, dt_s=dt_s).run()
     print(format_summary(summary))
     print(f"run directory: {run_dir}  (report.html: open it; summary.json, messages.json, timeseries.csv, run.mcap, "
           "mission.yaml, *.png, logs/, container_faults.json)")
     return _exit_with_verdict(summary)
 
 
+def cmd_keys(args) -> int:
+    """``keys new FILE``: a fresh 32-byte signing key, owner-only. ``keys setup --vehicle URL
+    --key FILE``: give it to an autopilot with SETUP_SIGNING, as MAVProxy's ``signing setup``
+    does, over a link you trust (USB, SITL's serial 0): from then on the autopilot refuses
+    unsigned packets (ArduPilot: on every port but a USB one)."""
+    from fleetlink.security import write_secret
+    from mavlinkio.connection import SetupError, setup_signing
+    from mavlinkio.signing import SigningError, new_key, read_key
+
+    if args.action == "new":
+        if not args.file:
+            print("error: keys new FILE: the file to write", file=sys.stderr)
+            return 2
+        path = Path(args.file)
+        if path.exists() and not args.force:
+            print(f"error: {path} exists: --force replaces it", file=sys.stderr)
+            return 2
+        write_secret(path, (new_key().hex() + "\n").encode())
+        print(f"wrote {path} (mode 0600): give it to the autopilot with pacekeeper keys setup", file=sys.stderr)
+        return 0
+    if not (args.vehicle and args.key):
+        print("error: keys setup --vehicle URL --key FILE", file=sys.stderr)
+        return 2
+    try:
+        key = read_key(args.key)
+    except SigningError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        sysid = setup_signing(args.vehicle, key, timeout_s=args.timeout)
+    except SetupError as exc:
+        from pacekeeper.report.verify import EXIT_NOT_STARTED
+
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_NOT_STARTED
+    print(f"{args.vehicle}: signing key set on system {sysid}; sign every link to it with this key", file=sys.stderr)
+    return 0
+
+
 def cmd_verify(args) -> int:
+    from coordination.mission import MissionError
     from pacekeeper.report.verify import freeze_note, verify
 
     dropped = None
@@ -506,7 +697,10 @@ def cmd_verify(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from pacekeeper import __version__
+
     parser = argparse.ArgumentParser(prog="pacekeeper", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"pacekeeper {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     def mission_args(p):
@@ -533,6 +727,12 @@ def build_parser() -> argparse.ArgumentParser:
     mission_args(p)
     p.add_argument("--window", type=float, default=1.0, help="window T [s] of the PE-like condition eq. 10")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--sitl", action="store_true",
+                   help="print the ArduPilot SITL command for each vehicle, the run arguments that fly them, and "
+                        "the autopilot parameters the plan needs")
+    p.add_argument("--detail", action="store_true",
+                   help="also search the gains gains: auto would choose (seconds; done anyway when the mission's "
+                        "own gains fail)")
     p.set_defaults(func=cmd_check)
 
     def security_args(p):
@@ -590,6 +790,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sign both ports with this MAVLink 2 secret (64 hex digits); nothing unsigned is accepted")
     p.add_argument("--signing-state", metavar="FILE",
                    help="keep the signing timestamps here across restarts, so a replay after one is refused")
+    p.add_argument("--prefix", default="pk", help="key prefix of the fleet link (lockstep: the clock's keys)")
+    from fleetlink.transport import add_zenoh_arguments as _zenoh_args
+
+    _zenoh_args(p)
     p.set_defaults(func=cmd_vehicle)
 
     p = sub.add_parser("ground-station", help="the virtual leader: epoch, obstacle sensing, avoidance, pace")
@@ -610,13 +814,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="address the traffic port binds (0.0.0.0 in a container)")
     p.add_argument("--vehicle-gcs", action="append", default=[], metavar="ID=URL",
                    help="a vehicle's GCS MAVLink endpoint: its own telemetry, for proxy states and the safe state")
+    p.add_argument("--record-truth", default="", metavar="ID[,ID...]",
+                   help="record these vehicles' truth from their GCS telemetry (external autopilots, which keep no "
+                        "record for the run)")
     p.add_argument("--signing-key", action="append", default=[], metavar="ID=FILE",
                    help="vehicle ID's MAVLink 2 signing secret (64 hex digits in FILE, mode 0600)")
     p.add_argument("--merge", action="store_true",
                    help="own the run directory: clear it at the start, merge every process's records at the end "
                         "(a deployment without the launcher, such as docker-compose)")
     p.add_argument("--live", metavar="[HOST:]PORT",
-                   help="serve the fleet live on a Foxglove WebSocket (ws://HOST:PORT; host 127.0.0.1 by default)")
+                   help="serve the fleet live on a Foxglove WebSocket (ws://HOST:PORT; host 127.0.0.1 by default); "
+                        "with PACEKEEPER_LIVE_TOKEN set, clients must give ?token=... too")
+    p.add_argument("--live-origin", action="append", default=[], metavar="ORIGIN",
+                   help="a browser origin the live view admits (repeatable; default the Foxglove app's and local "
+                        "pages'; clients that send none, not browsers, are always admitted)")
     p.set_defaults(func=cmd_ground_station)
 
     p = sub.add_parser("obstacle", help="the simulated non-cooperative obstacle")
@@ -628,12 +839,24 @@ def build_parser() -> argparse.ArgumentParser:
     from fleetlink.transport import add_zenoh_arguments
 
     add_zenoh_arguments(p)
+    p.add_argument("--lockstep", metavar="NAMES", help="host the fleet's lockstep clock for these participants (comma-separated)")
+    p.add_argument("--mission", help="the mission (lockstep: its tick, length and clock settings)")
+    p.add_argument("--prefix", default="pk", help="key prefix (default pk)")
+    p.add_argument("--run-dir", help="lockstep: write the clock's progress and statistics to RUN_DIR/parts/lockstep.json")
+    p.add_argument("--hold-at", help=argparse.SUPPRESS)  # ticks before which the launcher applies a fault
+    p.add_argument("--start-timeout", type=float, default=300.0, metavar="S",
+                   help="lockstep: real seconds to wait for every participant before giving up")
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("run", help="run a mission as separate processes over zenoh on loopback")
     mission_args(p)
     p.add_argument("--out", help="run directory (default: runs/<mission>-run-<time>)")
-    p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
+    p.add_argument("--speedup", type=float, default=4.0,
+                   help="realtime: mission seconds per real second (default 4); lockstep runs as fast as it can")
+    p.add_argument("--clock", choices=("lockstep", "realtime"),
+                   help="lockstep: every process does each tick before the next (default with simulated "
+                        "vehicles: a busy machine slows the run, never changes it); realtime: on the hosts' "
+                        "clocks at --speedup (real autopilots; docs/network.md, time)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="process fault: kill:ID@T[:restart@T2], pause:ID@T:resume@T2 (SIGSTOP/SIGCONT), "
                         "stop:ground_station@T (mission seconds), or a clock fault for the whole mission: "
@@ -643,6 +866,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", action="append", default=[], metavar="ID=URL",
                    help="fly this external autopilot for vehicle ID instead of a simulated one, e.g. "
                         "drone1=tcp:127.0.0.1:5760 (ArduPilot SITL); any MAVLink connection string (docs/autopilots.md)")
+    p.add_argument("--vehicle-gcs", action="append", default=[], metavar="ID=URL",
+                   help="the ground station's own link to that external autopilot, e.g. drone1=tcp:127.0.0.1:5762 "
+                        "(SITL's second serial port): its truth, proxy states and holds from the autopilot itself")
+    p.add_argument("--signing-key", action="append", default=[], metavar="ID=FILE",
+                   help="that external autopilot's MAVLink 2 signing key (64 hex digits, mode 0600; set on it with "
+                        "pacekeeper keys setup): the agent and the ground station sign with it")
     p.add_argument("--no-mavlink", action="store_true",
                    help="no simulated MAVLink vehicles: the agents move their vehicle models themselves "
                         "(by default each vehicle is a MAVLink 2 SITL-like process the agent commands)")
@@ -655,7 +884,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compose", help="write the docker-compose deployment of a mission")
     p.add_argument("mission", help="mission file (YAML)")
-    p.add_argument("-o", "--output", help="compose file to write (default docker-compose.yml; - for stdout)")
+    p.add_argument("-o", "--output", help="compose file to write, its folders made if missing (default "
+                                          "deploy/MISSION_NAME/docker-compose.yml; - for stdout)")
+    p.add_argument("--force", action="store_true", help="replace an existing compose file and its secrets/")
     p.add_argument("--run-dir", default="./runs/compose", help="host run directory, relative to the compose file")
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP, no certificates, no access control, unsigned MAVLink (says so on every start)")
@@ -664,13 +895,26 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compose-run", help="run a compose deployment to its end, with container-level faults")
     p.add_argument("--file", "-f", default="docker-compose.yml", help="compose file (default docker-compose.yml)")
     p.add_argument("--project-name", "-p", default="pacekeeper", help="compose project name (default pacekeeper)")
-    p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
+    p.add_argument("--speedup", type=float, default=4.0,
+                   help="realtime: mission seconds per real second (default 4); lockstep runs as fast as it can")
+    p.add_argument("--clock", choices=("lockstep", "realtime"),
+                   help="lockstep: every container does each tick before the next (the compose file's default when "
+                        "every vehicle is simulated); realtime: each on its own clock (sets CLOCK)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="kill:ID@T[:restart@T2] | pause:ID@T:resume@T2 | disconnect:ID@T:reconnect@T2 "
                         "(ID: a vehicle id or a service; T: mission seconds)")
     p.add_argument("--timeout", type=float, default=600.0, help="real seconds before giving up (default 600)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compose_run)
+
+    p = sub.add_parser("keys", help="MAVLink 2 signing keys: make one, or set one on an autopilot")
+    p.add_argument("action", choices=("new", "setup"), help="new FILE: make a key; setup: give it to an autopilot")
+    p.add_argument("file", nargs="?", help="new: the key file to write (64 hex digits, mode 0600)")
+    p.add_argument("--vehicle", metavar="URL", help="setup: the autopilot, over a link you trust (tcp:127.0.0.1:5760)")
+    p.add_argument("--key", metavar="FILE", help="setup: the key file")
+    p.add_argument("--timeout", type=float, default=30.0, help="setup: real seconds to wait for the autopilot")
+    p.add_argument("--force", action="store_true", help="new: replace an existing file")
+    p.set_defaults(func=cmd_keys)
 
     p = sub.add_parser("verify", help="check a run directory's summary (collision-free, coordination bound, agreement)")
     p.add_argument("run_dir", help="a run directory (with summary.json)")
@@ -706,7 +950,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="run the default mission (paper section 7.2) as a networked fleet, write plots")
     p.add_argument("--out", help="run directory (default: runs/demo)")
-    p.add_argument("--speedup", type=float, default=4.0, help="mission seconds per real second (default 4)")
+    p.add_argument("--speedup", type=float, default=4.0,
+                   help="with --clock realtime: mission seconds per real second (default 4)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"),
+                   help="lockstep (default): every process does each tick before the next, as fast as the "
+                        "machine allows; realtime: on the hosts' clocks at --speedup")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     live_args(p, default=DEFAULT_LIVE_PORT)
     security_args(p)
@@ -716,14 +964,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # imported once the command is known: --help and --version stay fast (numpy, scipy, zenoh
+    # and matplotlib are seconds of import on a small machine)
+    from agent.vehicle_client import VehicleError
+    from coordination.mission import MissionError
+    from fleetlink.runtime import RuntimeFault
+    from fleetlink.transport import LinkError
+    from pacekeeper.deploy.containers import ContainerError
+    from pacekeeper.deploy.launcher import LaunchError
+    from pacekeeper.report.verify import EXIT_BAD_INPUT, EXIT_NOT_STARTED, VerifyError
+    from pacekeeper.sweep import SweepError
+    from records.run_dir import RunDirError
+    from sim.errors import BatchError
     try:
         return args.func(args)
-    except (MissionError, SweepError, BatchError) as exc:
+    except (MissionError, SweepError, BatchError, VerifyError, RunDirError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except (LinkError, RuntimeFault, LaunchError, VehicleError, ContainerError, VerifyError) as exc:
+        return EXIT_BAD_INPUT
+    except (LinkError, RuntimeFault, LaunchError, VehicleError, ContainerError) as exc:
+        # the run could not start or go on: its own code, never UNSAFE's 3
         print(f"error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_NOT_STARTED
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

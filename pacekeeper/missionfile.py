@@ -10,7 +10,7 @@ from pathlib import Path
 
 import yaml
 
-from coordination.mission import Mission, MissionError, mission_from_dict
+from coordination.mission import CLOCK_MODES, Mission, MissionError, mission_from_dict
 
 
 class YamlLoader(yaml.SafeLoader):
@@ -131,12 +131,27 @@ def env_fault_overrides(environ) -> list[str]:
     return out
 
 
+# The clock mode for every process of a deployment (compose passes the user's CLOCK under this
+# name): lockstep, realtime or auto, as the mission field clock.mode.
+CLOCK_ENV = "PACEKEEPER_CLOCK"
+
+
+def env_clock_overrides(environ) -> list[str]:
+    """A ``--set clock.mode=...`` from PACEKEEPER_CLOCK; unset or empty leaves the mission's."""
+    text = (environ.get(CLOCK_ENV) or "").strip()
+    if not text:
+        return []
+    if text not in CLOCK_MODES:
+        raise MissionError("environment", CLOCK_ENV, f"{text!r} is not a clock mode ({', '.join(CLOCK_MODES)})")
+    return [f"clock.mode={text}"]
+
+
 def load_mission(path: str | Path, overrides: list[str] | None = None, *, seed: int | None = None,
                  environ=None) -> Mission:
     """Read, override and validate a mission file; with ``environ``, its PACEKEEPER_* link faults
-    apply first (the command line's ``--set`` wins)."""
+    and clock mode apply first (the command line's ``--set`` wins)."""
     data = read_mission_data(path)
-    env = env_fault_overrides(environ) if environ is not None else []
+    env = env_fault_overrides(environ) + env_clock_overrides(environ) if environ is not None else []
     apply_overrides(data, env + list(overrides or []))
     if seed is not None:
         data["seed"] = seed
@@ -162,13 +177,14 @@ def _blame_override(exc: MissionError, given: list[tuple[str, str]], seed: int |
     return exc
 
 
-def mission_connections(mission: Mission, ids: list[str] | None = None) -> dict:
-    """Vehicle id -> the external autopilot its mission entry names (``mavlink.connection``)."""
+def mission_connections(mission: Mission, ids: list[str] | None = None, field: str = "connection") -> dict:
+    """Vehicle id -> the external autopilot its mission entry names (``mavlink.connection``;
+    ``field="gcs_connection"``: the ground station's own link to it)."""
     out = {}
-    for v in mission.resolved.get("vehicles") or []:
-        url = (v.get("mavlink") or {}).get("connection")
-        if url and (ids is None or v["id"] in ids):
-            out[v["id"]] = str(url)
+    for vid in mission.ids if ids is None else ids:
+        url = mission.mavlink(vid).get(field)
+        if url:
+            out[vid] = str(url)
     return out
 
 
@@ -176,14 +192,22 @@ def check_connections(mission: Mission, source: str) -> None:
     """Each vehicle's ``mavlink.connection`` (an external autopilot) must be a MAVLink link."""
     from mavlinkio.connection import LinkUrlError, parse_link_url
 
-    for vid, url in mission_connections(mission).items():
-        try:
-            parse_link_url(url)
-        except LinkUrlError as exc:
-            raise MissionError(source, f"vehicles[{mission.ids.index(vid)}].mavlink.connection", str(exc)) from None
+    for field in ("connection", "gcs_connection"):
+        for vid, url in mission_connections(mission, field=field).items():
+            try:
+                parse_link_url(url)
+            except LinkUrlError as exc:
+                raise MissionError(source, f"vehicles[{mission.ids.index(vid)}].mavlink.{field}", str(exc)) from None
 
 
 SECRET_FIELDS = ("signing_key_hex",)  # under a vehicle's mavlink section
+
+
+def with_clock(mission: Mission, mode: str) -> Mission:
+    """The same mission on another clock mode (``clock.mode``)."""
+    data = copy.deepcopy(mission.resolved)
+    data["clock"] = {**(data.get("clock") or {}), "mode": mode}
+    return mission_from_dict(data, mission.source)
 
 
 def dump_mission(mission: Mission, *, redact: bool = False) -> str:

@@ -257,9 +257,10 @@ class SweepProgress:
 
     def __call__(self, done: int, total: int) -> None:
         elapsed = self.clock() - self.start
-        eta = elapsed / done * (total - done) if done else float("nan")
+        # the time left only once a run has finished: before, there is no pace to go by
+        eta = f", ETA {elapsed / done * (total - done):.0f} s" if done else ""
         end = "\n" if done >= total else ""
-        self.stream.write(f"\rsweep: {done}/{total} runs, {elapsed:.0f} s, ETA {eta:.0f} s   {end}")
+        self.stream.write(f"\rsweep: {done}/{total} runs, {elapsed:.0f} s{eta}   {end}")
         self.stream.flush()
 
 

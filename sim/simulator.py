@@ -439,8 +439,8 @@ class _Batch:
                                            self.lag_delta)
                 worst_lag = np.full(R, -np.inf)
                 np.maximum.at(worst_lag, run_real, np.where(np.isfinite(lag), lag, -np.inf))
-                beyond = worst_lag - self.lag_deadband
-                schedule_pace = schedule_pace - np.where(self.track_lag & (beyond > 0.0), self.lag_gain * beyond, 0.0)
+                schedule_pace = schedule_pace - law.pace_reductions(worst_lag, self.track_lag, self.lag_gain,
+                                                                    self.lag_deadband)
             active = self.avoid & (t < self.switch_off)
             if table.run.size:
                 raw_pace, deltas, _ = decide_paces(table, schedule_pace, state.gamma[self.leader], est_s, est_pace_o,

@@ -171,7 +171,8 @@ def test_without_mavlink_a_restarted_agent_finds_its_vehicle_where_it_was_left(t
     the fleet's place."""
     from agent.process import AgentHost
     from fleetlink import wire
-    from fleetlink.runtime import AGENT_COLUMNS, MissionClock, last_recorded_position
+    from fleetlink.runtime import MissionClock
+    from records.run_dir import AGENT_COLUMNS, last_recorded_position
     from fleetlink.transport import MemoryBus, MemoryTransport
 
     mission = mission_from_dict(minimal_mission(duration_s=20))
@@ -218,3 +219,67 @@ def test_the_safe_state_stops_the_vehicle_where_it_is_not_at_its_target(mission_
     np.testing.assert_allclose(core.setpoint()[0], pos + vel * braking, atol=1e-12)
     core.set_hold(False)
     np.testing.assert_allclose(core.setpoint()[0], target, atol=1e-9)  # out of it: the plan again
+
+
+def _run_on_a_slow_clock(extra_s, work_s=lambda t: 0.0):
+    """A realtime two-agent host whose sleeps take ``extra_s(t)`` longer than asked and whose every
+    look at the clock costs ``work_s(t)`` (its work); the published (seq, gamma_dot) of agent a
+    and the host."""
+    from agent.process import AgentHost
+    from fleetlink import wire
+    from fleetlink.runtime import MissionClock
+    from fleetlink.transport import MemoryBus, MemoryTransport
+
+    mission = mission_from_dict(minimal_mission(duration_s=4))
+    now = {"t": 0.0}
+
+    def sleep(s):
+        now["t"] += s + extra_s(now["t"])
+
+    def monotonic():
+        now["t"] += work_s(now["t"])
+        return now["t"]
+
+    clock = MissionClock(0.0, 1.0, monotonic=monotonic, sleep=sleep)
+    keys = wire.Keys("pk", mission.name)
+    gdots = []
+    with MemoryTransport(MemoryBus()) as tr:
+        tr.subscribe(keys.state("a"), lambda key, payload: gdots.append(
+            (wire.decode_state(payload).seq, wire.decode_state(payload).gamma_dot)))
+        host = AgentHost(mission, ["a", "b"], tr, keys, clock, None)
+        host.run(int(round(mission.duration_s / mission.dt_s)))
+        host.close()
+    return mission, gdots, host
+
+
+def test_a_realtime_agent_catching_up_after_a_hiccup_has_not_fallen_behind():
+    """One sleep 5 ticks long at t = 2 s: the late ticks run back to back and the agent catches
+    up; not counted as falling behind, nobody held, nothing skipped."""
+    from fleetlink.runtime import frozen_s
+
+    state = {"done": False}
+
+    def extra(t):
+        if t >= 2.0 and not state["done"]:
+            state["done"] = True
+            return 0.1
+        return 0.0
+
+    mission, gdots, host = _run_on_a_slow_clock(extra)
+    assert 0.1 < frozen_s(mission)
+    assert host.stats.behind == 0 and host.stats.skipped == 0
+    assert all(gd > 0 for _, gd in gdots)
+
+
+def test_a_realtime_agent_falling_further_behind_is_counted_and_flies_on():
+    """From t = 2 s to 2.3 s every look at the clock costs 12 ms (a process too slow for its
+    20 ms ticks): once more than 2 ticks behind and still falling behind, its ticks are counted,
+    in one episode, and its vehicles are not held (a hold costs the ramp out of it: at speed-up 4
+    on this machine the holds took robot1 0.32 m from the obstacle, d_safe 0.4 m)."""
+    from agent.process import BEHIND_TICKS
+
+    mission, gdots, host = _run_on_a_slow_clock(lambda t: 0.0, lambda t: 0.012 if 2.0 <= t < 2.3 else 0.0)
+    assert host.stats.behind > 0 and len(host.stats.behind_episodes) == 1
+    assert 2.0 <= host.stats.behind_episodes[0]["t_s"] <= 2.3
+    assert all(gd > 0 for _, gd in gdots)  # nobody held
+    assert BEHIND_TICKS == 2 and host.stats.worst_lag_s > BEHIND_TICKS * mission.dt_s

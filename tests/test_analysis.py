@@ -72,8 +72,8 @@ def test_conflicts_no_pace_can_keep_fail_check_naming_them(tmp_path, mission_72_
     path = tmp_path / "twelve.yaml"
     path.write_text(yaml.safe_dump(data))
     assert main(["check", str(path)]) == 1
-    err = capsys.readouterr().err
-    assert "FAILS" in err and "robot11" in err and "robot3" in err
+    out = capsys.readouterr().out
+    assert "error: the avoidance cannot keep every conflict" in out and "robot11" in out and "robot3" in out
 
 
 def test_the_paper_mission_is_feasible_and_its_lead_interval_holds_the_nominal(mission_72_data):
@@ -110,9 +110,9 @@ def test_an_unstable_loop_fails_check_and_auto_is_proposed(tmp_path, mission_72_
     path = tmp_path / "unstable.yaml"
     path.write_text(yaml.safe_dump(data))
     assert main(["check", str(path)]) == 1
-    out, err = capsys.readouterr()
-    assert "UNSTABLE" in out and "proposed (gains: auto)" in out
-    assert "the coordination loop is unstable" in err
+    out = capsys.readouterr().out
+    assert "UNSTABLE" in out and "proposed (gains: auto)" in out  # searched without --detail: it is the fix
+    assert "error: the coordination loop is unstable" in out
 
 
 def test_eq25_takes_the_missions_real_initial_error():
@@ -161,3 +161,74 @@ def test_an_obstacle_deviation_beyond_theorem2_is_flagged(mission_72_data):
     mission_72_data["obstacle"]["pace_dev_max"] = 0.05
     mission_72_data["obstacle"]["pace_profile"] = [{"t_s": 0, "pace": 1.0}, {"t_s": 15, "pace": 0.96}]
     assert analyse(mission_from_dict(mission_72_data), propose=False)["theorem2"]["robot1"]["deviation_ok"]
+
+
+def _check(tmp_path, data, capsys, *extra):
+    import yaml
+
+    from pacekeeper.cli import main
+
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    code = main(["check", str(path), *extra])
+    return code, capsys.readouterr().out.strip().splitlines()
+
+
+def test_check_fails_vehicles_that_collide_by_plan(tmp_path, capsys):
+    """Two vehicles on one circle at the same phase: eq. 1 fails from the start (their starts
+    overlap), exit 1, and the last line counts the errors."""
+    data = minimal_mission()
+    data["vehicles"][1]["trajectory"]["phase_rad"] = 0.0
+    code, lines = _check(tmp_path, data, capsys)
+    assert code == 1
+    assert any(line.startswith("error: a and b start 0.000 m apart") for line in lines), lines
+    assert lines[-1].endswith(": 1 error") or ": 1 error and" in lines[-1], lines[-1]
+
+
+def test_check_fails_paths_that_meet_later(tmp_path, capsys):
+    """b starts 3 m from a and flies onto a's hover point: apart at the start, inside d_safe
+    later: an eq. 1 error naming the pair and the gamma."""
+    data = minimal_mission()
+    data["vehicles"] = [
+        {"id": "a", "role": "leader", "trajectory": {"type": "hover", "position_m": [0, 0, 0]}},
+        {"id": "b", "role": "follower", "trajectory": {"type": "line", "start_m": [3, 0, 0], "velocity_mps": [-0.5, 0, 0]}},
+    ]
+    code, lines = _check(tmp_path, data, capsys)
+    assert code == 1
+    assert any(line.startswith("error: a and b collide by plan") and "gamma 6" in line for line in lines), lines
+
+
+def test_check_on_the_paper_missions_is_ok_with_warnings_in_plain_words(tmp_path, capsys, mission_72_data):
+    code, lines = _check(tmp_path, mission_72_data, capsys)
+    assert code == 0
+    warnings = [line for line in lines if line.startswith("warning: ")]
+    assert lines[-1].endswith(f": OK with {len(warnings)} warnings") and len(warnings) >= 3
+    assert any("Theorem 2 keeps d_safe only up to 0.080" in w for w in warnings)
+    assert not any(line.startswith("error: ") for line in lines)
+    assert "(the gains gains: auto would choose: pacekeeper check --detail)" in lines
+    code, lines = _check(tmp_path, mission_72_data, capsys, "--detail")
+    assert code == 0 and any("proposed (gains: auto)" in line for line in lines)
+
+
+def test_check_sitl_gives_each_vehicle_its_sitl_command_and_run_arguments(mission_72_data):
+    """7.2's three rovers: ardurover with its airframe, one -I each, the mission's home with its
+    heading, the run's --vehicle / --vehicle-gcs on serial 0 / 1 of that instance, and what the
+    plan asks: 1.5 m at 0.15 rad/s at eq. 5's top rate 1.2 is 0.27 m/s and 10.3 deg/s."""
+    import math
+
+    from pacekeeper.deploy.sitl import format_sitl_plan, sitl_plan
+
+    mission = mission_from_dict(mission_72_data)
+    plan = sitl_plan(mission)
+    assert [p["id"] for p in plan] == ["robot1", "robot2", "robot3"]
+    for i, p in enumerate(plan):
+        assert p["command"].startswith("ardurover -w --model rover ") and f" -I{i} " in p["command"]
+        assert p["command"].endswith("--home 47.397742,8.545594,488,0")
+        assert p["vehicle"] == f"{p['id']}=tcp:127.0.0.1:{5760 + 10 * i}"
+        assert p["vehicle_gcs"] == f"{p['id']}=tcp:127.0.0.1:{5762 + 10 * i}"
+        assert p["speed_mps"] == pytest.approx(1.5 * 0.15 * 1.2, rel=1e-3)
+        assert p["turn_rate_radps"] == pytest.approx(0.15 * 1.2, rel=1e-2)
+        assert any(q.startswith("CRUISE_SPEED >= 0.27") for q in p["params"])
+    text = format_sitl_plan(mission, "m.yaml")
+    assert "pacekeeper run m.yaml --speedup 1 --vehicle robot1=tcp:127.0.0.1:5760" in text
+    assert math.degrees(plan[0]["turn_rate_radps"]) == pytest.approx(10.3, abs=0.1)

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from pacekeeper.deploy.launcher import free_port
-from sim.vehicle import Autopilot, Limits, VehicleServer
+from world.vehicle import Autopilot, Limits, VehicleServer
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.slow, pytest.mark.timeout(240)]
 

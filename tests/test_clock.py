@@ -182,3 +182,21 @@ def test_an_agent_unsure_of_its_clock_holds_and_publishes_nothing():
     host.step(51, 1.02)
     assert seen
     host.close()
+
+
+def test_the_drift_is_not_pulled_by_a_loaded_hosts_slow_asymmetric_samples():
+    """A clock 200 ppm slow, sampled every 1.25 s over 20 s (the networked run's window); in
+    the second half of the window the host is loaded and every other reply comes 8 ms late on
+    the way back only. A least-squares slope over all of them reads far off (the networked test
+    saw +118 ppm); the fit on the least delayed half stays within 20 ppm."""
+    est = fc.OffsetEstimate()
+    truth = -200e-6
+    for i in range(16):
+        t = 1000.0 + 1.25 * i
+        back = 0.008 if (i >= 8 and i % 2) else 0.0004
+        est.add(_sample(truth * (t - 1000.0), t, 0.0004, back))
+    t = np.array([x.t4 for x in est.samples])
+    y = np.array([x.offset_s for x in est.samples])
+    lsq = np.polyfit(t - t.mean(), y, 1)[0]
+    assert abs(lsq - truth) > 100e-6  # what the plain fit made of it
+    assert est.drift() == pytest.approx(truth, abs=20e-6)

@@ -15,8 +15,9 @@ import yaml
 from agent.process import next_incarnation
 from coordination.mission import MissionError, mission_from_dict
 from pacekeeper.report.verify import Tolerances, check_run, compare, freeze_note
-from pacekeeper.deploy.compose import compose_spec, relative_mission_path, render
-from pacekeeper.deploy.containers import ComposeRun, ContainerError, ContainerFault
+from pacekeeper.deploy.compose import compose_spec, default_clock, relative_mission_path, render
+from pacekeeper.deploy.containers import (ComposeRun, ContainerError, ContainerFault, deployment_clock,
+                                          lockstep_holds)
 from pacekeeper.report.merge import records_complete
 from pacekeeper.missionfile import env_fault_overrides, load_mission
 
@@ -31,7 +32,7 @@ def test_the_committed_compose_file_is_what_the_generator_writes():
     compose_file = ROOT / "docker-compose.yml"
     expected = render(load_mission(DEFAULT), relative_mission_path(DEFAULT, compose_file))
     assert compose_file.read_text(encoding="utf-8") == expected, \
-        "regenerate: pacekeeper compose configs/paper-7.2-collision-avoidance.yaml"
+        "regenerate: pacekeeper compose configs/paper-7.2-collision-avoidance.yaml -o docker-compose.yml --force"
 
 
 def test_one_container_per_process_wired_by_service_name():
@@ -55,11 +56,55 @@ def test_one_container_per_process_wired_by_service_name():
         assert f"./secrets/vehicle-{vid}:/secrets:ro" in vehicle["volumes"]
         assert "--signing-state" in vehicle["command"]
         assert set(agent["networks"]) == {"fleet", "vehicles"}  # radio and autopilot wire
-        assert vehicle["networks"] == ["vehicles"]  # an autopilot is not on the radio
+        # a simulated autopilot is on the radio for the lockstep clock alone (the ACL grants it that only)
+        assert vehicle["networks"] == ["fleet", "vehicles"]
+        assert vehicle["command"][vehicle["command"].index("--zenoh-config") + 1] == "/secrets/zenoh.json5"
         assert vehicle["ports"][0].startswith("127.0.0.1:")  # the GCS endpoint only on the host's loopback
     for s in services.values():
         assert s["environment"]["PACEKEEPER_LOSS"] == "${LOSS:-}"
+        assert s["environment"]["PACEKEEPER_CLOCK"] == "${CLOCK:-lockstep}"  # every vehicle simulated
         assert "./m.yaml:/mission/mission.yaml:ro" in s["volumes"]
+    router = services["router"]["command"]
+    assert router[router.index("--lockstep") + 1].split(",") == [
+        "ground_station", "obstacle", *(f"agent-{v}" for v in real), *(f"vehicle-{v}" for v in real)]
+    assert router[router.index("--hold-at") + 1] == "${HOLD_AT:-}"  # compose-run's fault ticks
+
+
+def test_each_vehicles_signing_state_is_in_a_volume_only_it_mounts():
+    """The run directory is writable by every container: a vehicle's replay floor (its signing
+    timestamps, trusted across restarts) lives in a named volume of its own instead."""
+    mission = load_mission(DEFAULT)
+    spec = compose_spec(mission, "./m.yaml")
+    services = spec["services"]
+    for vid in [v.id for v in mission.vehicles if not v.virtual]:
+        cmd = services[f"vehicle-{vid}"]["command"]
+        state = cmd[cmd.index("--signing-state") + 1]
+        mounts = {str(v).split(":")[1]: str(v).split(":")[0] for v in services[f"vehicle-{vid}"]["volumes"]}
+        where = next(inside for inside in mounts if state.startswith(inside + "/"))
+        volume = mounts[where]
+        assert where != "/data/run" and volume in spec["volumes"]  # a named volume, not the shared run directory
+        others = [name for name, svc in services.items() if name != f"vehicle-{vid}"
+                  and any(str(v).split(":")[0] == volume for v in svc["volumes"])]
+        assert others == []
+    assert "volumes" not in compose_spec(mission, "./m.yaml", insecure=True)  # unsigned: no state to keep
+
+
+def test_the_deployments_clock_is_lockstep_unless_a_clock_is_real_or_faulted(tmp_path):
+    """As with the local launcher: lockstep by default, realtime with an external autopilot or a
+    clock fault; the user's CLOCK wins, and compose-run reads what the containers will run on."""
+    assert default_clock(load_mission(DEFAULT)) == "lockstep"
+    assert default_clock(load_mission(DEFAULT, ["vehicles.1.mavlink.connection=tcp:host.docker.internal:5760"])) \
+        == "realtime"
+    assert default_clock(load_mission(DEFAULT, ["process_faults=[{action: clock, target: robot1, offset_s: 0.5}]"])) \
+        == "realtime"
+    assert default_clock(load_mission(DEFAULT, ["clock.mode=realtime"])) == "realtime"
+    compose_file = tmp_path / "docker-compose.yml"
+    mission = tmp_path / "m.yaml"
+    mission.write_text(DEFAULT.read_text())
+    compose_file.write_text(render(load_mission(mission), "./m.yaml"))
+    assert deployment_clock(compose_file, {}) == ("lockstep", 0.02)
+    assert deployment_clock(compose_file, {"CLOCK": "realtime"}) == ("realtime", 0.02)
+    assert deployment_clock(compose_file, {"CLOCK": ""}) == ("lockstep", 0.02)  # an empty variable: the default
 
 
 def test_an_external_autopilot_gets_no_vehicle_container():
@@ -194,7 +239,7 @@ def test_faults_land_at_their_mission_times_and_everything_is_torn_down(tmp_path
     faults = [ContainerFault("kill", "agent-robot2", 20.0, 30.0), ContainerFault("pause", "agent-robot2", 40.0, 45.0)]
     project, run = _fake_run(tmp_path, faults)
     summary = run.run()
-    assert summary == {"collision_free": True}
+    assert summary == {"collision_free": True, "container_faults": summary["container_faults"]}
     verbs = [(v, s) for v, s, _ in project.calls]
     assert verbs == [("up", None), ("kill", "agent-robot2"), ("restart", "agent-robot2"), ("pause", "agent-robot2"),
                      ("resume", "agent-robot2"), ("down", None)]
@@ -205,6 +250,58 @@ def test_faults_land_at_their_mission_times_and_everything_is_torn_down(tmp_path
     applied = json.loads((tmp_path / "container_faults.json").read_text())["applied"]
     assert [a["action"] for a in applied] == ["kill", "restart", "pause", "resume"]
     assert (tmp_path / "logs" / "agent-robot2.log").read_text() == "log of agent-robot2\n"
+
+
+class FakeLockstepDeployment(FakeProject):
+    """A deployment on the lockstep clock: each poll the fake authority goes on 37 ticks, stopping
+    before every tick of ``holds`` until compose-run's release file appears, as the router does."""
+
+    def __init__(self, run_dir, clock, holds, dt_s=0.02, duration_s=80.0):
+        super().__init__(run_dir, clock, duration_s=duration_s)
+        self.epoch = {"clock": "lockstep", "epoch_unix_s": 0.0, "speedup": 1.0, "duration_s": duration_s}
+        self.holds, self.k_end, self.k, self.releases = sorted(holds), round(duration_s / dt_s), -1, {}
+
+    def _note(self, **extra):
+        (self.run_dir / "parts" / "lockstep.json").write_text(json.dumps({"k": self.k, **extra}))
+
+    def exit_code(self, service):
+        parts = self.run_dir / "parts"
+        if self.holds and self.k == self.holds[0] - 1:
+            go = parts / f"lockstep-go-{self.holds[0]}"
+            if not go.exists():
+                self._note(held_at=self.holds[0])
+                return None
+            self.releases[self.holds.pop(0)] = go.read_text()
+        nxt = min([self.k + 37, self.k_end] + [h - 1 for h in self.holds if h - 1 > self.k])
+        self.k = nxt
+        self._note(**({"done": True} if self.k >= self.k_end else {}))
+        return 0 if self.k >= self.k_end else None
+
+    def apply(self, verb, service):
+        self.calls.append((verb, service, self.k))
+
+
+def test_on_the_lockstep_clock_faults_land_at_their_exact_ticks(tmp_path):
+    """Kill, pause and resume at held ticks (the release says whom to wait for), a restart
+    once the clock has reached its tick; the summary keeps the faults applied."""
+    (tmp_path / "parts").mkdir()
+    (tmp_path / "parts" / "lockstep.json").write_text(json.dumps({"k": 3999, "done": True}))  # an earlier run's
+    faults = [ContainerFault("kill", "agent-robot2", 20.0, 30.0), ContainerFault("pause", "agent-robot1", 40.0, 45.01)]
+    holds = lockstep_holds(faults, 0.02)
+    assert holds == [1000, 2000, 2250]  # the restart is not held: it joins when it is up
+    clock = {"t": 0.0}
+    project = FakeLockstepDeployment(tmp_path, clock, holds)
+    run = ComposeRun(project, tmp_path, faults, timeout_s=200.0, wall=lambda: clock["t"],
+                     sleep=lambda s: clock.__setitem__("t", clock["t"] + s), dt_s=0.02)
+    summary = run.run()
+    # a held tick's fault is applied while the clock stands at the tick before it
+    assert [(v, s, k) for v, s, k in project.calls if v not in ("up", "down", "restart")] == [
+        ("kill", "agent-robot2", 999), ("pause", "agent-robot1", 1999), ("resume", "agent-robot1", 2249)]
+    restart = [k for v, _, k in project.calls if v == "restart"]
+    assert len(restart) == 1 and restart[0] + 1 >= 1500 and restart[0] < 1500 + 37
+    assert project.releases == {1000: "gone:agent-robot2", 2000: "", 2250: "back:agent-robot1"}
+    assert [a["action"] for a in summary["container_faults"]] == ["kill", "restart", "pause", "resume"]
+    assert json.loads((tmp_path / "summary.json").read_text())["container_faults"] == summary["container_faults"]
 
 
 def test_a_failed_ground_station_is_an_error_and_still_torn_down(tmp_path):
@@ -411,3 +508,40 @@ def test_host_ports_come_from_the_environment_and_a_clash_is_one_line_before_any
     tail = tail_lines(text, 800)
     assert len(tail) <= 800 and tail.splitlines()[-1] == text.splitlines()[-1]
     assert all(line in text.splitlines() for line in tail.splitlines())
+
+
+def test_compose_sets_its_modes_whatever_the_umask(tmp_path):
+    """Under umask 000 (issue 24: the file came out 0666 and secrets/ 0777): the compose file
+    0644, every secrets directory 0700 and every file in it 0600."""
+    import os
+
+    from pacekeeper.cli import main
+
+    old = os.umask(0)
+    try:
+        assert main(["compose", str(DEFAULT), "-o", str(tmp_path / "docker-compose.yml")]) == 0
+    finally:
+        os.umask(old)
+    assert (tmp_path / "docker-compose.yml").stat().st_mode & 0o777 == 0o644
+    secrets = tmp_path / "secrets"
+    assert secrets.stat().st_mode & 0o777 == 0o700
+    paths = list(secrets.rglob("*"))
+    assert paths and all(p.stat().st_mode & 0o777 == (0o700 if p.is_dir() else 0o600) for p in paths)
+
+
+def test_compose_never_replaces_a_deployment_unasked(tmp_path, monkeypatch, capsys):
+    """By default it writes under deploy/<mission>/ (folders made); an existing compose file or
+    secrets/ there is replaced only with --force; -o into missing folders makes them."""
+    from pacekeeper.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    mission = load_mission(DEFAULT)
+    assert main(["compose", str(DEFAULT)]) == 0
+    made = tmp_path / "deploy" / mission.name / "docker-compose.yml"
+    assert made.exists() and (made.parent / "secrets").is_dir()
+    made.write_text("# mine\n")
+    assert main(["compose", str(DEFAULT)]) == 2
+    assert "already exist" in capsys.readouterr().err and made.read_text() == "# mine\n"
+    assert main(["compose", str(DEFAULT), "--force"]) == 0 and made.read_text() != "# mine\n"
+    deep = tmp_path / "a" / "b" / "fleet.yml"
+    assert main(["compose", str(DEFAULT), "-o", str(deep)]) == 0 and deep.exists()

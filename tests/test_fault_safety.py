@@ -3,7 +3,7 @@
 true states: every record complete, no separation and no obstacle distance below d_safe.
 
 One seed per scenario here (each run is a whole mission in real time, 80 s at speed-up 4); bench/fault_scenarios.py
-runs every scenario over three seeds for the README's table."""
+runs every scenario over three seeds for the table in docs/benchmarks.md."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from pacekeeper.deploy.scenarios import SCENARIOS
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.mavlink, pytest.mark.slow]
 
-SPEEDUP = 4.0  # as the README and the benchmark; at 6 a loaded 2-core machine stalled the vehicles past the truth gap
+SPEEDUP = 4.0  # as the benchmark (docs/benchmarks.md); at 6 a loaded 2-core machine stalled the vehicles past the truth gap
 
 
 def judged_on_the_truth(s: dict) -> None:
@@ -34,7 +34,7 @@ def judged_on_the_truth(s: dict) -> None:
 HERE = [sc for sc in SCENARIOS if sc.name != "kill-robot3"]
 
 
-@pytest.mark.timeout(200)
+@pytest.mark.timeout(600)  # a lockstep run is as fast as the machine allows: slower when busy
 @pytest.mark.parametrize("scenario", HERE, ids=[sc.name for sc in HERE])
 def test_the_fleet_keeps_d_safe_through_the_fault(tmp_path, mission_72_data, scenario):
     seed = 1 + [sc.name for sc in SCENARIOS].index(scenario.name)
@@ -69,7 +69,7 @@ def only_the_safe_state_kept_d_safe(s: dict) -> None:
     assert first[("vehicle_conflict", "robot1")] < first[("hold", "robot1")] - 2.0
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_without_the_safe_state_someone_drives_into_a_parked_vehicle(tmp_path, mission_72_data):
     """The kill-robot2-for-good scenario above (robot2's rover parked on the others' circle), with
     the mission's safety policy none: the paper's pace alone cannot keep d_safe (eq. 5). With the

@@ -188,7 +188,7 @@ def test_serial_and_bad_connection_strings():
 
 
 def _copter(**kw):
-    from sim.vehicle import Autopilot, Limits, VehicleServer
+    from world.vehicle import Autopilot, Limits, VehicleServer
 
     ap = Autopilot(7, "multirotor", Limits(2.0, 2.0, 2.84), 47.0, 8.0, 400.0, **kw)
     return ap, VehicleServer(ap, 0, 0, tcp_port=0, speedup=2.0).start()

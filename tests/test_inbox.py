@@ -32,7 +32,7 @@ def bad_traffic():
     """(key, payload, expected reason) put by an attacker or a broken node toward b's inbox from a."""
     good = lambda **o: wire.encode_state(wire.StateMsg(**{"id": "a", "seq": 10, "t_s": 0.0, "gamma": 5.0,
                                                            "gamma_dot": 1.0, "role": "leader", **o}))
-    nan = msgpack.packb({"v": 1, "type": "state", "id": "a", "seq": 11, "t": 0.0, "gamma": math.nan,
+    nan = msgpack.packb({"v": wire.SCHEMA, "type": "state", "id": "a", "seq": 11, "t": 0.0, "gamma": math.nan,
                          "gamma_dot": 1.0, "role": "leader"})
     return [
         (KEYS.state("a"), b"\x00\x01garbage\xff", "malformed"),
@@ -190,3 +190,19 @@ def test_bad_zenoh_config_file_is_a_clear_error(tmp_path):
     bad.write_text("{ mode: ")
     with pytest.raises(LinkError, match="cannot read zenoh config"):
         ZenohOptions(config_file=str(bad)).to_config()
+
+
+def test_latest_value_until_a_time_is_the_one_owed_not_a_faster_senders_next():
+    """Lockstep: the obstacle's report for tick k+1 may arrive before the ground station steps
+    tick k; ``get(t)`` is the newest stamped no later than t, ``get()`` the newest of all."""
+    from fleetlink.inbox import LatestValue
+
+    bus = MemoryBus()
+    with MemoryTransport(bus) as tb:
+        sensor = LatestValue(tb, KEYS.sensor("o"), wire.decode_sensor, "sensor")
+        for seq, t in ((1, 0.02), (2, 0.04)):
+            tb.publish(KEYS.sensor("o"), wire.encode_sensor(wire.SensorMsg(seq, t, (t, 0.0, 0.0), (1.0, 0.0, 0.0))))
+        assert sensor.get().seq == 2
+        assert sensor.get(0.02).seq == 1 and sensor.get(0.04).seq == 2
+        assert sensor.get(0.0) is None
+        sensor.close()

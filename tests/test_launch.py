@@ -114,7 +114,7 @@ def test_a_ground_station_alone_exits_non_zero_naming_the_missing_processes(tmp_
     res = subprocess.run([sys.executable, "-m", "pacekeeper.cli", "ground-station", "--mission", str(path),
                           "--connect", zenoh_endpoint, "--insecure", "--ready-timeout", "2", "--run-dir", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)
-    assert res.returncode == 3
+    assert res.returncode == 7  # did not start: not UNSAFE's 3
     assert "the mission did not start: not ready after 2 s: a, b" in res.stderr
     assert not (tmp_path / "parts" / "epoch.json").exists()
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("coordination", "fleetlink", "mavlinkio", "agent", "ground_station", "sim", "pacekeeper")
+PACKAGES = ("coordination", "fleetlink", "mavlinkio", "records", "agent", "ground_station", "sim", "world", "pacekeeper")
 LINT = ("import sys; from importlinter.cli import lint_imports; "
         "sys.exit(lint_imports(config_filename='pyproject.toml', no_cache=True, no_logo=True))")
 
@@ -28,7 +28,7 @@ def test_the_project_keeps_its_layers():
 
 
 @pytest.mark.parametrize("module, planted, importer", [
-    ("agent/vehicle_client.py", "import sim.vehicle", "agent.vehicle_client -> sim.vehicle"),  # the companion computer
+    ("agent/vehicle_client.py", "import world.vehicle", "agent.vehicle_client -> world.vehicle"),  # the companion computer
     ("ground_station/station.py", "import agent.process", "ground_station.station -> agent.process"),  # siblings
     ("coordination/law.py", "import fleetlink.wire", "coordination.law -> fleetlink.wire"),  # the core is pure
     ("sim/simulator.py", "import pacekeeper.report.plots", "sim.simulator -> pacekeeper.report.plots"),

@@ -178,3 +178,35 @@ def test_a_bad_override_is_blamed_on_the_override_not_the_mission_file(capsys):
     assert main(["check", path, "--set", "vehicles.1.trajectory.radius_m=-2"]) == 2
     assert capsys.readouterr().err.strip() == (
         "error: --set vehicles.1.trajectory.radius_m=-2: vehicles[1].trajectory.radius_m: must be > 0 (got -2)")
+
+
+@pytest.mark.timeout(60)
+def test_version_and_help_import_nothing_heavy():
+    """``--version`` and every ``--help`` are argparse alone: numpy, scipy, zenoh and matplotlib
+    (seconds of import on a small machine) wait until a command runs."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom pacekeeper.cli import build_parser\n"
+            "for argv in (['--version'], ['--help'], ['run', '--help'], ['check', '--help']):\n"
+            "    try:\n        build_parser().parse_args(argv)\n    except SystemExit:\n        pass\n"
+            "print(sorted(m for m in ('numpy', 'scipy', 'zenoh', 'matplotlib', 'pymavlink') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=50, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+    assert "pacekeeper 0.1.0" in out.stdout
+
+
+def test_a_misspelled_field_is_named_with_a_did_you_mean(tmp_path):
+    data = minimal_mission()
+    data["dsafe_m"] = data.pop("d_safe_m")
+    path = tmp_path / "typo.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(MissionError) as info:
+        load_mission(path)
+    assert info.value.field == "d_safe_m" and "there is 'dsafe_m': did you mean 'd_safe_m'?" in info.value.reason
+    data = minimal_mission()
+    data["vehicles"][0]["trajectory"]["omega_rads"] = 0.2  # beside the right one: unknown
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(MissionError) as info:
+        load_mission(path)
+    assert info.value.field.endswith("omega_rads") and "did you mean 'omega_radps'?" in info.value.reason

@@ -60,7 +60,7 @@ def timeseries(run_dir):
     return t, g
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(600)
 def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
     data = mission_72_data
     data["network"]["faults"] = {
@@ -92,7 +92,7 @@ def test_lossy_delayed_partitioned_fleet_recovers(tmp_path, mission_72_data):
     assert net["final_coordination_error_s"] < 0.02
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(600)
 def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data):
     mission = mission_from_dict(mission_72_data)
     fault = ProcessFault.parse("kill:robot3@20:restart@30", mission)
@@ -204,7 +204,7 @@ def test_memory_and_zenoh_links_give_the_same_result(zenoh_endpoint):
     assert mem[-1, 0] < 0.98 * 250 * 0.02 and np.ptp(mem[-1]) > 1e-3
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(600)
 def test_followers_keep_coordinating_when_the_ground_station_stops(tmp_path, mission_72_data):
     mission_72_data["process_faults"] = [{"action": "stop", "target": "ground_station", "at_s": 50}]
     mission = mission_from_dict(mission_72_data)
@@ -259,7 +259,7 @@ def _watch_live(port: int, stop, got: dict) -> None:
 
 
 @pytest.mark.mavlink
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(600)
 def test_the_demo_flies_as_the_simulator_and_shows_it_live(tmp_path, mission_72_data):
     """``pacekeeper demo`` as a user starts it (its own process): the paper-7.2 mission, agents
     commanding simulated rovers over MAVLink 2, distances from the vehicles' own reports, against
@@ -285,7 +285,7 @@ def test_the_demo_flies_as_the_simulator_and_shows_it_live(tmp_path, mission_72_
     proc = subprocess.Popen([sys.executable, "-m", "pacekeeper.cli", "demo", "--out", str(out), "--live", str(port),
                              "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        text, _ = proc.communicate(timeout=200)
+        text, _ = proc.communicate(timeout=550)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -329,7 +329,7 @@ def test_the_demo_flies_as_the_simulator_and_shows_it_live(tmp_path, mission_72_
 
 
 @pytest.mark.mavlink
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(600)
 def test_networked_71_with_mavlink_multirotors(tmp_path, mission_71_data):
     """Section 7.1 as processes: two simulated quadrotors (take-off, GUIDED), pace known to drone1 only."""
     mission = mission_from_dict(mission_71_data)
@@ -344,7 +344,7 @@ def test_networked_71_with_mavlink_multirotors(tmp_path, mission_71_data):
     assert "(type 2, autopilot 3) ready" in log  # a quadrotor, ArduPilot conventions
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_twelve_robots_on_a_lossy_ring_converge_with_auto_gains(tmp_path):
     """Issue: fleets beyond three, networked. Twelve robots on a ring with 5 % loss, gains: auto,
     the agents packed six per process: the coordination error decays below 1e-2 s, no step is
@@ -378,9 +378,12 @@ def test_agents_on_wrong_clocks_find_the_ground_stations_and_fly_as_if_on_one(tm
     all to be wrong), or 5 ms, whichever is larger."""
     from fleetlink.clock import ClockFault
 
-    mission = mission_from_dict(mission_72_data)
+    # realtime, as every test of the hosts' clocks is, and at speed-up 1 over the first 40 s (the
+    # approach and the avoidance): a fleet at speed-up 4 starves a busy 2-core machine, and it is
+    # the clocks that are measured here, not the scheduler
+    mission = mission_from_dict({**mission_72_data, "duration_s": 40.0})
     faults = [ClockFault.parse(s) for s in ("clock:robot1+0.5s", "clock:robot2-0.3s", "clock:robot3@200ppm")]
-    net = Launch(mission, tmp_path / "net", speedup=SPEEDUP, mavlink=False, clock_faults=faults, report=False).run()
+    net = Launch(mission, tmp_path / "net", speedup=1.0, mavlink=False, clock_faults=faults, report=False).run()
     sim = simulate(mission, Options(baseline=False)).summary
     assert net["failed_processes"] == [] and net["collision_free"] and net["record"]["complete"]
     clocks = net["clocks"]
@@ -419,3 +422,61 @@ def test_an_agent_that_cannot_reach_the_ground_station_does_not_start(tmp_path, 
                           capture_output=True, text=True, timeout=90)
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "ground station" in proc.stderr and "clock" in proc.stderr
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_the_summary_says_whether_avoidance_was_on_in_the_run(tmp_path, mission_72_data):
+    """``run --no-avoidance`` wrote ``"avoidance": true`` (the mission file's) into summary.json."""
+    mission_72_data["duration_s"] = 6
+    mission = mission_from_dict(mission_72_data)
+    assert mission.avoidance.enabled
+    summary = Launch(mission, tmp_path / "net", mavlink=False, avoidance=False, report=False).run()
+    assert summary["record"]["complete"] and summary["avoidance"] is False
+    assert json.loads((tmp_path / "net" / "summary.json").read_text())["avoidance"] is False
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_ctrl_c_leaves_a_partial_verdict(tmp_path, mission_72_data):
+    """Issue 23: Ctrl-C left no summary and no figures for what was flown. SIGINT to ``run`` (by
+    its PID) once the mission is under way: exit 130, a summary saying ``interrupted`` and the
+    mission time reached, the figures and the report, and ``verify`` refusing it as partial."""
+    import signal
+    import subprocess
+    import sys
+
+    import yaml
+
+    from pacekeeper.cli import main
+
+    mission_72_data["duration_s"] = 60
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(mission_72_data))
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "pacekeeper.cli", "run", str(path), "--out", str(out),
+                             "--no-mavlink", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        note = out / "parts" / "lockstep.json"
+        deadline = time.monotonic() + 200
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                if json.loads(note.read_text()).get("k", -1) * 0.02 >= 8.0:
+                    break
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, (stdout, stderr[-2000:])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True and 8.0 <= summary["t_reached_s"] < 60.0
+    assert "INTERRUPTED at t = " in stdout and "pacekeeper: INTERRUPTED" in stderr
+    assert (out / "report.html").exists() and (out / "obstacle_distance.png").exists()
+    assert main(["verify", str(out)]) != 0

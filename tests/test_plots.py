@@ -41,13 +41,68 @@ def test_obstacle_distance_is_zoomed_to_d_safe_with_the_run_without_avoidance(ru
     # the range that matters: 0.51 m against 0.04 m without avoidance is visible (the paths span 20 m)
     assert lo == 0.0 and hi <= max(plots.ZOOM_D_SAFE * d_safe, 2 * 0.8) and hi >= 0.52
     names = labels(ax)
-    assert f"d_safe = {d_safe:g} m" in names and "robot1 without avoidance" in names
-    assert {"robot1", "robot2", "robot3"} <= set(names)
-    base = next(line for line in ax.get_lines() if line.get_label() == "robot1 without avoidance")
-    assert np.nanmin(base.get_ydata()) < d_safe < np.nanmin(
-        next(line for line in ax.get_lines() if line.get_label() == "robot1").get_ydata())
-    notes = [t.get_text() for t in ax.texts]
-    assert any(n.startswith("robot1 0.5") for n in notes) and any(n.startswith("without avoidance 0.0") for n in notes)
+    assert f"d_safe = {d_safe:g} m" in names
+    base = next(line for line in ax.get_lines() if line.get_label().startswith("robot1 without avoidance"))
+    mine = next(line for line in ax.get_lines() if line.get_label().startswith("robot1: closest"))
+    assert np.nanmin(base.get_ydata()) < d_safe < np.nanmin(mine.get_ydata())
+
+
+def test_every_number_on_the_obstacle_figure_is_the_summarys_and_no_label_can_overlap(run72, figs):
+    """The closest approaches are the summary's numbers (issue 23: the figure said 0.844 m where
+    the summary said 0.840 m), each marked with a point on its curve; they are in the legend, so
+    no two labels can overlap (there is no free text on the figure at all)."""
+    ax = figs["obstacle_distance.png"].axes[0]
+    assert len(ax.texts) == 0
+    said = run72.summary["min_obstacle_distance_m"]
+    base = run72.baseline.summary["min_obstacle_distance_m"]
+    names = labels(ax)
+    for vid in ("robot1", "robot2", "robot3"):
+        label = next(n for n in names if n.startswith(f"{vid}: closest "))
+        assert label.startswith(f"{vid}: closest {said[vid]:.3f} m at ")
+        curve = next(line for line in ax.get_lines() if line.get_label() == label)
+        dot = next(line for line in ax.get_lines() if line.get_gid() == f"closest:{vid}")
+        assert dot.get_ydata()[0] == pytest.approx(np.nanmin(curve.get_ydata()))
+        assert dot.get_ydata()[0] == pytest.approx(said[vid], abs=0.01)  # the tick sample of the truth's minimum
+    assert f"robot1 without avoidance: closest {base['robot1']:.3f} m" in names
+    assert any(line.get_gid() == "closest:robot1:without" for line in ax.get_lines())
+
+
+def test_a_figure_without_data_says_why(run72):
+    """gamma_delta never recorded (issue 23: only the gamma_safe lines and a legend of curves not
+    drawn), the leader's record sparse (the followers' errors vanished): a note, or the curves."""
+    r = copy.copy(run72)
+    rec = copy.copy(run72.record)
+    rec.gamma_delta_s = np.full_like(rec.gamma_delta_s, np.nan)
+    rec.gamma = rec.gamma.copy()
+    lead = r.roles.index("leader")
+    rec.gamma[1::2, lead] = np.nan  # every other tick of the leader missing
+    r.record = rec
+    out = plots.figures(r)
+    try:
+        ax = out["gamma_delta.png"].axes[0]
+        assert [t.get_gid() for t in ax.texts] == ["empty"] and "no gamma_delta recorded" in ax.texts[0].get_text()
+        assert not any(n.startswith(("gamma_safe", "gamma_delta")) for n in labels(ax))
+        ax = out["coordination_error.png"].axes[0]
+        errors = [line for line in ax.get_lines() if line.get_label().startswith("gamma_robot")]
+        assert len(errors) == 3 and all(np.isfinite(line.get_ydata()[1:-1]).all() for line in errors)
+        assert not [t for t in ax.texts if t.get_gid() == "empty"]
+    finally:
+        for fig in out.values():
+            plt.close(fig)
+
+
+def test_paths_are_framed_on_the_vehicles_not_the_obstacles_line(run72, figs):
+    """7.2's robots fly a 1.5 m circle, its obstacle a 34 m line: the frame is the robots'."""
+    ax = figs["paths.png"].axes[0]
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert x1 - x0 < 6.0 and y1 - y0 < 6.0
+    pos = run72.record.pos_enu_m
+    for i in (i for i in range(len(run72.ids)) if not run72.virtual[i]):
+        p = pos[:, i, :2]
+        assert x0 <= np.nanmin(p[:, 0]) and np.nanmax(p[:, 0]) <= x1
+        assert y0 <= np.nanmin(p[:, 1]) and np.nanmax(p[:, 1]) <= y1
+    ob = next(line for line in ax.get_lines() if line.get_label().startswith("obstacle"))
+    assert np.ptp(ob.get_xdata()[np.isfinite(ob.get_xdata())]) > 20.0  # drawn whole, clipped by the frame
 
 
 def test_snapshots_are_the_papers_figure_6(run72, figs):
@@ -136,7 +191,7 @@ def test_a_run_replaces_the_whole_run_directory_and_never_empties_another(tmp_pa
     """Issue: what the user sees. An earlier run's files (a figure this run does not make, its
     logs) are gone after the next run into the same directory; a directory that holds no run is
     refused, not emptied."""
-    from fleetlink.runtime import RunDirError
+    from records.run_dir import RunDirError
     from pacekeeper.report.output import write_run
 
     out = tmp_path / "run"

@@ -116,3 +116,24 @@ def test_the_ground_station_loss_hold_does_not_chatter_at_the_edge():
 
     assert look(held=False, hysteresis=True) and look(held=True, hysteresis=True)  # takes it, keeps it
     assert look(held=False, hysteresis=False) and not look(held=True, hysteresis=False)  # the old chatter
+
+
+def test_the_obstacle_rule_takes_one_threshold_per_vehicle():
+    """Two vehicles flying at the obstacle, both predicted 0.45 m from it: with d_safe 0.4 m the
+    one on the fleet's schedule flies on (the pace law keeps d_safe), the one off it is held
+    with the 0.1 m margin (the pace does not govern it)."""
+    from coordination.safety import vehicles_to_hold_for_obstacle
+
+    pos = np.array([[0.0, 0.45, 0.0], [0.0, -10.45, 0.0]])
+    vel = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    # the obstacle comes along the x axis at 1 m/s from x = 2, both vehicles 0.45 m from its line
+    out = vehicles_to_hold_for_obstacle(["on", "off"], pos, vel, (2.0, 0.0, 0.0), (-1.0, 0.0, 0.0),
+                                        horizon_s=2.0, threshold_m=0.4)
+    assert out == {}
+    out = vehicles_to_hold_for_obstacle(["on", "off"], pos, vel, (2.0, 0.0, 0.0), (-1.0, 0.0, 0.0),
+                                        horizon_s=2.0, threshold_m=[0.4, 0.5])
+    assert out == {}  # "off" is 10 m away: only its threshold, not its neighbour's, is wider
+    pos[1] = [0.0, 0.45, 0.0]
+    out = vehicles_to_hold_for_obstacle(["on", "off"], pos, vel, (2.0, 0.0, 0.0), (-1.0, 0.0, 0.0),
+                                        horizon_s=2.0, threshold_m=[0.4, 0.5])
+    assert list(out) == ["off"]

@@ -8,6 +8,7 @@ not theirs, by exact key and by wildcard.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -91,6 +92,16 @@ def test_configs_that_would_let_outsiders_in_are_refused(tmp_path):
     assert any("without access control" in w for w in insecurity(
         _conf({**server_only, "transport/link/tls/enable_mtls": True, "access_control": {"enabled": False}})))
     assert any("scouting" in w for w in insecurity(_conf({"mode": "client", "scouting/multicast/enabled": True})))
+    # what looks secure and is not: an ACL that allows by default, gossip (zenoh's default),
+    # a client that would take any certificate of the CA as the router
+    open_acl = router_config(ids["router"], ["tls/127.0.0.1:7447"], {"enabled": True, "default_permission": "allow"})
+    assert any("allows by default" in w for w in insecurity(_conf(open_acl)))
+    gossip = client_config(ids["agent-robot1"], ["tls/127.0.0.1:7447"])
+    del gossip["scouting"]["gossip"]
+    assert any("gossip" in w for w in insecurity(_conf(gossip)))
+    any_name = client_config(ids["agent-robot1"], ["tls/127.0.0.1:7447"])
+    any_name["transport"]["link"]["tls"]["verify_name_on_connect"] = False
+    assert any("verify_name_on_connect" in w for w in insecurity(_conf(any_name)))
     # ours are accepted
     assert insecurity(_conf(router_config(ids["router"], ["tls/127.0.0.1:7447"], router_acl(KEYS, _grants())))) == []
     assert insecurity(_conf(client_config(ids["agent-robot1"], ["tls/127.0.0.1:7447"]))) == []
@@ -112,6 +123,49 @@ def test_key_material_is_private_and_the_ca_key_is_never_written(tmp_path):
     # a later process cannot be issued a certificate without the CA's key: a clear error
     with pytest.raises(SecurityError, match="no certificate for agent-robot9"):
         FleetPki(tmp_path / "pki").ensure(["agent-robot9"])
+
+
+def test_only_the_routers_certificate_can_serve(tmp_path):
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    ids = FleetPki(tmp_path / "pki", hosts=("router", "localhost")).ensure(["router", "agent-robot1"])
+
+    def cert(name):
+        return x509.load_pem_x509_certificate(ids[name].cert.read_bytes())
+
+    def names(c):
+        try:
+            return c.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        except x509.ExtensionNotFound:
+            return []
+
+    router, leaf = cert("router"), cert("agent-robot1")
+    assert list(router.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value) == [
+        ExtendedKeyUsageOID.SERVER_AUTH]
+    assert {str(n.value) for n in names(router)} == {"router", "localhost", "127.0.0.1"}
+    assert list(leaf.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value) == [
+        ExtendedKeyUsageOID.CLIENT_AUTH]
+    assert list(names(leaf)) == []  # no name a client would verify a server by
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(60)
+def test_a_rogue_router_with_a_stolen_process_key_gets_no_client(tmp_path):
+    """An insider's key (robot3's agent) serving as the router with no ACL: the fleet's own
+    client configs refuse the handshake, so no forged pace can reach them."""
+    ids = FleetPki(tmp_path / "pki").ensure(NAMES + ["agent-robot3"])
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    rogue = router_config(ids["agent-robot3"], [endpoint], {"enabled": False})
+    rogue_router = ZenohTransport(ZenohOptions(config_file=str(write_config(tmp_path / "rogue.json5", rogue)),
+                                               insecure=True))  # the attacker's own choice: no gate
+    try:
+        for name in ("ground_station", "agent-robot1", "obstacle"):
+            conf = write_config(tmp_path / f"{name}.json5", client_config(ids[name], [endpoint]))
+            with pytest.raises(LinkError, match="cannot open a zenoh session"):
+                ZenohTransport(ZenohOptions(config_file=str(conf))).close()
+    finally:
+        rogue_router.close()
 
 
 # --- outsiders ------------------------------------------------------------------------------------
@@ -194,7 +248,7 @@ def test_user_and_password_instead_of_client_certificates(tmp_path):
     try:
         def client(user: str, password: str) -> ZenohTransport:
             c = {"mode": "client", "connect": {"endpoints": [endpoint]},
-                 "scouting": {"multicast": {"enabled": False}},
+                 "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
                  "transport": {"link": {"tls": {"root_ca_certificate": str(ids["router"].ca)}},
                                "auth": {"usrpwd": {"user": user, "password": password}}}}
             t = ZenohTransport(ZenohOptions(config_file=str(write_config(tmp_path / f"{user}{len(opened)}.json5", c))))
@@ -257,7 +311,7 @@ def _attack(run_dir, stop, report):
             time.sleep(0.5)
         deadline = time.monotonic() + 0.5
         n = 0
-        junk = msgpack.packb({"v": 1, "type": "state", "junk": "y" * 200})
+        junk = msgpack.packb({"v": wire.SCHEMA, "type": "state", "junk": "y" * 200})
         while time.monotonic() < deadline:
             t.put(keys.state("robot2"), junk)
             n += 1
@@ -288,7 +342,7 @@ def _fleet_rss_mb(run_dir) -> dict[int, float]:
 
 @pytest.mark.zenoh
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     """The paper-7.2 mission over mutual TLS with its ACL, attacked from outside and from a
     stolen robot2 certificate: nobody gets in, no forgery moves gamma beyond the stated tolerance of
@@ -371,7 +425,7 @@ SYSID = 7
 
 
 def _vehicle(key, port=0, gcs_port=0, state=None):
-    from sim.vehicle import Autopilot, Limits, VehicleServer
+    from world.vehicle import Autopilot, Limits, VehicleServer
 
     ap = Autopilot(SYSID, "multirotor", Limits(2.0, 2.0, 2.84), 47.397742, 8.545594, 488.0)
     return VehicleServer(ap, port, gcs_port, signing_key=key, signing_state_path=state).start()
@@ -436,6 +490,66 @@ def test_only_genuinely_signed_mavlink_moves_a_vehicle(tmp_path, gcs):
     finally:
         v.stop()
         v.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_packet_replayed_into_the_vehicles_other_port_is_refused(tmp_path):
+    """Captured on the companion port, replayed into the GCS port (and the other way): one replay
+    table per key, so it is refused there too, and the replayer gets no telemetry."""
+    from mavlinkio.peer import MavPeer
+
+    key = bytes(range(32))
+    v = _vehicle(key, state=tmp_path / "signing.state")
+    try:
+        with MavPeer("127.0.0.1", v.port, signing_key=key) as agent, \
+                MavPeer("127.0.0.1", v.gcs_port, signing_key=key) as gcs, MavPeer("127.0.0.1", v.gcs_port) as eve, \
+                MavPeer("127.0.0.1", v.port) as eve2:
+            on_companion = _read_request(agent)
+            agent.send_raw(on_companion)
+            assert _answers(agent) == 1
+            eve.send_raw(on_companion)  # into the GCS port
+            assert _answers(eve) == 0
+            eve.poll(0.3, full=True)
+            assert not [m for m in eve.inbox if m.get_type() == "HEARTBEAT"]  # telemetry not taken
+            on_gcs = _read_request(gcs)
+            gcs.send_raw(on_gcs)
+            assert _answers(gcs) == 1
+            eve2.send_raw(on_gcs)  # and the other way
+            assert _answers(eve2) == 0
+            agent.send_raw(_read_request(agent))  # the genuine senders go on
+            assert _answers(agent) == 1
+            assert v.ap.counters.bad_signature >= 2
+    finally:
+        v.stop()
+        v.close()
+
+
+def test_codecs_of_one_key_share_one_replay_floor():
+    """The agent's own codec: a packet it has taken on one link is a replay on another link of the
+    same key (signed_codec(share=...)), and a copy of an older packet is refused on either."""
+    from mavlinkio.signing import SigningError, signed_codec, stamp
+
+    key = bytes(range(32))
+    vehicle = signed_codec(SYSID, 1, key)
+    first = signed_codec(255, 190, key)
+    second = signed_codec(255, 190, key, share=first)
+    packets = []
+    for _ in range(2):
+        stamp(vehicle)
+        vehicle.signing.timestamp += 1
+        packets.append(bytes(vehicle.heartbeat_encode(2, 3, 0, 0, 4).pack(vehicle)))
+
+    def took(codec, pkt) -> bool:
+        return [m for m in codec.parse_buffer(pkt) or [] if m.get_type() == "HEARTBEAT"] != []
+
+    assert took(first, packets[1])
+    assert not took(second, packets[1])  # the same packet on the other link
+    assert not took(second, packets[0])  # older than what the stream already sent
+    assert not took(first, packets[0])
+    alone = signed_codec(255, 190, key)  # without sharing, the other link would have taken it
+    assert took(alone, packets[1])
+    with pytest.raises(SigningError):
+        signed_codec(255, 190, b"\x02" * 32, share=first)
 
 
 @pytest.mark.timeout(60)
@@ -566,7 +680,7 @@ def test_the_secret_finder_finds_a_readable_secret(tmp_path):
 
 def _obstacle_reports(mission):
     """The genuine obstacle's measurements, tick by tick, as the obstacle simulator makes them."""
-    from sim.obstacle_process import ObstacleSim
+    from world.obstacle import ObstacleSim
 
     sim = ObstacleSim(mission)
     dt = mission.dt_s
@@ -618,7 +732,7 @@ def test_only_the_missions_transponder_is_read(mission_72_data):
     from coordination.geo import DEFAULT_HOME
     from coordination.mission import mission_from_dict
     from ground_station.traffic import TrafficReceiver
-    from sim.traffic import TrafficSender
+    from world.traffic import TrafficSender
 
     mission_72_data["obstacle"]["icao_address"] = "A1B2C3"
     ob = mission_from_dict(mission_72_data).obstacle
@@ -641,28 +755,37 @@ def test_only_the_missions_transponder_is_read(mission_72_data):
 
 
 def _spoof_adsb(launch, run_dir, stop, report, mission, speedup):
-    """Once the mission runs: ADS-B reports with the obstacle's own ICAO address on the ground
-    station's traffic port, putting it 4 s further along its path, or 1 m off it."""
+    """From mission time 8 s to 40 s: ADS-B reports with the obstacle's own ICAO address on the
+    ground station's traffic port, putting it 4 s further along its path, or 1 m off it. Mission
+    time is the lockstep clock's tick (its note in the run directory), else the epoch's."""
     import numpy as np
 
     from coordination.geo import DEFAULT_HOME
-    from sim.traffic import TrafficSender
+    from world.traffic import TrafficSender
 
-    note = run_dir / "parts" / "epoch.json"
+    note, ticks = run_dir / "parts" / "epoch.json", run_dir / "parts" / "lockstep.json"
     while not (note.exists() and "traffic" in launch.endpoints) and not stop.is_set():
         time.sleep(0.05)
     if stop.is_set():
         return
     epoch = json.loads(note.read_text())["epoch_monotonic_s"]
-    time.sleep(2.0)
+
+    def mission_time_s():
+        if launch.mission.clock.lockstep:
+            try:
+                return int(json.loads(ticks.read_text())["k"]) * mission.dt_s
+            except (OSError, ValueError, KeyError):
+                return -1.0
+        return (time.monotonic() - epoch) * speedup
+
+    while mission_time_s() < 8.0 and not stop.is_set():
+        time.sleep(0.02)
     host, port = launch.endpoints["traffic"]
     path = mission.obstacle.trajectory
     tx = TrafficSender(host, port, DEFAULT_HOME, icao_address=mission.obstacle.icao_address)
     n = 0
     try:
-        end = time.monotonic() + 8.0
-        while time.monotonic() < end and not stop.is_set():
-            t = (time.monotonic() - epoch) * speedup
+        while (t := mission_time_s()) < 40.0 and not stop.is_set():
             s = t + 4.0
             pos, vel = path.position_enu_m(s)[0], path.velocity_enu_mps(s)[0]
             if n % 2:
@@ -677,7 +800,7 @@ def _spoof_adsb(launch, run_dir, stop, report, mission, speedup):
 
 @pytest.mark.zenoh
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_spoofed_adsb_does_not_move_the_obstacle_estimate(tmp_path, mission_72_data):
     import csv
     import threading
@@ -738,3 +861,31 @@ def test_a_backlog_read_at_once_after_a_stall_is_still_plausible(mission_72_data
             assert why is None, (t, why)
             last = rep
         backlog, prev_read = [], t
+
+
+@pytest.mark.timeout(60)
+def test_a_sensor_suspect_before_any_trusted_report_still_holds_the_protected(tmp_path, mission_72_data):
+    """A spoofer from the first report on: nothing was ever trusted, so there is no last estimate
+    to extrapolate. The obstacle is then where its declaration lets it be (s = 0 at t = 0, a
+    pace in eq. 15's band): robot1 at gamma 30 s, where flying on could meet it (its conflict's
+    gamma* is 40 s) and standing is clear, holds; at the start it does not."""
+    from coordination.mission import mission_from_dict
+    from fleetlink.runtime import MissionClock
+    from fleetlink.transport import MemoryBus, MemoryTransport
+    from fleetlink.wire import Keys, StateMsg
+    from ground_station.station import GroundStation
+
+    mission = mission_from_dict(mission_72_data)
+    gs = GroundStation(mission, MemoryTransport(MemoryBus()), Keys("pk", mission.name),
+                       MissionClock(float("inf"), 1.0), tmp_path)
+    try:
+        gs.trust._suspect_until_s = math.inf
+        assert gs.trust.trusted_report is None
+
+        def holds(t_s, gamma):
+            return gs.core._cautious_holds(t_s, {"robot1": StateMsg("robot1", 1, t_s, gamma, 1.0, "follower")})
+
+        assert "robot1" in holds(30.0, 30.0)
+        assert "robot1" not in holds(2.0, 2.0)
+    finally:
+        gs.close()

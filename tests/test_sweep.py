@@ -101,3 +101,18 @@ def test_the_sweep_on_a_two_worker_local_cluster_equals_the_sweep_here():
     here = run_sweep(data, axes, [1, 2, 3])
     there = run_sweep(data, axes, [1, 2, 3], scheduler="local", chunk_runs=1)
     assert there["runs"] == here["runs"] and there["stats"] == here["stats"]
+
+
+def test_the_sweep_progress_says_no_eta_before_it_knows_one():
+    import io
+
+    from pacekeeper.sweep import SweepProgress
+
+    t = [0.0]
+    out = io.StringIO()
+    p = SweepProgress(out, clock=lambda: t[0])
+    p(0, 10)
+    assert "ETA" not in out.getvalue() and "nan" not in out.getvalue()
+    t[0] = 4.0
+    p(2, 10)
+    assert out.getvalue().rstrip().endswith("2/10 runs, 4 s, ETA 16 s")

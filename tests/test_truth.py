@@ -96,7 +96,7 @@ def test_the_vehicle_keeps_its_cadence_when_a_fast_client_goes_quiet(tmp_path):
     """Setpoints at 400/s used to run the vehicle's step schedule ahead of real time; when the
     client stopped, the vehicle froze (no physics, no telemetry, no truth) until it caught up."""
     from mavlinkio.peer import MavPeer
-    from sim.vehicle import Autopilot, Limits, TruthLog, VehicleServer, mavlink
+    from world.vehicle import Autopilot, Limits, TruthLog, VehicleServer, mavlink
 
     ap = Autopilot(1, "ground", Limits(0.3, 0.5, 2.84), 47.0, 8.0, 400.0)
     server = VehicleServer(ap, 0, None, speedup=4.0, truth=TruthLog(tmp_path / "truth.csv"))
@@ -121,3 +121,22 @@ def test_the_vehicle_keeps_its_cadence_when_a_fast_client_goes_quiet(tmp_path):
     after = stamps[stamps >= quiet_from]
     assert after.size > 50  # it went on stepping at about 100 Hz after the client went quiet
     assert np.diff(stamps).max() < 0.25  # no freeze (it was as long as the client's burst had run ahead)
+
+
+def test_the_agents_copy_is_judged_by_the_same_gap_rule_as_a_vehicles_record():
+    """An external autopilot's truth through its agent, NaN where its position was stale (more
+    than 1 s old): 2 s without one (a starved host; it failed a run beside four CPU hogs as 230
+    missing ticks) is interpolated with its uncertainty, 8 s of silence to the end (a dead
+    autopilot) stays missing."""
+    from pacekeeper.report.merge import agent_truth_on_grid
+
+    grid = np.arange(0, 1001) * 0.02  # 20 s
+    rows = np.stack([0.1 * grid, np.zeros_like(grid), np.zeros_like(grid)], axis=1)
+    rows[(grid > 4.0) & (grid < 6.0)] = np.nan
+    rows[grid > 12.0] = np.nan
+    pos, unc = agent_truth_on_grid(grid, rows, max_speed_mps=0.3)
+    hole = (grid > 4.0) & (grid < 6.0)
+    assert np.all(np.isfinite(pos[hole])) and np.allclose(pos[hole, 0], 0.1 * grid[hole])
+    assert unc[np.argmin(np.abs(grid - 5.0))] == pytest.approx(0.3 * 1.0, abs=0.01)
+    assert not np.isfinite(pos[grid > 12.0]).any() and np.isfinite(pos[grid <= 12.0]).all()
+    assert np.all(unc[(grid < 4.0)] == 0.0)  # where it was known, exactly as it was

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mavlinkio.peer import MavPeer
-from sim.vehicle import Autopilot, Limits, VehicleServer, mavlink
+from world.vehicle import Autopilot, Limits, VehicleServer, mavlink
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.timeout(60)]
 

@@ -10,7 +10,7 @@ import pytest
 
 from agent.vehicle_client import VehicleClient, VehicleError
 from coordination.geo import enu_to_ned, ned_to_enu
-from sim.vehicle import Autopilot, Limits, VehicleServer, mavlink
+from world.vehicle import Autopilot, Limits, VehicleServer, mavlink
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.timeout(60)]
 
@@ -65,8 +65,8 @@ def test_obstacle_traffic_round_trip_over_adsb():
     """The obstacle's ADSB_VEHICLE reports as the ground station reads them (ENU, metres)."""
     from pacekeeper.deploy.launcher import free_port
     from ground_station.traffic import TrafficReceiver
-    from sim.traffic import TrafficSender
-    from sim.vehicle import DEFAULT_HOME
+    from world.traffic import TrafficSender
+    from world.vehicle import DEFAULT_HOME
 
     port = free_port()
     rx = TrafficReceiver(port, DEFAULT_HOME, lambda: 12.5)
@@ -112,7 +112,7 @@ def test_lost_vehicle_link_is_reported_and_retried_never_raised():
 def test_signed_mission_vehicle_and_client(tmp_path):
     """A mission's signing secret is used by both the vehicle and the agent's client."""
     from coordination.mission import mission_from_dict
-    from sim.vehicle import vehicle_from_mission
+    from world.vehicle import vehicle_from_mission
 
     from .conftest import minimal_mission
 
@@ -129,3 +129,35 @@ def test_signed_mission_vehicle_and_client(tmp_path):
         unsigned.info = signed.info
         assert unsigned.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, timeout_s=1.0) is None  # unheard
         assert srv.ap.armed and srv.ap.counters.bad_signature >= 1
+
+
+def test_an_ardurover_is_sent_what_it_executes():
+    """ArduRover drops a target's velocity when it carries a position (it drives to the point):
+    a rover moving along its plan gets the plan's velocity plus the correction toward the
+    target, velocity only; a still target is a place to stop at, position only. A copter keeps
+    position and velocity."""
+    from agent import vehicle_client as vcm
+
+    ap = Autopilot(7, "ground", Limits(1.0, 1.0, 2.84), 47.0, 8.0, 400.0, flavour="ardupilot")
+    with VehicleServer(ap, 0, 0).start() as srv, closing(VehicleClient("127.0.0.1", srv.port)) as client:
+        client.connect()
+        client.prepare((0.0, 0.0, 0.0), take_off_alt_m=0.0)
+        client.poll()
+        client.send_target(np.zeros(3), (0.0, 0.3, 0.0))
+        assert client.setpoints_sent and not client.rover_velocity  # by default: position and velocity
+        client.rover_velocity = True  # vehicles[].mavlink.rover_targets: velocity
+        sent = []
+        real = client.peer.send
+        client.peer.send = lambda m: (sent.append(m), real(m))
+        here = np.asarray(client.pos_enu_m, dtype=float)
+        client.send_target(here + np.array([0.5, 0.0, 0.0]), (0.0, 0.3, 0.0))
+        client.send_target(here, (0.0, 0.0, 0.0))
+        client.send_target(here + np.array([0.0, 3.0, 0.0]), (0.0, 0.0, 0.0))  # its start, 3 m north
+        moving, still, going = sent
+        assert moving.type_mask == vcm.VEL_MASK
+        # NED: north = ENU y, east = ENU x; 0.3 m/s north plus 1 /s x 0.5 m east
+        assert (moving.vx, moving.vy) == pytest.approx((0.3, 0.5 * vcm.ROVER_GAIN_PER_S), abs=0.02)
+        assert still.type_mask == vcm.POS_MASK
+        # a still target far off: driven to by velocity (ArduRover stops WP_RADIUS short of a
+        # position target), at the approach speed
+        assert going.type_mask == vcm.VEL_MASK and (going.vx, going.vy) == pytest.approx((vcm.ROVER_APPROACH_MPS, 0.0))

@@ -45,7 +45,8 @@ def _state(**over):
 @pytest.mark.parametrize("payload,reason", [
     (b"\xc1\xff garbage", "malformed"),
     (msgpack.packb([1, 2, 3]), "malformed"),
-    (_state(v=2), "schema"),
+    (_state(v=1), "schema"),
+    (_state(v=wire.SCHEMA + 1), "schema"),
     (_state(gamma=math.nan), "non_finite"),
     (_state(gamma_dot=math.inf), "non_finite"),
     (_state(gamma_dot=50.0), "out_of_range"),
@@ -53,11 +54,51 @@ def _state(**over):
     (_state(seq=-1), "malformed"),
     (_state(role="boss"), "malformed"),
     (_state(type="pace"), "malformed"),
+    (_state(id="a" * 300), "oversized"),  # a state is 256 bytes at most: never decoded
+    (_state(extra=[1]), "malformed"),  # a state has no arrays: msgpack stops at the header
+    (_state(**{f"k{i}": i for i in range(16)}), "malformed"),  # nor more than 16 fields
 ])
 def test_bad_payloads_are_rejected_with_a_reason(payload, reason):
     with pytest.raises(wire.WireError) as info:
         wire.decode_state(payload)
     assert info.value.reason == reason
+
+
+def test_the_safe_state_names_its_vehicles_in_one_string():
+    m = wire.SafeMsg(4, 2.0, ("robot1", "robot2"))
+    assert wire.decode_safe(wire.encode_safe(m)) == m
+    assert wire.decode_safe(wire.encode_safe(wire.SafeMsg(5, 2.0, ()))).hold == ()
+    for hold in ([["robot1"]] * 100, "robot1,,robot2", 7):  # a list, an empty id, not a string
+        payload = msgpack.packb({"v": wire.SCHEMA, "type": "safe", "seq": 1, "t": 0.0, "hold": hold})
+        with pytest.raises(wire.WireError):
+            wire.decode_safe(payload)
+
+
+def test_the_obstacle_estimate_round_trips_flat():
+    m = wire.ObstacleMsg(5, 1.0, 2.5, 0.9)
+    assert wire.decode_obstacle(wire.encode_obstacle(m)) == m
+    with pytest.raises(wire.WireError):  # a fleet-sized map is no longer read (too big, too many fields)
+        wire.decode_obstacle(msgpack.packb({"v": wire.SCHEMA, "type": "obstacle", "seq": 1, "t": 0.0, "s": 1.0,
+                                            "pace_o": 1.0, "gamma_delta": {f"r{i}": 0.0 for i in range(20)}}))
+
+
+def test_the_worst_payload_within_a_kinds_cap_is_rejected_cheaply():
+    """The count that bounds the cost, not a timer: every hostile payload of bench/wire_rejection.py
+    that fits a kind's cap is refused by msgpack's container caps or the size check."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("wr", Path(__file__).parent.parent / "bench" / "wire_rejection.py")
+    wr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(wr)
+    decoders = {"state": wire.decode_state, "clock_req": wire.decode_clock_request, "sensor": wire.decode_sensor,
+                "safe": wire.decode_safe, "obstacle": wire.decode_obstacle, "pace": wire.decode_pace}
+    for kind, decode in decoders.items():
+        for name, payload in wr.bombs(kind).items():
+            assert len(payload) <= wire.LIMITS[kind].max_bytes
+            with pytest.raises(wire.WireError) as info:
+                decode(payload)
+            assert info.value.reason == "malformed", (kind, name)
 
 
 @settings(max_examples=300, deadline=None)

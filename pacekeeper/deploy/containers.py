@@ -24,8 +24,9 @@ from typing import Callable
 import yaml
 
 from coordination.mission import Mission
-from fleetlink.runtime import clear_run_dir
+from records.run_dir import clear_run_dir
 from pacekeeper.missionfile import dump_mission, load_mission
+from pacekeeper.report.output import write_summary
 
 from .compose import agent_service
 from .launcher import port_is_free
@@ -242,16 +243,51 @@ def ensure_secrets(compose_file: str | Path) -> Path | None:
     return write_secrets(load_mission(str(mission_file)), parents.pop())
 
 
+def deployment_clock(compose_file: str | Path, environ) -> tuple[str, float]:
+    """The clock a deployment's processes run on when brought up with ``environ`` (the user's
+    CLOCK over the file's default) and the mission's tick in seconds."""
+    from pacekeeper.missionfile import CLOCK_ENV
+
+    from .compose import MISSION_IN_CONTAINER
+
+    path = Path(compose_file)
+    try:
+        gs = yaml.safe_load(path.read_text(encoding="utf-8"))["services"]["ground-station"]
+        declared = str((gs.get("environment") or {}).get(CLOCK_ENV, ""))
+        mission_file = next((path.resolve().parent / str(v).partition(":")[0]).resolve()
+                            for v in gs.get("volumes") or [] if str(v).partition(":")[2].split(":")[0] == MISSION_IN_CONTAINER)
+    except (OSError, yaml.YAMLError, KeyError, TypeError, StopIteration) as exc:
+        raise ContainerError(f"{path}: no ground-station service with its mission mounted ({exc!r})") from None
+    m = re.fullmatch(r"\$\{(\w+):-([^}]*)\}", declared)
+    mode = ((environ.get(m.group(1)) or m.group(2)) if m else declared) or "realtime"
+    mission = load_mission(str(mission_file), environ={CLOCK_ENV: mode})
+    return ("lockstep" if mission.clock.lockstep else "realtime"), mission.dt_s
+
+
+def lockstep_holds(faults: list, dt_s: float) -> list[int]:
+    """The ticks the deployment's clock holds at, for compose-run to apply a fault exactly there:
+    every step but a restart, which is started at its tick and joins when it is up (as the local
+    launcher does)."""
+    return sorted({tick_of(t, dt_s) for f in faults for t, verb in f.steps() if verb != "restart"})
+
+
+def tick_of(t_s: float, dt_s: float) -> int:
+    return int(round(t_s / dt_s))
+
+
 def epoch_path(run_dir: Path) -> Path:
     return Path(run_dir) / "parts" / "epoch.json"
 
 
 def clear_epoch(run_dir: Path) -> None:
-    """An earlier run's note must not be taken for this one's."""
-    try:
-        epoch_path(run_dir).unlink(missing_ok=True)
-    except OSError as exc:  # written by a container as another user, say
-        raise ContainerError(f"cannot remove the earlier run's {epoch_path(run_dir)}: {exc.strerror}") from None
+    """An earlier run's notes (its epoch, its lockstep clock's progress and releases) must not be
+    taken for this one's."""
+    parts = Path(run_dir) / "parts"
+    for old in [epoch_path(run_dir), parts / "lockstep.json", *parts.glob("lockstep-go-*")]:
+        try:
+            old.unlink(missing_ok=True)
+        except OSError as exc:  # written by a container as another user, say
+            raise ContainerError(f"cannot remove the earlier run's {old}: {exc.strerror}") from None
 
 
 def read_epoch(run_dir: Path, timeout_s: float, alive: Callable[[], bool], *,
@@ -271,6 +307,10 @@ def read_epoch(run_dir: Path, timeout_s: float, alive: Callable[[], bool], *,
 
 @dataclass
 class ComposeRun:
+    """``dt_s``: the mission's tick, for a deployment on the lockstep clock (the ground station's
+    epoch note says which), whose faults land at exact ticks: the clock holds at each one
+    (``lockstep_holds``, given to the router as HOLD_AT), compose-run applies it and releases."""
+
     project: ComposeProject
     run_dir: Path
     faults: list
@@ -278,6 +318,7 @@ class ComposeRun:
     progress: Callable[[float], None] | None = None
     wall: Callable[[], float] = time.time
     sleep: Callable[[float], None] = time.sleep
+    dt_s: float | None = None
 
     def run(self) -> dict:
         """Up, faults, wait for the ground station to finish, logs, down. Returns the summary."""
@@ -288,23 +329,10 @@ class ComposeRun:
             p.up()
             gs_alive = lambda: p.exit_code("ground-station") is None  # noqa: E731
             ep = read_epoch(out, 120.0, gs_alive, wall=self.wall, sleep=self.sleep)
-            schedule = sorted((t, verb, f.target) for f in self.faults for t, verb in f.steps())
-            deadline = self.wall() + self.timeout_s
-            end_s = ep["duration_s"]
-            while True:
-                t_s = (self.wall() - ep["epoch_unix_s"]) * ep["speedup"]
-                while schedule and t_s >= schedule[0][0]:
-                    when, verb, service = schedule.pop(0)
-                    p.apply(verb, service)
-                    applied.append({"t_s": round(t_s, 3), "planned_s": when, "action": verb, "service": service})
-                if self.progress is not None:
-                    self.progress(min(1.0, max(0.0, t_s / end_s)))
-                code = p.exit_code("ground-station")
-                if code is not None:
-                    break
-                if self.wall() > deadline:
-                    raise ContainerError(f"the mission did not finish within {self.timeout_s:g} s")
-                self.sleep(0.2)
+            if ep.get("clock") == "lockstep":
+                code = self._lockstep(out / "parts", ep, applied)
+            else:
+                code = self._realtime(ep, applied)
             if code != 0:
                 raise ContainerError(f"the ground station exited with {code}: {tail_lines(p.logs('ground-station'), 1500)}")
         finally:
@@ -321,7 +349,85 @@ class ComposeRun:
         summary_path = out / "summary.json"
         if not summary_path.exists():
             raise ContainerError(f"no {summary_path}: the ground station did not merge the run")
-        return json.loads(summary_path.read_text())
+        summary = json.loads(summary_path.read_text())
+        # the faults the fleet was given, in its summary: a tick a paused container missed is the
+        # fault's, not the machine's (verify reads this file too)
+        summary["container_faults"] = applied
+        write_summary(summary_path, summary)
+        return summary
+
+
+    def _realtime(self, ep: dict, applied: list) -> int:
+        """Faults at mission times on the wall clock, from the epoch; the ground station's exit code."""
+        p = self.project
+        schedule = sorted((t, verb, f.target) for f in self.faults for t, verb in f.steps())
+        deadline = self.wall() + self.timeout_s
+        end_s = ep["duration_s"]
+        while True:
+            t_s = (self.wall() - ep["epoch_unix_s"]) * ep["speedup"]
+            while schedule and t_s >= schedule[0][0]:
+                when, verb, service = schedule.pop(0)
+                p.apply(verb, service)
+                applied.append({"t_s": round(t_s, 3), "planned_s": when, "action": verb, "service": service})
+            code = self._poll(t_s / end_s, deadline, "")
+            if code is not None:
+                return code
+            self.sleep(0.2)
+
+    def _lockstep(self, parts: Path, ep: dict, applied: list) -> int:
+        """Faults at exact ticks of the lockstep clock (its ``lockstep.json`` in the run directory):
+        at a held tick the fault is applied and the tick released, the clock first waiting for a
+        killed container's member to have left and for a resumed or reconnected one to be back; a
+        restart is started once the clock reaches its tick, and joins when it is up."""
+        from fleetlink.lockstep import release_held_tick
+
+        from .compose import cert_name
+
+        if self.dt_s is None:
+            raise ContainerError("a deployment on the lockstep clock needs the mission's tick (dt_s)")
+        p, dt = self.project, self.dt_s
+        k_end = tick_of(ep["duration_s"], dt)
+        schedule = sorted((tick_of(t, dt), t, verb, f.target) for f in self.faults for t, verb in f.steps())
+        deadline = self.wall() + self.timeout_s
+        while True:
+            try:
+                state = json.loads((parts / "lockstep.json").read_text())
+            except (OSError, ValueError):
+                state = {}
+            k = int(state.get("k", -1))
+            for step in [s for s in schedule if s[2] == "restart" and k + 1 >= s[0]]:
+                schedule.remove(step)
+                p.apply("restart", step[3])
+                applied.append({"t_s": round((k + 1) * dt, 3), "planned_s": step[1], "action": "restart",
+                                "service": step[3]})
+            held = state.get("held_at")
+            due = [s for s in schedule if s[0] == held and s[2] != "restart"]
+            if due:
+                waits = []
+                for step in due:
+                    schedule.remove(step)
+                    _, when, verb, service = step
+                    p.apply(verb, service)
+                    applied.append({"t_s": round(held * dt, 3), "planned_s": when, "action": verb, "service": service})
+                    if verb == "kill":
+                        waits.append(("gone", cert_name(service)))
+                    elif verb in ("resume", "reconnect"):
+                        waits.append(("back", cert_name(service)))
+                release_held_tick(parts, held, waits)
+            code = self._poll((k + 1) / (k_end + 1), deadline, f" (lockstep tick {k})")
+            if code is not None:
+                return code
+            self.sleep(0.1)
+
+    def _poll(self, fraction: float, deadline: float, where: str) -> int | None:
+        """Progress shown, the ground station's exit code once it has ended (None while it runs);
+        past ``deadline`` the mission did not finish."""
+        if self.progress is not None:
+            self.progress(min(1.0, max(0.0, fraction)))
+        code = self.project.exit_code("ground-station")
+        if code is None and self.wall() > deadline:
+            raise ContainerError(f"the mission did not finish within {self.timeout_s:g} s{where}")
+        return code
 
 
 def open_run_dir(run_dir: Path, mission: Mission) -> None:

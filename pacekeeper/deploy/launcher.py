@@ -24,10 +24,11 @@ from typing import Callable
 
 from agent.process import process_name
 from coordination.mission import Mission, MissionError
-from pacekeeper.report.merge import baseline_for, merge_run
+from pacekeeper.report.merge import baseline_for, merge_run, wants_baseline
 from fleetlink.clock import ClockError, ClockFault
-from pacekeeper.missionfile import dump_mission
-from fleetlink.runtime import clear_run_dir
+from pacekeeper.missionfile import dump_mission, with_clock
+from fleetlink.lockstep import release_held_tick
+from records.run_dir import clear_run_dir
 from fleetlink.security import (FleetPki, client_config, fleet_grants, router_acl, router_config, write_config,
                                 write_secret)
 from mavlinkio.signing import mission_signing_keys, new_key
@@ -222,20 +223,47 @@ class Launch:
     insecure: bool = False  # plain TCP, no certificates, no access control (said on every start)
     pki_dir: Path | None = None  # the user's fleet CA and certificates; default: a fresh CA per run
     external_vehicles: dict = field(default_factory=dict)  # vid -> MAVLink URL of an autopilot not spawned here
+    external_gcs: dict = field(default_factory=dict)  # vid -> the ground station's own MAVLink URL to that autopilot
+    # vid -> the signing key file of an external autopilot (set on it with ``pacekeeper keys setup``):
+    # every process that talks to it signs with it
+    external_keys: dict = field(default_factory=dict)
     # False: the summary and the truth record only, no plots and no simulated run without
     # avoidance beside it (for callers that judge the truth alone: 2-3 s less a run)
     report: bool = True
     live_port: int | None = None  # the ground station serves the fleet live on a Foxglove WebSocket here
+    clock: str | None = None  # lockstep | realtime; None: the mission's clock.mode (auto: lockstep if all simulated)
     # where each process listens, once ``run`` has chosen: "router", "traffic" (the ground station's
     # ADS-B port), "vehicle-ID" and "gcs-ID" -> (host, port); for tools and tests that look in
     endpoints: dict = field(default_factory=dict, init=False, repr=False)
+
+    def clock_mode(self) -> str:
+        """lockstep or realtime: a mission's ``auto`` is lockstep when every vehicle is simulated."""
+        mode = self.clock or self.mission.clock.mode
+        if mode == "auto":  # a clock fault is a test of the hosts' clocks: realtime is what it tests
+            mode = "realtime" if self.external_vehicles or self.clock_faults else "lockstep"
+        if mode == "lockstep" and self.external_vehicles:
+            raise LaunchError("lockstep needs every vehicle simulated: a real autopilot keeps its own time "
+                              "(--clock realtime)")
+        if mode == "lockstep" and self.clock_faults:
+            raise LaunchError("a clock fault tests the hosts' clocks, which lockstep does not read (--clock realtime)")
+        return mode
+
+    def _members(self, groups: list[list[str]]) -> list[str]:
+        """The lockstep clock's participants, by certificate name."""
+        m = self.mission
+        vehicles = [f"vehicle-{v}" for g in groups for v in g] if self.mavlink else []
+        return ([GROUND_STATION] + (["obstacle"] if m.obstacle is not None else [])
+                + ["agent-" + process_name(g) for g in groups] + vehicles)
 
     def _zenoh_args(self, out: Path, port: int, groups: list[list[str]]) -> dict[str, list[str]]:
         """Each process's Zenoh arguments by certificate name: mutual TLS to the router, which
         lets each put only its own keys (fleetlink.security); or plain TCP with ``--insecure``."""
         mission = self.mission
         agents = {"agent-" + process_name(g): g for g in groups}
-        names = ["router", GROUND_STATION] + (["obstacle"] if mission.obstacle is not None else []) + list(agents)
+        lockstep = mission.clock.lockstep
+        vehicles = [f"vehicle-{v}" for g in groups for v in g] if lockstep and self.mavlink else []
+        names = (["router", GROUND_STATION] + (["obstacle"] if mission.obstacle is not None else []) + list(agents)
+                 + vehicles)
         if self.insecure:
             endpoint = f"tcp/127.0.0.1:{port}"
             return {n: (["--listen", endpoint] if n == "router" else ["--connect", endpoint]) + ["--insecure"]
@@ -245,7 +273,8 @@ class Launch:
         keys = Keys(DEFAULT_PREFIX, mission.name)
         grants = fleet_grants(keys, agents=agents, virtual=[v.id for v in mission.vehicles if v.virtual],
                               real=[v.id for v in mission.vehicles if not v.virtual],
-                              obstacle=mission.obstacle.id if mission.obstacle else None)
+                              obstacle=mission.obstacle.id if mission.obstacle else None,
+                              lockstep=self._members(groups) if lockstep else ())
         endpoint = f"tls/127.0.0.1:{port}"
         configs = {"router": router_config(ids["router"], [endpoint], router_acl(keys, grants))}
         configs.update({n: client_config(ids[n], [endpoint]) for n in names if n != "router"})
@@ -261,6 +290,9 @@ class Launch:
                 for vid, key in keys.items() if vid in ids}
 
     def run(self) -> dict:
+        mode = self.clock_mode()
+        if mode != self.mission.clock.mode:  # every process reads the mode from the run's mission file
+            self.mission = with_clock(self.mission, mode)
         mission, out = self.mission, Path(self.out_dir)
         mission_path = clear_run_dir(out, dump_mission(mission, redact=True))  # no secret in the record
         # fresh secrets per run (a new CA, new signing keys); the user's own PKI is elsewhere
@@ -280,8 +312,15 @@ class Launch:
         if self.mavlink:
             for vid, url in self.external_vehicles.items():
                 # an autopilot of the user's: the agent flies it; its truth is what it reports
-                vehicle_args[vid] = ["--vehicle", f"{vid}={url}"]
+                key_arg = ["--signing-key", f"{vid}={self.external_keys[vid]}"] if vid in self.external_keys else []
+                vehicle_args[vid] = ["--vehicle", f"{vid}={url}"] + key_arg
                 self.endpoints[f"vehicle-{vid}"] = url
+                if vid in self.external_gcs:  # the ground station watches it on its own link, and records its truth
+                    gcs_args += ["--vehicle-gcs", f"{vid}={self.external_gcs[vid]}"] + key_arg
+                    self.endpoints[f"gcs-{vid}"] = self.external_gcs[vid]
+            watched = [vid for vid in self.external_vehicles if vid in self.external_gcs]
+            if watched:
+                gcs_args += ["--record-truth", ",".join(watched)]
             for vid in [v for v in agents_ids if v not in self.external_vehicles]:
                 v_port, gcs = free_port(), free_port()
                 signing = (["--signing-key", str(key_files[vid]),
@@ -289,7 +328,7 @@ class Launch:
                 vehicles.append(Child(f"vehicle-{vid}", py + ["vehicle", "--mission", str(mission_path), "--id", vid,
                                                               "--port", str(v_port), "--gcs-port", str(gcs),
                                                               "--speedup", repr(self.speedup), "--run-dir", str(out)]
-                                      + signing, logs / f"vehicle-{vid}.log"))
+                                      + signing + zargs.get(f"vehicle-{vid}", []), logs / f"vehicle-{vid}.log"))
                 key_arg = ["--signing-key", f"{vid}={key_files[vid]}"] if vid in key_files else []
                 vehicle_args[vid] = ["--vehicle", f"{vid}=127.0.0.1:{v_port}"] + key_arg
                 self.endpoints[f"vehicle-{vid}"], self.endpoints[f"gcs-{vid}"] = ("127.0.0.1", v_port), ("127.0.0.1", gcs)
@@ -303,7 +342,22 @@ class Launch:
                         + [a for vid in g for a in vehicle_args.get(vid, [])]
                         + [a for vid in g if vid in clocks for a in ("--clock-fault", clocks[vid].spec())],
                         logs / f"agent-{process_name(g)}.log") for g in groups]
+        holds = []
+        if mission.clock.lockstep:
+            router.argv += ["--lockstep", ",".join(self._members(groups)), "--mission", str(mission_path),
+                            "--run-dir", str(out)]
+            # the clock holds for a kill, a pause and a resume (each at its exact tick); a restart
+            # is started at its tick and joins when it is up, as a real one does, the fleet flying on
+            holds = sorted({self._tick(f.at_s) for f in self.faults if f.action in ("kill", "pause")}
+                           | {self._tick(f.restart_s) for f in self.faults if f.action == "pause"})
+            if holds:
+                router.argv += ["--hold-at", ",".join(str(k) for k in holds)]
         children = [router]
+        epoch = interrupted_at = None
+        n_procs = 2 + (mission.obstacle is not None) + len(vehicles) + len(groups)
+        self._note(f"starting {n_procs} processes: router, ground station, "
+                   + ("obstacle, " if mission.obstacle is not None else "")
+                   + (f"{len(vehicles)} MAVLink vehicles, " if vehicles else "") + f"{len(groups)} agent processes")
         try:
             router.start()
             deadline = time.monotonic() + 20.0
@@ -342,25 +396,68 @@ class Launch:
                 a.start()
                 children.append(a)
             by_id = {vid: a for a in agents for vid in a.argv[a.argv.index("--id") + 1].split(",")}  # the agents
+            self._note("waiting until every process is ready (vehicles armed and holding, agents on the link)")
             epoch = self._wait_for_start(out, children, gs,
                                          {**by_id, **({mission.obstacle.id: obstacle} if mission.obstacle else {})})
-            self._supervise(children, by_id, epoch)
+            if mission.clock.lockstep:
+                self._supervise_lockstep(children, by_id, out / "parts")
+            else:
+                self._supervise(children, by_id, epoch)
         except KeyboardInterrupt:
+            # Ctrl-C: what was flown is still judged, and said to be partial
+            interrupted_at = time.monotonic()
             for c in children:
                 c.signal(signal.SIGINT)
-            raise
         finally:
             for c in reversed(children):
                 c.stop()
         failed = [c.name for c in children if c is not router and c.expected_exit and c.proc.returncode not in (0, None)]
         self.pids = [pid for c in children for pid in c.pids]
+        lockstep_stats = None
+        if mission.clock.lockstep:
+            try:
+                lockstep_stats = json.loads((out / "parts" / "lockstep.json").read_text())
+            except (OSError, ValueError):
+                lockstep_stats = {"done": False}
+        partial = {}
+        if interrupted_at is not None:
+            partial = {"interrupted": True, "t_reached_s": self._t_reached_s(out, epoch, interrupted_at)}
+            self._note(f"interrupted at t = {partial['t_reached_s']:.1f} s: judging what was flown")
+        else:
+            self._note("the same mission without avoidance, in the simulator (the figures' comparison)"
+                       if self.report and wants_baseline(mission, self.avoidance) else "")
+        baseline = baseline_for(mission, self.avoidance) if self.report and not partial else None
+        self._note("merging the records" + (", drawing the figures and the report" if self.report else ""))
         summary = merge_run(out, mission, runner="network", plots=self.report,
-                            baseline=baseline_for(mission, self.avoidance) if self.report else None, extra={
-            "speedup": self.speedup,
+                            baseline=baseline, extra={**partial,
+            "clock": mission.clock.mode,
+            # what the run did, not what the mission file says (run --no-avoidance)
+            "avoidance": mission.avoidance.enabled if self.avoidance is None else bool(self.avoidance),
+            **({"lockstep": {k: lockstep_stats.get(k) for k in ("done", "ticks", "misses", "wall_s")}}
+               if lockstep_stats is not None else {}),
+            "speedup": None if mission.clock.lockstep else self.speedup,
             "process_faults": [f.__dict__ for f in self.faults],
             "failed_processes": failed,
         })
         return summary
+
+    def _note(self, text: str) -> None:
+        """A named step of the run for the user (start-up, merge, figures), if anyone listens."""
+        note = getattr(self.progress, "note", None)
+        if text and note is not None:
+            note(text)
+
+    def _t_reached_s(self, out: Path, epoch: float | None, at_monotonic_s: float) -> float:
+        """Mission time reached when the run was interrupted: the lockstep clock's last tick, or
+        the real clock's time since the epoch (0 before the mission started)."""
+        if epoch is None:
+            return 0.0
+        if self.mission.clock.lockstep:
+            try:
+                return max(0.0, int(json.loads((out / "parts" / "lockstep.json").read_text())["k"]) * self.mission.dt_s)
+            except (OSError, ValueError, KeyError):
+                return 0.0
+        return max(0.0, min(self.mission.duration_s, (at_monotonic_s - epoch) * self.speedup))
 
     def _wait_for_start(self, out: Path, children: list, gs: "Child", by_id: dict) -> float:
         """Mission time 0 (monotonic), from the ground station's epoch note, once every process
@@ -388,6 +485,69 @@ class Launch:
                 raise LaunchError(f"the ground station did not start the mission in {self.ready_timeout_s:g} s: "
                                   f"{_last_line(gs.log_path)}")
             time.sleep(0.05)
+
+    def _tick(self, t_s: float) -> int:
+        return int(round(t_s / self.mission.dt_s))
+
+    def _supervise_lockstep(self, children: list, by_vehicle: dict, parts: Path) -> None:
+        """Faults at exact ticks: the clock holds before a kill's, a pause's and a resume's tick
+        (``--hold-at``), the fault is applied, and the clock goes on (once a resumed process has
+        reported). A restart is started at its tick; it joins at the tick it finds."""
+        mission = self.mission
+        k_end = self._tick(mission.duration_s)
+        actions: dict[int, list] = {}
+        restarts = []
+        for f in self.faults:
+            if f.action in ("kill", "pause"):
+                actions.setdefault(self._tick(f.at_s), []).append((f, "start"))
+            if f.action == "pause":
+                actions.setdefault(self._tick(f.restart_s), []).append((f, "end"))
+            elif f.action == "kill" and f.restart_s is not None:
+                restarts.append(f)
+        note = parts / "lockstep.json"
+        deadline = time.monotonic() + self.ready_timeout_s + 30.0  # no tick for this long: stuck
+        last_k = -1
+        while True:
+            try:
+                state = json.loads(note.read_text())
+            except (OSError, ValueError):
+                state = {}
+            k = int(state.get("k", -1))
+            if k != last_k:
+                last_k, deadline = k, time.monotonic() + self.ready_timeout_s + 30.0
+            if self.progress is not None:
+                self.progress(min(1.0, max(0.0, (k + 1) / (k_end + 1))))
+            for f in [f for f in restarts if k + 1 >= self._tick(f.restart_s)]:
+                restarts.remove(f)
+                child = by_vehicle[f.target]
+                child.incarnation += 1
+                child.expected_exit = True
+                child.start(["--rejoin", "--incarnation", str(child.incarnation)])
+            held = state.get("held_at")
+            if held is not None and held in actions:
+                waits = []
+                for f, what in actions.pop(held):
+                    child = by_vehicle[f.target]
+                    if f.action == "pause":
+                        child.signal(signal.SIGSTOP if what == "start" else signal.SIGCONT)
+                        if what == "end":
+                            waits.append(("back", child.name))
+                    elif child.alive():
+                        child.expected_exit = False
+                        child.proc.kill()  # a crash: no chance to say goodbye
+                        child.proc.wait(timeout=5.0)
+                        waits.append(("gone", child.name))  # not waited for at the tick it is gone in
+                release_held_tick(parts, held, waits)
+            running = [c for c in children if c.name != "router" and not c.name.startswith("vehicle-") and c.alive()]
+            if not running and not actions and not restarts and state.get("done"):
+                break
+            if not running and not actions and not restarts and k >= 0 and not any(
+                    c.alive() for c in children if c.name == GROUND_STATION):
+                break
+            if time.monotonic() > deadline:
+                raise LaunchError("the mission made no progress for "
+                                  f"{self.ready_timeout_s + 30.0:g} s at tick {k}: " + ", ".join(c.name for c in running))
+            time.sleep(0.02)
 
     def _supervise(self, children: list, by_vehicle: dict, epoch: float) -> None:
         mission = self.mission

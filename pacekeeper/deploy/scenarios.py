@@ -1,6 +1,6 @@
 """The process- and link-fault scenarios the fleet must survive on the paper-7.2 mission (the
 safety acceptance: tests/test_fault_safety.py runs them, bench/fault_scenarios.py measures them
-over several seeds for the README's table)."""
+over several seeds for the table in docs/benchmarks.md)."""
 
 from __future__ import annotations
 

@@ -194,14 +194,22 @@ class LiveView:
     """The fleet live on a Foxglove WebSocket (``ws://HOST:PORT``; Foxglove: Open connection,
     Foxglove WebSocket). Fed the ground station's frames (ground_station/view.py)."""
 
-    def __init__(self, mission: Mission, host: str = "127.0.0.1", port: int = 8765):
+    def __init__(self, mission: Mission, host: str = "127.0.0.1", port: int = 8765, *,
+                 origins: tuple[str, ...] | None = None, token: str | None = None):
+        from .live_gate import DEFAULT_ORIGINS, LiveGate, LiveGateError
+
         self.context = foxglove.Context()
-        try:
-            self.server = foxglove.start_server(name=f"pacekeeper {mission.name}", host=host, port=port,
+        try:  # on loopback only: clients come through the gate, which checks their Origin (live_gate.py)
+            self.server = foxglove.start_server(name=f"pacekeeper {mission.name}", host="127.0.0.1", port=0,
                                                 context=self.context)
-        except Exception as exc:  # the SDK raises its own error types for a taken port
-            raise LiveViewError(f"live view: cannot serve on {host}:{port}: {exc}") from exc
-        self.port = self.server.port
+        except Exception as exc:  # the SDK raises its own error types
+            raise LiveViewError(f"live view: cannot start the Foxglove server: {exc}") from exc
+        try:
+            self.gate = LiveGate(host, port, self.server.port, origins=origins or DEFAULT_ORIGINS, token=token)
+        except LiveGateError as exc:
+            self.server.stop()
+            raise LiveViewError(str(exc)) from exc
+        self.port = self.gate.port
         self.channels = FleetChannels(mission, self.context)
 
     def __call__(self, frame) -> None:
@@ -209,5 +217,6 @@ class LiveView:
                           frame.obstacle_enu_m, frame.events)
 
     def close(self) -> None:
+        self.gate.close()
         self.channels.close()
         self.server.stop()

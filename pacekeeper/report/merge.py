@@ -20,7 +20,7 @@ import numpy as np
 from coordination.mission import Mission
 from coordination.obstacle import Conflict
 
-from fleetlink.runtime import agent_incarnations
+from records.run_dir import agent_incarnations
 
 from .output import start_event, write_summary, write_timeseries
 
@@ -52,11 +52,22 @@ def read_epoch_note(parts: Path) -> dict | None:
         return None
 
 
+def truth_file(parts: Path, vid: str) -> tuple[Path, str] | None:
+    """Where a vehicle's truth is and whose it is: the simulated vehicle's own record
+    (``vehicle``), else an external autopilot's telemetry as the ground station heard it on its
+    own link (``autopilot``); None: only the agent's copy."""
+    for name, source in ((f"vehicle-{vid}.csv", "vehicle"), (f"autopilot-{vid}.csv", "autopilot")):
+        if (Path(parts) / name).exists():
+            return Path(parts) / name, source
+    return None
+
+
 def read_truth(parts: Path, vid: str, epoch: dict) -> tuple[np.ndarray, np.ndarray] | None:
-    """A vehicle's own truth record (``vehicle-<id>.csv``, monotonic stamps) as ``(t, pos)`` in
-    mission time, sorted; None if the vehicle kept none (a run without MAVLink vehicles: the
-    agent's model is the vehicle)."""
-    path = Path(parts) / f"vehicle-{vid}.csv"
+    """A vehicle's truth record (``truth_file``, monotonic stamps) as ``(t, pos)`` in mission
+    time, sorted; None if nobody kept one (a run without MAVLink vehicles: the agent's model is
+    the vehicle)."""
+    found = truth_file(parts, vid)
+    path = found[0] if found else Path(parts) / f"vehicle-{vid}.csv"
     if not path.exists():
         return None
     rows = _read_csv(path)
@@ -86,6 +97,16 @@ def truth_on_grid(truth: tuple[np.ndarray, np.ndarray], t_grid_s: np.ndarray,
     out[ok] = interp[ok]
     unc[ok] = (max_speed_mps * np.minimum(t_grid_s - t[lo], t[hi] - t_grid_s).clip(min=0.0))[ok]
     return out, unc
+
+
+def agent_truth_on_grid(t_grid_s: np.ndarray, rows_enu_m: np.ndarray,
+                        max_speed_mps: float = DEFAULT_MAX_SPEED_MPS) -> tuple[np.ndarray, np.ndarray]:
+    """The agents' copy of a vehicle's position (a row a tick, NaN where the autopilot's position
+    was stale) judged as a vehicle's own record is: ``truth_on_grid`` of the rows it has, so a
+    host starved for a few seconds is an uncertainty and only a silence longer than
+    ``TRUTH_MAX_GAP_S`` (a dead autopilot) a hole."""
+    have = np.all(np.isfinite(rows_enu_m), axis=1)
+    return truth_on_grid((t_grid_s[have], rows_enu_m[have]), t_grid_s, max_speed_mps)
 
 
 def worst_truth_gap_s(t: np.ndarray, end_s: float) -> float:
@@ -171,14 +192,34 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         if truth is not None:
             pos[:, i], uncertainty[:, i] = truth_on_grid(truth, t_grid,
                                                          vmax if math.isfinite(vmax) else DEFAULT_MAX_SPEED_MPS)
-            truth_source[vid] = "vehicle"
-            truth_gap[vid] = worst_truth_gap_s(truth[0], mission.duration_s)
+            truth_source[vid] = truth_file(parts, vid)[1]
         else:
+            # the agent's copy, a row a tick, missing where the autopilot's position was stale:
+            # judged by the same gap rule as a vehicle's own record (a host starved for a few
+            # seconds is an uncertainty, a silent autopilot a hole), not by the agent's 1 s
             truth_source[vid] = "agent"
+            truth = (t_grid[np.all(np.isfinite(pos[:, i]), axis=1)],)  # its samples' times, for the gap
+            pos[:, i], uncertainty[:, i] = agent_truth_on_grid(t_grid, pos[:, i],
+                                                               vmax if math.isfinite(vmax) else DEFAULT_MAX_SPEED_MPS)
+        truth_gap[vid] = worst_truth_gap_s(truth[0], mission.duration_s)
+    # A ground vehicle is judged in its plane: an autopilot's EKF height wanders (ArduRover SITL
+    # reports itself 0.2 m below the ground), which would add to every distance it is judged by
+    # (0.447 m for 0.4 m) and to its tracking error.
+    for i in real:
+        if mission.mavlink(ids[i]).get("model") == "ground":
+            traj = mission.vehicle(ids[i]).trajectory
+            pos[:, i, 2] = np.where(np.isfinite(pos[:, i, 2]),
+                                    float(traj.position_enu_m(mission.vehicle(ids[i]).gamma0_s)[0][2]), np.nan)
     missing_ticks = {ids[i]: int(np.count_nonzero(~np.all(np.isfinite(pos[:, i]), axis=1))) for i in real}
     if mission.obstacle is not None:
         missing_ticks["obstacle"] = int(np.count_nonzero(~np.all(np.isfinite(ob_pos), axis=1)))
     missing_ticks = {who: c for who, c in missing_ticks.items() if c}
+    # when a vehicle that had a truth went quiet for good (a dead autopilot): its last known tick
+    silent_from = {}
+    for i in real:
+        have = np.all(np.isfinite(pos[:, i]), axis=1)
+        if have.any() and not have[-1]:
+            silent_from[ids[i]] = float(t_grid[np.flatnonzero(have)[-1]])
     tracking = _tracking_error(mission, gamma, pos, target, real)
     ob_dist = np.linalg.norm(pos - ob_pos[:, None, :], axis=2) - uncertainty  # the closest it can have been
     ob_dist[:, virtual] = np.nan
@@ -219,11 +260,14 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         "min_separation_pair": pair,
         "tracking_error_m": tracking,
         "record": {"complete": not missing_ticks, "truth": truth_source, "missing_ticks": missing_ticks,
-                   "worst_truth_gap_s": truth_gap, "max_truth_gap_s": TRUTH_MAX_GAP_S},
+                   "worst_truth_gap_s": truth_gap, "max_truth_gap_s": TRUTH_MAX_GAP_S, "silent_from_s": silent_from},
         "bound_violations": violations,
         "conflicts": conflicts_out,
         "ticks_recorded": ticks_by_vehicle,
-        "fleet_events": gs_counters.get("events", []),
+        # in the order of mission time; those of one instant (the fleet joining before the start,
+        # whose real-time order means nothing) by what and who
+        "fleet_events": sorted(gs_counters.get("events", []), key=lambda e: (
+            -math.inf if e.get("t_s") is None else e["t_s"], e.get("event", ""), e.get("who", ""))),
         "safe_state": {**(gs_counters.get("safe_state") or {"policy": mission.safety.policy, "engagements": 0}),
                        "ticks_outside_law": {ids[i]: int(np.count_nonzero(safe[:, i])) for i in real}},
         "proxied_ticks": gs_counters.get("proxied_ticks") or {},
@@ -327,12 +371,14 @@ def scheduling(processes: list[dict]) -> dict:
     """How well the OS kept each process on time: its latest tick start (real seconds) and the
     freezes it could not make up. A real-time run's coordination error after a freeze is the
     scheduler's doing; the record says so instead of leaving it to be blamed on the law."""
-    worst, freezes, lag, lagging, skipped = {}, [], {}, [], {}
+    worst, freezes, lag, lagging, skipped, behind = {}, [], {}, [], {}, {}
     for p in processes:
         ticks = p.get("ticks") or {}
         label = _process_label(p)
         if ticks.get("skipped_ticks"):
             skipped[label] = int(ticks["skipped_ticks"])
+        if ticks.get("behind_ticks"):
+            behind[label] = int(ticks["behind_ticks"])
         if ticks.get("worst_late_s") is not None:
             worst[label] = round(float(ticks["worst_late_s"]), 4)
         if ticks.get("worst_lag_s") is not None:
@@ -343,7 +389,9 @@ def scheduling(processes: list[dict]) -> dict:
             # mission seconds behind the mission clock, and each episode beyond safety.max_lag_s
             "worst_lag_s": lag, "lag_events": sorted(lagging, key=lambda e: e["t_s"]),
             # ticks a process jumped over to keep up (a starved ground station decides less often)
-            "skipped_ticks": skipped}
+            "skipped_ticks": skipped,
+            # ticks an agent ran more than 2 ticks behind its schedule, falling further behind
+            "behind_ticks": behind}
 
 
 def clocks(processes: list[dict]) -> dict:
@@ -385,10 +433,15 @@ def records_complete(parts: Path, mission: Mission) -> list[str]:
     return missing
 
 
+def wants_baseline(mission: Mission, avoidance: bool | None) -> bool:
+    """Whether a run has the comparison without avoidance: when the run itself avoids."""
+    return mission.obstacle is not None and mission.avoidance.enabled and avoidance is not False
+
+
 def baseline_for(mission: Mission, avoidance: bool | None):
     """The same mission in the simulator without avoidance (the paper's comparison line), when
     the run itself avoids; else None."""
-    if mission.obstacle is None or not mission.avoidance.enabled or avoidance is False:
+    if not wants_baseline(mission, avoidance):
         return None
     from sim.simulator import Options, simulate
 
@@ -407,5 +460,13 @@ def finish_run(run_dir: Path, mission: Mission, *, avoidance: bool | None, wait_
         missing = records_complete(parts, mission)
     if missing:
         log.warning("merging without complete records from: %s", ", ".join(missing))
+    clock = {}
+    if mission.clock.lockstep:  # the clock's own record (the router's), as the launcher gives it
+        try:
+            note = json.loads((parts / "lockstep.json").read_text())
+            clock = {"lockstep": {k: note.get(k) for k in ("done", "ticks", "misses", "wall_s")}}
+        except (OSError, ValueError):
+            clock = {"lockstep": {"done": False}}
     return merge_run(run_dir, mission, runner="network", baseline=baseline_for(mission, avoidance),
-                     extra={**(extra or {}), "incomplete_records": missing})
+                     extra={"avoidance": mission.avoidance.enabled if avoidance is None else bool(avoidance),
+                            **clock, **(extra or {}), "incomplete_records": missing})

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from coordination.mission import Mission
-from fleetlink.runtime import clear_run_dir
+from records.run_dir import clear_run_dir
 
 from pacekeeper.missionfile import dump_mission
 
@@ -95,6 +95,8 @@ def format_summary(summary: dict) -> str:
     lines = [
         f"mission {summary['mission']} ({summary['runner']}, {summary['vehicles']} vehicles, "
         f"{summary['duration_s']:g} s, avoidance {'on' if summary['avoidance'] else 'off'})",
+        *([f"  INTERRUPTED at t = {summary.get('t_reached_s', 0.0):.1f} s: what follows is for what was flown"]
+          if summary.get("interrupted") else []),
         f"  coordination error: max {summary['max_coordination_error_s']:.4f} s after 1 s, "
         f"final {summary['final_coordination_error_s']:.2e} s",
         f"  pace tracking error (last 10 s): {_num(summary['pace_tracking_error'], '.2e')}; "
@@ -126,7 +128,14 @@ def format_summary(summary: dict) -> str:
         lines.append(f"  safe state: engaged {ss['engagements']} times (held ticks: "
                      + ", ".join(f"{v} {n}" for v, n in held.items()) + ")")
     sched = summary.get("scheduling") or {}
-    if sched.get("worst_late_s"):
+    ls = summary.get("lockstep")
+    if summary.get("clock") == "lockstep" and ls:
+        misses = ls.get("misses") or {}
+        wall = f" in {ls['wall_s']:.1f} s of wall time" if ls.get("wall_s") else ""
+        lines.append(f"  clock: lockstep, {ls.get('ticks') or 0:,} ticks{wall}, "
+                     + ("no tick missed" if not misses else "MISSED: " + ", ".join(f"{w} {n}" for w, n in misses.items()))
+                     + ("" if ls.get("done") else "; the clock did not finish"))
+    elif sched.get("worst_late_s"):
         who = max(sched["worst_late_s"], key=sched["worst_late_s"].get)
         line = f"  scheduling: latest tick {1e3 * sched['worst_late_s'][who]:.0f} ms late ({who})"
         freezes = sched.get("freezes") or []
@@ -136,6 +145,9 @@ def format_summary(summary: dict) -> str:
         skipped = sched.get("skipped_ticks") or {}
         if skipped:  # a process short of CPU kept up by deciding less often
             line += "; skipped ticks to keep up: " + ", ".join(f"{w} {n}" for w, n in skipped.items())
+        behind = {w: n for w, n in (sched.get("behind_ticks") or {}).items() if n}
+        if behind:  # an agent too slow for its ticks
+            line += "; BEHIND its schedule: " + ", ".join(f"{w} {n} ticks" for w, n in behind.items())
         lagging = sched.get("lag_events") or []
         if lagging:
             line += f"; LAGGING {len(lagging)} times: " + ", ".join(

@@ -77,6 +77,23 @@ def _shade_outages(ax, t, rec, ids, real) -> None:
             ax.axvspan(t0, t1, color=style(i)["color"], alpha=0.15, lw=0, label=f"{ids[i]}: agent down" if a == 0 else None)
 
 
+def _say_empty(ax, why: str) -> None:
+    """A figure with nothing to draw says why on itself (gid ``empty``, for the tests)."""
+    ax.text(0.5, 0.5, why, transform=ax.transAxes, ha="center", va="center", fontsize=9, color="dimgray",
+            wrap=True, gid="empty")
+
+
+def _frame(ax, pts: np.ndarray, pad: float) -> None:
+    """Axes limits around ``pts`` (n, 2), equal scale: what lies outside (a long obstacle path) is clipped."""
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if pts.size == 0:
+        return
+    lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal", adjustable="box")
+
+
 def _finish(ax, title, xlabel="t [s]", ylabel="[s]"):
     ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
     ax.grid(True, alpha=0.3)
@@ -128,9 +145,19 @@ def figures(result) -> dict:
     # vehicles that have a gamma on each tick, so an outage is a shaded span, not a gap.
     lead = roles.index("leader")
     fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
+    # the leader's gamma across the gaps of its record (a sparse leader record left no curve)
+    g_lead = rec.gamma[:, lead]
+    known = np.isfinite(g_lead)
+    if 2 <= known.sum() < known.size:
+        g_lead = np.where(known, g_lead, np.interp(t, t[known], g_lead[known], left=np.nan, right=np.nan))
+    drawn = 0
     for i in _sample(n):
         if i != lead:
-            _line(ax, t, rec.gamma[:, i] - rec.gamma[:, lead], i, f"gamma_{ids[i]} - gamma_{ids[lead]}", lw=1)
+            diff = rec.gamma[:, i] - g_lead
+            _line(ax, t, diff, i, f"gamma_{ids[i]} - gamma_{ids[lead]}", lw=1)
+            drawn += int(np.any(np.isfinite(diff)))
+    if not drawn and n > 1:
+        _say_empty(ax, f"no follower's error against {ids[lead]}: the leader's gamma was never recorded beside another")
     have = np.isfinite(rec.gamma)
     with np.errstate(invalid="ignore"):
         spread = np.where(have.sum(axis=1) >= 2, np.nanmax(np.where(have, rec.gamma, -np.inf), axis=1)
@@ -161,10 +188,20 @@ def figures(result) -> dict:
     # Figure 8: gamma_delta against gamma_safe.
     if result.conflicts:
         fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
+        missing = []
         for vid, c in result.conflicts.items():
             i = ids.index(vid)
+            if not np.any(np.isfinite(rec.gamma_delta_s[:, i])):
+                missing.append(vid)  # no curve, and no legend entry for one
+                continue
             line = _line(ax, t, rec.gamma_delta_s[:, i], i, f"gamma_delta ({vid}, case {c.case})")
-            ax.axhline(c.gamma_safe_s, color=line.get_color(), ls="--", lw=1, label=f"gamma_safe {c.gamma_safe_s:+.2f} s")
+            ax.axhline(c.gamma_safe_s, color=line.get_color(), ls="--", lw=1,
+                       label=f"gamma_safe ({vid}) {c.gamma_safe_s:+.2f} s")
+        if len(missing) == len(result.conflicts):
+            _say_empty(ax, "no gamma_delta recorded: the obstacle was never estimated"
+                       + (" (avoidance off)" if not (getattr(result, "summary", None) or {}).get("avoidance", True) else ""))
+        elif missing:
+            ax.text(0.01, 0.02, "not recorded: " + ", ".join(missing), transform=ax.transAxes, fontsize=7)
         if mission.avoidance.switch_off_s is not None:
             ax.axvline(mission.avoidance.switch_off_s, color="gray", ls=":", lw=1, label="avoidance off")
         _finish(ax, "gamma_delta = gamma_leader - gamma_o")
@@ -187,27 +224,40 @@ def figures(result) -> dict:
             ax.annotate(ids[i], rec.pos_enu_m[ok[-1], i, :2], textcoords="offset points", xytext=(4, 4), fontsize=7,
                         color=st["color"])
     if np.any(np.isfinite(rec.obstacle_enu_m)):
-        ax.plot(rec.obstacle_enu_m[:, 0], rec.obstacle_enu_m[:, 1], color=OBSTACLE, lw=1.2, label="obstacle")
-    ax.set_aspect("equal", adjustable="datalim")
+        ax.plot(rec.obstacle_enu_m[:, 0], rec.obstacle_enu_m[:, 1], color=OBSTACLE, lw=1.2,
+                label="obstacle (clipped to the fleet)")
+    # framed on the vehicles: 7.2's obstacle line is 34 m, its robots' circle 3 m across
+    fleet = [rec.pos_enu_m[:, i, :2] for i in real[:MAX_LINES]]
+    fleet += [mission.vehicles[i].trajectory.position_enu_m(g)[:, :2] for i in real[:MAX_LINES]]
+    if fleet:
+        _frame(ax, np.concatenate(fleet), max(0.5, 2.0 * mission.d_safe_m))
+    else:
+        ax.set_aspect("equal", adjustable="datalim")
     _finish(ax, "Paths (ENU; square: start, dot: end)", xlabel="x east [m]", ylabel="y north [m]")
     out["paths.png"] = fig
     return out
 
 
 def _obstacle_distance(result, real):
+    """Each vehicle's closest approach is a point on its curve, and its number, in the legend (so
+    labels never overlap), is the summary's: the truth record at the physics rate, of which the
+    curve is the per-tick sample."""
     rec, ids, mission = result.record, result.ids, result.mission
     t, d_safe = rec.t_s, mission.d_safe_m
+    said = (getattr(result, "summary", None) or {}).get("min_obstacle_distance_m") or {}
     fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
     ax.axhspan(0.0, d_safe, color="red", alpha=0.08, lw=0, label="inside d_safe")
     closest = []
     for i in real[:MAX_LINES]:
         d = rec.obstacle_distance_m[:, i]
-        _line(ax, t, d, i, ids[i])
-        if np.any(np.isfinite(d)):
-            k = int(np.nanargmin(d))
-            closest.append(float(d[k]))
-            ax.annotate(f"{ids[i]} {d[k]:.3f} m at {t[k]:.1f} s", (t[k], d[k]), textcoords="offset points",
-                        xytext=(5, -10 if d[k] > d_safe else 8), fontsize=7, color=style(i)["color"])
+        if not np.any(np.isfinite(d)):
+            _line(ax, t, d, i, f"{ids[i]} (no distance recorded)")
+            continue
+        k = int(np.nanargmin(d))
+        value = float(said.get(ids[i], d[k]))
+        closest.append(value)
+        _line(ax, t, d, i, f"{ids[i]}: closest {value:.3f} m at {t[k]:.1f} s")
+        ax.plot([t[k]], [d[k]], "o", color=style(i)["color"], ms=5, gid=f"closest:{ids[i]}")
     base = result.baseline
     if base is not None and base.record is not None:
         # The paper shows the threatened vehicle only: those that break d_safe without the law.
@@ -216,15 +266,18 @@ def _obstacle_distance(result, real):
         for vid in shown or list(result.conflicts)[:1]:
             i = ids.index(vid)
             bd = base.record.obstacle_distance_m[:, i]
-            ax.plot(base.record.t_s, bd, color="lightskyblue", lw=2, label=f"{vid} without avoidance")
             if np.any(np.isfinite(bd)):
                 k = int(np.nanargmin(bd))
-                ax.annotate(f"without avoidance {bd[k]:.3f} m", (base.record.t_s[k], bd[k]), textcoords="offset points",
-                            xytext=(5, 8), fontsize=7, color="steelblue")
+                value = float(base_min.get(vid, bd[k]))
+                ax.plot(base.record.t_s, bd, color="lightskyblue", lw=2,
+                        label=f"{vid} without avoidance: closest {value:.3f} m")
+                ax.plot([base.record.t_s[k]], [bd[k]], "o", color="steelblue", ms=5, gid=f"closest:{vid}:without")
     ax.axhline(d_safe, color="red", ls="--", lw=1.2, label=f"d_safe = {d_safe:g} m")
     top = max(ZOOM_D_SAFE * d_safe, 2.0 * min(closest, default=0.0))  # the closest vehicle decides
     ax.set_ylim(0.0, top)
-    _finish(ax, f"Distance to the obstacle (0 to {top:.2g} m; each vehicle's closest labelled)", ylabel="distance [m]")
+    if not closest:
+        _say_empty(ax, "no vehicle's distance to the obstacle was recorded")
+    _finish(ax, f"Distance to the obstacle (0 to {top:.2g} m; dots: closest approaches)", ylabel="distance [m]")
     return fig
 
 

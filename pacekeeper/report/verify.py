@@ -39,7 +39,13 @@ def read_summary(run_dir: str | Path) -> dict:
         raise VerifyError(f"{path}: unreadable summary ({exc})") from None
 
 
-EXIT_OK, EXIT_FAILED_PROCESS, EXIT_UNSAFE, EXIT_INCOMPLETE, EXIT_OFF_PLAN = 0, 1, 3, 4, 5
+EXIT_OK, EXIT_FAILED_PROCESS, EXIT_UNSAFE, EXIT_INCOMPLETE, EXIT_OFF_PLAN, EXIT_DEGRADED = 0, 1, 3, 4, 5, 6
+EXIT_BAD_INPUT = 2  # a bad mission file, option or run directory
+EXIT_NOT_STARTED = 7  # the run could not start: an autopilot that never answered, refused arming, a link down
+EXIT_INTERRUPTED = 130  # Ctrl-C, as a shell reports SIGINT
+# A realtime process that skipped more than this share of its ticks to keep up decided on stale
+# states for part of the run: the run is a test of the machine, not of the law.
+DEGRADED_SKIPPED_SHARE = 0.01
 DEFAULT_MAX_TRACKING_ERROR_M = 1.0
 # A vehicle whose mean distance from its plan is above this never flew the mission (a copter
 # left on the ground, a rover that never moved): the run did not do what it says, whatever the
@@ -68,7 +74,9 @@ def unsafe_reasons(summary: dict) -> list[str]:
 def incomplete_reasons(summary: dict) -> list[str]:
     """What the record misses: ticks of a vehicle's or the obstacle's truth, process records."""
     record = summary.get("record") or {}
-    out = [f"{n} ticks of {who}" for who, n in (record.get("missing_ticks") or {}).items()]
+    silent = record.get("silent_from_s") or {}
+    out = [f"{n} ticks of {who}" + (f" (nothing from it after t = {silent[who]:.1f} s)" if who in silent else "")
+           for who, n in (record.get("missing_ticks") or {}).items()]
     if record and not record.get("complete") and not out:
         out.append("the truth record")
     if summary.get("incomplete_records"):
@@ -78,12 +86,41 @@ def incomplete_reasons(summary: dict) -> list[str]:
     return out
 
 
+def degraded_reasons(summary: dict) -> list[str]:
+    """Real time lost that no fault of the run explains: a lockstep participant that missed
+    ticks, a realtime process that skipped ticks to keep up or froze (empty: none)."""
+    faults = (summary.get("process_faults") or []) + (summary.get("container_faults") or [])
+    if summary.get("clock") == "lockstep":
+        misses = (summary.get("lockstep") or {}).get("misses") or {}
+        if misses and not faults:
+            return [f"{who} missed {n} ticks of the lockstep clock" for who, n in sorted(misses.items())]
+        return []
+    sched = summary.get("scheduling") or {}
+    ticks = int(round((summary.get("duration_s") or 0.0) * (summary.get("rate_hz") or 0.0))) + 1
+    out = [f"the {who.replace('_', ' ')} skipped {n:,} of {ticks:,} ticks"
+           for who, n in sorted((sched.get("skipped_ticks") or {}).items())
+           if ticks and n > DEGRADED_SKIPPED_SHARE * ticks and not (faults and who.startswith("agent"))]
+    freezes = [f for f in sched.get("freezes") or [] if not faults]
+    if freezes:
+        out.append(f"processes froze {len(freezes)} times")
+    behind = {who: n for who, n in (sched.get("behind_ticks") or {}).items()
+              if ticks and n > DEGRADED_SKIPPED_SHARE * ticks and not faults}
+    if behind:
+        out.append("falling behind its schedule, " + ", ".join(f"{who} {n:,} ticks" for who, n in sorted(behind.items())))
+    return out
+
+
 def verdict(summary: dict) -> tuple[int, str]:
     """The exit code of a run and its one-line reason: a run that failed a process, is unsafe
     or whose record is incomplete never exits 0."""
     d_safe = summary.get("d_safe_m")
     missing = incomplete_reasons(summary)
     unsafe = unsafe_reasons(summary)
+    if summary.get("interrupted"):
+        flown = (f"before that, UNSAFE: {'; '.join(unsafe)} (d_safe {d_safe:g} m)" if unsafe else
+                 f"nobody came inside d_safe ({d_safe:g} m) up to then")
+        return EXIT_INTERRUPTED, (f"INTERRUPTED at t = {summary.get('t_reached_s', 0.0):.1f} s of "
+                                  f"{summary.get('duration_s', 0.0):g} s: a partial verdict; {flown}")
     if summary.get("failed_processes"):
         return EXIT_FAILED_PROCESS, "FAILED: processes exited with an error: " + ", ".join(summary["failed_processes"])
     if unsafe:
@@ -92,6 +129,10 @@ def verdict(summary: dict) -> tuple[int, str]:
         return EXIT_INCOMPLETE, "INCOMPLETE: the record misses " + "; ".join(missing) + ": safety cannot be shown"
     if not summary.get("collision_free"):
         return EXIT_UNSAFE, "UNSAFE: the summary says not collision-free"
+    degraded = degraded_reasons(summary)
+    if degraded:
+        return EXIT_DEGRADED, ("DEGRADED: " + "; ".join(degraded) + "; this run is not a test of the law "
+                               "(the machine did not keep real time: --clock lockstep runs simulated vehicles on any machine)")
     stray = off_plan(summary)
     if stray:
         return EXIT_OFF_PLAN, "OFF PLAN: the vehicles did not fly the mission: " + ", ".join(stray)
@@ -104,6 +145,9 @@ def check_run(summary: dict, *, max_coordination_error_s: float, final_coordinat
     """What is wrong with one run (empty: nothing). ``dropped``: the range the fraction of
     received messages dropped by the fault model must fall in (the link faults took effect)."""
     problems = []
+    if summary.get("interrupted"):
+        problems.append(f"the run was interrupted at t = {summary.get('t_reached_s', 0.0):.1f} s of "
+                        f"{summary.get('duration_s')} s: its verdict is partial")
     if dropped is not None:
         m = summary.get("messages") or {}
         fraction = m.get("dropped", 0) / m["received"] if m.get("received") else None

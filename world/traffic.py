@@ -18,12 +18,18 @@ class TrafficSender:
         self.home = home
         self.callsign = callsign.encode()[:9]
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # bound now, so the port its reports come from is known before the first (lockstep counts
+        # the reports from it: a spoofer's are read, judged and never counted)
+        self.sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
+        self.source_port = self.sock.getsockname()[1]
         self.mav = mavlink.MAVLink(None, srcSystem=TRAFFIC_SYSID, srcComponent=mavlink.MAV_COMP_ID_ADSB)
+        self.sent = 0  # reports sent (lockstep counts them per tick)
 
     def send(self, pos_enu_m, vel_enu_mps) -> None:
         msg = encode_adsb(self.mav, pos_enu_m, vel_enu_mps, self.home, self.callsign, self.icao_address)
         try:
             self.sock.sendto(msg.pack(self.mav), self.addr)
+            self.sent += 1
         except OSError:
             pass  # the ground station is not listening (yet): traffic is fire-and-forget
 

@@ -10,7 +10,9 @@ import numpy as np
 
 from coordination.mission import Mission
 from fleetlink.transport import Transport
-from fleetlink.runtime import CsvRecorder, MissionClock, fmt
+from fleetlink.lockstep import LockstepClock, SentSince, to_port
+from fleetlink.runtime import MissionClock
+from records.run_dir import CsvRecorder, fmt
 from fleetlink.wire import Keys, SensorMsg, encode_sensor
 
 OBSTACLE_COLUMNS = ("k", "t_s", "s_s", "pace_o", "x_m", "y_m", "z_m")
@@ -41,12 +43,14 @@ LATE_REPORT_TICKS = 2  # a report this many ticks late is not sent as traffic
 
 def run_obstacle(mission: Mission, transport: Transport, keys: Keys, clock: MissionClock, run_dir: Path | None,
                  traffic=None) -> None:
-    """``traffic``: a ``sim.traffic.TrafficSender`` to report as MAVLink ADSB_VEHICLE traffic;
+    """``traffic``: a ``world.traffic.TrafficSender`` to report as MAVLink ADSB_VEHICLE traffic;
     without it the measurements go on the Zenoh sensor key."""
     sim = ObstacleSim(mission)
     rec = CsvRecorder(Path(run_dir) / "parts" / "obstacle.csv", OBSTACLE_COLUMNS) if run_dir else None
     dt = mission.dt_s
     k_end = int(round(mission.duration_s / dt))
+    if isinstance(clock, LockstepClock):
+        return _run_lockstep(mission, sim, transport, keys, clock, rec, traffic, k_end)
     # started late, it catches up (the obstacle does not wait for anyone), silently over ADS-B
     k = 0
     now_k = max(0, math.ceil(clock.now_s() / dt - 1e-9))
@@ -71,3 +75,50 @@ def run_obstacle(mission: Mission, transport: Transport, keys: Keys, clock: Miss
     finally:
         if rec is not None:
             rec.close()
+
+
+def _run_lockstep(mission: Mission, sim: ObstacleSim, transport: Transport, keys: Keys, clock: LockstepClock,
+                  rec, traffic, k_end: int) -> None:
+    """Granted ticks: at tick ``k`` the report is for mission time ``(k+1) dt``, read by the ground
+    station at tick ``k+1`` (as an agent's state is), so the station's estimate at every tick
+    rests on the obstacle's position at that tick, as in the simulator; tick 0's is sent before
+    the mission starts."""
+    dt = mission.dt_s
+    sent = SentSince()
+    if traffic is not None:
+        channel = to_port(f"adsb{traffic.source_port}", traffic.addr[1])
+        clock.before_report = lambda: sent.add(clock.sent, channel, "adsb", traffic.sent)
+
+    def report(k: int) -> None:
+        pos, vel = sim.measure()
+        if traffic is not None:
+            traffic.send(pos, vel)
+        else:
+            transport.publish(keys.sensor(mission.obstacle.id), encode_sensor(SensorMsg(
+                k, k * dt, tuple(float(x) for x in pos), tuple(float(x) for x in vel))))
+
+    clock.on_prime = lambda: report(0)  # counted, read by the ground station at tick 0
+    try:
+        k = 0
+        while k <= k_end:
+            clock.sleep_until(k * dt)
+            now_k = round(clock.now_s() / dt)
+            while k < now_k:  # ticks this process missed (it was stopped): the obstacle moved on meanwhile
+                _record(rec, k, dt, sim)
+                sim.advance(k * dt)
+                k += 1
+            _record(rec, k, dt, sim)
+            sim.advance(k * dt)
+            if k < k_end:
+                report(k + 1)
+            k += 1
+        clock.finish(k_end)
+    finally:
+        if rec is not None:
+            rec.close()
+
+
+def _record(rec, k: int, dt: float, sim: ObstacleSim) -> None:
+    if rec is not None:
+        pos = sim.measure()[0]
+        rec.add((k, fmt(k * dt), fmt(sim.s), fmt(sim.pace), fmt(pos[0]), fmt(pos[1]), fmt(pos[2])))

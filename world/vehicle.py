@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import select
+import logging
 import socket
 import threading
 import time
@@ -30,11 +31,15 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # the MAVLink 2 cod
 
 from coordination.geo import DEFAULT_HOME  # noqa: F401  (re-exported for callers)
 from coordination.tracking import Dynamics, Limits, Setpoint, _wrap  # noqa: F401  (Limits: re-exported for callers)
-from fleetlink.runtime import CsvRecorder, fmt
+from records.run_dir import TRUTH_COLUMNS as RECORD_TRUTH_COLUMNS, CsvRecorder, fmt
 from mavlinkio.codec import drop_partial_frame
 from mavlinkio.signing import SigningState, signed_codec, stamp
+from fleetlink.lockstep import DRAIN, FLUSH_S, READY, Owed, to_port, to_vehicle
+
+log = logging.getLogger("pacekeeper.vehicle")
 
 PORT_BASE = 14560
+HELD_SERVICE_AFTER_S = 0.3  # real seconds without a tick: the clock is held, a restarting agent answered
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
 ROVER_MODES = {"MANUAL": 0, "HOLD": 4, "GUIDED": 15, "RTL": 11}
 # PX4 packs custom_mode as main_mode << 16 | sub_mode << 24 (px4_custom_mode.h); OFFBOARD plays
@@ -567,6 +572,27 @@ class Autopilot:
             else:
                 self.landed_since_s = None
 
+    def rebase(self, now_s: float) -> None:
+        """Vehicle time becomes ``now_s`` (lockstep: mission time), every timer keeping its age and
+        every stream due at once, so what follows does not depend on when the host froze it."""
+        delta = now_s - self.now_s
+        for name in ("now_s", "boot_s", "last_setpoint_s", "landed_since_s", "gcs_heartbeat_s", "ekf_init_s"):
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, value + delta)
+        self.next_due = {mid: now_s for mid in self.next_due}
+
+    def settle(self) -> None:
+        """At rest on the target it holds (lockstep's start): the residue of a real-time take-off
+        and approach removed, so every run starts from the same state."""
+        sp = self.setpoint
+        if self.model != "multirotor":
+            return  # a ground robot stands where it was placed: it never moved before the mission
+        if self.armed and sp is not None and sp.pos_ned_m is not None:
+            self.dyn.pos = np.array(sp.pos_ned_m, dtype=float)
+        self.dyn.vel = np.zeros(3)
+        self.dyn.yaw_rate = 0.0
+
     def due_streams(self, now_s: float) -> list[int]:
         out = []
         for mid, interval in self.intervals.items():
@@ -590,7 +616,7 @@ class Autopilot:
         return self.global_of(self.dyn.pos)
 
 
-TRUTH_COLUMNS = ("mono_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps", "armed", "mode")
+TRUTH_COLUMNS = (*RECORD_TRUTH_COLUMNS, "armed", "mode")
 
 
 class TruthLog:
@@ -605,6 +631,9 @@ class TruthLog:
         n, e, d = ap.dyn.pos
         vn, ve, vd = ap.dyn.vel
         self.rec.add((f"{mono_s:.6f}", fmt(e), fmt(n), fmt(-d), fmt(ve), fmt(vn), fmt(-vd), int(ap.armed), ap.mode))
+
+    def flush(self) -> None:
+        self.rec.flush()
 
     def close(self) -> None:
         self.rec.close()
@@ -625,6 +654,49 @@ class Endpoint:
     # companion computer its 50 Hz
     intervals: dict = field(default_factory=dict)  # message id -> interval [vehicle seconds]
     next_due: dict = field(default_factory=dict)
+
+
+class PortOwed(Owed):
+    """What a vehicle's UDP port is owed by the grants, per sender (lockstep): the grant names
+    each sender's channel with its source port (``mav>SYSID:PORTNAME:SRC``)."""
+
+    def __init__(self, server: "VehicleServer", ep: "Endpoint", prefix: str):
+        super().__init__(prefix, lambda n: 0, server.monotonic)
+        self.server, self.ep, self.by_source = server, ep, {}
+
+    def drain(self) -> int:
+        """Everything from before the mission; whoever sent it is a counted sender from now on
+        (owed nothing until a grant says otherwise), so its tick-0 messages wait for tick 1."""
+        got, seen, until = 0, set(), self.monotonic() + FLUSH_S
+        if self.ep.peer is not None:
+            seen.add(self.ep.peer[1])  # the peer it has been serving (its valid packets set it)
+        while self.monotonic() < until:
+            got += self.server._read_port(self.ep, {}, seen)
+            time.sleep(0.001)
+        self.by_source = {src: 0 for src in seen}
+        return got
+
+    def catch_up(self) -> None:
+        self.server._read_port(self.ep, {})
+
+    def settle(self, counts: dict, deadline_s: float, k: int | None = None) -> None:
+        head = self.channel + ":"
+        for channel, n in counts.items():
+            if channel.startswith(head) and channel[len(head):].isdigit():
+                src = int(channel[len(head):])
+                self.by_source[src] = self.by_source.get(src, 0) + int(n)
+        while True:
+            self.server._read_port(self.ep, self.by_source)
+            missing = {src: n for src, n in self.by_source.items() if n > 0}
+            if not missing:
+                break
+            if self.monotonic() > deadline_s:
+                self.short += sum(missing.values())
+                log.warning("lockstep: tick %s: %s: %d messages never came", k, self.channel, sum(missing.values()))
+                for src in missing:
+                    self.by_source[src] = 0
+                break
+            time.sleep(0.0002)
 
 
 class VehicleServer:
@@ -662,9 +734,22 @@ class VehicleServer:
         self._t0 = monotonic()
         self.sent = 0
         self.param_names = list(self.ap.params)
+        # lockstep (fleetlink/lockstep.py): from the mission's start, the physics steps only on
+        # granted ticks, and each port reads exactly what its senders sent during the tick before
+        self.lockstep = None
+        self._mission_started: Callable[[], bool] | None = None
+        self._frozen = False
+        self._counting = True  # sends while frozen are counted, but those of the held service
+        self.k_done = READY - 1
+        self._owed: dict = {}
+        self._waiting_since: float | None = None
+        self._held_peer = None
+        self._held_streamed = -math.inf
 
     def _rx_codec(self):
-        return signed_codec(self.ap.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, self.signing_key, floor_ticks=self._floor)
+        # each port parses on its own, but they share one replay table: the key's, not the port's
+        return signed_codec(self.ap.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, self.signing_key, floor_ticks=self._floor,
+                            share=self.mav)
 
     def _accept(self) -> None:
         try:
@@ -712,6 +797,8 @@ class VehicleServer:
                     e.sock.send(data)  # a full send buffer drops this message, as a radio would
                 else:
                     e.sock.sendto(data, e.peer)
+                    if self._frozen and self._counting:
+                        self.lockstep.sent.add(to_port(f"mav{self.ap.sysid}", e.peer[1]))
                 self.sent += 1
             except BlockingIOError:
                 pass
@@ -982,8 +1069,12 @@ class VehicleServer:
         self.receive(timeout_s)
         now = self.vehicle_time()
         self.ap.step(now)
-        if self.truth is not None:
+        if self.truth is not None and self.lockstep is None:  # in lockstep, mission time stamps it
             self.truth.add(self.monotonic(), self.ap)
+        self._after_step(now)
+
+    def _after_step(self, now: float) -> None:
+        """Status texts and the streams due at vehicle time ``now``."""
         if self.ap.status_texts:
             self._flush_status()
         due = self.ap.due_streams(now)  # on the vehicle's own rates
@@ -1008,10 +1099,157 @@ class VehicleServer:
     def _codecs(self) -> list:
         return [self.mav, *self.rx.values()]
 
+    def use_lockstep(self, clock, mission_started: Callable[[], bool]) -> None:
+        """Step on ``clock``'s grants once ``mission_started()`` (the epoch is announced: every
+        agent holds its vehicle), real time before that and after the last tick."""
+        self.lockstep, self._mission_started = clock, mission_started
+        for name, ep in zip(("companion", "gcs"), self.endpoints[:2]):
+            self._owed[id(ep)] = PortOwed(self, ep, to_vehicle(self.ap.sysid, name))
+
+    def _read_port(self, ep: Endpoint, owed: dict, seen: set | None = None) -> int:
+        """Lockstep's counted read of one UDP port: each sender's datagrams until what it is owed
+        (``owed``: source port -> messages, decremented), a sender owed nothing (an agent that
+        restarts, not counting yet; an outsider) read and answered as it comes, and a counted
+        sender's next datagram, beyond what it is owed, left for the next tick (MSG_PEEK)."""
+        taken = 0
+        while True:
+            try:
+                _, addr = ep.sock.recvfrom(1, socket.MSG_PEEK)
+            except (BlockingIOError, InterruptedError, OSError):
+                return taken
+            counted = addr[1] in owed
+            if counted and owed[addr[1]] <= 0:
+                return taken
+            try:
+                data, addr = ep.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError, OSError):
+                return taken
+            self.ap.counters.received += 1
+            parser = self.rx[id(ep)]
+            try:
+                msgs = parser.parse_buffer(data) or []
+            except Exception:
+                msgs = []
+                self.ap.counters.bad_data += 1
+            if drop_partial_frame(parser):
+                self.ap.counters.bad_data += 1
+            if seen is not None and any(m.get_type() != "BAD_DATA" for m in msgs):
+                seen.add(addr[1])  # a sender of valid (with signing: genuinely signed) messages
+            if counted:
+                n = sum(1 for m in msgs if m.get_type() != "BAD_DATA")
+                owed[addr[1]] -= n
+                taken += n
+            self._take(msgs, ep, addr)
+
+    def _freeze(self) -> None:
+        """The mission starts: settle on the held target, vehicle time becomes mission time 0,
+        and report ready; the physics waits for the clock from now on."""
+        self.ap.settle()
+        self.ap.rebase(0.0)
+        if self.truth is not None:
+            self.truth.add(0.0, self.ap)  # where it is at mission time 0
+        for ep in self.endpoints:
+            ep.next_due = {mid: 0.0 for mid in ep.next_due}
+        self._frozen = True
+        self.k_done = READY
+        self.lockstep.report(READY)
+
+    def _start_up_tick(self, k: int) -> None:
+        """``DRAIN``: what came before the mission is read (and acted on: the last hold setpoints);
+        ``PRIME``: where it is, to every peer, counted, so tick 0 starts from it everywhere."""
+        if k == DRAIN:
+            for ep in self.endpoints:
+                if id(ep) in self._owed:
+                    self._owed[id(ep)].drain()
+                elif ep.stream:
+                    self._receive(ep)
+        else:
+            self._stream(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, [ep for ep in self.endpoints if ep.peer is not None])
+        self.k_done = k
+        self.lockstep.report(k)
+
+    def _thaw(self) -> None:
+        """After the last tick: real time again, from where mission time left the vehicle."""
+        self._frozen = False
+        self._t0 = self.monotonic() - self.ap.now_s / self.speedup
+
+    def _lockstep_tick(self, k: int) -> None:
+        clock = self.lockstep
+        clock.settle([self._owed[id(ep)] for ep in self.endpoints if id(ep) in self._owed], k)
+        if self.listener is not None:  # a TCP client (MAVProxy, MAVSDK) is read as it comes: not counted
+            self._accept()
+            for ep in [e for e in self.endpoints if e.stream]:
+                self._receive(ep)
+        dt = clock.dt_s
+        t_end = (k + 1) * dt
+        start = self.ap.now_s
+        # rate_hz sub-steps a tick; after ticks this vehicle missed, every sub-step of the gap
+        steps = max(1, round(dt * self.rate_hz)) * max(1, round((t_end - start) / dt))
+        for j in range(1, steps + 1):
+            now = t_end if j == steps else start + (t_end - start) * j / steps
+            self.ap.step(now)
+            if self.truth is not None:
+                self.truth.add(now, self.ap)
+        self._after_step(t_end)
+        if self.truth is not None:
+            # on disk before the tick is reported: the last tick's rows are there when the ground
+            # station merges, which in a deployment it does while the vehicles still run
+            self.truth.flush()
+        self.k_done = k
+        clock.report(k)
+
+    def _serve_lockstep(self) -> bool:
+        """One pass of the lockstep loop; False once the vehicle is back in real time."""
+        clock = self.lockstep
+        if clock.ended and (clock.granted_k is None or self.k_done >= clock.granted_k):
+            self._thaw()
+            return False
+        k = clock.wait_beyond(self.k_done, 0.05)
+        if k is not None and k > self.k_done:
+            if k < 0:
+                self._start_up_tick(k)
+            else:
+                self._lockstep_tick(k)
+            self._waiting_since = self._held_peer = None
+        else:
+            now = self.monotonic()
+            self._waiting_since = self._waiting_since or now
+            if self.k_done >= 0 and now - self._waiting_since > HELD_SERVICE_AFTER_S:
+                self._held_service(now)
+        return True
+
+    def _held_service(self, now: float) -> None:
+        """The clock held for a fault (an agent restarting): a companion computer that connects
+        meanwhile is answered, its vehicle frozen where it is, as an autopilot answers whatever the
+        physics does. What a counted sender sent stays for the tick; nothing sent here is counted."""
+        ep = self.endpoints[0]
+        if self._held_peer is None:
+            self._held_peer = ep.peer or ("", 0)
+        owed = self._owed.get(id(ep))
+        # senders owed something keep their datagrams for the tick; a new one is read and answered
+        self._read_port(ep, {src: 0 for src in owed.by_source} if owed is not None else {})
+        if ep.peer is not None and ep.peer != self._held_peer and now - self._held_streamed >= 0.1:
+            self._held_streamed = now
+            self._counting = False
+            try:
+                mids = [mavlink.MAVLINK_MSG_ID_HEARTBEAT] + [m for m, i in self.ap.intervals.items()
+                                                             if math.isfinite(i) and m != mavlink.MAVLINK_MSG_ID_HEARTBEAT]
+                for mid in mids + [m for m in ep.intervals if m not in mids]:
+                    self._stream(mid, [ep])
+            finally:
+                self._counting = True
+
     def serve(self, until: Callable[[], bool] | None = None) -> None:
         period = 1.0 / self.rate_hz
         next_t = self.monotonic()
         while not self._stop.is_set() and not (until and until()):
+            if self._frozen:
+                if not self._serve_lockstep():
+                    next_t = self.monotonic()
+                continue
+            if self.lockstep is not None and self.k_done < READY and self._mission_started():
+                self._freeze()
+                continue
             now = self.monotonic()
             if now < next_t:
                 # packets wake the wait, but the physics keeps its own cadence: counting a step per
@@ -1065,7 +1303,7 @@ def vehicle_from_mission(mission, vid: str, port: int, gcs_port: int | None, *, 
     ``signing_key`` (else the mission's ``signing_key_hex``) signs both ports; its timestamps
     persist in ``signing_state_path`` across restarts."""
     spec = mission.vehicle(vid)
-    cfg = dict(mission.resolved["vehicles"][mission.ids.index(vid)].get("mavlink") or {})
+    cfg = mission.mavlink(vid)
     model = cfg.get("model") or "multirotor"
     home = cfg.get("home") or {}
     m = spec.model

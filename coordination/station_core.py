@@ -1,0 +1,387 @@
+"""The ground station's decision, pure: one tick from a snapshot of what it read to plain data.
+
+``StationCore`` is to the ground station what ``AgentCore`` is to an agent. No I/O, no clock, no
+sockets: the shell (``ground_station/station.py``) reads a tick's ``StationSnapshot`` (the
+agents' latest states, each vehicle's own telemetry read once, the new obstacle reports, who is
+down, the time), calls ``step`` and acts on the ``StationDecision``: it publishes the pace, the
+obstacle estimate, the proxies and the safe state, sends the MAVLink holds, records the row.
+
+One tick decides, in this order (docs/law.md):
+
+1. **sensing**: the new obstacle reports through ``SensorTrust``; the newest trusted one moves
+   the estimate (eq. 13-14), projected to now with its own velocity;
+2. **the pace**: the schedule, Remark 4's tracking-error term, the avoidance law (eq. 22) on each
+   protected vehicle's own gamma where it is off the fleet's schedule, the vehicles off their
+   schedule as obstacles to the others, eq. 19-20 (``mission_pace``);
+3. **proxies**: a state for each vehicle whose agent is down, from its own telemetry;
+4. **the safe state**: who holds, against each other, the obstacle and, while the sensor is
+   suspect, wherever the obstacle may be (``coordination.safety``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .avoidance import PaceState
+from .law import along_path_lag_m
+from .mission import Mission
+from .mission_pace import PaceDecision, decide_pace, next_pace
+from .obstacle import ObstacleEstimate, estimate_obstacle
+from .progress import gamma_from_position, progress_rate
+from .safety import hold_for_uncertain_obstacle, vehicles_to_hold, vehicles_to_hold_for_obstacle
+from .sensing import SensorTrust
+from .vehicle_conflicts import OffSchedule, pair_terms
+
+SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
+PAIR_EVERY = 10  # ticks between two looks at the vehicles off their schedule (0.2 s at 50 Hz)
+SUSPECT_EVERY = 5  # ... every this many ticks (0.1 s at 50 Hz), the decision held between
+OFF_SCHEDULE_S = 0.5  # virtual seconds off the leader's gamma before a vehicle's own gamma decides its conflict
+SAFE_RELEASE_S = 0.5  # mission seconds a hold stays after it was last needed (no chatter at the edge)
+OBSTACLE_EVERY = 5  # ticks between two publications of the obstacle estimate
+# A lost vehicle (its agent silent and its own telemetry too: a dead autopilot) is taken to be
+# anywhere within its last speed times its age, for at most this long: the time its failsafe
+# takes to stop it once nobody drives it (ArduPilot's guided timeout, 3 s, and braking)
+LOST_STOP_S = 3.0
+
+
+@dataclass(frozen=True)
+class StationSnapshot:
+    """What the station read for tick ``k``. ``states``: each remote agent's latest state
+    (``gamma``, ``gamma_dot``, ``gamma_at(t)``); ``truth``: each vehicle's own telemetry fresh
+    enough to act on (``pos_enu_m``, ``vel_enu_mps``), None without a MAVLink view of the
+    vehicles; ``reports``: the obstacle reports since the last tick, ``[(measurement,
+    t_earliest_s)]``; ``down``: the agents down (left, or their telemetry stale)."""
+
+    k: int
+    t_s: float
+    gamma_leader_s: float  # nan: the leader unknown
+    states: dict
+    truth: dict | None = None
+    reports: tuple = ()
+    down: frozenset = frozenset()
+    # the newest telemetry of each vehicle that has none fresh (``pos_enu_m``, ``vel_enu_mps``,
+    # ``t_s`` when it came): where a lost one was last seen
+    last_seen: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StationDecision:
+    pace: PaceState
+    decision: PaceDecision
+    estimate: ObstacleEstimate | None
+    publish_obstacle: bool  # the estimate is due on the link this tick
+    proxies: tuple  # ((vid, gamma, gamma_dot), ...) for vehicles whose agents are down
+    hold: tuple  # the vehicles that hold, sorted
+    new_holds: tuple  # those that began to hold this tick
+    events: tuple  # ((kind, who, why), ...)
+
+
+@dataclass
+class StationCore:
+    """The decision's state across ticks (the pace, the estimate, sensor trust, the holds, the
+    proxies' gammas, the pair terms' cadence) and its counters."""
+
+    mission: Mission
+    conflicts: dict  # vid -> Conflict, the protected vehicles
+    remote: list  # the vehicles with an agent of their own (not virtual)
+    avoidance_on: bool = True
+    watching: bool = False  # the vehicles' own telemetry is read (their GCS links)
+    pace: PaceState = None
+    estimate: ObstacleEstimate | None = None
+    trust: SensorTrust | None = None
+    hold: dict = field(default_factory=dict)  # vehicle -> mission time it last needed to hold
+    proxy_gamma: dict = field(default_factory=dict)
+    off_schedule: set = field(default_factory=set)  # protected vehicles off the fleet's schedule, this tick
+    lost: dict = field(default_factory=dict)  # vehicle -> (last position, last velocity, mission time seen)
+    safe_engagements: int = 0
+    pair_limited_ticks: int = 0
+    held_ticks: dict = field(default_factory=dict)
+    proxied_ticks: dict = field(default_factory=dict)
+    _last_k: int = 0  # the tick the pace was last decided on
+    _pair_k: int = 0
+    _pair_last: list | None = None
+    _pair_limiting: set = field(default_factory=set)
+    _suspect_holds: dict | None = None
+
+    def __post_init__(self) -> None:
+        m = self.mission
+        if self.pace is None:
+            self.pace = PaceState(m.pace.target(0.0), 0.0)
+        if self.trust is None and m.obstacle is not None:
+            self.trust = SensorTrust(m.obstacle)
+        self.conflict_ids = list(self.conflicts)
+        self.held_ticks = {v: 0 for v in self.remote}
+        self.proxied_ticks = {v: 0 for v in self.remote}
+
+    @property
+    def truth_age_s(self) -> float:
+        """How old a vehicle's own telemetry may be and still count (the shell reads by it)."""
+        return max(0.5, 10 * self.mission.dt_s)
+
+    @property
+    def pairs_on(self) -> bool:
+        """Vehicles off their schedule as obstacles to the others: only with their own telemetry
+        and the safe state on."""
+        return self.watching and self.mission.safety.policy == "hold"
+
+    def step(self, snap: StationSnapshot) -> StationDecision:
+        mission, k, t_s = self.mission, snap.k, snap.t_s
+        events: list = []
+        gamma_leader = snap.gamma_leader_s
+        if self.trust is not None:
+            meas, said = self.trust.update(t_s, list(snap.reports))
+            events += [(kind, mission.obstacle.id, why) for kind, why in said]
+            if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
+                if self.estimate is None:
+                    self.estimate = ObstacleEstimate(0.0, 1.0)
+                # the measurement is meas.t_s old: project it to now with its own velocity
+                age = t_s - meas.t_s
+                pos = [p + v * age for p, v in zip(meas.pos_enu_m, meas.vel_enu_mps)]
+                self.estimate = estimate_obstacle(mission.obstacle.trajectory, pos, meas.vel_enu_mps, self.estimate)
+        off_schedule = self._gammas_off_schedule(t_s, snap.states, gamma_leader)
+        self.off_schedule = set(off_schedule or ())
+        known = math.isfinite(gamma_leader)
+        decision = decide_pace(mission, self.conflicts, t_s, gamma_leader if known else 0.0,
+                               self.estimate if known else None, self.avoidance_on, off_schedule,
+                               lag_m=self._lags(snap), pair_terms=self._pair_terms(snap, events))
+        if k > 0:
+            self.pace = next_pace(mission, self.pace, decision, max(1, k - self._last_k))
+        self._last_k = k
+        proxies: tuple = ()
+        new_holds: tuple = ()
+        if self.watching:
+            self._find_lost(snap, events)
+            proxies = self._proxies(snap)
+            if mission.safety.policy == "hold":
+                new_holds = self._safe_state(snap, events)
+        return StationDecision(self.pace, decision, self.estimate,
+                               self.estimate is not None and k % OBSTACLE_EVERY == 0, proxies,
+                               tuple(sorted(self.hold)), new_holds, tuple(events))
+
+    # --- the pace's inputs --------------------------------------------------------------------
+
+    def _gammas_off_schedule(self, t_s: float, states: dict, gamma_leader: float) -> dict | None:
+        """The virtual time of each protected vehicle that is off the fleet's (by more than
+        ``OFF_SCHEDULE_S``): its proxy while its agent is down, else its own latest state. None
+        while everyone is with the leader, so a coordinated fleet is judged as the paper does."""
+        if not self.watching or not math.isfinite(gamma_leader):
+            return None
+        out = {}
+        for vid in self.conflicts:
+            if vid in self.proxy_gamma:
+                g = self.proxy_gamma[vid]
+            elif vid in states:
+                g = states[vid].gamma_at(t_s)
+            else:
+                continue
+            if abs(g - gamma_leader) > OFF_SCHEDULE_S:
+                out[vid] = g
+        return out or None
+
+    def _lags(self, snap: StationSnapshot) -> list[float] | None:
+        """Each live agent's vehicle's lag behind its target along its path, from the vehicle's own
+        telemetry and the agent's gamma: Remark 4's tracking-error term slows the pace with it."""
+        if snap.truth is None or not self.mission.tracking.on:
+            return None
+        out = []
+        for vid in self.remote:
+            m, seen = snap.states.get(vid), snap.truth.get(vid)
+            if m is None or seen is None or vid in snap.down:
+                continue
+            traj = self.mission.vehicle(vid).trajectory
+            g = m.gamma_at(snap.t_s)
+            out.append(float(along_path_lag_m(traj.velocity_enu_mps(g), traj.position_enu_m(g) - seen.pos_enu_m[None, :],
+                                              self.mission.tracking.delta_mps)[0]))
+        return out or None
+
+    def _pair_terms(self, snap: StationSnapshot, events: list) -> list | None:
+        """Every vehicle off the fleet's schedule (by more than ``safety.off_schedule_s``, from
+        where its own telemetry puts it on its path) as an obstacle to the others, in the pace
+        law (coordination.vehicle_conflicts; docs/law.md, several obstacles). None while the fleet
+        keeps together, so a healthy fleet's pace is the paper's. Looked at every PAIR_EVERY ticks
+        (about 2 ms a look)."""
+        if not self.pairs_on or snap.truth is None or not math.isfinite(snap.gamma_leader_s):
+            return None
+        if self._pair_k % PAIR_EVERY:
+            self._pair_k += 1
+            return self._pair_last
+        self._pair_k += 1
+        self._pair_last = self._pair_look(snap, events)
+        return self._pair_last
+
+    def _pair_look(self, snap: StationSnapshot, events: list) -> list | None:
+        mission, sf, t_s, gamma_leader = self.mission, self.mission.safety, snap.t_s, snap.gamma_leader_s
+        where, off = {}, []
+        for vid in self.remote:
+            seen = snap.truth.get(vid)
+            if seen is None:
+                continue
+            spec = mission.vehicle(vid)
+            m = snap.states.get(vid)
+            guess = self.proxy_gamma.get(vid, m.gamma_at(t_s) if m is not None else gamma_leader)
+            g, _ = gamma_from_position(spec.trajectory, seen.pos_enu_m, guess, window_s=5.0, gamma_min_s=spec.gamma0_s)
+            where[vid] = g
+            if abs(g - gamma_leader) > sf.off_schedule_s:
+                off.append(OffSchedule(vid, g, progress_rate(spec.trajectory, g, seen.vel_enu_mps,
+                                                             mission.bounds.gamma_dot_high)))
+        if not off:
+            self._pair_limiting.clear()
+            return None
+        terms = pair_terms(mission, off, where, sf.look_ahead_s)
+        limiting = {(t.vehicle, t.other) for t in terms if t.pace != 1.0}
+        for i, j in sorted(limiting - self._pair_limiting):
+            events.append(("vehicle_conflict", i, f"{j} is off its schedule where {i} will pass: the pace adapts"))
+        self._pair_limiting = limiting
+        if limiting:
+            self.pair_limited_ticks += PAIR_EVERY
+        return terms
+
+    # --- proxies and the safe state -----------------------------------------------------------
+
+    def _find_lost(self, snap: StationSnapshot, events: list) -> None:
+        """A vehicle is lost when its agent is down (silent: it stops speaking for a vehicle it
+        cannot hear) and its own telemetry is not fresh either: nobody knows where it is now."""
+        for vid in self.remote:
+            seen = snap.last_seen.get(vid)
+            lost = vid in snap.down and (snap.truth is None or vid not in snap.truth) and seen is not None
+            if lost and vid not in self.lost:
+                self.lost[vid] = (np.asarray(seen.pos_enu_m, dtype=float), np.asarray(seen.vel_enu_mps, dtype=float),
+                                  float(seen.t_s))
+                events.append(("lost", vid, f"nothing from it or its agent since t = {seen.t_s:.1f} s: where it was "
+                                            "is an obstacle to the others"))
+            elif not lost and vid in self.lost:
+                del self.lost[vid]
+                events.append(("found", vid, "its telemetry is back"))
+
+    def _lost_radius_m(self, vid: str, t_s: float) -> float:
+        """How far a lost vehicle may be from where it was last seen: its last speed for as long as
+        it can have gone on before its failsafe stopped it."""
+        _, vel, seen_s = self.lost[vid]
+        return float(np.linalg.norm(vel)) * min(max(0.0, t_s - seen_s), LOST_STOP_S)
+
+    def _proxies(self, snap: StationSnapshot) -> tuple:
+        """While an agent is down, frozen or stale, its vehicle is still in the fleet: a state for
+        it from its own telemetry (``gamma_hat``: where it is on its path; its rate: its speed
+        along the path), so its neighbours coordinate with where it really is."""
+        mission, dt, t_s = self.mission, self.mission.dt_s, snap.t_s
+        out = []
+        for vid in self.remote:
+            if vid not in snap.down:
+                self.proxy_gamma.pop(vid, None)
+                continue
+            seen = snap.truth.get(vid)
+            if seen is None:
+                continue
+            spec = mission.vehicle(vid)
+            last = snap.states.get(vid)
+            guess = self.proxy_gamma.get(vid)
+            if guess is None:
+                guess = last.gamma if last is not None else (snap.gamma_leader_s if math.isfinite(snap.gamma_leader_s)
+                                                             else t_s)
+            g, _ = gamma_from_position(spec.trajectory, seen.pos_enu_m, guess, window_s=5.0 + 10 * dt,
+                                       gamma_min_s=spec.gamma0_s)
+            rate = progress_rate(spec.trajectory, g, seen.vel_enu_mps, mission.bounds.gamma_dot_high)
+            self.proxy_gamma[vid] = g
+            self.proxied_ticks[vid] += 1
+            out.append((vid, g, rate))
+        return tuple(out)
+
+    def _cautious_holds(self, t_s: float, states: dict) -> dict:
+        """While the sensor is suspect, the obstacle is where the last trusted report says it can
+        be by now (its uncertainty growing with age), not where the newest report claims: a
+        protected vehicle whose path could meet it there holds, by the rule of a lost ground
+        station (``coordination.safety.hold_for_uncertain_obstacle``)."""
+        rep = self.trust.trusted_report
+        last = None if rep is None else (rep.t_s, rep.s_s, rep.pace_o)
+        out = {}
+        for vid in self.conflict_ids:
+            msg = states.get(vid)
+            if vid not in self.remote or msg is None:
+                continue
+            g = self.proxy_gamma.get(vid, msg.gamma_at(t_s))
+            hold, _, why = hold_for_uncertain_obstacle(self.mission, vid, g, msg.gamma_dot, last, t_s,
+                                                       holding=vid in self.hold)
+            if hold:
+                out[vid] = "obstacle sensor suspect: " + why
+        return out
+
+    def _safe_state(self, snap: StationSnapshot, events: list) -> tuple:
+        """The last resort: vehicles whose measured motion closes on another within the horizon
+        hold until resuming is predicted safe (coordination.safety; docs/law.md). Returns the
+        vehicles that begin to hold."""
+        mission, sf, k, t_s, states = self.mission, self.mission.safety, snap.k, snap.t_s, snap.states
+        n = len(self.remote)
+        pos, vel = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
+        resume = np.full((n, 3), np.nan)
+        for i, vid in enumerate(self.remote):
+            seen = snap.truth.get(vid)
+            if seen is None:
+                continue
+            pos[i], vel[i] = seen.pos_enu_m, seen.vel_enu_mps
+            resume[i] = vel[i]
+            if vid in self.hold:  # whether it may go: judged on the motion it would resume with
+                m = states.get(vid)
+                g = self.proxy_gamma.get(vid, m.gamma if m is not None else None)
+                if g is not None:
+                    resume[i] = mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * mission.bounds.gamma_dot_low
+        threshold = mission.d_safe_m + sf.margin_m
+        # whether the others must stop: on how the vehicles really move, a held one standing still
+        # (judged on its resume motion, a held vehicle seemed to be leaving, and one closing on it
+        # from behind held too late: 0.396 m at d_safe 0.4 m)
+        need = vehicles_to_hold(self.remote, pos, vel, horizon_s=sf.horizon_s, threshold_m=threshold)
+        for i, vid in enumerate(self.remote):
+            # a held vehicle goes only if it can resume among the others as they move (a held
+            # neighbour stands, and does not resume with it)
+            if vid in self.hold and vid not in need and np.all(np.isfinite(resume[i])):
+                v = vel.copy()
+                v[i] = resume[i]
+                why = vehicles_to_hold(self.remote, pos, v, horizon_s=sf.horizon_s, threshold_m=threshold).get(vid)
+                if why is not None:
+                    need[vid] = why
+        meas = self.trust.trusted if self.trust is not None else None
+        if self.trust is not None and self.trust.suspect(t_s):
+            # every SUSPECT_EVERY ticks: 20 s of look-ahead against the obstacle's whole reach
+            # is a millisecond a vehicle, and a spoofer who makes the sensor suspect must not
+            # be able to make the ground station fall behind (2 s behind every 3 s, seen)
+            if k % SUSPECT_EVERY == 0 or self._suspect_holds is None:
+                self._suspect_holds = self._cautious_holds(t_s, states)
+            for vid, why in self._suspect_holds.items():
+                need.setdefault(vid, why)
+        else:
+            self._suspect_holds = None
+        if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
+            age = t_s - meas.t_s
+            ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age
+            # the avoidance law keeps d_safe from the obstacle; this only catches what it cannot. A
+            # vehicle off the fleet's schedule flies at the coupling's rate, not the pace, so the
+            # law cannot slow it: it is held with the margin its braking needs, as between
+            # vehicles (at d_safe alone, one held by a spoofer and catching up came 0.4035 m
+            # from the obstacle at d_safe 0.4 m; docs/law.md, safe state)
+            limits = [mission.d_safe_m + (sf.margin_m if vid in self.off_schedule else 0.0) for vid in self.remote]
+            for vid, why in vehicles_to_hold_for_obstacle(self.remote, pos, vel, ob_pos, meas.vel_enu_mps,
+                                                          horizon_s=sf.horizon_s, threshold_m=limits).items():
+                need.setdefault(vid, why)
+        for lost in self.lost:  # where a lost vehicle may be, for the others
+            where, _, _ = self.lost[lost]
+            limit = mission.d_safe_m + sf.margin_m + self._lost_radius_m(lost, t_s)
+            for vid, why in vehicles_to_hold_for_obstacle(self.remote, pos, vel, where, np.zeros(3),
+                                                          horizon_s=sf.horizon_s, threshold_m=limit).items():
+                if vid != lost:
+                    need.setdefault(vid, f"{lost} is lost near its path: " + why.replace("the obstacle", "where it may be"))
+        began = []
+        for vid, why in need.items():
+            if vid not in self.hold:
+                self.safe_engagements += 1
+                events.append(("hold", vid, why))
+                began.append(vid)
+            self.hold[vid] = t_s
+        for vid in [v for v, last in self.hold.items() if v not in need and t_s - last >= SAFE_RELEASE_S]:
+            del self.hold[vid]
+            events.append(("release", vid, None))
+        for vid in self.hold:
+            self.held_ticks[vid] += 1
+        return tuple(began)
+

@@ -1,0 +1,136 @@
+"""Records and the run directory (docs/architecture.md): CSV recorders, the columns of each
+record, where an agent's incarnations write, and a fresh run directory."""
+
+from __future__ import annotations
+
+import csv
+import math
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class CsvRecorder:
+    """Rows appended to a CSV file and flushed every ``flush_every`` rows, so a crash keeps them."""
+
+    path: Path
+    columns: tuple
+    flush_every: int = 200
+    _fh: object = field(default=None, init=False, repr=False)
+    _writer: object = field(default=None, init=False, repr=False)
+    _pending: int = field(default=0, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = self.path.open("w", newline="", encoding="utf-8")
+        self._writer = csv.writer(self._fh, lineterminator="\n")
+        self._writer.writerow(self.columns)
+
+    def add(self, row) -> None:
+        self._writer.writerow(row)
+        self._pending += 1
+        if self._pending >= self.flush_every:
+            self._fh.flush()
+            self._pending = 0
+
+    def flush(self) -> None:
+        if self._fh is not None and not self._fh.closed:
+            self._fh.flush()
+            self._pending = 0
+
+    def close(self) -> None:
+        if self._fh is not None and not self._fh.closed:
+            self._fh.flush()
+            self._fh.close()
+
+
+# A vehicle's truth record, as the merge reads it (pacekeeper/report/merge.py: read_truth): the
+# host's monotonic time of each sample and the position and velocity in ENU. The simulated
+# vehicle writes its own (with its armed state and mode after these); the ground station writes
+# an external autopilot's, from its telemetry.
+TRUTH_COLUMNS = ("mono_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps")
+
+AGENT_COLUMNS = ("k", "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",
+                 "x_m", "y_m", "z_m", "target_x_m", "target_y_m", "target_z_m", "neighbours_fresh", "pace_stale",
+                 "safe_state")
+
+
+def record_row(rec, vid: str, role: str) -> tuple:
+    """One AGENT_COLUMNS row of a tick record (ENU metres)."""
+    p, q = rec.pos_enu_m[0], rec.target_enu_m[0]
+    return (rec.k, fmt(rec.t_s), vid, role, fmt(rec.gamma), fmt(rec.gamma_dot), fmt(rec.gamma_ddot), fmt(rec.chi_i),
+            fmt(rec.pace), fmt(p[0]), fmt(p[1]), fmt(p[2]), fmt(q[0]), fmt(q[1]), fmt(q[2]), rec.neighbours_fresh,
+            int(rec.pace_stale), rec.safe_state)
+
+
+def agent_record_path(parts: Path, vid: str, incarnation: int) -> Path:
+    """Where one incarnation of one agent records: ``parts/agent-<id>-<incarnation>.csv``."""
+    return Path(parts) / f"agent-{vid}-{incarnation}.csv"
+
+
+def agent_incarnations(parts: Path) -> dict[str, list[int]]:
+    """Vehicle id -> the incarnations that have records in ``parts`` (ids may contain '-')."""
+    out: dict[str, list[int]] = {}
+    for path in Path(parts).glob("agent-*-*.csv"):
+        vid, _, inc = path.stem[len("agent-"):].rpartition("-")
+        if inc.isdigit():
+            out.setdefault(vid, []).append(int(inc))
+    return out
+
+
+def last_recorded_position(parts: Path, vid: str, before_incarnation: int) -> tuple[float, float, float] | None:
+    """Where an earlier incarnation of ``vid``'s agent last recorded its vehicle (ENU), or None:
+    without MAVLink the agent is its vehicle's simulator too, and a restarted one must find the
+    vehicle where the dead one left it, not at the start of its path."""
+    for inc in range(before_incarnation - 1, -1, -1):
+        path = agent_record_path(parts, vid, inc)
+        try:
+            lines = path.read_text(encoding="utf-8").splitlines()
+        except OSError:
+            continue
+        header = lines[0].split(",") if lines else []
+        for line in reversed(lines[1:]):  # the last whole row (a killed writer may leave half of one)
+            cells = line.split(",")
+            if len(cells) != len(header):
+                continue
+            try:
+                pos = tuple(float(cells[header.index(c)]) for c in ("x_m", "y_m", "z_m"))
+            except ValueError:
+                continue
+            if all(math.isfinite(x) for x in pos):
+                return pos
+    return None
+
+
+class RunDirError(RuntimeError):
+    """A run directory that cannot be used: a non-empty directory that holds no earlier run."""
+
+
+RUN_DIR_MARKERS = ("mission.yaml", "parts")  # what tells a run directory from any other directory
+
+
+def clear_run_dir(run_dir: Path, mission_yaml: str, *, keep: tuple[str, ...] = ()) -> Path:
+    """A run directory for a new run: everything an earlier run left there removed (its summary,
+    figures, logs, records: never a mix of two runs), but files of ``parts/`` matching a ``keep``
+    pattern; the resolved mission written in it. A non-empty directory that is not a run
+    directory is refused rather than emptied. Returns the mission file's path."""
+    run_dir = Path(run_dir)
+    if run_dir.is_dir() and any(run_dir.iterdir()) and not any((run_dir / m).exists() for m in RUN_DIR_MARKERS):
+        raise RunDirError(f"{run_dir} is not empty and holds no earlier run: give a new or empty run directory")
+    parts = run_dir / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    for old in [*(p for p in run_dir.iterdir() if p != parts),
+                *(p for p in parts.iterdir() if not any(p.match(pattern) for pattern in keep))]:
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        else:
+            old.unlink()
+    path = run_dir / "mission.yaml"
+    path.write_text(mission_yaml, encoding="utf-8")
+    return path
+
+
+
+def fmt(x: float) -> str:
+    return "" if x != x else f"{x:.9g}"  # NaN -> empty cell

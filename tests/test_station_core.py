@@ -1,0 +1,158 @@
+"""The ground station's decision on its own (coordination.station_core.StationCore): hand-made
+snapshots of the paper 7.2 fleet, no sockets, no clock. Flown end to end in the networked tests
+(test_network.py, test_fault_safety.py, test_lockstep.py: a lockstep run equals the simulator
+to the bit)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from coordination.conflicts import conflicts_for
+from coordination.mission import mission_from_dict
+from coordination.station_core import OBSTACLE_EVERY, StationCore, StationSnapshot
+from fleetlink.wire import StateMsg
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@dataclass(frozen=True)
+class Seen:
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+
+
+@pytest.fixture()
+def mission(mission_72_data):
+    return mission_from_dict(mission_72_data)
+
+
+def core_for(mission, watching=True):
+    remote = [v.id for v in mission.vehicles if not v.virtual]
+    return StationCore(mission, conflicts_for(mission), remote, watching=watching), remote
+
+
+def on_plan(mission, remote, t_s, gamma=None):
+    """Every agent on its plan at ``gamma`` (default: mission time), its vehicle where the plan says."""
+    g = t_s if gamma is None else gamma
+    states = {v: StateMsg(v, 0, t_s, g, 1.0, mission.vehicle(v).role) for v in remote}
+    truth = {v: Seen(mission.vehicle(v).trajectory.position_enu_m(g)[0], mission.vehicle(v).trajectory.velocity_enu_mps(g)[0])
+             for v in remote}
+    return states, truth
+
+
+def test_a_coordinated_fleet_flies_the_schedule_and_nobody_holds(mission):
+    core, remote = core_for(mission)
+    for k in range(0, 50):
+        t = k * mission.dt_s
+        states, truth = on_plan(mission, remote, t)
+        d = core.step(StationSnapshot(k, t, t, states, truth))
+        assert d.hold == () and d.proxies == () and d.events == ()
+        assert d.pace.pace == pytest.approx(mission.pace.target(t))
+        assert d.publish_obstacle is False  # no report yet, no estimate
+    assert core.off_schedule == set()
+
+
+def test_a_vehicle_whose_agent_is_down_gets_a_proxy_from_its_own_telemetry(mission):
+    """robot2's agent is down: its state comes from where its vehicle is on its path (gamma 9.0
+    while the fleet is at 10), once a tick; back up, the proxy stops."""
+    core, remote = core_for(mission)
+    t = 10.0
+    states, truth = on_plan(mission, remote, t)
+    spec = mission.vehicle("robot2")
+    truth["robot2"] = Seen(spec.trajectory.position_enu_m(9.0)[0], np.zeros(3))
+    d = core.step(StationSnapshot(500, t, t, states, truth, down=frozenset({"robot2"})))
+    (vid, g, rate), = d.proxies
+    assert vid == "robot2" and g == pytest.approx(9.0, abs=1e-3) and rate == pytest.approx(0.0, abs=1e-9)
+    assert core.proxied_ticks["robot2"] == 1
+    d = core.step(StationSnapshot(501, t + mission.dt_s, t, states, truth))
+    assert d.proxies == () and "robot2" not in core.proxy_gamma
+
+
+def test_a_vehicle_closing_on_a_parked_one_holds_and_is_released_once_clear(mission):
+    """robot1 stands in robot2's way (robot2 driving straight at it, 0.6 m off, within the 2 s
+    horizon): robot2 holds, with an event, and is told nothing more once the way is clear and
+    SAFE_RELEASE_S has passed."""
+    core, remote = core_for(mission)
+    t = 10.0
+    states, truth = on_plan(mission, remote, t)
+    p1 = truth["robot1"].pos_enu_m
+    truth["robot2"] = Seen(p1 + np.array([0.6, 0.0, 0.0]), np.array([-0.5, 0.0, 0.0]))
+    truth["robot1"] = Seen(p1, np.zeros(3))
+    d = core.step(StationSnapshot(500, t, t, states, truth))
+    assert "robot2" in d.hold and d.new_holds == ("robot2",)
+    assert [(kind, who) for kind, who, _ in d.events] == [("hold", "robot2")]
+    states, truth = on_plan(mission, remote, t)  # the way clear again
+    for j in range(1, 40):
+        d = core.step(StationSnapshot(500 + j, t + j * mission.dt_s, t, states, truth))
+        if "robot2" not in d.hold:
+            break
+    assert ("release", "robot2", None) in d.events
+    assert j * mission.dt_s >= 0.5 - 1e-9  # SAFE_RELEASE_S
+    assert core.safe_engagements == 1
+
+
+def test_without_the_vehicles_own_telemetry_there_are_no_proxies_and_no_holds(mission):
+    core, remote = core_for(mission, watching=False)
+    states, _ = on_plan(mission, remote, 10.0)
+    d = core.step(StationSnapshot(500, 10.0, 10.0, states, None, down=frozenset({"robot2"})))
+    assert d.proxies == () and d.hold == ()
+
+
+def test_the_obstacle_estimate_follows_trusted_reports_and_is_published_every_fifth_tick(mission):
+    @dataclass(frozen=True)
+    class Meas:
+        t_s: float
+        pos_enu_m: tuple
+        vel_enu_mps: tuple
+
+    core, remote = core_for(mission)
+    path = mission.obstacle.trajectory
+    published = []
+    for k in range(1, 60):
+        t = k * mission.dt_s
+        states, truth = on_plan(mission, remote, t)
+        rep = Meas(t, tuple(path.position_enu_m(t)[0]), tuple(path.velocity_enu_mps(t)[0]))
+        d = core.step(StationSnapshot(k, t, t, states, truth, reports=((rep, t),)))
+        published.append(d.publish_obstacle)
+    assert d.estimate.s_s == pytest.approx(t, abs=0.05) and d.estimate.pace_o == pytest.approx(1.0, abs=0.02)
+    assert [k for k, p in zip(range(1, 60), published) if p] == list(range(OBSTACLE_EVERY, 60, OBSTACLE_EVERY))
+
+
+@dataclass(frozen=True)
+class SeenAt:
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    t_s: float
+
+
+def test_a_lost_vehicle_is_an_obstacle_to_the_others_where_it_may_be(mission):
+    """robot1's autopilot and agent both silent from t = 10 s (a dead autopilot: its agent stops
+    speaking for it): lost, with an event; robot2 driving at where robot1 was last seen holds,
+    at a distance that grows with robot1's last speed for LOST_STOP_S; robot1 heard again:
+    found, and nobody holds for it."""
+    from coordination.station_core import LOST_STOP_S
+
+    core, remote = core_for(mission)
+    t = 10.0
+    states, truth = on_plan(mission, remote, t)
+    last = SeenAt(truth["robot1"].pos_enu_m, np.array([0.3, 0.0, 0.0]), t)
+    del truth["robot1"]
+    # robot2 1.6 m from where robot1 was, closing at 0.5 m/s: 0.6 m within the 2 s horizon, clear
+    # of d_safe + margin (0.5 m) at first, inside it once robot1 may have gone 0.9 m
+    truth["robot2"] = Seen(last.pos_enu_m + np.array([1.6, 0.0, 0.0]), np.array([-0.5, 0.0, 0.0]))
+    snap = StationSnapshot(500, t, t, states, truth, down=frozenset({"robot1"}), last_seen={"robot1": last})
+    d = core.step(snap)
+    assert [(kind, who) for kind, who, _ in d.events][:1] == [("lost", "robot1")]
+    assert "robot2" not in d.hold  # lost just now: robot1 cannot have gone far
+    later = t + LOST_STOP_S
+    d = core.step(StationSnapshot(500 + 150, later, later, states, truth, down=frozenset({"robot1"}),
+                                  last_seen={"robot1": last}))
+    assert core._lost_radius_m("robot1", later) == pytest.approx(0.3 * LOST_STOP_S)
+    assert "robot2" in d.hold and "robot1 is lost" in dict((w, y) for k, w, y in d.events if k == "hold")["robot2"]
+    assert core._lost_radius_m("robot1", later + 100.0) == pytest.approx(0.3 * LOST_STOP_S)  # stopped by then
+    states, truth = on_plan(mission, remote, later)
+    d = core.step(StationSnapshot(651, later + mission.dt_s, later, states, truth))
+    assert ("found", "robot1", "its telemetry is back") in d.events and core.lost == {}
