@@ -297,14 +297,21 @@ class AgentHost:
             self.clock.on_drain = drain
             self.clock.before_report = self._count_sent
         self.hold_until_start()
+        if lockstep:
+            # A lockstep clock knows the mission's tick only once a grant has come: a process
+            # restarted under way learns it here (what it read before may have been none, and a
+            # restart taken for an on-time start carried gamma(0) 36 s on at its own rate, 3 m
+            # off its vehicle, in CI's compose kill scenario)
+            self.clock.start_up()
         dt = self.mission.dt_s
         k = first_tick(self.clock.now_s(), dt)
-        if k > 0:
-            # A few ticks late (within LATE_START_S, so not rejoining): start where tick 0's state
-            # would have carried us, not at gamma(0) behind the fleet.
-            for core in self.cores.values():
-                if core.joined and core.rejoined_at_s is None:
-                    core.carry_forward(k * dt)
+        for core in self.cores.values():
+            if not (core.joined and core.rejoined_at_s is None) or k == 0:
+                continue
+            if k * dt > LATE_START_S:  # the fleet is already flying: gamma(0) would drag it back
+                core.joined = False
+            else:  # a few ticks late: start where tick 0's state would have carried it
+                core.carry_forward(k * dt)
         try:
             while k <= k_end:
                 late = self.clock.sleep_until(k * dt)
@@ -516,8 +523,6 @@ def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Key
                               step_timeout_s=mission.clock.step_timeout_s)
     else:
         clock = MissionClock(ep.epoch_utc_s, ep.speedup, monotonic=own_clock, offset=sync.offset_s)
-    if clock.now_s() > LATE_START_S:
-        rejoin = True  # the fleet is already flying: starting from gamma(0) would drag it back
     if incarnation is None:
         incarnation = next_incarnation(run_dir, ids)
     host = AgentHost(mission, ids, CountedTransport(transport, clock.sent) if isinstance(clock, LockstepClock)

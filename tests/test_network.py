@@ -141,6 +141,9 @@ def test_killed_agent_rejoins_and_the_others_carry_on(tmp_path, mission_72_data)
     # its vehicle back, compute its conflicts (1.2 s measured) and check its clock (x4 in mission
     # time)
     assert rejoined and 30.0 <= rejoined[0]["rejoined_at_s"]["robot3"] <= 47.0
+    # started with the same command as the first (no --rejoin, as compose restarts a container),
+    # it found the fleet flying by itself, at its first tick: not from tick 0, 30 s "frozen"
+    assert rejoined[0]["ticks"]["freezes"] == []
     events = [(e["event"], e["who"]) for e in net["fleet_events"]]
     assert ("left", "robot3") in events and events.count(("joined", "robot3")) == 2
 

@@ -522,7 +522,8 @@ class Launch:
                 child = by_vehicle[f.target]
                 child.incarnation += 1
                 child.expected_exit = True
-                child.start(["--rejoin", "--incarnation", str(child.incarnation)])
+                # the same command as compose's restart: it finds the fleet flying by itself
+                child.start(["--incarnation", str(child.incarnation)])
             held = state.get("held_at")
             if held is not None and held in actions:
                 waits = []
@@ -582,8 +583,8 @@ class Launch:
                         child.signal(signal.SIGCONT)
                         continue
                     child.incarnation += 1
-                    child.expected_exit = True
-                    child.start(["--rejoin", "--incarnation", str(child.incarnation)])
+                    child.expected_exit = True  # (no --rejoin: as above)
+                    child.start(["--incarnation", str(child.incarnation)])
             running = [c for c in children if c.name != "router" and not c.name.startswith("vehicle-") and c.alive()]
             if not running and not pending and not restarts and t_s > 0:
                 break
