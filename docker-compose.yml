@@ -20,7 +20,8 @@ services:
       --mission, /mission/mission.yaml, --run-dir, /data/run, --hold-at, '${HOLD_AT:-}']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose, PACEKEEPER_CLOCK: '${CLOCK:-lockstep}'}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/router:/secrets:ro']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose/parts/router:/data/run/parts',
+      './secrets/router:/secrets:ro']
     networks: [fleet]
     init: true
     stop_grace_period: 10s
@@ -47,7 +48,8 @@ services:
       '30', --run-dir, /data/run, --traffic, 'ground-station:14550']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose, PACEKEEPER_CLOCK: '${CLOCK:-lockstep}'}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/obstacle:/secrets:ro']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose/parts/obstacle:/data/run/parts',
+      './secrets/obstacle:/secrets:ro']
     networks: [fleet]
     init: true
     stop_grace_period: 10s
@@ -60,8 +62,8 @@ services:
       --zenoh-config, /secrets/zenoh.json5, --connect-timeout, '30']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose, PACEKEEPER_CLOCK: '${CLOCK:-lockstep}'}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/vehicle-robot1:/secrets:ro',
-      'signing-robot1:/signing']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose/parts/vehicle-robot1:/data/run/parts',
+      './secrets/vehicle-robot1:/secrets:ro', 'signing-robot1:/signing']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s
@@ -74,7 +76,8 @@ services:
       '30', --run-dir, /data/run, --id, robot1, --vehicle, 'robot1=vehicle-robot1:14560', --signing-key, robot1=/secrets/mavlink.key]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose, PACEKEEPER_CLOCK: '${CLOCK:-lockstep}'}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/agent-robot1:/secrets:ro']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose/parts/agent-robot1:/data/run/parts',
+      './secrets/agent-robot1:/secrets:ro']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s
@@ -87,8 +90,8 @@ services:
       --zenoh-config, /secrets/zenoh.json5, --connect-timeout, '30']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose, PACEKEEPER_CLOCK: '${CLOCK:-lockstep}'}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/vehicle-robot2:/secrets:ro',
-      'signing-robot2:/signing']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose/parts/vehicle-robot2:/data/run/parts',
+      './secrets/vehicle-robot2:/secrets:ro', 'signing-robot2:/signing']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s
@@ -101,7 +104,8 @@ services:
       '30', --run-dir, /data/run, --id, robot2, --vehicle, 'robot2=vehicle-robot2:14560', --signing-key, robot2=/secrets/mavlink.key]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose, PACEKEEPER_CLOCK: '${CLOCK:-lockstep}'}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/agent-robot2:/secrets:ro']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose/parts/agent-robot2:/data/run/parts',
+      './secrets/agent-robot2:/secrets:ro']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s
@@ -114,8 +118,8 @@ services:
       --zenoh-config, /secrets/zenoh.json5, --connect-timeout, '30']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose, PACEKEEPER_CLOCK: '${CLOCK:-lockstep}'}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/vehicle-robot3:/secrets:ro',
-      'signing-robot3:/signing']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose/parts/vehicle-robot3:/data/run/parts',
+      './secrets/vehicle-robot3:/secrets:ro', 'signing-robot3:/signing']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s
@@ -128,7 +132,8 @@ services:
       '30', --run-dir, /data/run, --id, robot3, --vehicle, 'robot3=vehicle-robot3:14560', --signing-key, robot3=/secrets/mavlink.key]
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose, PACEKEEPER_CLOCK: '${CLOCK:-lockstep}'}
-    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose:/data/run', './secrets/agent-robot3:/secrets:ro']
+    volumes: ['./configs/paper-7.2-collision-avoidance.yaml:/mission/mission.yaml:ro', './runs/compose/parts/agent-robot3:/data/run/parts',
+      './secrets/agent-robot3:/secrets:ro']
     networks: [fleet, vehicles]
     init: true
     stop_grace_period: 10s

@@ -64,6 +64,50 @@ def record_row(rec, vid: str, role: str) -> tuple:
             int(rec.pace_stale), rec.safe_state)
 
 
+# A compose deployment gives every container but the ground station a folder of its own,
+# ``parts/<service>/``, mounted as that container's ``parts/`` and writable by it alone; the
+# ground station (the judge) writes ``parts/`` itself. A record is read from the folder of the
+# container that writes it and from no other, so an agent cannot put a vehicle's truth, the
+# obstacle's record or the clock's where the merge reads them (docs/security.md). A local run
+# has ``parts/`` alone, all of it read.
+ROUTER_RECORDS = ("lockstep.json",)
+
+
+def written_by(service: str, name: str) -> bool:
+    """Whether record ``name`` is one that container ``service`` writes: ``<service>.csv``,
+    ``<service>-<n>.csv`` (an agent's incarnations), ``counters-<service>[-<n>].json``, and the
+    router's clock notes."""
+    if service == "router":
+        return name in ROUTER_RECORDS
+    stem = name.rsplit(".", 1)[0]
+    for s in (stem, stem[len("counters-"):] if stem.startswith("counters-") else None):
+        if s is not None and (s == service or (s.startswith(service + "-") and s[len(service) + 1:].isdigit())):
+            return True
+    return False
+
+
+@dataclass(frozen=True)
+class Parts:
+    """The records of a run: ``parts/`` and, in a compose run, each container's own folder in it."""
+
+    root: Path
+
+    def glob(self, pattern: str) -> list[Path]:
+        own = sorted(p for p in Path(self.root).glob(pattern) if p.is_file())
+        theirs = sorted(p for d in self.folders() for p in d.glob(pattern) if p.is_file() and written_by(d.name, p.name))
+        return own + theirs
+
+    def find(self, name: str) -> Path | None:
+        """Where record ``name`` is (``parts/`` first), or None."""
+        if (Path(self.root) / name).is_file():
+            return Path(self.root) / name
+        return next((d / name for d in self.folders() if written_by(d.name, name) and (d / name).is_file()), None)
+
+    def folders(self) -> list[Path]:
+        root = Path(self.root)
+        return sorted(d for d in root.iterdir() if d.is_dir()) if root.is_dir() else []
+
+
 def agent_record_path(parts: Path, vid: str, incarnation: int) -> Path:
     """Where one incarnation of one agent records: ``parts/agent-<id>-<incarnation>.csv``."""
     return Path(parts) / f"agent-{vid}-{incarnation}.csv"
@@ -72,7 +116,7 @@ def agent_record_path(parts: Path, vid: str, incarnation: int) -> Path:
 def agent_incarnations(parts: Path) -> dict[str, list[int]]:
     """Vehicle id -> the incarnations that have records in ``parts`` (ids may contain '-')."""
     out: dict[str, list[int]] = {}
-    for path in Path(parts).glob("agent-*-*.csv"):
+    for path in Parts(Path(parts)).glob("agent-*-*.csv"):
         vid, _, inc = path.stem[len("agent-"):].rpartition("-")
         if inc.isdigit():
             out.setdefault(vid, []).append(int(inc))
@@ -84,7 +128,9 @@ def last_recorded_position(parts: Path, vid: str, before_incarnation: int) -> tu
     without MAVLink the agent is its vehicle's simulator too, and a restarted one must find the
     vehicle where the dead one left it, not at the start of its path."""
     for inc in range(before_incarnation - 1, -1, -1):
-        path = agent_record_path(parts, vid, inc)
+        path = Parts(Path(parts)).find(agent_record_path(parts, vid, inc).name)
+        if path is None:
+            continue
         try:
             lines = path.read_text(encoding="utf-8").splitlines()
         except OSError:
@@ -110,18 +156,22 @@ class RunDirError(RuntimeError):
 RUN_DIR_MARKERS = ("mission.yaml", "parts")  # what tells a run directory from any other directory
 
 
-def clear_run_dir(run_dir: Path, mission_yaml: str, *, keep: tuple[str, ...] = ()) -> Path:
+def clear_run_dir(run_dir: Path, mission_yaml: str, *, keep: tuple[str, ...] = (), keep_folders: bool = False) -> Path:
     """A run directory for a new run: everything an earlier run left there removed (its summary,
     figures, logs, records: never a mix of two runs), but files of ``parts/`` matching a ``keep``
-    pattern; the resolved mission written in it. A non-empty directory that is not a run
-    directory is refused rather than emptied. Returns the mission file's path."""
+    pattern; the resolved mission written in it. ``keep_folders``: the folders in ``parts/``
+    (compose containers' own, mounted in them: removing one would cut its container off) are
+    emptied the same way, not removed. A non-empty directory that is not a run directory is
+    refused rather than emptied. Returns the mission file's path."""
     run_dir = Path(run_dir)
     if run_dir.is_dir() and any(run_dir.iterdir()) and not any((run_dir / m).exists() for m in RUN_DIR_MARKERS):
         raise RunDirError(f"{run_dir} is not empty and holds no earlier run: give a new or empty run directory")
     parts = run_dir / "parts"
     parts.mkdir(parents=True, exist_ok=True)
+    folders = [d for d in parts.iterdir() if d.is_dir() and not d.is_symlink()] if keep_folders else []
+    records = [p for d in [parts, *folders] for p in d.iterdir() if p not in folders]
     for old in [*(p for p in run_dir.iterdir() if p != parts),
-                *(p for p in parts.iterdir() if not any(p.match(pattern) for pattern in keep))]:
+                *(p for p in records if not any(p.match(pattern) for pattern in keep))]:
         if old.is_dir() and not old.is_symlink():
             shutil.rmtree(old)
         else:

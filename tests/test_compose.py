@@ -70,9 +70,54 @@ def test_one_container_per_process_wired_by_service_name():
     assert router[router.index("--hold-at") + 1] == "${HOLD_AT:-}"  # compose-run's fault ticks
 
 
+def test_no_container_but_the_ground_station_mounts_more_than_its_own_records():
+    """Each container writes its records into its own folder, which it alone mounts (as its
+    parts/); the ground station, the judge, mounts the run directory and reads each folder."""
+    mission = load_mission(DEFAULT)
+    services = compose_spec(mission, "./m.yaml", "./runs/x")["services"]
+    for name, svc in services.items():
+        run = [str(v) for v in svc["volumes"] if str(v).startswith("./runs/x")]
+        if name == "ground-station":
+            assert run == ["./runs/x:/data/run"]
+        else:
+            assert run == [f"./runs/x/parts/{name}:/data/run/parts"], (name, run)
+
+
+def test_a_record_is_read_only_from_the_folder_of_the_container_that_writes_it(tmp_path):
+    """robot1's agent puts a vehicle truth, another agent's record and the clock's note in its
+    own folder: the merge reads none of them, and the genuine ones from their own folders."""
+    from pacekeeper.report.merge import truth_file
+    from records.run_dir import Parts, agent_incarnations, clear_run_dir
+
+    parts = tmp_path / "parts"
+    for folder, name in [("vehicle-robot1", "vehicle-robot1.csv"), ("agent-robot1", "agent-robot1-0.csv"),
+                         ("agent-robot1", "counters-agent-robot1-0.json"), ("router", "lockstep.json"),
+                         ("obstacle", "obstacle.csv"),
+                         # forgeries, each in robot1's agent's folder:
+                         ("agent-robot1", "vehicle-robot2.csv"), ("agent-robot1", "agent-robot2-0.csv"),
+                         ("agent-robot1", "lockstep.json"), ("agent-robot1", "obstacle.csv"),
+                         ("agent-robot1", "autopilot-robot3.csv"), ("agent-robot1", "agent-robot1-2-0.csv")]:
+        (parts / folder).mkdir(parents=True, exist_ok=True)
+        (parts / folder / name).write_text("x\n")
+    (parts / "ground_station.csv").write_text("x\n")  # the ground station's own, in parts/ itself
+    view = Parts(parts)
+    assert truth_file(parts, "robot1") == (parts / "vehicle-robot1" / "vehicle-robot1.csv", "vehicle")
+    assert truth_file(parts, "robot2") is None and truth_file(parts, "robot3") is None
+    assert view.find("lockstep.json") == parts / "router" / "lockstep.json"
+    assert view.find("obstacle.csv") == parts / "obstacle" / "obstacle.csv"
+    assert [p.relative_to(parts).as_posix() for p in view.glob("agent-*.csv")] == ["agent-robot1/agent-robot1-0.csv"]
+    assert agent_incarnations(parts) == {"robot1": [0]}
+    assert [p.name for p in view.glob("counters-*.json")] == ["counters-agent-robot1-0.json"]
+    # a new run: the folders (mounted in their containers) stay, emptied but for the vehicles' truth
+    clear_run_dir(tmp_path, "name: m\n", keep=("vehicle-*.csv",), keep_folders=True)
+    assert sorted(p.relative_to(parts).as_posix() for p in parts.rglob("*")) == [
+        "agent-robot1", "agent-robot1/vehicle-robot2.csv", "obstacle", "router", "vehicle-robot1",
+        "vehicle-robot1/vehicle-robot1.csv"]
+
+
 def test_each_vehicles_signing_state_is_in_a_volume_only_it_mounts():
-    """The run directory is writable by every container: a vehicle's replay floor (its signing
-    timestamps, trusted across restarts) lives in a named volume of its own instead."""
+    """A vehicle's replay floor (its signing timestamps, trusted across restarts) lives in a
+    named volume of its own, not in its folder of records, which the ground station clears."""
     mission = load_mission(DEFAULT)
     spec = compose_spec(mission, "./m.yaml")
     services = spec["services"]
@@ -261,11 +306,14 @@ class FakeLockstepDeployment(FakeProject):
         self.epoch = {"clock": "lockstep", "epoch_unix_s": 0.0, "speedup": 1.0, "duration_s": duration_s}
         self.holds, self.k_end, self.k, self.releases = sorted(holds), round(duration_s / dt_s), -1, {}
 
-    def _note(self, **extra):
-        (self.run_dir / "parts" / "lockstep.json").write_text(json.dumps({"k": self.k, **extra}))
+    def services(self):
+        return ["router", "ground-station", "agent-robot1", "agent-robot2"]
+
+    def _note(self, **extra):  # in the router's own folder of records, as the router's container writes it
+        (self.run_dir / "parts" / "router" / "lockstep.json").write_text(json.dumps({"k": self.k, **extra}))
 
     def exit_code(self, service):
-        parts = self.run_dir / "parts"
+        parts = self.run_dir / "parts" / "router"
         if self.holds and self.k == self.holds[0] - 1:
             go = parts / f"lockstep-go-{self.holds[0]}"
             if not go.exists():
@@ -284,8 +332,8 @@ class FakeLockstepDeployment(FakeProject):
 def test_on_the_lockstep_clock_faults_land_at_their_exact_ticks(tmp_path):
     """Kill, pause and resume at held ticks (the release says whom to wait for), a restart
     once the clock has reached its tick; the summary keeps the faults applied."""
-    (tmp_path / "parts").mkdir()
-    (tmp_path / "parts" / "lockstep.json").write_text(json.dumps({"k": 3999, "done": True}))  # an earlier run's
+    (tmp_path / "parts" / "router").mkdir(parents=True)
+    (tmp_path / "parts" / "router" / "lockstep.json").write_text(json.dumps({"k": 3999, "done": True}))  # an earlier run's
     faults = [ContainerFault("kill", "agent-robot2", 20.0, 30.0), ContainerFault("pause", "agent-robot1", 40.0, 45.01)]
     holds = lockstep_holds(faults, 0.02)
     assert holds == [1000, 2000, 2250]  # the restart is not held: it joins when it is up

@@ -34,6 +34,7 @@ def gcs_port_variable(vid: str) -> str:
 MISSION_IN_CONTAINER = "/mission/mission.yaml"
 SIGNING_STATE_IN_CONTAINER = "/signing"  # a vehicle's own volume: its signing timestamps, across restarts
 RUN_DIR_IN_CONTAINER = "/data/run"
+GROUND_STATION_SERVICE = "ground-station"  # the one container that mounts the whole run directory
 SECRETS_IN_CONTAINER = "/secrets"
 SECRETS_DIR = "./secrets"  # beside the compose file; `pacekeeper compose` and `compose-run` fill it
 READY_TIMEOUT_S = 180  # real seconds for every container to be up, connected and its vehicle armed
@@ -155,6 +156,11 @@ def write_secrets(mission: Mission, secrets_dir: Path) -> Path:
     return secrets_dir
 
 
+def own_parts(run_dir, service: str) -> str:
+    """A container's own folder of records in the run directory (all but the ground station's)."""
+    return f"{run_dir}/parts/{service}"
+
+
 def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/compose",
                  image: str = "${PACEKEEPER_IMAGE:-pacekeeper:latest}", *, insecure: bool = False,
                  secrets_dir: str = SECRETS_DIR, external: dict | None = None) -> dict:
@@ -175,7 +181,7 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
            "PACEKEEPER_JITTER_MS": "${JITTER_MS:-}", "PYTHONUNBUFFERED": "1",
            "PACEKEEPER_RUN_DIR_ON_HOST": run_dir,  # so the summary names the directory the user sees
            CLOCK_ENV: f"${{CLOCK:-{default_clock(mission)}}}"}
-    volumes = [f"{mission_path}:{MISSION_IN_CONTAINER}:ro", f"{run_dir}:{RUN_DIR_IN_CONTAINER}"]
+    volumes = [f"{mission_path}:{MISSION_IN_CONTAINER}:ro"]
     speedup = "${SPEEDUP:-4}"
     if insecure:
         link = ["--connect", f"tcp/router:{ROUTER_PORT}", "--insecure"]
@@ -185,7 +191,11 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
              "--run-dir", RUN_DIR_IN_CONTAINER]
 
     def service(name: str, command: list, depends: list | None = None, networks=("fleet",), **more) -> dict:
-        mounts = list(volumes) + ([] if insecure else [f"{secrets_dir}/{name}:{SECRETS_IN_CONTAINER}:ro"])
+        # the ground station (the judge, which merges) mounts the run directory; every other
+        # container only its own folder of records, as its parts/ (records.run_dir.Parts)
+        run = (f"{run_dir}:{RUN_DIR_IN_CONTAINER}" if name == GROUND_STATION_SERVICE
+               else f"{own_parts(run_dir, name)}:{RUN_DIR_IN_CONTAINER}/parts")
+        mounts = [*volumes, run] + ([] if insecure else [f"{secrets_dir}/{name}:{SECRETS_IN_CONTAINER}:ro"])
         out = {"image": image, "command": ["pacekeeper", *command], "environment": dict(env), "volumes": mounts,
                "networks": list(networks), "init": True, "stop_grace_period": "10s", "restart": "no"}
         if depends:

@@ -28,7 +28,7 @@ from records.run_dir import clear_run_dir
 from pacekeeper.missionfile import dump_mission, load_mission
 from pacekeeper.report.output import write_summary
 
-from .compose import agent_service
+from .compose import GROUND_STATION_SERVICE, agent_service, own_parts
 from .launcher import port_is_free
 
 ACTIONS = {"kill": "restart", "pause": "resume", "disconnect": "reconnect"}
@@ -279,11 +279,17 @@ def epoch_path(run_dir: Path) -> Path:
     return Path(run_dir) / "parts" / "epoch.json"
 
 
+def clock_notes(run_dir: Path) -> Path:
+    """Where the router's lockstep clock writes its progress and reads its releases: its own
+    folder of records (compose.own_parts)."""
+    return Path(run_dir) / "parts" / "router"
+
+
 def clear_epoch(run_dir: Path) -> None:
     """An earlier run's notes (its epoch, its lockstep clock's progress and releases) must not be
     taken for this one's."""
-    parts = Path(run_dir) / "parts"
-    for old in [epoch_path(run_dir), parts / "lockstep.json", *parts.glob("lockstep-go-*")]:
+    notes = clock_notes(run_dir)
+    for old in [epoch_path(run_dir), notes / "lockstep.json", *notes.glob("lockstep-go-*")]:
         try:
             old.unlink(missing_ok=True)
         except OSError as exc:  # written by a container as another user, say
@@ -325,12 +331,15 @@ class ComposeRun:
         p, out = self.project, Path(self.run_dir)
         applied = []
         clear_epoch(out)
+        for service in p.services():  # each container's own folder, before docker makes it
+            if service != GROUND_STATION_SERVICE:
+                Path(own_parts(out, service)).mkdir(parents=True, exist_ok=True)
         try:
             p.up()
             gs_alive = lambda: p.exit_code("ground-station") is None  # noqa: E731
             ep = read_epoch(out, 120.0, gs_alive, wall=self.wall, sleep=self.sleep)
             if ep.get("clock") == "lockstep":
-                code = self._lockstep(out / "parts", ep, applied)
+                code = self._lockstep(clock_notes(out), ep, applied)
             else:
                 code = self._realtime(ep, applied)
             if code != 0:
@@ -436,4 +445,4 @@ def open_run_dir(run_dir: Path, mission: Mission) -> None:
     itself (containers start in any order: a vehicle may already be recording this run); it
     writes its epoch note there when the mission starts, for tools outside the fleet (container
     fault injection) that schedule by mission time."""
-    clear_run_dir(run_dir, dump_mission(mission, redact=True), keep=("vehicle-*.csv",))
+    clear_run_dir(run_dir, dump_mission(mission, redact=True), keep=("vehicle-*.csv",), keep_folders=True)

@@ -20,7 +20,7 @@ import numpy as np
 from coordination.mission import Mission
 from coordination.obstacle import Conflict
 
-from records.run_dir import agent_incarnations
+from records.run_dir import Parts, agent_incarnations
 
 from .output import start_event, write_summary, write_timeseries
 
@@ -57,8 +57,9 @@ def truth_file(parts: Path, vid: str) -> tuple[Path, str] | None:
     (``vehicle``), else an external autopilot's telemetry as the ground station heard it on its
     own link (``autopilot``); None: only the agent's copy."""
     for name, source in ((f"vehicle-{vid}.csv", "vehicle"), (f"autopilot-{vid}.csv", "autopilot")):
-        if (Path(parts) / name).exists():
-            return Path(parts) / name, source
+        path = Parts(Path(parts)).find(name)
+        if path is not None:
+            return path, source
     return None
 
 
@@ -138,7 +139,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     agent_pace = np.full(shape, np.nan)
     safe = np.zeros(shape, dtype=bool)  # ticks in the safe state or its ramp: outside eq. 5-6 by design
     ticks_by_vehicle = {v: 0 for v in ids}
-    for path in sorted(parts.glob("agent-*.csv")):
+    for path in Parts(parts).glob("agent-*.csv"):
         for row in _read_csv(path):
             k, vid = int(row["k"]), row["vehicle"]
             if not 0 <= k < K or vid not in index:
@@ -171,8 +172,9 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
                 if col.startswith("gamma_delta_") and col[len("gamma_delta_"):] in index:
                     gamma_delta[k, index[col[len("gamma_delta_"):]]] = _f(value)
     ob_pos = np.full((K, 3), np.nan)
-    if (parts / "obstacle.csv").exists():
-        for row in _read_csv(parts / "obstacle.csv"):
+    ob_csv = Parts(parts).find("obstacle.csv")
+    if ob_csv is not None:
+        for row in _read_csv(ob_csv):
             k = int(row["k"])
             if 0 <= k < K:
                 ob_pos[k] = (_f(row["x_m"]), _f(row["y_m"]), _f(row["z_m"]))
@@ -339,7 +341,7 @@ def _tracking_error(mission: Mission, gamma: np.ndarray, pos: np.ndarray, target
 def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:
     links: dict[str, dict] = {}
     processes = []
-    for path in sorted(parts.glob("counters-*.json")):
+    for path in Parts(parts).glob("counters-*.json"):
         data = json.loads(path.read_text())
         processes.append({k: data.get(k) for k in ("process", "ids", "incarnation", "ticks", "rejoined_at_s", "clock")})
         for name, c in (data.get("links") or {}).items():
@@ -414,7 +416,7 @@ def records_complete(parts: Path, mission: Mission) -> list[str]:
     counters (it writes them as it exits), and an obstacle record that has not reached the end."""
     newest = {vid: max(incs) for vid, incs in agent_incarnations(parts).items()}
     finished = set()
-    for path in parts.glob("counters-agent-*.json"):
+    for path in Parts(parts).glob("counters-agent-*.json"):
         try:
             data = json.loads(path.read_text())
         except (OSError, ValueError):
@@ -426,8 +428,8 @@ def records_complete(parts: Path, mission: Mission) -> list[str]:
                 if not mission.vehicle(vid).virtual and vid not in newest]
     if mission.obstacle is not None:
         k_end = int(round(mission.duration_s / mission.dt_s))
-        ob = parts / "obstacle.csv"
-        rows = _read_csv(ob) if ob.exists() else []
+        ob = Parts(parts).find("obstacle.csv")
+        rows = _read_csv(ob) if ob is not None else []
         if not rows or int(rows[-1]["k"]) < k_end:
             missing.append("obstacle")
     return missing
@@ -463,7 +465,7 @@ def finish_run(run_dir: Path, mission: Mission, *, avoidance: bool | None, wait_
     clock = {}
     if mission.clock.lockstep:  # the clock's own record (the router's), as the launcher gives it
         try:
-            note = json.loads((parts / "lockstep.json").read_text())
+            note = json.loads((Parts(parts).find("lockstep.json") or parts / "lockstep.json").read_text())
             clock = {"lockstep": {k: note.get(k) for k in ("done", "ticks", "misses", "wall_s")}}
         except (OSError, ValueError):
             clock = {"lockstep": {"done": False}}
