@@ -80,10 +80,20 @@ m["process_faults"] = [{"action": "clock", "target": "robot1", "offset_s": 0.5},
                        {"action": "clock", "target": "robot3", "drift_ppm": 200}]
 yaml.safe_dump(m, open("runs/ci-clock-src/mission.yaml", "w"), sort_keys=False)
 PY
-# a clock fault makes the deployment realtime (lockstep reads no host clock): at speed-up 1, which a
-# 2-core CI machine keeps
 "${PK[@]}" compose runs/ci-clock-src/mission.yaml -o runs/ci-clock-src/docker-compose.yml --force
-"${PK[@]}" compose-run -f runs/ci-clock-src/docker-compose.yml -p "$PROJECT" --speedup 1 --timeout 600 --quiet
+# a clock fault makes the deployment realtime (lockstep reads no host clock): at speed-up 1, which a
+# 2-core CI machine keeps. Real time it did not keep is said, not hidden: the run is DEGRADED
+# (exit 6; in one run on 2 cores the ground station skipped 75 of 4,001 ticks, 1.9 %), which says
+# nothing about the clocks; that, and only that, is tried once more
+clock_run() { "${PK[@]}" compose-run -f runs/ci-clock-src/docker-compose.yml -p "$PROJECT" --speedup 1 --timeout 600 --quiet; }
+code=0
+clock_run || code=$?
+if [ "$code" = 6 ]; then
+    echo "== docker stage: the clock scenario was DEGRADED (this host did not keep real time): once more"
+    clock_run
+elif [ "$code" != 0 ]; then
+    exit "$code"
+fi
 rm -rf runs/ci-compose-clock && cp -r runs/ci-clock-src/runs/compose runs/ci-compose-clock
 check runs/ci-compose-clock --max-coordination-error 0.1 --max-clock-error 0.005
 left="$(leftovers)"
