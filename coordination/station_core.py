@@ -53,7 +53,8 @@ class StationSnapshot:
     (``gamma``, ``gamma_dot``, ``gamma_at(t)``); ``truth``: each vehicle's own telemetry fresh
     enough to act on (``pos_enu_m``, ``vel_enu_mps``), None without a MAVLink view of the
     vehicles; ``reports``: the obstacle reports since the last tick, ``[(measurement,
-    t_earliest_s)]``; ``down``: the agents down (left, or their telemetry stale)."""
+    t_earliest_s)]``; ``down``: the agents down (left, or their telemetry stale); ``gone``:
+    those whose process is gone (their liveliness left)."""
 
     k: int
     t_s: float
@@ -65,6 +66,7 @@ class StationSnapshot:
     # the newest telemetry of each vehicle that has none fresh (``pos_enu_m``, ``vel_enu_mps``,
     # ``t_s`` when it came): where a lost one was last seen
     last_seen: dict = field(default_factory=dict)
+    gone: frozenset = frozenset()
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,9 @@ class StationDecision:
     hold: tuple  # the vehicles that hold, sorted
     new_holds: tuple  # those that began to hold this tick
     events: tuple  # ((kind, who, why), ...)
+    # the vehicles the station holds through its own MAVLink link (their agents down): the safe
+    # state's new holds, and a real autopilot whose agent is gone, for as long as it is gone
+    command_hold: tuple = ()
 
 
 @dataclass
@@ -89,6 +94,9 @@ class StationCore:
     remote: list  # the vehicles with an agent of their own (not virtual)
     avoidance_on: bool = True
     watching: bool = False  # the vehicles' own telemetry is read (their GCS links)
+    # real autopilots on the station's own link: held by it while their agents are gone (a
+    # simulated vehicle's failsafe is the model's; a real one's is the autopilot's, whatever it is)
+    held_when_gone: frozenset = frozenset()
     pace: PaceState = None
     estimate: ObstacleEstimate | None = None
     trust: SensorTrust | None = None
@@ -105,6 +113,7 @@ class StationCore:
     _pair_last: list | None = None
     _pair_limiting: set = field(default_factory=set)
     _suspect_holds: dict | None = None
+    _gone_held: set = field(default_factory=set)
 
     def __post_init__(self) -> None:
         m = self.mission
@@ -157,9 +166,14 @@ class StationCore:
             proxies = self._proxies(snap)
             if mission.safety.policy == "hold":
                 new_holds = self._safe_state(snap, events)
+        gone = self.held_when_gone & snap.gone if self.watching else frozenset()
+        for vid in sorted(gone - self._gone_held):
+            events.append(("held", vid, "its agent is gone: the ground station holds it through its own link"))
+        self._gone_held = set(gone)
+        command_hold = tuple(sorted({v for v in new_holds if v in snap.down} | gone))
         return StationDecision(self.pace, decision, self.estimate,
                                self.estimate is not None and k % OBSTACLE_EVERY == 0, proxies,
-                               tuple(sorted(self.hold)), new_holds, tuple(events))
+                               tuple(sorted(self.hold)), new_holds, tuple(events), command_hold)
 
     # --- the pace's inputs --------------------------------------------------------------------
 

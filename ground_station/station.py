@@ -124,7 +124,8 @@ class GroundStation:
         self._gated_seq = None
         # the decision, pure (coordination/station_core.py): this shell reads and acts
         self.core = StationCore(mission, self.conflicts, remote, avoidance_on=self.avoidance_on,
-                                watching=self.vehicles is not None)
+                                watching=self.vehicles is not None,
+                                held_when_gone=frozenset(record_truth) if vehicle_gcs else frozenset())
         self.trust = self.core.trust
         self.stats = TickStats(lag_threshold_s=mission.safety.max_lag_s)
         self.events: list[dict] = []
@@ -314,14 +315,16 @@ class GroundStation:
             age = self.core.truth_age_s
             truth = {vid: seen for vid in self.remote if (seen := self.vehicles.truth(vid, t_s, age)) is not None}
         down = frozenset(v for v in self.remote if self._agent_down(v))
+        gone = frozenset(v for v in self.remote if self._alive_state.get(v) is False)
         last_seen = ({v: self.vehicles.seen[v] for v in self.remote if v not in truth and v in self.vehicles.seen}
                      if truth is not None else {})
-        return StationSnapshot(k, t_s, gamma_leader, states, truth, tuple(self._sensor_reports(t_s)), down, last_seen)
+        return StationSnapshot(k, t_s, gamma_leader, states, truth, tuple(self._sensor_reports(t_s)), down, last_seen,
+                               gone)
 
     def _command_holds(self, d: StationDecision, down: frozenset) -> None:
-        """The safe state over MAVLink for vehicles without their agent: hold, and hand back."""
-        for vid in d.new_holds:
-            if vid in down and self.vehicles.hold(vid):
+        """The decision's holds over MAVLink (vehicles without their agent), and the hand-backs."""
+        for vid in d.command_hold:
+            if vid not in self._held_by_mavlink and self.vehicles.hold(vid):
                 self._held_by_mavlink.add(vid)
         for vid in [v for v in self._held_by_mavlink if v not in down]:
             # its agent is back: hand the vehicle back (a hold sent just before the agent's return

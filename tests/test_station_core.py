@@ -94,6 +94,30 @@ def test_a_vehicle_closing_on_a_parked_one_holds_and_is_released_once_clear(miss
     assert core.safe_engagements == 1
 
 
+def test_a_real_autopilot_whose_agent_is_gone_is_held_through_the_stations_link(mission):
+    """robot2 is a real autopilot on the station's own link (``held_when_gone``): while its agent
+    is gone the decision holds it, every tick, with one event; robot3, simulated, whose agent is
+    gone too, is left to its own failsafe; the safe state is not engaged by it (nobody is in the
+    way). Once robot2's agent is back, nothing more is commanded (the shell hands it back)."""
+    remote = [v.id for v in mission.vehicles if not v.virtual]
+    core = StationCore(mission, conflicts_for(mission), remote, watching=True, held_when_gone=frozenset({"robot2"}))
+    t = 10.0
+    states, truth = on_plan(mission, remote, t)
+    gone = frozenset({"robot2", "robot3"})
+    said = []
+    for j in range(3):
+        d = core.step(StationSnapshot(500 + j, t + j * mission.dt_s, t, states, truth, down=gone, gone=gone))
+        assert d.command_hold == ("robot2",) and d.hold == () and d.new_holds == ()
+        said += [(kind, who) for kind, who, _ in d.events]
+    assert said == [("held", "robot2")]
+    d = core.step(StationSnapshot(503, t + 3 * mission.dt_s, t, states, truth))
+    assert d.command_hold == () and d.events == ()
+    assert core.safe_engagements == 0
+    # without the vehicles' own telemetry the station has no link to hold it with
+    blind = StationCore(mission, conflicts_for(mission), remote, watching=False, held_when_gone=frozenset({"robot2"}))
+    assert blind.step(StationSnapshot(500, t, t, states, None, down=gone, gone=gone)).command_hold == ()
+
+
 def test_without_the_vehicles_own_telemetry_there_are_no_proxies_and_no_holds(mission):
     core, remote = core_for(mission, watching=False)
     states, _ = on_plan(mission, remote, 10.0)
