@@ -144,10 +144,10 @@ def test_mavsdk_flies_a_whole_sortie(flavour):
 class MavProxy:
     """MAVProxy on the vehicle's TCP port, commanded on its console (stdin), its output kept."""
 
-    def __init__(self, port: int, state_dir):
+    def __init__(self, port: int, state_dir, modules: str = "param,mode,arm,cmdlong,wp"):
         self.proc = subprocess.Popen(
             [sys.executable, "-u", "-m", "MAVProxy.mavproxy", f"--master=tcp:127.0.0.1:{port}",
-             "--default-modules=param,mode,arm,cmdlong,wp", f"--state-basedir={state_dir}"],
+             f"--default-modules={modules}", f"--state-basedir={state_dir}"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=state_dir)
         self.lines: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()

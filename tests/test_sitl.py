@@ -64,7 +64,7 @@ class Sitl:
         lat, lon, alt = home
         self.argv = [str(SITL_DIR / binary), "-w", "--model", model, "--speedup", "1", "--slave", "0",
                      "--defaults", str(SITL_DIR / defaults), "--sim-address=127.0.0.1", f"-I{instance}",
-                     "--home", f"{lat},{lon},{alt},{heading_deg:g}"]
+                     "--home", ",".join(f"{x:.6f}".rstrip("0").rstrip(".") for x in (lat, lon, alt, heading_deg))]
         self.proc = None
 
     @property
@@ -172,6 +172,86 @@ def _signed(sitl: Sitl, path: Path) -> str:
     return str(path)
 
 
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "autopilots.md"
+
+
+def doc_example(name: str) -> list[str]:
+    """The commands of a worked example in docs/autopilots.md (the bash block after its marker),
+    continuation lines joined."""
+    text = DOCS.read_text(encoding="utf-8")
+    block = text[text.index(f"<!-- worked example {name}:"):]
+    block = block[block.index("```bash\n") + len("```bash\n"):]
+    block = block[:block.index("```")]
+    return [line.strip() for line in block.replace("\\\n", " ").splitlines() if line.strip()]
+
+
+def as_written(commands: list[str], sitls: list, cwd: Path) -> list[list[str]]:
+    """A worked example run as written: its SITL lines must be exactly what ``sitls`` run (only
+    ``$SITL`` and ``-I`` differ: the test picks free instances), its ``mkdir`` is done, and its
+    ``pacekeeper`` commands come back as argv lists, their ports moved to those instances."""
+    import re
+    import shlex
+
+    ports = {str(5760 + 10 * i + d): str(5760 + 10 * s.instance + d) for i, s in enumerate(sitls) for d in (0, 2, 3)}
+    started = [c for c in commands if c.startswith("(cd ")]
+    assert len(started) == len(sitls), started
+    for line, sitl in zip(started, sitls):
+        m = re.fullmatch(r"\(cd (\S+) && (.+) &\)", line)
+        assert m, line
+        argv = shlex.split(m.group(2).replace("$SITL", str(SITL_DIR)))
+        assert [f"-I{sitl.instance}" if re.fullmatch(r"-I\d+", a) else a for a in argv] == sitl.argv
+    out = []
+    for line in commands:
+        if line.startswith("mkdir "):
+            for d in shlex.split(line)[2:]:
+                (cwd / d).mkdir(parents=True, exist_ok=True)
+        elif line.startswith("pacekeeper "):
+            for part in line.split(" && "):
+                out.append([re.sub(r"127\.0\.0\.1:(\d+)", lambda m: "127.0.0.1:" + ports.get(m.group(1), m.group(1)), a)
+                            for a in shlex.split(part)])
+        else:
+            assert line.startswith("(cd "), f"a line the test cannot run as written: {line}"
+    return out
+
+
+def pacekeeper_cli(argv: list[str], cwd: Path, timeout_s: float) -> int:
+    """One ``pacekeeper`` command line, run as a user runs it (the installed script) in ``cwd``;
+    on a timeout it is interrupted (it stops its own children) and waited for, by its PID."""
+    import shutil
+    import sys
+
+    exe = shutil.which("pacekeeper")
+    cmd = [exe, *argv[1:]] if exe else [sys.executable, "-c", "import sys; from pacekeeper.cli import main; "
+                                                            "sys.exit(main(sys.argv[1:]))", *argv[1:]]
+    proc = subprocess.Popen(cmd, cwd=cwd)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        raise
+
+
+def user_folder(tmp_path: Path) -> Path:
+    """Where the worked examples run: a folder with the project's configs/, as a clone is."""
+    from .conftest import CONFIGS
+
+    home = tmp_path / "user"
+    home.mkdir()
+    (home / "configs").symlink_to(CONFIGS)
+    return home
+
+
+def the_run(home: Path) -> Path:
+    runs = sorted((home / "runs").glob("*-run-*"))
+    assert len(runs) == 1, runs
+    return runs[0]
+
+
 @pytest.mark.timeout(120)
 def test_a_signed_autopilot_refuses_unsigned_links_and_answers_signed_ones(tmp_path, copters):
     """ArduCopter SITL given a key with ``pacekeeper keys setup``: on serial 1, a command
@@ -205,22 +285,26 @@ def test_paper_71_on_two_arducopter_sitls(tmp_path, copters):
     on average (measured 2026-12-20: 0.032-0.033 m, max 0.057 m), and the coordination is the
     simulated run's. Each goes to the start of its path before it says it is ready: both SITLs
     start at one home, and had met at 0.07 m at mission time 0."""
-    from pacekeeper.deploy.launcher import Launch
     from sim.simulator import Options, simulate
 
     mission = mission_from_dict(load_yaml("paper-7.1-time-coordination.yaml"))
     ids = ("drone1", "drone2")
-    keys = {vid: _signed(s, tmp_path / f"{vid}.key") for vid, s in zip(ids, copters)}
+    home = user_folder(tmp_path)
+    commands = as_written(doc_example("7.1"), copters, home)  # docs/autopilots.md's, as written
+    *keys, run = commands
+    assert [c[:2] for c in keys] == [["pacekeeper", "keys"]] * 4 and run[:2] == ["pacekeeper", "run"]
+    for argv in keys:
+        assert pacekeeper_cli(argv, home, 60) == 0
     observers = {vid: Observer(s.serial0) for vid, s in zip(ids, copters)}  # channel 0 takes unsigned
     for o in observers.values():
         o.start()
     try:
-        summary = Launch(mission, tmp_path / "run", speedup=1.0, clock="realtime", report=False,
-                         external_vehicles={vid: s.serial1 for vid, s in zip(ids, copters)},
-                         external_gcs={vid: s.serial2 for vid, s in zip(ids, copters)},
-                         external_keys=keys).run()
+        code = pacekeeper_cli(run, home, 330)
     finally:
         seen = {vid: o.finish() for vid, o in observers.items()}
+    run_dir = the_run(home)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert code == 0, summary.get("verdict")
     assert summary["failed_processes"] == [] and summary["record"]["complete"], summary["record"]
     assert summary["record"]["truth"] == {"drone1": "autopilot", "drone2": "autopilot"}
     assert all(summary["tracking_error_m"][vid]["mean"] < 0.3 for vid in ids), summary["tracking_error_m"]
@@ -230,7 +314,7 @@ def test_paper_71_on_two_arducopter_sitls(tmp_path, copters):
     assert summary["max_coordination_error_s"] < sim["max_coordination_error_s"] + 0.05
     for vid, samples in seen.items():
         assert len(samples) > 500, (vid, len(samples))  # 20 Hz over a minute, from the autopilot itself
-        d = _tracking_on_own_telemetry(tmp_path / "run", mission, vid, samples)
+        d = _tracking_on_own_telemetry(run_dir, mission, vid, samples)
         print(f"{vid} on its own telemetry: mean {d.mean():.3f} m, max {d.max():.3f} m over {d.size} samples; "
               f"the summary's (the ground station's link): {summary['tracking_error_m'][vid]}")
         assert d.size > 500 and float(d.mean()) < 0.3, (vid, float(d.mean()), float(d.max()))
@@ -295,18 +379,20 @@ def test_paper_72_with_robot1_on_ardurover_sitl(tmp_path, rover):
     1.72 m mean before)."""
     import csv
 
-    from pacekeeper.deploy.launcher import Launch
-
-    data = load_yaml("paper-7.2-collision-avoidance.yaml")
-    robot1 = next(v for v in data["vehicles"] if v["id"] == "robot1")
-    robot1.setdefault("mavlink", {})["rover_targets"] = "velocity"  # what check --sitl advises for ArduRover
-    mission = mission_from_dict(data)
-    summary = Launch(mission, tmp_path / "run", speedup=1.0, clock="realtime", report=False,
-                     external_vehicles={"robot1": rover.serial0}, external_gcs={"robot1": rover.serial1}).run()
+    home = user_folder(tmp_path)
+    commands = as_written(doc_example("7.2"), [rover], home)  # docs/autopilots.md's, as written
+    *keys, run = commands
+    for argv in keys:
+        assert pacekeeper_cli(argv, home, 60) == 0
+    assert "rover_targets=velocity" in run[-1]  # what check --sitl advises for ArduRover
+    code = pacekeeper_cli(run, home, 330)
+    run_dir = the_run(home)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert code == 0, summary.get("verdict")
     assert summary["failed_processes"] == [] and summary["record"]["complete"], summary["record"]
     assert summary["record"]["truth"]["robot1"] == "autopilot"
     assert summary["collision_free"], (summary["min_obstacle_distance_m"], summary["min_separation_m"])
-    with (tmp_path / "run" / "timeseries.csv").open() as fh:
+    with (run_dir / "timeseries.csv").open() as fh:
         rows = [r for r in csv.DictReader(fh) if r["vehicle"] == "robot1" and r["x_m"] and r["target_x_m"]
                 and float(r["t_s"]) >= 20.0]
     err = [math.dist((float(r["x_m"]), float(r["y_m"])), (float(r["target_x_m"]), float(r["target_y_m"]))) for r in rows]
@@ -319,9 +405,9 @@ def test_paper_72_with_robot1_on_ardurover_sitl(tmp_path, rover):
 def test_an_agent_restarted_mid_flight_joins_its_flying_copter(tmp_path, copters):
     """7.1 on two ArduCopter SITLs, drone2's agent SIGKILLed at 25 s and started again at 35 s.
     While it is down the ground station, on its own link to the autopilot, publishes drone2's
-    state from its telemetry (a proxy) and the copter holds where it was (GUIDED without targets:
-    ArduCopter's own timeout and brake); the new agent joins the copter as it is, armed and
-    flying, without arming or taking off again, and takes gamma up from where it is. Judged on
+    state from its telemetry (a proxy) and holds the copter (BRAKE); the new agent joins the
+    copter as it is, armed and flying, without arming or taking off again, takes its mode back
+    and gamma up from where it is, and the station hands it back. Judged on
     the autopilots' own telemetry: complete, collision-free, the fleet together again by the
     end (measured 2026-12-20: 557 proxied ticks, rejoined at 36.1 s 6.2 s behind the fleet,
     final coordination error 0.018 s, drone2 0.14 m mean from its plan)."""
@@ -346,6 +432,8 @@ def test_an_agent_restarted_mid_flight_joins_its_flying_copter(tmp_path, copters
     assert summary["record"]["complete"] and summary["collision_free"], (summary["record"], summary["min_separation_m"])
     events = [(e["event"], e["who"]) for e in summary["fleet_events"]]
     assert ("left", "drone2") in events and events.count(("joined", "drone2")) >= 2, events
+    # held through the station's own link while the agent was gone, and handed back once it was back
+    assert events.index(("left", "drone2")) < events.index(("held", "drone2")) < events.index(("handed back", "drone2"))
     gs = json.loads((out / "parts" / "counters-ground_station.json").read_text())
     assert gs["proxied_ticks"]["drone2"] > 200  # 10 s down, less the staleness horizon, at 50 Hz
     log = (out / "logs" / "agent-drone2.log").read_text()
@@ -359,3 +447,82 @@ def test_an_agent_restarted_mid_flight_joins_its_flying_copter(tmp_path, copters
     idle = seen[(t >= 30.0) & (t <= 35.0), 1:4]
     assert len(idle) > 50 and float(np.ptp(idle[:, :2], axis=0).max()) < 0.3, np.ptp(idle, axis=0)
     assert summary["final_coordination_error_s"] < 0.5, summary["final_coordination_error_s"]
+
+
+@pytest.mark.timeout(420)
+def test_a_pilot_on_a_second_mavproxy_link_takes_the_copter_and_gives_it_back(tmp_path, copters):
+    """7.1 on two ArduCopter SITLs. At mission time 20 s a pilot on MAVProxy (drone1's serial 0,
+    a link of its own) switches drone1 to LOITER, and at 30 s back to GUIDED: the agent yields
+    (stops sending targets, says so), LOITER holds the copter where the pilot took it, and the
+    agent takes it back and rejoins from where it is; the run ends collision free and
+    coordinated, judged on the autopilots' own telemetry (the ground station's links)."""
+    import csv
+
+    from pacekeeper.deploy.launcher import Launch
+
+    from .test_clients import MavProxy
+
+    mission = mission_from_dict(load_yaml("paper-7.1-time-coordination.yaml"))
+    ids = ("drone1", "drone2")
+    out = tmp_path / "run"
+    modes, errors = [], []
+    # on serial 0, which SITL waits for before it starts: the pilot's MAVProxy on drone1, an
+    # observer on drone2
+    (tmp_path / "pilot").mkdir()
+    mp = MavProxy(5760 + 10 * copters[0].instance, tmp_path / "pilot", modules="mode,rc")
+    observer = Observer(copters[1].serial0)
+    observer.start()
+
+    def pilot():
+        try:
+            epoch = out / "parts" / "epoch.json"
+            deadline = time.monotonic() + 240
+            while not epoch.exists() and time.monotonic() < deadline:
+                time.sleep(0.2)
+            ep = json.loads(epoch.read_text())
+            at = lambda t_s: ep["epoch_monotonic_s"] + t_s / ep["speedup"]  # noqa: E731
+            for t_s, mode in ((20.0, "LOITER"), (30.0, "GUIDED")):
+                time.sleep(max(0.0, at(t_s) - time.monotonic()))
+                if mode == "LOITER":
+                    # sticks centred, as a pilot holds them: SITL's RC throttle is otherwise at
+                    # its floor, which LOITER reads as "descend" (it landed and disarmed, seen)
+                    mp.say("rc 3 1500")
+                    time.sleep(0.3)
+                mp.say(f"mode {mode}")
+                modes.append((round((time.monotonic() - ep["epoch_monotonic_s"]) * ep["speedup"], 2), mode))
+        except Exception as exc:  # said by the test, not lost in a thread
+            errors.append(exc)
+
+    th = threading.Thread(target=pilot, daemon=True)
+    th.start()
+    try:
+        summary = Launch(mission, out, speedup=1.0, clock="realtime", report=False,
+                         external_vehicles={vid: s.serial1 for vid, s in zip(ids, copters)},
+                         external_gcs={vid: s.serial2 for vid, s in zip(ids, copters)}).run()
+    finally:
+        th.join(timeout=30)
+        mp.close()
+        observer.finish()
+    assert not errors, errors
+    assert [m for _, m in modes] == ["LOITER", "GUIDED"], modes
+    counters = json.loads((out / "parts" / "counters-agent-drone1-0.json").read_text())
+    flight = counters["flight"]["drone1"]
+    print(f"pilot at {modes}; drone1's flight {flight}; rejoined {counters['rejoined_at_s']}; coordination max "
+          f"{summary['max_coordination_error_s']:.3f} s, final {summary['final_coordination_error_s']:.4f} s; "
+          f"tracking {summary['tracking_error_m']}")
+    assert flight["yields"] == 1 and flight["regained"] == 1, flight
+    # the pilot had it: LOITER held it where it was, in the air (the ground station's own link)
+    epoch = json.loads((out / "parts" / "epoch.json").read_text())
+    with (out / "parts" / "autopilot-drone1.csv").open() as fh:
+        rows = [r for r in csv.DictReader(fh)]
+    t = (np.array([float(r["mono_s"]) for r in rows]) - epoch["epoch_monotonic_s"]) * epoch["speedup"]
+    xyz = np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in rows])
+    held = xyz[(t >= 22.0) & (t <= 29.5)]
+    print(f"drone1 under the pilot (22-29.5 s): moved {np.ptp(held[:, :2], axis=0)} m, up {held[:, 2].min():.2f} m")
+    assert len(held) > 30 and float(np.ptp(held[:, :2], axis=0).max()) < 0.5 and held[:, 2].min() > 0.5
+    back = counters["rejoined_at_s"]["drone1"]
+    assert back is not None and 30.0 <= back <= 40.0  # took the copter back and rejoined from where it was
+    assert summary["failed_processes"] == [] and summary["record"]["complete"], summary["record"]
+    assert summary["record"]["truth"] == {"drone1": "autopilot", "drone2": "autopilot"}
+    assert summary["collision_free"]
+    assert summary["final_coordination_error_s"] < 0.1  # caught up again within the bounds of eq. 5

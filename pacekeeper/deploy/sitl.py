@@ -53,7 +53,10 @@ def sitl_plan(mission: Mission) -> list[dict]:
             "id": v.id, "instance": i, "model": model,
             "command": (f"{binary} -w --model {frame} --speedup 1 --slave 0 --defaults {parm} --sim-address=127.0.0.1 "
                         f"-I{i} --home {lat:.6f},{lon:.6f},{alt:g},0"),
-            "vehicle": f"{v.id}=tcp:127.0.0.1:{base}", "vehicle_gcs": f"{v.id}=tcp:127.0.0.1:{base + 2}",
+            # serial 0 (which ArduPilot takes unsigned, as a USB link) sets the key; the agent
+            # and the ground station's own link use serial 1 and 2, signed
+            "key": f"keys/{v.id}.key", "setup": f"tcp:127.0.0.1:{base}",
+            "vehicle": f"{v.id}=tcp:127.0.0.1:{base + 2}", "vehicle_gcs": f"{v.id}=tcp:127.0.0.1:{base + 3}",
             "speed_mps": need["speed_mps"], "turn_rate_radps": need["turn_rate_radps"], "params": params,
         })
     return out
@@ -67,6 +70,10 @@ def format_sitl_plan(mission: Mission, source: str) -> str:
         lines.append(f"  {p['id']} ({p['model']}): ./{p['command']}")
         lines.append(f"    the plan asks up to {p['speed_mps']:.2f} m/s and {np.degrees(p['turn_rate_radps']):.0f} deg/s: "
                      f"check {'; '.join(p['params'])}")
-    args = " ".join(f"--vehicle {p['vehicle']} --vehicle-gcs {p['vehicle_gcs']}" for p in plan)
-    lines.append(f"then: pacekeeper run {source} --speedup 1 {args}")
+    lines.append("then a signing key for each, set over its serial 0 (docs/security.md):")
+    lines += [f"  pacekeeper keys new {p['key']} && pacekeeper keys setup --vehicle {p['setup']} --key {p['key']}"
+              for p in plan]
+    args = " ".join(f"--vehicle {p['vehicle']} --vehicle-gcs {p['vehicle_gcs']} --signing-key {p['id']}={p['key']}"
+                    for p in plan)
+    lines.append(f"and fly: pacekeeper run {source} --speedup 1 {args}")
     return "\n".join(lines)
