@@ -388,6 +388,90 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     assert secrets_readable_by_others(out) == []
 
 
+def _lie(run_dir, stop, report, lie_s: float):
+    """An insider with robot2's stolen certificate (its only privilege: robot2's keys) that lies
+    within the plausible band: it re-sends each of robot2's states at once, one seq on and
+    ``lie_s`` of virtual time ahead, at robot2's own rate, so the receivers keep the lie and
+    drop the genuine state as old."""
+    epoch = run_dir / "parts" / "epoch.json"
+    while not epoch.exists() and not stop.is_set():
+        time.sleep(0.05)
+    conf = json.loads((run_dir / "secrets" / "zenoh-agent-robot2.json5").read_text())
+    t = ZenohTransport(ZenohOptions(config_file=str(write_config(run_dir / "liar.json5", conf))))
+    keys, told = report["keys"], {}  # seq -> the gamma it said
+
+    def relay(key, payload):
+        try:
+            m = wire.decode_state(payload)
+        except wire.WireError:
+            return
+        if told.get(m.seq) == m.gamma:
+            return  # its own lie, heard back by its own subscription
+        lie = m.gamma + lie_s
+        told[m.seq + 1] = lie
+        t.put(keys.state("robot2"), wire.encode_state(wire.StateMsg("robot2", m.seq + 1, m.t_s, lie, m.gamma_dot,
+                                                                      m.role)))
+
+    sub = t.subscribe(keys.state("robot2"), relay)
+    try:
+        while not stop.is_set():
+            time.sleep(0.1)
+    finally:
+        report["lies"] = len(told)
+        sub.undeclare()
+        t.close()
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_an_insider_lying_within_the_plausible_band_is_accepted_and_the_run_says_what_it_did(
+        tmp_path, mission_72_data):
+    """Item 9 of the round-two attacks: robot2's stolen key, used to say robot2 is 1 s further on
+    its path than it is (its own key, in range, on time: nothing in the message tells it from
+    the truth). Result: **accepted, and not defended**. robot1 and robot3 run ahead to meet a
+    robot2 that is not there; the law's bounds hold (eq. 5, every rate within gamma_dot_max),
+    but the avoidance's premise, a fleet on one schedule, does not: robot3 reached the crossing
+    with the obstacle instead of 1.85 s after it, and its hold stood in the obstacle's path
+    (measured, lockstep: coordination error 6.7 s, robot3 0.325 m from the obstacle at d_safe
+    0.4 m). What holds is that the run says so, judged on the vehicles' own records: a run
+    that came inside d_safe is UNSAFE and never exits 0 (docs/security.md: a defence would
+    check each state against its vehicle's own telemetry)."""
+    import threading
+
+    from coordination.mission import mission_from_dict
+    from pacekeeper.deploy.launcher import Launch
+    from pacekeeper.report.verify import EXIT_OK, EXIT_UNSAFE, verdict
+
+    mission = mission_from_dict(mission_72_data)
+    out = tmp_path / "run"
+    report = {"keys": wire.Keys("pk", mission.name)}
+    stop = threading.Event()
+    liar = threading.Thread(target=_lie, args=(out, stop, report, 1.0), daemon=True)
+    liar.start()
+    try:
+        net = Launch(mission, out, speedup=4.0, report=False).run()
+    finally:
+        stop.set()
+        liar.join(timeout=30)
+    links = json.loads((out / "messages.json").read_text())["links"]
+    code, why = verdict(net)
+    print(f"lies sent {report.get('lies')}; robot2->robot1 {links['robot2->robot1']}; coordination error max "
+          f"{net['max_coordination_error_s']:.3f} s final {net['final_coordination_error_s']:.3f} s; closest "
+          f"{net['min_obstacle_distance_m']}, separation {net['min_separation_m']:.3f} m; verdict {code}: {why}")
+    assert report["lies"] > 1000
+    # accepted: the genuine states lost to the lie's seq (nothing tells them apart but the key)
+    assert links["robot2->robot1"]["rejected_by_reason"].get("old_seq", 0) > 1000
+    assert net["failed_processes"] == [] and net["record"]["complete"]
+    assert net["bound_violations"] == 0  # the law's bounds hold whatever it is told
+    assert net["max_coordination_error_s"] > 0.5  # the lie, seen in the vehicles' own records
+    # the run says what it did: inside d_safe is UNSAFE, never 0
+    if net["collision_free"]:
+        assert code == EXIT_OK, why
+    else:
+        assert code == EXIT_UNSAFE and "UNSAFE" in why, why
+
+
 def test_no_single_message_locks_a_sender_out_or_stalls_the_receiver():
     """A far-future seq or time, a 10 MB payload and a flood, on the sender's own key."""
     from coordination.faults import FaultSpec
