@@ -212,8 +212,9 @@ def test_check_on_the_paper_missions_is_ok_with_warnings_in_plain_words(tmp_path
 
 def test_check_sitl_gives_each_vehicle_its_sitl_command_and_run_arguments(mission_72_data):
     """7.2's three rovers: ardurover with its airframe, one -I each, the mission's home with its
-    heading, the run's --vehicle / --vehicle-gcs on serial 0 / 1 of that instance, and what the
-    plan asks: 1.5 m at 0.15 rad/s at eq. 5's top rate 1.2 is 0.27 m/s and 10.3 deg/s."""
+    heading, a signing key set over serial 0, the run's --vehicle / --vehicle-gcs on serial 1 / 2
+    of that instance, both signed, and what the plan asks: 1.5 m at 0.15 rad/s at eq. 5's top
+    rate 1.2 is 0.27 m/s and 10.3 deg/s."""
     import math
 
     from pacekeeper.deploy.sitl import format_sitl_plan, sitl_plan
@@ -224,11 +225,14 @@ def test_check_sitl_gives_each_vehicle_its_sitl_command_and_run_arguments(missio
     for i, p in enumerate(plan):
         assert p["command"].startswith("ardurover -w --model rover ") and f" -I{i} " in p["command"]
         assert p["command"].endswith("--home 47.397742,8.545594,488,0")
-        assert p["vehicle"] == f"{p['id']}=tcp:127.0.0.1:{5760 + 10 * i}"
-        assert p["vehicle_gcs"] == f"{p['id']}=tcp:127.0.0.1:{5762 + 10 * i}"
+        assert p["setup"] == f"tcp:127.0.0.1:{5760 + 10 * i}" and p["key"] == f"keys/{p['id']}.key"
+        assert p["vehicle"] == f"{p['id']}=tcp:127.0.0.1:{5762 + 10 * i}"
+        assert p["vehicle_gcs"] == f"{p['id']}=tcp:127.0.0.1:{5763 + 10 * i}"
         assert p["speed_mps"] == pytest.approx(1.5 * 0.15 * 1.2, rel=1e-3)
         assert p["turn_rate_radps"] == pytest.approx(0.15 * 1.2, rel=1e-2)
         assert any(q.startswith("CRUISE_SPEED >= 0.27") for q in p["params"])
     text = format_sitl_plan(mission, "m.yaml")
-    assert "pacekeeper run m.yaml --speedup 1 --vehicle robot1=tcp:127.0.0.1:5760" in text
+    assert "pacekeeper keys new keys/robot1.key && pacekeeper keys setup --vehicle tcp:127.0.0.1:5760 " in text
+    assert ("pacekeeper run m.yaml --speedup 1 --vehicle robot1=tcp:127.0.0.1:5762 --vehicle-gcs "
+            "robot1=tcp:127.0.0.1:5763 --signing-key robot1=keys/robot1.key") in text
     assert math.degrees(plan[0]["turn_rate_radps"]) == pytest.approx(10.3, abs=0.1)
