@@ -77,7 +77,9 @@ def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: floa
         from coordination.mission import mission_from_dict
         from pacekeeper.fleets import paper_fleet
 
-        mission = mission_from_dict(paper_fleet(robots))
+        # the paper's gains: the station's work does not depend on them, and `gains: auto` finds
+        # none that settles a 12-robot ring with one leader (a mission error, not a cost)
+        mission = mission_from_dict(paper_fleet(robots, gains={"a": 1.0, "b": 1.5, "k": 0.5}))
     bus = MemoryBus()
     keys = Keys(DEFAULT_PREFIX, mission.name)
     now = {"t": 0.0}
