@@ -305,9 +305,7 @@ class AgentHost:
             self.clock.start_up()
         dt = self.mission.dt_s
         k = first_tick(self.clock.now_s(), dt)
-        for core in self.cores.values():
-            if not (core.joined and core.rejoined_at_s is None) or k == 0:
-                continue
+        for core in [c for c in self.cores.values() if k > 0 and c.joined and c.rejoined_at_s is None]:
             if k * dt > LATE_START_S:  # the fleet is already flying: gamma(0) would drag it back
                 core.joined = False
             else:  # a few ticks late: start where tick 0's state would have carried it

@@ -275,15 +275,20 @@ def test_user_and_password_instead_of_client_certificates(tmp_path):
 # --- a whole fleet under attack ---------------------------------------------------------------------
 
 
+def _wait_for_the_mission(run_dir, stop) -> None:
+    """Until the ground station has written the epoch (or the test stops the attacker)."""
+    epoch = run_dir / "parts" / "epoch.json"
+    while not epoch.exists() and not stop.is_set():
+        time.sleep(0.05)
+
+
 def _attack(run_dir, stop, report):
     """From the moment the mission starts: an outsider tries to join; then an insider holding
     robot2's stolen certificate forges others' keys, sends robot2's state with a far-future seq,
     10 MB payloads and a flood of garbage on its own key."""
     import msgpack
 
-    epoch = run_dir / "parts" / "epoch.json"
-    while not epoch.exists() and not stop.is_set():
-        time.sleep(0.05)
+    _wait_for_the_mission(run_dir, stop)
     time.sleep(2.0)  # mission time ~8 s: the fleet is moving, the avoidance is ahead
     stolen = run_dir / "secrets" / "zenoh-agent-robot2.json5"
     conf = json.loads(stolen.read_text())
@@ -393,9 +398,7 @@ def _lie(run_dir, stop, report, lie_s: float):
     within the plausible band: it re-sends each of robot2's states at once, one seq on and
     ``lie_s`` of virtual time ahead, at robot2's own rate, so the receivers keep the lie and
     drop the genuine state as old."""
-    epoch = run_dir / "parts" / "epoch.json"
-    while not epoch.exists() and not stop.is_set():
-        time.sleep(0.05)
+    _wait_for_the_mission(run_dir, stop)
     conf = json.loads((run_dir / "secrets" / "zenoh-agent-robot2.json5").read_text())
     t = ZenohTransport(ZenohOptions(config_file=str(write_config(run_dir / "liar.json5", conf))))
     keys, told = report["keys"], {}  # seq -> the gamma it said

@@ -282,7 +282,7 @@ def epoch_path(run_dir: Path) -> Path:
 def clock_notes(run_dir: Path) -> Path:
     """Where the router's lockstep clock writes its progress and reads its releases: its own
     folder of records (compose.own_parts)."""
-    return Path(run_dir) / "parts" / "router"
+    return Path(own_parts(run_dir, "router"))
 
 
 def clear_epoch(run_dir: Path) -> None:
