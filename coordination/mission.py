@@ -721,7 +721,9 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
             item.number("restart_s", gt=at)
         else:
             item.raw("restart_s", None)
-        if action in ("kill", "pause") and (target not in known_ids or vehicles[ids.index(target)].virtual):
+        if action == "kill" and target == "ground_station":
+            pass  # a ground station killed (and restarted: it takes the mission up from its record)
+        elif action in ("kill", "pause") and (target not in known_ids or vehicles[ids.index(target)].virtual):
             item.fail("target", f"unknown or virtual agent {target!r}")
         if action == "pause" and not item.has("restart_s"):
             item.fail("restart_s", "a pause needs the time it resumes")

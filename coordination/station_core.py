@@ -97,6 +97,11 @@ class StationCore:
     # real autopilots on the station's own link: held by it while their agents are gone (a
     # simulated vehicle's failsafe is the model's; a real one's is the autopilot's, whatever it is)
     held_when_gone: frozenset = frozenset()
+    # a restarted station (docs/law.md, a ground station that comes back): until its sensor gives
+    # it a trusted report, the obstacle is where its last estimate before the restart, (t_s, s_s,
+    # pace_o) from the record, lets it be by now, as for a suspect sensor
+    resumed: bool = False
+    last_known_obstacle: tuple | None = None
     pace: PaceState = None
     estimate: ObstacleEstimate | None = None
     trust: SensorTrust | None = None
@@ -131,6 +136,11 @@ class StationCore:
         return max(0.5, 10 * self.mission.dt_s)
 
     @property
+    def unsure_since_restart(self) -> bool:
+        """A restarted station that has not yet trusted a report of the obstacle's."""
+        return self.resumed and self.trust is not None and self.trust.trusted is None
+
+    @property
     def pairs_on(self) -> bool:
         """Vehicles off their schedule as obstacles to the others: only with their own telemetry
         and the safe state on."""
@@ -145,7 +155,11 @@ class StationCore:
             events += [(kind, mission.obstacle.id, why) for kind, why in said]
             if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
                 if self.estimate is None:
-                    self.estimate = ObstacleEstimate(0.0, 1.0)
+                    # from where the obstacle starts; a restart's, from where its first trusted
+                    # report put it (the estimator looks near its last value: from 0 it took a
+                    # tick per 5 s of the obstacle's path to find it)
+                    rep = self.trust.trusted_report if self.resumed else None
+                    self.estimate = ObstacleEstimate(rep.s_s, rep.pace_o) if rep is not None else ObstacleEstimate(0.0, 1.0)
                 # the measurement is meas.t_s old: project it to now with its own velocity
                 age = t_s - meas.t_s
                 pos = [p + v * age for p, v in zip(meas.pos_enu_m, meas.vel_enu_mps)]
@@ -309,7 +323,7 @@ class StationCore:
         protected vehicle whose path could meet it there holds, by the rule of a lost ground
         station (``coordination.safety.hold_for_uncertain_obstacle``)."""
         rep = self.trust.trusted_report
-        last = None if rep is None else (rep.t_s, rep.s_s, rep.pace_o)
+        last = self.last_known_obstacle if rep is None else (rep.t_s, rep.s_s, rep.pace_o)
         out = {}
         for vid in self.conflict_ids:
             msg = states.get(vid)
@@ -319,7 +333,8 @@ class StationCore:
             hold, _, why = hold_for_uncertain_obstacle(self.mission, vid, g, msg.gamma_dot, last, t_s,
                                                        holding=vid in self.hold)
             if hold:
-                out[vid] = "obstacle sensor suspect: " + why
+                out[vid] = ("restarted, the obstacle not heard yet: " if self.unsure_since_restart
+                            else "obstacle sensor suspect: ") + why
         return out
 
     def _safe_state(self, snap: StationSnapshot, events: list) -> tuple:
@@ -356,7 +371,7 @@ class StationCore:
                 if why is not None:
                     need[vid] = why
         meas = self.trust.trusted if self.trust is not None else None
-        if self.trust is not None and self.trust.suspect(t_s):
+        if self.trust is not None and (self.trust.suspect(t_s) or self.unsure_since_restart):
             # every SUSPECT_EVERY ticks: 20 s of look-ahead against the obstacle's whole reach
             # is a millisecond a vehicle, and a spoofer who makes the sensor suspect must not
             # be able to make the ground station fall behind (2 s behind every 3 s, seen)

@@ -25,7 +25,9 @@ from fleetlink.inbox import GROUND_STATION, Inbox, LatestValue
 from mavlinkio.signing import mission_signing_keys
 from fleetlink.transport import Transport
 from fleetlink.runtime import MissionClock, TickStats, first_tick, frozen_s
-from records.run_dir import AGENT_COLUMNS, CsvRecorder, agent_record_path, fmt, record_row
+from coordination.avoidance import PaceState
+from records.run_dir import (AGENT_COLUMNS, STATION_COLUMNS_HEAD, CsvRecorder, agent_record_path, fmt, record_row,
+                             station_counters_path, station_record_path, station_resume)
 from fleetlink.wire import (EpochMsg, Keys, ObstacleMsg, PaceMsg, SafeMsg, StateMsg, decode_sensor, encode_epoch,
                             encode_obstacle, encode_pace, encode_safe, encode_state)
 
@@ -41,6 +43,8 @@ EPOCH_PERIOD_S = 0.2  # real seconds between epoch announcements (late joiners l
 VEHICLES_KNOWN_S = 5.0  # real seconds for every vehicle's GCS link to answer before the start
 GS_BEHIND_MAX_TICKS = 5  # further behind the mission clock than this, the ground station skips to now
 TRUTH_TAIL_S = 0.5  # real seconds the station keeps recording external autopilots' truth after the last tick
+COUNTERS_EVERY = 50  # ticks between two writes of the counters and flushes of the record (a killed station's stay)
+EPOCH_SEQ_STEP = 1_000_000  # each incarnation's epoch announcements count on from here: never taken for replays
 
 
 READY_LOG_EVERY_S = 5.0  # real seconds between "waiting for ..." lines while the fleet starts
@@ -80,8 +84,15 @@ class GroundStation:
                  run_dir: Path | None, *, avoidance: bool | None = None, traffic_port: int | None = None,
                  traffic_host: str = "127.0.0.1", vehicle_gcs: dict | None = None,
                  signing_keys: dict | None = None, observer: Callable[[FleetFrame], None] | None = None,
-                 record_truth: list[str] = ()):
+                 record_truth: list[str] = (), incarnation: int = 0):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
+        # a restart (incarnation > 0) takes the mission up from its record so far and the fleet
+        self.incarnation = incarnation
+        resume = station_resume(Path(run_dir) / "parts", mission.dt_s) if incarnation and run_dir else None
+        self._quiet = incarnation > 0  # the fleet it finds at a restart joined long ago: no "joined" events
+        self._resume = resume
+        self._first_k: int | None = None  # this incarnation's first and last tick
+        self._last_k: int | None = None
         self._lockstep = isinstance(clock, LockstepClock)
         # a live view (the command line's Foxglove server): a frame every VIEW_EVERY ticks
         self.observer = observer
@@ -92,7 +103,8 @@ class GroundStation:
         self.conflicts = conflicts_for(mission) if mission.obstacle is not None else {}
         self.conflict_ids = list(self.conflicts)
         self.virtual = [v.id for v in mission.vehicles if v.virtual]
-        self.cores = {vid: AgentCore(mission, vid) for vid in self.virtual}
+        # a restarted station's virtual leaders take up the fleet's gamma, as a restarted agent does
+        self.cores = {vid: AgentCore(mission, vid, rejoin=incarnation > 0) for vid in self.virtual}
         self.inboxes = {vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
                                    mission.seed, clock.now_s, dt_s=mission.dt_s) for vid in self.virtual}
         remote = [v for v in mission.ids if v not in self.cores]
@@ -125,7 +137,9 @@ class GroundStation:
         # the decision, pure (coordination/station_core.py): this shell reads and acts
         self.core = StationCore(mission, self.conflicts, remote, avoidance_on=self.avoidance_on,
                                 watching=self.vehicles is not None,
-                                held_when_gone=frozenset(record_truth) if vehicle_gcs else frozenset())
+                                held_when_gone=frozenset(record_truth) if vehicle_gcs else frozenset(),
+                                resumed=incarnation > 0, last_known_obstacle=resume.obstacle if resume else None,
+                                pace=PaceState(resume.pace, resume.pace_dot) if resume else None)
         self.trust = self.core.trust
         self.stats = TickStats(lag_threshold_s=mission.safety.max_lag_s)
         self.events: list[dict] = []
@@ -137,7 +151,7 @@ class GroundStation:
         self._known_alive = set(mission.ids) | {GROUND_STATION} | ({mission.obstacle.id} if mission.obstacle else set())
         self.unknown_alive = 0
         self._alive_sub = transport.watch_alive(keys.alive_all, self._on_alive)
-        self._epoch_seq = 0
+        self._epoch_seq = incarnation * EPOCH_SEQ_STEP
         # The mission's reference clock (fleetlink/clock.py): this process's clock mapped to UTC
         # once, so the epoch crosses machines; the others estimate their offset to it.
         self._utc_base_s = time.time() - time.monotonic()
@@ -147,11 +161,10 @@ class GroundStation:
         self.gs_rec = None
         if self.run_dir is not None:
             parts = self.run_dir / "parts"
-            self.gs_rec = CsvRecorder(parts / "ground_station.csv",
-                                      ("k", "t_s", "pace", "pace_raw", "pace_o", "s_obstacle_s", "gamma_leader",
-                                       "avoidance_active", *[f"gamma_delta_{v}" for v in self.conflict_ids]))
+            self.gs_rec = CsvRecorder(station_record_path(parts, incarnation),
+                                      (*STATION_COLUMNS_HEAD, *[f"gamma_delta_{v}" for v in self.conflict_ids]))
             for vid in self.virtual:
-                self.recorders[vid] = CsvRecorder(agent_record_path(parts, vid, 0), AGENT_COLUMNS)
+                self.recorders[vid] = CsvRecorder(agent_record_path(parts, vid, incarnation), AGENT_COLUMNS)
 
     def _event(self, kind: str, who: str, why: str | None = None) -> None:
         with self._events_lock:
@@ -181,7 +194,8 @@ class GroundStation:
             return
         if self._alive_state.get(who) != alive:
             self._alive_state[who] = alive
-            self._event("joined" if alive else "left", who)
+            if not (self._quiet and alive):
+                self._event("joined" if alive else "left", who)
 
     def expected_ready(self) -> list[str]:
         """Who must be up before mission time 0: every agent (its liveliness token says it holds
@@ -210,14 +224,19 @@ class GroundStation:
             if self.vehicles is not None:
                 self.vehicles.poll()  # its own link to every vehicle, before the start (lockstep counts on it)
             sleep(0.02)
-        if self.vehicles is not None:  # and its own link to every vehicle up (their sysids known) before the start
-            until = monotonic() + VEHICLES_KNOWN_S
-            while monotonic() < until and not all(v in self.vehicles.sysid for v in self.vehicles.peers):
-                self.vehicles.poll()
-                sleep(0.02)
+        self._know_vehicles(monotonic, sleep)  # and its own link to every vehicle up before the start
         self.clock.epoch_s = monotonic() + lead_s
         log.info("every process is ready after %.1f s: mission time 0 in %.1f s", monotonic() - start, lead_s)
         self._write_note("ready.json", {"ready": True, "after_s": monotonic() - start})
+
+    def _know_vehicles(self, monotonic=time.monotonic, sleep=time.sleep) -> None:
+        """Its own link to every vehicle answering (their sysids known: lockstep reads by them), or
+        VEHICLES_KNOWN_S real seconds."""
+        until = monotonic() + VEHICLES_KNOWN_S
+        while (self.vehicles is not None and monotonic() < until
+               and not all(v in self.vehicles.sysid for v in self.vehicles.peers)):
+            self.vehicles.poll()
+            sleep(0.02)
 
     def reference_clock(self) -> float:
         """The ground station's clock on the UTC scale: what the epoch and the clock replies are on."""
@@ -255,7 +274,12 @@ class GroundStation:
     def step(self, k: int, t_s: float) -> None:
         """One tick: read (the snapshot), decide (``StationCore.step``), act (publish, command, record)."""
         mission = self.mission
+        self._first_k = k if self._first_k is None else self._first_k
+        self._last_k = k
         self.announce_epoch()
+        for vid, core in self.cores.items():  # a restart's virtual leaders, once they hear the fleet
+            if not core.joined and core.take_up(t_s, self.inboxes[vid].neighbours(t_s, mission.network.freshness_s)):
+                self._event("rejoined", vid, f"took up the fleet's gamma, {float(core.state.gamma[0]):.2f} s")
         snap = self._snapshot(k, t_s)
         d = self.core.step(snap)
         for kind, who, why in d.events:
@@ -275,7 +299,7 @@ class GroundStation:
             self._command_holds(d, snap.down)
         # every tick, also with nobody to hold: its silence is how the agents learn the ground station is gone
         self.transport.publish(self.keys.safe, encode_safe(SafeMsg(k, t_s + mission.dt_s, d.hold)))
-        for vid, core in self.cores.items():
+        for vid, core in [(v, c) for v, c in self.cores.items() if c.joined]:
             nbs = self.inboxes[vid].neighbours(t_s, mission.network.freshness_s)
             rec = core.tick(k, t_s, nbs, d.pace.pace)
             self.transport.publish(self.keys.state(vid), encode_state(StateMsg(vid, k, *core.published(t_s), core.spec.role)))
@@ -289,6 +313,8 @@ class GroundStation:
                              fmt(est.pace_o if est else math.nan), fmt(est.s_s if est else math.nan),
                              fmt(snap.gamma_leader_s), int(d.decision.avoidance_active),
                              *[fmt(d.decision.gamma_delta_s.get(v, math.nan)) for v in self.conflict_ids]))
+        if k % COUNTERS_EVERY == 0:  # what this incarnation did, up to now, for when it is killed
+            self._write_counters()
 
     def _snapshot(self, k: int, t_s: float) -> StationSnapshot:
         """What this tick decides on, each source read once: the agents' latest states, each
@@ -305,7 +331,8 @@ class GroundStation:
                 self._stale.discard(vid)
                 self._event("fresh", vid)
         if self.leader in self.cores:
-            gamma_leader = float(self.cores[self.leader].state.gamma[0])
+            core = self.cores[self.leader]
+            gamma_leader = float(core.state.gamma[0]) if core.joined else math.nan
         else:
             m = states.get(self.leader)
             gamma_leader = m.gamma_at(t_s) if m is not None else math.nan
@@ -430,13 +457,20 @@ class GroundStation:
 
             self.clock.on_drain = drain
             self.clock.before_report = self._count_sent
-        self.write_epoch_note()
+        if self.incarnation == 0:
+            self.write_epoch_note()
         self.announce_epoch(force=True)
         # announce until mission time 0 so every process starts on the same tick
         while self.clock.now_s() < -dt:
             self.announce_epoch()
             time.sleep(min(0.05, -self.clock.now_s() / self.clock.speedup))
+        if self.incarnation:
+            self._know_vehicles()
+        if lockstep:  # a restart learns the tick under way here
+            self.clock.start_up()
         k = first_tick(self.clock.now_s(), dt)
+        if self.incarnation:
+            self._take_up(k)
         while k <= k_end:
             if stop_at_s is not None and k * dt >= stop_at_s:
                 self._event("stopped", GROUND_STATION)
@@ -460,6 +494,20 @@ class GroundStation:
             while time.monotonic() < until:
                 self.vehicles.poll()
                 time.sleep(0.01)
+
+    def _take_up(self, k: int) -> None:
+        """A restart's first tick: the mission under way, taken up from the record (the pace, the
+        last estimate: ``StationCore.resumed``), the fleet (the virtual leaders' gamma) and the
+        sensor; every remote agent counted as heard now, so one that stays silent goes stale."""
+        self._quiet = False
+        t_s = k * self.mission.dt_s
+        for vid in self.remote:
+            self._last_heard.setdefault(vid, t_s)
+        last = self._resume.k if self._resume is not None else None
+        self._event("resumed", GROUND_STATION, f"incarnation {self.incarnation} took the mission up at tick {k}"
+                    + (f", {(k - last) * self.mission.dt_s:.2f} s after the last tick on record" if last is not None
+                       else ", with no record of the last one"))
+        self._write_counters()
 
     def _catch_up(self, k: int, behind_s: float) -> int:
         """More than a few ticks behind (a starved CPU, a stopped container): replaying the
@@ -494,15 +542,27 @@ class GroundStation:
         for r in [*self.recorders.values(), self.gs_rec]:
             if r is not None:
                 r.close()
+        self._write_counters()
+
+    def _write_counters(self) -> None:
+        """This incarnation's counters (``counters-ground_station[-<n>].json``), written whole
+        every COUNTERS_EVERY ticks and at the end; its records flushed with them."""
         if self.run_dir is not None:
+            for r in [*self.recorders.values(), self.gs_rec]:
+                if r is not None:
+                    r.flush()
             counters = {}
             for inbox in self.inboxes.values():
                 counters.update(inbox.counters())
             observer = self.watch.counters()
-            out = {"process": "ground_station", "ticks": self.stats.as_dict(), "links": counters,
+            with self._events_lock:
+                events = list(self.events)
+            out = {"process": "ground_station", "incarnation": self.incarnation, "ticks": self.stats.as_dict(),
+                   "first_tick": self._first_k, "last_tick": self._last_k,
+                   "links": counters,
                    "clock": {"reference": True, "served": dict(self.clock_server.served),
                              "rejected": self.clock_server.rejected},
-                   "observer": observer, "events": self.events,
+                   "observer": observer, "events": events,
                    "safe_state": {"policy": self.mission.safety.policy, "engagements": self.core.safe_engagements,
                                   "held_ticks": self.core.held_ticks,
                                   # ticks on which a vehicle off its schedule slowed the pace for another
@@ -516,4 +576,7 @@ class GroundStation:
                               "implausible": dict(self.trust.implausible) if self.trust else {}}
                    if self.sensor is not None else None,
                    "conflicts": {v: c.__dict__ for v, c in self.conflicts.items()}}
-            (self.run_dir / "parts" / "counters-ground_station.json").write_text(json.dumps(out, indent=1, default=float))
+            path = station_counters_path(self.run_dir / "parts", self.incarnation)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(out, indent=1, default=float))
+            tmp.replace(path)  # a station killed while writing leaves the last whole one

@@ -280,16 +280,27 @@ def cmd_ground_station(args) -> int:
     _setup_logging(args.verbose)
     install_stop_signals()
     mission = load_mission(args.mission, args.set, environ=os.environ)
-    when_ready = args.epoch_monotonic is None and args.start_in is None
-    if args.epoch_monotonic is not None:
+    run_dir = Path(args.run_dir) if args.run_dir else None
+    if args.incarnation and run_dir is None:
+        raise MissionError("--incarnation", "--run-dir", "a restarted ground station takes the mission up from its record")
+    when_ready = args.epoch_monotonic is None and args.start_in is None and not args.incarnation
+    if args.incarnation and not mission.clock.lockstep:
+        # mission time 0 as the first incarnation put it (the host's monotonic clock, which a
+        # container shares with its host)
+        from pacekeeper.report.merge import read_epoch_note
+
+        note = read_epoch_note(run_dir / "parts")
+        if note is None:
+            raise MissionError("--incarnation", str(run_dir / "parts" / "epoch.json"), "no epoch: the mission never started")
+        epoch = float(note["epoch_monotonic_s"])
+    elif args.epoch_monotonic is not None:
         epoch = args.epoch_monotonic
     elif args.start_in is not None:
         epoch = time.monotonic() + args.start_in
     else:
         epoch = math.inf  # set once every process is ready
     clock = MissionClock(epoch, args.speedup)
-    run_dir = Path(args.run_dir) if args.run_dir else None
-    if args.merge:
+    if args.merge and not args.incarnation:
         if run_dir is None:
             raise MissionError("--merge", "--run-dir", "merging needs a run directory")
         open_run_dir(run_dir, mission)
@@ -316,7 +327,7 @@ def cmd_ground_station(args) -> int:
                            traffic_port=args.traffic_port, traffic_host=args.traffic_bind,
                            vehicle_gcs=_endpoints(args.vehicle_gcs, mission.ids, "--vehicle-gcs"),
                            signing_keys=_signing_keys(args, mission), observer=live,
-                           record_truth=[v for v in args.record_truth.split(",") if v])
+                           record_truth=[v for v in args.record_truth.split(",") if v], incarnation=args.incarnation)
         try:
             if when_ready:
                 gs.wait_for_fleet(args.ready_timeout, args.start_lead)
@@ -807,6 +818,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-lead", type=float, default=1.0, metavar="S",
                    help="real seconds from 'everyone is ready' to mission time 0")
     p.add_argument("--epoch-monotonic", type=float, help=argparse.SUPPRESS)
+    p.add_argument("--incarnation", type=int, default=0,
+                   help="a restart's number (1, 2, ...): take the mission under way up from the run directory's "
+                        "record and the fleet, instead of starting it")
     p.add_argument("--no-avoidance", action="store_true", help="fly the schedule without the collision-avoidance law")
     p.add_argument("--stop-at", type=float, help="stop at this mission time (fault injection)")
     p.add_argument("--traffic-port", type=int, help="sense the obstacle as MAVLink ADSB_VEHICLE traffic on this UDP port")
@@ -858,7 +872,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "vehicles: a busy machine slows the run, never changes it); realtime: on the hosts' "
                         "clocks at --speedup (real autopilots; docs/network.md, time)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="process fault: kill:ID@T[:restart@T2], pause:ID@T:resume@T2 (SIGSTOP/SIGCONT), "
+                   help="process fault: kill:ID@T[:restart@T2] (ID an agent or ground_station), "
+                        "pause:ID@T:resume@T2 (SIGSTOP/SIGCONT), "
                         "stop:ground_station@T (mission seconds), or a clock fault for the whole mission: "
                         "clock:ID+0.5s, clock:ID-300ms, clock:ID@200ppm (docs/network.md, time)")
     p.add_argument("--agents-per-process", type=int, default=1, metavar="N",

@@ -123,29 +123,91 @@ def agent_incarnations(parts: Path) -> dict[str, list[int]]:
     return out
 
 
+def last_rows(path: Path | None, columns: tuple[str, ...], n: int = 1) -> list[tuple[float, ...]]:
+    """The last ``n`` whole rows of a CSV record whose ``columns`` are all finite numbers, oldest
+    first (a killed writer may leave half of its last row, or none of its last flush)."""
+    if path is None:
+        return []
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return []
+    header = lines[0].split(",") if lines else []
+    if not all(c in header for c in columns):
+        return []
+    out: list[tuple[float, ...]] = []
+    for line in reversed(lines[1:]):
+        cells = line.split(",")
+        if len(cells) != len(header):
+            continue
+        try:
+            row = tuple(float(cells[header.index(c)]) for c in columns)
+        except ValueError:
+            continue
+        if all(math.isfinite(x) for x in row):
+            out.append(row)
+            if len(out) == n:
+                break
+    return out[::-1]
+
+
 def last_recorded_position(parts: Path, vid: str, before_incarnation: int) -> tuple[float, float, float] | None:
     """Where an earlier incarnation of ``vid``'s agent last recorded its vehicle (ENU), or None:
     without MAVLink the agent is its vehicle's simulator too, and a restarted one must find the
     vehicle where the dead one left it, not at the start of its path."""
     for inc in range(before_incarnation - 1, -1, -1):
-        path = Parts(Path(parts)).find(agent_record_path(parts, vid, inc).name)
-        if path is None:
+        rows = last_rows(Parts(Path(parts)).find(agent_record_path(parts, vid, inc).name), ("x_m", "y_m", "z_m"))
+        if rows:
+            return rows[-1]
+    return None
+
+
+STATION_COLUMNS_HEAD = ("k", "t_s", "pace", "pace_raw", "pace_o", "s_obstacle_s", "gamma_leader", "avoidance_active")
+
+
+def station_record_path(parts: Path, incarnation: int) -> Path:
+    """Where one incarnation of the ground station records its ticks: ``parts/ground_station.csv``,
+    then ``ground_station-<n>.csv`` for each restart."""
+    return Path(parts) / ("ground_station.csv" if incarnation == 0 else f"ground_station-{incarnation}.csv")
+
+
+def station_counters_path(parts: Path, incarnation: int) -> Path:
+    return Path(parts) / ("counters-ground_station.json" if incarnation == 0
+                          else f"counters-ground_station-{incarnation}.json")
+
+
+def station_records(parts: Path) -> list[Path]:
+    """Every incarnation's tick record, in the order they ran."""
+    found = [(0, p) for p in [Parts(Path(parts)).find("ground_station.csv")] if p is not None]
+    for p in Parts(Path(parts)).glob("ground_station-*.csv"):
+        inc = p.stem.rpartition("-")[2]
+        if inc.isdigit():
+            found.append((int(inc), p))
+    return [p for _, p in sorted(found)]
+
+
+@dataclass(frozen=True)
+class StationResume:
+    """What a restarted ground station takes up from its earlier incarnations' record: the last
+    tick it decided, the pace and its rate there (eq. 19-20's state, which the leaders have
+    flown on since), and its last obstacle estimate (``t_s``, ``s_s``, ``pace_o``; None without one)."""
+
+    k: int
+    pace: float
+    pace_dot: float
+    obstacle: tuple[float, float, float] | None
+
+
+def station_resume(parts: Path, dt_s: float) -> StationResume | None:
+    """The newest earlier incarnation's last two whole rows (None: it recorded none)."""
+    for path in reversed(station_records(parts)):
+        rows = last_rows(path, ("k", "t_s", "pace"), 2)
+        if not rows:
             continue
-        try:
-            lines = path.read_text(encoding="utf-8").splitlines()
-        except OSError:
-            continue
-        header = lines[0].split(",") if lines else []
-        for line in reversed(lines[1:]):  # the last whole row (a killed writer may leave half of one)
-            cells = line.split(",")
-            if len(cells) != len(header):
-                continue
-            try:
-                pos = tuple(float(cells[header.index(c)]) for c in ("x_m", "y_m", "z_m"))
-            except ValueError:
-                continue
-            if all(math.isfinite(x) for x in pos):
-                return pos
+        k, _, pace = rows[-1]
+        pace_dot = (rows[-1][2] - rows[0][2]) / ((rows[-1][0] - rows[0][0]) * dt_s) if len(rows) == 2 else 0.0
+        est = last_rows(path, ("t_s", "s_obstacle_s", "pace_o"))
+        return StationResume(int(k), pace, pace_dot, est[-1] if est else None)
     return None
 
 

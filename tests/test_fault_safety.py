@@ -42,7 +42,7 @@ def test_the_fleet_keeps_d_safe_through_the_fault(tmp_path, mission_72_data, sce
     s = Launch(mission, tmp_path / "run", speedup=SPEEDUP, faults=scenario.process_faults(mission), report=False).run()
     judged_on_the_truth(s)
     events = [(e["event"], e["who"]) for e in s["fleet_events"]]
-    if scenario.name.startswith("kill-") and "for-good" not in scenario.name:
+    if scenario.name.startswith("kill-robot") and "for-good" not in scenario.name:
         who = scenario.name.removeprefix("kill-")
         assert ("left", who) in events and events.count(("joined", who)) >= 2  # down, and back
         # the conflict clears once it is back: every vehicle that held was released, the fleet resumed
@@ -52,6 +52,33 @@ def test_the_fleet_keeps_d_safe_through_the_fault(tmp_path, mission_72_data, sce
         assert ("stopped", "ground_station") in events
     if scenario.name == "kill-robot2-for-good":
         only_the_safe_state_kept_d_safe(s)
+    if scenario.name == "kill-gs-25":
+        the_ground_station_came_back(s, tmp_path / "run", mission)
+
+
+def the_ground_station_came_back(s: dict, run_dir, mission) -> None:
+    """Killed at 25 s (inside the avoidance) and restarted at 28 s: the second incarnation took
+    the mission up at the restart's exact tick (the lockstep clock held for it), its record and
+    counters beside the first's; the vehicles that held while it was gone fly again within a
+    second, and the fleet is back together by the end."""
+    import csv
+
+    runs = s["ground_station"]["incarnations"]
+    assert [r["incarnation"] for r in runs] == [0, 1], runs
+    assert runs[0]["last_tick"] <= 1250 and runs[1]["first_tick"] == 1400, runs
+    events = [(e["event"], e["who"]) for e in s["fleet_events"]]
+    assert ("resumed", "ground_station") in events and ("rejoined", "leader") in events
+    assert events.count(("joined", "robot1")) == 1  # the fleet it found is not said to join again
+    rate = {}
+    with (run_dir / "timeseries.csv").open() as fh:
+        for row in csv.DictReader(fh):
+            if row["vehicle"] != "leader" and row["gamma_dot"]:
+                rate.setdefault(row["vehicle"], {})[round(float(row["t_s"]), 2)] = float(row["gamma_dot"])
+    held = [v for v, r in rate.items() if min(x for t, x in r.items() if 25.0 <= t <= 28.0) == 0.0]
+    assert held, "nobody held while the ground station was gone: the fault did not bite"
+    for v in held:
+        assert rate[v][29.0] > 0.0, (v, {t: x for t, x in rate[v].items() if 27.5 <= t <= 29.5})
+    assert s["final_coordination_error_s"] < 0.01
 
 
 def only_the_safe_state_kept_d_safe(s: dict) -> None:

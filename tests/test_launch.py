@@ -180,3 +180,45 @@ def test_the_pace_goes_stale_at_the_lag_threshold():
     assert pace_stale_s(mission_from_dict(data)) == pytest.approx(2.0)  # max(4 freshness, 10 dt), as before
     data["safety"] = {"max_lag_s": 0.8}
     assert pace_stale_s(mission_from_dict(data)) == 0.8
+
+
+def test_a_killed_ground_station_leaves_its_counters_and_a_restart_takes_its_pace_up(tmp_path):
+    """Issue 21, a ground station that comes back. The first incarnation, killed after tick 120
+    (never closed), has left its counters as of tick 100 and its record; the second takes up the
+    pace and its rate where that record ends (eq. 19-20's state, which the leaders flew on), and
+    records beside it; the merge sums both incarnations' counters and keeps both's events."""
+    from coordination.avoidance import PaceState
+    from pacekeeper.report.merge import station_counters
+    from records.run_dir import station_records, station_resume
+
+    mission = mission_from_dict(minimal_mission(duration_s=10))
+    fake = FakeClock()
+    clock = MissionClock(fake.t, 1.0, monotonic=fake.monotonic, sleep=fake.sleep)
+    first = GroundStation(mission, MemoryTransport(MemoryBus()), Keys("pk", mission.name), clock, tmp_path)
+    first.core.pace = PaceState(0.9, -0.05)  # as if the pace were coming down
+    for k in range(121):
+        fake.t += mission.dt_s
+        first.step(k, k * mission.dt_s)
+    first._event("hold", "a", "a test's")  # after the last write: lost with the process
+    parts = tmp_path / "parts"
+    left = json.loads((parts / "counters-ground_station.json").read_text())
+    assert left["incarnation"] == 0 and left["last_tick"] == 100
+    resume = station_resume(parts, mission.dt_s)
+    assert resume is not None and 100 <= resume.k <= 120  # what the last flush kept
+    second = GroundStation(mission, MemoryTransport(MemoryBus()), Keys("pk", mission.name), clock, tmp_path,
+                           incarnation=1)
+    assert second.core.resumed and second.core.pace.pace == pytest.approx(resume.pace)
+    assert second.core.pace.pace_dot == pytest.approx(resume.pace_dot)
+    second._take_up(150)
+    for k in range(150, 160):
+        second.step(k, k * mission.dt_s)
+    second.close()
+    assert [p.name for p in station_records(parts)] == ["ground_station.csv", "ground_station-1.csv"]
+    merged = station_counters(parts)
+    assert [(r["incarnation"], r["first_tick"], r["last_tick"]) for r in merged["incarnations"]] == [
+        (0, 0, 100), (1, 150, 159)]
+    # the first saw itself join; the second, quiet about the fleet it found, took up; the first's hold was never written
+    assert [(e["event"], e["who"]) for e in merged["events"]] == [("joined", "ground_station"),
+                                                                   ("resumed", "ground_station")]
+    assert merged["events"][-1]["why"].startswith("incarnation 1 took the mission up at tick 150")
+    first.close()  # only now: its sessions and files (a killed one's are the kernel's to close)

@@ -180,3 +180,45 @@ def test_a_lost_vehicle_is_an_obstacle_to_the_others_where_it_may_be(mission):
     states, truth = on_plan(mission, remote, later)
     d = core.step(StationSnapshot(651, later + mission.dt_s, later, states, truth))
     assert ("found", "robot1", "its telemetry is back") in d.events and core.lost == {}
+
+
+def test_a_restarted_station_holds_the_protected_until_it_hears_the_obstacle(mission):
+    """A station restarted at 27 s (killed at 25 s, inside the avoidance) knows the obstacle only
+    from its record: s = 23.6 s at pace 0.85 at t = 25 s. Until its sensor gives it a trusted
+    report, the obstacle is wherever that lets it be by now (the lost-ground-station rule), so
+    robot1, whose crossing is ahead, holds; the first trusted report ends it, and the hold is
+    released SAFE_RELEASE_S later. A station that never went away does not hold on the same
+    snapshot, and the pace starts where the record left it."""
+    from coordination.avoidance import PaceState
+    from coordination.station_core import SAFE_RELEASE_S
+
+    @dataclass(frozen=True)
+    class Meas:
+        t_s: float
+        pos_enu_m: tuple
+        vel_enu_mps: tuple
+
+    remote = [v.id for v in mission.vehicles if not v.virtual]
+    last = (25.0, 23.6, 0.85)
+    core = StationCore(mission, conflicts_for(mission), remote, watching=True, resumed=True,
+                       last_known_obstacle=last, pace=PaceState(0.86, -0.01))
+    fresh, _ = core_for(mission)
+    assert core.pace == PaceState(0.86, -0.01)
+    dt, k0 = mission.dt_s, 1350
+    t = k0 * dt
+    states, truth = on_plan(mission, remote, t, gamma=26.9)
+    d = core.step(StationSnapshot(k0, t, 26.9, states, truth))
+    assert "robot1" in d.hold and core.unsure_since_restart
+    why = next(w for kind, who, w in d.events if (kind, who) == ("hold", "robot1"))
+    assert why.startswith("restarted, the obstacle not heard yet")
+    assert fresh.step(StationSnapshot(k0, t, 26.9, states, truth)).hold == ()
+    path = mission.obstacle.trajectory
+    s_now = 23.6 + 0.85 * (t - 25.0)
+    rep = Meas(t, tuple(path.position_enu_m(s_now)[0]), tuple(0.85 * path.velocity_enu_mps(s_now)[0]))
+    d = core.step(StationSnapshot(k0 + 1, t + dt, 26.9, states, truth, reports=((rep, t),)))
+    assert not core.unsure_since_restart and d.estimate is not None
+    assert d.estimate.s_s == pytest.approx(s_now, abs=0.05)
+    ks = range(k0 + 2, k0 + 2 + int(round(SAFE_RELEASE_S / dt)) + 2)
+    released = [k for k in ks if "robot1" not in core.step(StationSnapshot(k, k * dt, 26.9, states, truth)).hold]
+    # last needed at k0, the tick before the report: released SAFE_RELEASE_S after it, to the tick
+    assert released and released[0] == k0 + int(round(SAFE_RELEASE_S / dt))

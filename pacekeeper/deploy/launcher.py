@@ -66,9 +66,11 @@ class ProcessFault:
     def check(self, mission: Mission, source: str, field_name: str) -> None:
         if self.action not in ("kill", "stop", "pause"):
             raise MissionError(source, field_name, f"unknown action {self.action!r} (kill, pause or stop)")
-        if self.action in ("kill", "pause") and self.target not in mission.ids:
+        if self.action == "pause" and self.target == GROUND_STATION:
+            raise MissionError(source, field_name, "the ground station can be killed (and restarted) or stopped")
+        if self.action in ("kill", "pause") and self.target not in mission.ids and self.target != GROUND_STATION:
             raise MissionError(source, field_name, f"unknown agent {self.target!r}")
-        if self.action in ("kill", "pause") and mission.vehicle(self.target).virtual:
+        if self.action in ("kill", "pause") and self.target in mission.ids and mission.vehicle(self.target).virtual:
             raise MissionError(source, field_name, f"{self.target!r} is virtual (hosted by the ground station): stop the ground station instead")
         if self.action == "stop" and self.target != GROUND_STATION:
             raise MissionError(source, field_name, "only the ground station can be stopped")
@@ -349,7 +351,8 @@ class Launch:
             # the clock holds for a kill, a pause and a resume (each at its exact tick); a restart
             # is started at its tick and joins when it is up, as a real one does, the fleet flying on
             holds = sorted({self._tick(f.at_s) for f in self.faults if f.action in ("kill", "pause")}
-                           | {self._tick(f.restart_s) for f in self.faults if f.action == "pause"})
+                           | {self._tick(f.restart_s) for f in self.faults if f.action == "pause"}
+                           | {self._tick(f.restart_s) for f in self.faults if self._held_restart(f)})
             if holds:
                 router.argv += ["--hold-at", ",".join(str(k) for k in holds)]
         children = [router]
@@ -396,13 +399,14 @@ class Launch:
                 a.start()
                 children.append(a)
             by_id = {vid: a for a in agents for vid in a.argv[a.argv.index("--id") + 1].split(",")}  # the agents
+            faulted = {**by_id, GROUND_STATION: gs}  # who a process fault may target
             self._note("waiting until every process is ready (vehicles armed and holding, agents on the link)")
             epoch = self._wait_for_start(out, children, gs,
                                          {**by_id, **({mission.obstacle.id: obstacle} if mission.obstacle else {})})
             if mission.clock.lockstep:
-                self._supervise_lockstep(children, by_id, out / "parts")
+                self._supervise_lockstep(children, faulted, out / "parts")
             else:
-                self._supervise(children, by_id, epoch)
+                self._supervise(children, faulted, epoch)
         except KeyboardInterrupt:
             # Ctrl-C: what was flown is still judged, and said to be partial
             interrupted_at = time.monotonic()
@@ -489,6 +493,14 @@ class Launch:
     def _tick(self, t_s: float) -> int:
         return int(round(t_s / self.mission.dt_s))
 
+    @staticmethod
+    def _held_restart(f: ProcessFault) -> bool:
+        """A ground station's restart holds the lockstep clock until it is back: the fleet flies
+        without its station for exactly the fault's mission time, not for however long this host
+        takes to start a process (10 s of mission time on this machine, measured); an agent's
+        restart joins when it is up, as a real one does."""
+        return f.action == "kill" and f.restart_s is not None and f.target == GROUND_STATION
+
     def _supervise_lockstep(self, children: list, by_vehicle: dict, parts: Path) -> None:
         """Faults at exact ticks: the clock holds before a kill's, a pause's and a resume's tick
         (``--hold-at``), the fault is applied, and the clock goes on (once a resumed process has
@@ -502,6 +514,8 @@ class Launch:
                 actions.setdefault(self._tick(f.at_s), []).append((f, "start"))
             if f.action == "pause":
                 actions.setdefault(self._tick(f.restart_s), []).append((f, "end"))
+            elif self._held_restart(f):
+                actions.setdefault(self._tick(f.restart_s), []).append((f, "restart"))
             elif f.action == "kill" and f.restart_s is not None:
                 restarts.append(f)
         note = parts / "lockstep.json"
@@ -529,7 +543,12 @@ class Launch:
                 waits = []
                 for f, what in actions.pop(held):
                     child = by_vehicle[f.target]
-                    if f.action == "pause":
+                    if what == "restart":  # the clock goes on once it has joined
+                        child.incarnation += 1
+                        child.expected_exit = True
+                        child.start(["--incarnation", str(child.incarnation)])
+                        waits.append(("back", child.name))
+                    elif f.action == "pause":
                         child.signal(signal.SIGSTOP if what == "start" else signal.SIGCONT)
                         if what == "end":
                             waits.append(("back", child.name))

@@ -38,6 +38,8 @@ SCENARIOS = (
     Scenario("pause-robot2", "robot2's agent frozen (SIGSTOP) from 20 s to 36 s", ("pause:robot2@20:resume@36",)),
     Scenario("stop-gs-15", "the ground station stopped at 15 s", ("stop:ground_station@15",)),
     Scenario("stop-gs-25", "the ground station stopped at 25 s, during the avoidance", ("stop:ground_station@25",)),
+    Scenario("kill-gs-25", "the ground station killed at 25 s, during the avoidance, restarted at 28 s",
+             ("kill:ground_station@25:restart@28",)),
     Scenario("partition-robot1", "robot1 cut from the fleet and the ground station, 22 s to 32 s",
              partitions=({"start_s": 22.0, "end_s": 32.0, "groups": [["robot1"]]},)),
 )

@@ -20,7 +20,7 @@ import numpy as np
 from coordination.mission import Mission
 from coordination.obstacle import Conflict
 
-from records.run_dir import Parts, agent_incarnations
+from records.run_dir import Parts, agent_incarnations, station_records
 
 from .output import start_event, write_summary, write_timeseries
 
@@ -156,12 +156,9 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     pace_o = np.full(K, np.nan)
     active = np.zeros(K, dtype=bool)
     gamma_delta = np.full(shape, np.nan)
-    gs_csv = parts / "ground_station.csv"
-    gs_counters = {}
-    if (parts / "counters-ground_station.json").exists():
-        gs_counters = json.loads((parts / "counters-ground_station.json").read_text())
+    gs_counters = station_counters(parts)
     conflicts = {v: Conflict(**c) for v, c in (gs_counters.get("conflicts") or {}).items()}
-    if gs_csv.exists():
+    for gs_csv in station_records(parts):  # each incarnation's ticks (a restart's come after its gap)
         for row in _read_csv(gs_csv):
             k = int(row["k"])
             if not 0 <= k < K:
@@ -273,6 +270,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         "safe_state": {**(gs_counters.get("safe_state") or {"policy": mission.safety.policy, "engagements": 0}),
                        "ticks_outside_law": {ids[i]: int(np.count_nonzero(safe[:, i])) for i in real}},
         "proxied_ticks": gs_counters.get("proxied_ticks") or {},
+        "ground_station": {"incarnations": gs_counters.get("incarnations", [])},
     }
     ob_ok = all(d is None or d >= mission.d_safe_m for d in min_ob.values())
     # an incomplete record can never be collision-free: what was not seen was not safe
@@ -338,6 +336,43 @@ def _tracking_error(mission: Mission, gamma: np.ndarray, pos: np.ndarray, target
     return out
 
 
+def station_counters(parts: Path) -> dict:
+    """The ground station's counters over its incarnations (a restart's in
+    ``counters-ground_station-<n>.json``; a killed one's as it last wrote them): events one after
+    the other, counts summed, and what each incarnation did."""
+    found = []
+    for path in Parts(parts).glob("counters-ground_station*.json"):
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if data.get("process") == "ground_station":
+            found.append(data)
+    found.sort(key=lambda d: d.get("incarnation") or 0)
+    if not found:
+        return {}
+    out = dict(found[0])
+    out["events"] = [e for d in found for e in d.get("events") or []]
+    safe = dict(found[0].get("safe_state") or {})
+    for key in ("engagements", "pace_limited_by_vehicles_ticks"):
+        if key in safe:
+            safe[key] = sum(int((d.get("safe_state") or {}).get(key) or 0) for d in found)
+    held: dict = {}
+    proxied: dict = {}
+    for d in found:
+        for vid, n in ((d.get("safe_state") or {}).get("held_ticks") or {}).items():
+            held[vid] = held.get(vid, 0) + int(n)
+        for vid, n in (d.get("proxied_ticks") or {}).items():
+            proxied[vid] = proxied.get(vid, 0) + int(n)
+    if "held_ticks" in safe:
+        safe["held_ticks"] = held
+    out["safe_state"], out["proxied_ticks"] = safe, proxied
+    out["incarnations"] = [{"incarnation": d.get("incarnation") or 0, "ticks": (d.get("ticks") or {}).get("ticks"),
+                            "first_tick": d.get("first_tick"), "last_tick": d.get("last_tick"),
+                            "engagements": (d.get("safe_state") or {}).get("engagements")} for d in found]
+    return out
+
+
 def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:
     links: dict[str, dict] = {}
     processes = []
@@ -363,10 +398,10 @@ def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:
 
 
 def _process_label(p: dict) -> str:
+    inc = p.get("incarnation") or 0
     if p.get("process") == "agent":
-        inc = p.get("incarnation") or 0
         return "agent " + ",".join(p.get("ids") or []) + (f" (incarnation {inc})" if inc else "")
-    return str(p.get("process"))
+    return str(p.get("process")) + (f" (incarnation {inc})" if inc else "")
 
 
 def scheduling(processes: list[dict]) -> dict:

@@ -127,6 +127,11 @@ def format_summary(summary: dict) -> str:
         held = {v: n for v, n in (ss.get("held_ticks") or {}).items() if n}
         lines.append(f"  safe state: engaged {ss['engagements']} times (held ticks: "
                      + ", ".join(f"{v} {n}" for v, n in held.items()) + ")")
+    runs = (summary.get("ground_station") or {}).get("incarnations") or []
+    if len(runs) > 1:  # a ground station killed and restarted: when it was down
+        gaps = [f"its record stops at tick {a['last_tick']} and resumes at {b['first_tick']}" for a, b in zip(runs, runs[1:])
+                if a.get("last_tick") is not None and b.get("first_tick") is not None]
+        lines.append(f"  ground station: {len(runs)} incarnations" + (f" ({'; '.join(gaps)})" if gaps else ""))
     sched = summary.get("scheduling") or {}
     ls = summary.get("lockstep")
     if summary.get("clock") == "lockstep" and ls:
