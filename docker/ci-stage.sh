@@ -75,16 +75,18 @@ mkdir -p runs/ci-clock-src
 python3 - <<'PY'
 import yaml
 m = yaml.safe_load(open("configs/paper-7.2-collision-avoidance.yaml"))
+m["rate_hz"] = 25  # 40 ms ticks: a stall of a container host is fewer ticks lost (see below)
 m["process_faults"] = [{"action": "clock", "target": "robot1", "offset_s": 0.5},
                        {"action": "clock", "target": "robot2", "offset_s": -0.3},
                        {"action": "clock", "target": "robot3", "drift_ppm": 200}]
 yaml.safe_dump(m, open("runs/ci-clock-src/mission.yaml", "w"), sort_keys=False)
 PY
 "${PK[@]}" compose runs/ci-clock-src/mission.yaml -o runs/ci-clock-src/docker-compose.yml --force
-# a clock fault makes the deployment realtime (lockstep reads no host clock): at speed-up 1, which a
-# 2-core CI machine keeps. Real time it did not keep is said, not hidden: the run is DEGRADED
-# (exit 6; in one run on 2 cores the ground station skipped 75 of 4,001 ticks, 1.9 %), which says
-# nothing about the clocks; that, and only that, is tried once more
+# a clock fault makes the deployment realtime (lockstep reads no host clock): at speed-up 1 and
+# 25 Hz, which a 2-core CI machine keeps. Real time it did not keep is said, not hidden: one tick
+# a process fell behind makes the run DEGRADED (exit 6; in one run at 50 Hz on 2 cores the ground
+# station skipped 75 of 4,001 ticks, stalls up to 0.15 s), which says nothing about the clocks;
+# that, and only that, is tried once more
 clock_run() { "${PK[@]}" compose-run -f runs/ci-clock-src/docker-compose.yml -p "$PROJECT" --speedup 1 --timeout 600 --quiet; }
 code=0
 clock_run || code=$?

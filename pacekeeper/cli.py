@@ -679,7 +679,7 @@ def cmd_keys(args) -> int:
 
 def cmd_verify(args) -> int:
     from coordination.mission import MissionError
-    from pacekeeper.report.verify import freeze_note, verify
+    from pacekeeper.report.verify import EXIT_OK, freeze_note, verdict, verify
 
     dropped = None
     if args.dropped:
@@ -693,11 +693,17 @@ def cmd_verify(args) -> int:
                                max_tracking_error_m=args.max_tracking_error,
                                final_coordination_error_s=args.max_final_coordination_error,
                                max_clock_error_s=args.max_clock_error)
+    # the run's own verdict first, the one run, demo and compose-run exit with: they never disagree
+    code, why = verdict(summary)
+    if code != EXIT_OK:
+        print(f"FAIL {args.run_dir}: {why}")
     for p in problems:
         print(f"FAIL {args.run_dir}: {p}")
     note = freeze_note(summary, args.max_coordination_error)
     if note:
         print(f"note {args.run_dir}: {note}")
+    if code != EXIT_OK:
+        return code
     if not problems:
         what = f", agrees with {args.like}" if args.like else ""
         coordination = ("final coordination error within bound after the freezes" if note else

@@ -43,9 +43,12 @@ EXIT_OK, EXIT_FAILED_PROCESS, EXIT_UNSAFE, EXIT_INCOMPLETE, EXIT_OFF_PLAN, EXIT_
 EXIT_BAD_INPUT = 2  # a bad mission file, option or run directory
 EXIT_NOT_STARTED = 7  # the run could not start: an autopilot that never answered, refused arming, a link down
 EXIT_INTERRUPTED = 130  # Ctrl-C, as a shell reports SIGINT
-# A realtime process that skipped more than this share of its ticks to keep up decided on stale
-# states for part of the run: the run is a test of the machine, not of the law.
-DEGRADED_SKIPPED_SHARE = 0.01
+# A realtime process that fell behind did not run the law as designed on those ticks: an agent
+# more than two ticks behind its schedule holds its vehicles (its watchdog), a ground station more
+# than GS_BEHIND_MAX_TICKS behind skips to now, a process behind by more than a freeze skips its
+# lost ticks. One such tick makes the run a test of the machine, not of the law (a share of 1 %
+# let a run that lost 40 ticks exit 0).
+DEGRADED_SKIPPED_SHARE = 0.0
 DEFAULT_MAX_TRACKING_ERROR_M = 1.0
 # A vehicle whose mean distance from its plan is above this never flew the mission (a copter
 # left on the ground, a rover that never moved): the run did not do what it says, whatever the
@@ -86,25 +89,52 @@ def incomplete_reasons(summary: dict) -> list[str]:
     return out
 
 
+def _fault_targets(summary: dict) -> set[str]:
+    """The processes the run's own process and container faults hit (a clock fault hits no
+    process's timing: it is not among them)."""
+    out = set()
+    for f in (summary.get("process_faults") or []) + (summary.get("container_faults") or []):
+        t = str(f.get("target") or "")
+        if t and f.get("action") != "clock":
+            out |= {t, t.removeprefix("agent-"), t.replace("ground-station", "ground_station")}
+    return out
+
+
+def _explained(who: str, targets: set[str]) -> bool:
+    """Whether a fault of the run hit ``who``: a merge label (``agent robot1,robot2 (incarnation
+    1)``, ``ground_station``) or a lockstep member (``agent-robot1``, ``vehicle-robot1``). A
+    packed process's own name (``robot1-to-robot9-x9``) is matched by its first and last ids."""
+    name = who.split(" (")[0]
+    if name.startswith("agent "):
+        ids = name[len("agent "):].split(",")
+    elif name.startswith(("agent-", "vehicle-")):
+        rest = name.split("-", 1)[1]
+        ids = rest.rsplit("-x", 1)[0].split("-to-") if "-to-" in rest else [rest]
+    else:
+        ids = [name]
+    return name in targets or any(i in targets for i in ids)
+
+
 def degraded_reasons(summary: dict) -> list[str]:
     """Real time lost that no fault of the run explains: a lockstep participant that missed
-    ticks, a realtime process that skipped ticks to keep up or froze (empty: none)."""
-    faults = (summary.get("process_faults") or []) + (summary.get("container_faults") or [])
+    ticks, a realtime process that skipped ticks to keep up, fell behind or froze (empty: none).
+    A fault explains only what the process it hit lost: a killed robot2 does not excuse robot1's
+    agent falling behind."""
+    targets = _fault_targets(summary)
     if summary.get("clock") == "lockstep":
         misses = (summary.get("lockstep") or {}).get("misses") or {}
-        if misses and not faults:
-            return [f"{who} missed {n} ticks of the lockstep clock" for who, n in sorted(misses.items())]
-        return []
+        return [f"{who} missed {n} ticks of the lockstep clock" for who, n in sorted(misses.items())
+                if n and not _explained(who, targets)]
     sched = summary.get("scheduling") or {}
     ticks = int(round((summary.get("duration_s") or 0.0) * (summary.get("rate_hz") or 0.0))) + 1
     out = [f"the {who.replace('_', ' ')} skipped {n:,} of {ticks:,} ticks"
            for who, n in sorted((sched.get("skipped_ticks") or {}).items())
-           if ticks and n > DEGRADED_SKIPPED_SHARE * ticks and not (faults and who.startswith("agent"))]
-    freezes = [f for f in sched.get("freezes") or [] if not faults]
+           if ticks and n > DEGRADED_SKIPPED_SHARE * ticks and not _explained(who, targets)]
+    freezes = [f for f in sched.get("freezes") or [] if not _explained(str(f.get("who", "")), targets)]
     if freezes:
         out.append(f"processes froze {len(freezes)} times")
     behind = {who: n for who, n in (sched.get("behind_ticks") or {}).items()
-              if ticks and n > DEGRADED_SKIPPED_SHARE * ticks and not faults}
+              if ticks and n > DEGRADED_SKIPPED_SHARE * ticks and not _explained(who, targets)}
     if behind:
         out.append("falling behind its schedule, " + ", ".join(f"{who} {n:,} ticks" for who, n in sorted(behind.items())))
     return out
