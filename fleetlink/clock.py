@@ -16,7 +16,8 @@ station ``t2`` on receipt and ``t3`` on replying, the client ``t4`` on receipt:
 
 and the true offset lies within ``delay / 2`` of that estimate whatever the asymmetry of the
 path. Of the last samples it keeps the one with the least delay, NTP's clock filter, and
-carries it on to now by the drift: the least-squares slope of the window's offsets. The
+carries it on to now by the drift: the robust (Theil-Sen) slope of the least delayed sample of
+each 4 s over the last two minutes. The
 uncertainty is half the best round trip plus the drift since that sample, at no less than a
 quartz clock's.
 """
@@ -130,6 +131,11 @@ class ClockSample:
 # is within tens of ppm; a measured drift above it is used instead).
 WINDOW = 16
 DRIFT_FLOOR = 50e-6
+# The drift is fitted on the least delayed sample of each DRIFT_BUCKET_S of the own clock, over
+# the last DRIFT_BUCKETS of them (about two minutes): NTP's minimum filter on a long baseline. On
+# the window alone (8 s) a loaded host's asymmetry of a millisecond read -379 ppm for -200.
+DRIFT_BUCKET_S = 4.0
+DRIFT_BUCKETS = 32
 
 
 @dataclass
@@ -140,6 +146,7 @@ class OffsetEstimate:
     accepted: int = 0
     rejected: int = 0
     fit: tuple | None = None  # (best offset, its t4, its delay, drift), updated by add
+    minima: list = field(default_factory=list)  # [(bucket, its least delayed sample)] for the drift
 
     def add(self, sample: ClockSample) -> bool:
         """A sample; an impossible one (negative round trip, non-finite) is counted and dropped."""
@@ -150,6 +157,13 @@ class OffsetEstimate:
         self.samples.append(sample)
         del self.samples[:-WINDOW]
         self.accepted += 1
+        bucket = math.floor(sample.t4 / DRIFT_BUCKET_S)
+        if self.minima and self.minima[-1][0] == bucket:
+            if sample.delay_s < self.minima[-1][1].delay_s:
+                self.minima[-1] = (bucket, sample)
+        else:
+            self.minima.append((bucket, sample))
+            del self.minima[:-DRIFT_BUCKETS]
         best = min(self.samples, key=lambda x: x.delay_s)
         # one immutable tuple, replaced whole: readers on other threads need no lock, and a read
         # on every tick (or every message) costs two multiplications, not a fit
@@ -165,14 +179,18 @@ class OffsetEstimate:
 
     def _drift(self) -> float:
         """The offset's rate of change (s/s), or 0 with fewer than three samples: the median of
-        the pairwise slopes (Theil-Sen) of the least delayed half of the window. A sample's offset
+        the pairwise slopes (Theil-Sen) of the buckets' least delayed samples, or, before there
+        are four buckets, of the least delayed half of the window. A sample's offset
         is off by up to half its round trip's asymmetry, so on a loaded host the slow samples
         carry the error: a least-squares slope over all of them read +118 ppm for a clock
         running 200 ppm slow, with every offset still within 5 ms."""
         if len(self.samples) < 3:
             return 0.0
-        cut = sorted(x.delay_s for x in self.samples)[max(2, (len(self.samples) - 1) // 2)]
-        use = [x for x in self.samples if x.delay_s <= cut]
+        if len(self.minima) >= 4:  # 12 s of baseline or more: the buckets' minima
+            use = [x for _, x in self.minima]
+        else:
+            cut = sorted(x.delay_s for x in self.samples)[max(2, (len(self.samples) - 1) // 2)]
+            use = [x for x in self.samples if x.delay_s <= cut]
         t = np.array([x.t4 for x in use])
         y = np.array([x.offset_s for x in use])
         i, j = np.triu_indices(t.size, 1)

@@ -200,3 +200,19 @@ def test_the_drift_is_not_pulled_by_a_loaded_hosts_slow_asymmetric_samples():
     lsq = np.polyfit(t - t.mean(), y, 1)[0]
     assert abs(lsq - truth) > 100e-6  # what the plain fit made of it
     assert est.drift() == pytest.approx(truth, abs=20e-6)
+
+
+def test_the_drift_is_fitted_on_a_long_baseline_of_each_stretchs_best_sample():
+    """A clock 200 ppm slow, sampled every 0.5 s over 40 s (the networked test) on a host so
+    loaded that every sample but one in eight has up to 3 ms of one-way asymmetry: on the
+    16-sample window (8 s) that is up to 375 ppm of slope; on the least delayed sample of each
+    4 s over the whole 40 s, within 25 ppm."""
+    rng = np.random.default_rng(7)
+    est = fc.OffsetEstimate()
+    truth = -200e-6
+    for i in range(80):
+        t = 1000.0 + 0.5 * i
+        back = 0.0004 if i % 8 == 0 else 0.0004 + rng.uniform(0.0, 0.003)
+        est.add(_sample(truth * (t - 1000.0), t, 0.0004, back))
+    assert len(est.minima) == 10
+    assert est.drift() == pytest.approx(truth, abs=25e-6)
