@@ -131,7 +131,7 @@ def test_liveliness_tokens_of_unknown_ids_are_ignored(tmp_path):
         outsider.declare_token(keys.alive(f"intruder{i}"))
     outsider.declare_token(keys.alive("a"))  # a known id: an event
     assert gs.unknown_alive == 1000
-    assert set(gs._alive_state) <= {"a", "b", "ground_station"}
+    assert set(gs.fleet.alive) <= {"a", "b", "ground_station"}
     assert [e["who"] for e in gs.events if e["event"] == "joined"] == ["ground_station", "a"]
     gs.close()
 
@@ -199,7 +199,7 @@ def test_a_killed_ground_station_leaves_its_counters_and_a_restart_takes_its_pac
     for k in range(121):
         fake.t += mission.dt_s
         first.step(k, k * mission.dt_s)
-    first._event("hold", "a", "a test's")  # after the last write: lost with the process
+    first.events.add("hold", "a", "a test's")  # after the last write: lost with the process
     parts = tmp_path / "parts"
     left = json.loads((parts / "counters-ground_station.json").read_text())
     assert left["incarnation"] == 0 and left["last_tick"] == 100
