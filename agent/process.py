@@ -252,9 +252,9 @@ class AgentHost:
 
     def hold_until_start(self) -> None:
         """Before mission time 0, keep the vehicles' setpoint streams alive (their failsafe would
-        otherwise brake them) at the start of their paths."""
+        otherwise brake them) at the start of their paths, or rolling into it (``lead_in_s``)."""
         while self.vehicles and self.clock.now_s() < -self.mission.dt_s:
-            hold_vehicles(self.mission, self.vehicles)
+            hold_vehicles(self.mission, self.vehicles, self.clock.now_s())
             # never past tick 0: an agent's rows are the record of a vehicle that keeps none itself
             time.sleep(max(0.0, min(0.05, (-self.mission.dt_s - self.clock.now_s()) / self.clock.speedup)))
 
@@ -414,12 +414,21 @@ def vehicle_at_end(mission: Mission, vid: str) -> str:
     return str(mission.mavlink(vid).get("at_end") or "hold")
 
 
-def hold_vehicles(mission: Mission, vehicles: dict) -> None:
-    """One hold setpoint to each vehicle: still, at the start of its path (the path's pace starts at t = 0)."""
+def hold_vehicles(mission: Mission, vehicles: dict, t_s: float = -math.inf) -> None:
+    """One setpoint to each vehicle before mission time 0 (``t_s``, -inf before the epoch is
+    known): still, at the start of its path; or, for a vehicle with a lead-in, still where the
+    lead-in starts until ``-lead_in_s``, then moving along its path carried backwards, so that at
+    t = 0 it is at its start at its starting rate (``Mission.lead_in_s``)."""
     for vid, vc in vehicles.items():
         vc.poll()
         spec = mission.vehicle(vid)
-        vc.send_setpoint(spec.trajectory.position_enu_m(spec.gamma0_s)[0], (0.0, 0.0, 0.0))
+        lead = mission.lead_in_s(vid)
+        if lead and t_s >= -lead:
+            g = spec.gamma0_s + spec.gamma_dot0 * min(t_s, 0.0)
+            vc.send_setpoint(spec.trajectory.position_enu_m(g)[0], spec.trajectory.velocity_enu_mps(g)[0] * spec.gamma_dot0)
+        else:
+            g = spec.gamma0_s - spec.gamma_dot0 * lead
+            vc.send_setpoint(spec.trajectory.position_enu_m(g)[0], (0.0, 0.0, 0.0))
 
 
 def process_name(ids: list[str]) -> str:
@@ -469,7 +478,8 @@ def connect_vehicles(mission: Mission, endpoints: dict, signing_keys: dict | Non
                                rover_velocity=mission.mavlink(vid).get("rover_targets") == "velocity")
             clients[vid] = vc
             info = vc.connect(timeout_s=CONNECT_TIMEOUT_S)
-            start = mission.vehicle(vid).trajectory.position_enu_m(mission.vehicle(vid).gamma0_s)[0]
+            spec = mission.vehicle(vid)  # its start, or where its lead-in starts
+            start = spec.trajectory.position_enu_m(spec.gamma0_s - spec.gamma_dot0 * mission.lead_in_s(vid))[0]
             vc.prepare(start, take_off_alt_m=float(start[2]), timeout_s=PREPARE_TIMEOUT_S)
             log.info("%s: vehicle sysid %d (type %d, autopilot %d) ready", vid, info.sysid, info.mav_type, info.autopilot)
     except BaseException:

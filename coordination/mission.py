@@ -136,6 +136,8 @@ def _tname(value) -> str:
     )
 
 
+ROVER_LEAD_IN_S = 12.0  # a rover flown by velocity targets rolls this long before t = 0 (Mission.lead_in_s)
+
 @dataclass(frozen=True)
 class VehicleModel:
     type: str  # ideal | first_order | second_order
@@ -301,6 +303,17 @@ class Mission:
     def mavlink(self, vid: str) -> dict:
         """Vehicle ``vid``'s resolved ``mavlink`` section (defaults filled in), a copy."""
         return dict(self.resolved["vehicles"][self.ids.index(vid)].get("mavlink") or {})
+
+    def lead_in_s(self, vid: str) -> float:
+        """Mission seconds before t = 0 vehicle ``vid`` starts along its path (the path carried
+        backwards, at the starting rate): a car-like rover flown by velocity targets
+        (``mavlink.rover_targets: velocity``) can neither hold a point (it circles inside its
+        turning circle: ArduRover SITL 0.3 m off) nor start along a tangent from rest (it
+        faced the wrong way and U-turned for 10 s, 1.6 m off). 0: it waits at its start, still;
+        always in lockstep, where no mission time passes before t = 0."""
+        if self.clock.lockstep:
+            return 0.0
+        return ROVER_LEAD_IN_S if self.mavlink(vid).get("rover_targets") == "velocity" else 0.0
 
     def neighbours(self, vid: str) -> list[str]:
         out = [b for a, b in self.network.edges if a == vid] + [a for a, b in self.network.edges if b == vid]

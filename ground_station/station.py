@@ -135,6 +135,8 @@ class GroundStation:
                 self.vehicles.poll()  # its own link to every vehicle, before the start (lockstep counts on it)
             sleep(0.02)
         self._know_vehicles(monotonic, sleep)  # and its own link to every vehicle up before the start
+        # a vehicle that rolls into its start does so in the time before mission time 0
+        lead_s += max([self.mission.lead_in_s(v) for v in self.remote] + [0.0]) / self.clock.speedup
         self.clock.epoch_s = monotonic() + lead_s
         log.info("every process is ready after %.1f s: mission time 0 in %.1f s", monotonic() - start, lead_s)
         write_note(self.run_dir, "ready.json", {"ready": True, "after_s": monotonic() - start})
@@ -253,10 +255,13 @@ class GroundStation:
         if self.incarnation == 0:
             write_note(self.run_dir, "epoch.json", self.epoch.note(self.mission.duration_s))
         self.epoch.announce(force=True)
-        # announce until mission time 0 so every process starts on the same tick
+        # announce until mission time 0 so every process starts on the same tick; its own links
+        # read meanwhile (an autopilot's truth recorded here must not have a hole at t = 0)
         while self.clock.now_s() < -dt:
             self.epoch.announce()
-            time.sleep(min(0.05, -self.clock.now_s() / self.clock.speedup))
+            if self.vehicles is not None:
+                self.vehicles.poll()
+            time.sleep(min(0.02, -self.clock.now_s() / self.clock.speedup))
         if self.incarnation:
             self._know_vehicles()
         if ls is not None:  # a restart learns the tick under way here

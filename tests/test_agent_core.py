@@ -283,3 +283,40 @@ def test_a_realtime_agent_falling_further_behind_is_counted_and_flies_on():
     assert 2.0 <= host.stats.behind_episodes[0]["t_s"] <= 2.3
     assert all(gd > 0 for _, gd in gdots)  # nobody held
     assert BEHIND_TICKS == 2 and host.stats.worst_lag_s > BEHIND_TICKS * mission.dt_s
+
+
+def test_a_rover_flown_by_velocity_rolls_into_its_start_in_realtime_only():
+    """Issue 22, the rover on ArduRover: waiting still at its start it circled (0.33 m off) and
+    began by a U-turn. With ``rover_targets: velocity`` in realtime it waits where its path
+    carried ROVER_LEAD_IN_S backwards begins, and from t = -ROVER_LEAD_IN_S its target moves
+    along that stretch at its starting rate: at t = 0 on its start, at the plan's velocity. The
+    other vehicle, and every vehicle in lockstep (no mission time before t = 0), wait still."""
+    from agent.process import hold_vehicles
+    from coordination.mission import ROVER_LEAD_IN_S
+
+    class Client:
+        def __init__(self):
+            self.sent = []
+
+        def poll(self):
+            pass
+
+        def send_setpoint(self, pos, vel):
+            self.sent.append((np.asarray(pos, dtype=float), np.asarray(vel, dtype=float)))
+
+    data = minimal_mission(clock={"mode": "realtime"})
+    data["vehicles"][1]["mavlink"] = {"model": "ground", "rover_targets": "velocity"}
+    m = mission_from_dict(data)
+    path = m.vehicle("b").trajectory
+    assert m.lead_in_s("b") == ROVER_LEAD_IN_S and m.lead_in_s("a") == 0.0
+    for t, g, moving in [(-float("inf"), -ROVER_LEAD_IN_S, False), (-20.0, -ROVER_LEAD_IN_S, False),
+                         (-6.0, -6.0, True), (-0.02, -0.02, True)]:
+        a, b = Client(), Client()
+        hold_vehicles(m, {"a": a, "b": b}, t)
+        (pos, vel), = b.sent
+        assert pos == pytest.approx(path.position_enu_m(g)[0], abs=1e-12)
+        assert vel == pytest.approx(path.velocity_enu_mps(g)[0] if moving else np.zeros(3), abs=1e-12)
+        assert a.sent[0][0] == pytest.approx(m.vehicle("a").trajectory.position_enu_m(0.0)[0])
+        assert not a.sent[0][1].any()
+    data["clock"] = {"mode": "lockstep"}
+    assert mission_from_dict(data).lead_in_s("b") == 0.0

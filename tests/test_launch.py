@@ -222,3 +222,23 @@ def test_a_killed_ground_station_leaves_its_counters_and_a_restart_takes_its_pac
                                                                    ("resumed", "ground_station")]
     assert merged["events"][-1]["why"].startswith("incarnation 1 took the mission up at tick 150")
     first.close()  # only now: its sessions and files (a killed one's are the kernel's to close)
+
+
+def test_mission_time_0_is_put_further_out_for_a_vehicle_that_rolls_into_its_start(tmp_path):
+    """A rover flown by velocity rolls along its path for ROVER_LEAD_IN_S before t = 0: the
+    station puts mission time 0 that much (in real seconds, at the speed-up) beyond its lead."""
+    from coordination.mission import ROVER_LEAD_IN_S
+
+    data = minimal_mission(clock={"mode": "realtime"})
+    data["vehicles"][1]["mavlink"] = {"model": "ground", "rover_targets": "velocity"}
+    mission = mission_from_dict(data)
+    bus = MemoryBus()
+    agents = MemoryTransport(bus)
+    for vid in ("a", "b"):
+        agents.declare_token(Keys("pk", mission.name).alive(vid))
+    fake = FakeClock()
+    clock = MissionClock(float("inf"), 2.0)
+    gs = GroundStation(mission, MemoryTransport(bus), Keys("pk", mission.name), clock, tmp_path)
+    gs.wait_for_fleet(60.0, 1.0, monotonic=fake.monotonic, sleep=fake.sleep)
+    assert clock.epoch_s == pytest.approx(fake.t + 1.0 + ROVER_LEAD_IN_S / 2.0)
+    gs.close()

@@ -371,12 +371,14 @@ def rover(tmp_path):
 @pytest.mark.timeout(480)
 def test_paper_72_with_robot1_on_ardurover_sitl(tmp_path, rover):
     """7.2 with robot1, the protected robot, on ArduRover SITL (the rest simulated), judged on
-    the autopilot's own telemetry through the ground station's link: collision-free, and once
-    the rover is on its circle (from 20 s) within 0.2 m of its plan on average. ArduRover
-    drops a target's velocity when it carries a position, so the mission asks the agent to send
-    it velocities (``rover_targets: velocity``; measured 2026-12-20 under load: 0.07-0.08 m from 20 s; the run mean 0.32 m with the start,
-    where the rover, which circles a point inside its turning circle, began 0.33 m off; it was
-    1.72 m mean before)."""
+    the autopilot's own telemetry through the ground station's link: collision-free, and within
+    0.2 m of its plan on average over the whole run and from 20 s. ArduRover drops a target's
+    velocity when it carries a position, so the mission asks the agent to send it velocities
+    (``rover_targets: velocity``), which also gives the rover a rolling start: it rolls along
+    its path carried backwards for 12 s before t = 0 (``Mission.lead_in_s``), where it had
+    waited at its start circling (0.33 m off), faced the wrong way and U-turned for 10 s.
+    Measured 2026-12-22: 0.072 m mean over the run (0.076 m in the first 20 s), against 0.30 m
+    without the rolling start and 1.72 m before the velocity targets."""
     import csv
 
     home = user_folder(tmp_path)
@@ -399,6 +401,7 @@ def test_paper_72_with_robot1_on_ardurover_sitl(tmp_path, rover):
     print(f"robot1 on ArduRover from 20 s: mean {sum(err) / len(err):.3f} m, max {max(err):.3f} m; "
           f"whole run: {summary['tracking_error_m']['robot1']}")
     assert len(err) > 500 and sum(err) / len(err) < 0.2  # the record at 10 Hz
+    assert summary["tracking_error_m"]["robot1"]["mean"] < 0.2, summary["tracking_error_m"]  # the whole run
 
 
 @pytest.mark.timeout(420)
