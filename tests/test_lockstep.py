@@ -144,11 +144,16 @@ def _same_run(a: dict, b: dict) -> list:
     """Where two summaries of lockstep runs differ, but for what is real time by nature: the
     wall time, the message counters (they count what was still in flight when each process
     closed after the last tick: a few messages), and the fleet events of the shutdown (who
-    the ground station saw leave before it left itself)."""
+    the ground station saw leave before it left itself, in the last two ticks)."""
     real_time = {"scheduling", "clocks", "lockstep", "messages", "fleet_events"}
 
     def flown(s):
-        return [e for e in s.get("fleet_events") or [] if e.get("t_s") is None or e["t_s"] < s["duration_s"]]
+        # a process that has done the last tick leaves; the station may see it go before its own
+        # clock has the last grant (two subscriptions, no order between them): 39.98 s, not 40.0,
+        # beside twelve CPU hogs
+        end = s["duration_s"] - 2.0 / s["rate_hz"]
+        return [e for e in s.get("fleet_events") or []
+                if e.get("t_s") is None or e["t_s"] < (end if e.get("event") == "left" else s["duration_s"])]
 
     return [k for k in set(a) | set(b) if k not in real_time and a.get(k) != b.get(k)] + (
         ["fleet_events"] if flown(a) != flown(b) else [])
