@@ -55,7 +55,7 @@ class StationRecord:
                 r.close()
 
 
-def station_counters(gs) -> dict:
+def incarnation_counters(gs) -> dict:
     """What this incarnation of the station did (``gs``: the ``GroundStation``), for the merge."""
     links = {}
     for inbox in gs.inboxes.values():

@@ -32,7 +32,7 @@ from records.run_dir import station_resume
 from .epoch import Epoch, FleetNotReady, write_note
 from .fleet import FleetEvents, FleetWatch
 from .lockstep_io import StationLockstep
-from .record import COUNTERS_EVERY, StationRecord, station_counters
+from .record import COUNTERS_EVERY, StationRecord, incarnation_counters
 from .traffic import TrafficReceiver
 from .vehicles import VehicleWatch
 from .view import VIEW_EVERY, FleetFrame, fleet_frame
@@ -186,7 +186,7 @@ class GroundStation:
             self._show(snap, d)
         self.record.tick(k, t_s, d, snap.gamma_leader_s)
         if k % COUNTERS_EVERY == 0:  # what this incarnation did, up to now, for when it is killed
-            self.record.write_counters(station_counters(self))
+            self.record.write_counters(incarnation_counters(self))
 
     def _snapshot(self, k: int, t_s: float) -> StationSnapshot:
         """What this tick decides on, each source read once: the agents' latest states, each
@@ -302,7 +302,7 @@ class GroundStation:
         self.events.add("resumed", GROUND_STATION, f"incarnation {self.incarnation} took the mission up at tick {k}"
                         + (f", {(k - last) * self.mission.dt_s:.2f} s after the last tick on record" if last is not None
                            else ", with no record of the last one"))
-        self.record.write_counters(station_counters(self))
+        self.record.write_counters(incarnation_counters(self))
 
     def _catch_up(self, k: int, behind_s: float) -> int:
         """More than a few ticks behind (a starved CPU, a stopped container): replaying the
@@ -332,4 +332,4 @@ class GroundStation:
         for tok in self.tokens:
             tok.undeclare()
         self.record.close()
-        self.record.write_counters(station_counters(self))
+        self.record.write_counters(incarnation_counters(self))

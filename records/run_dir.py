@@ -206,6 +206,8 @@ def station_resume(parts: Path, dt_s: float) -> StationResume | None:
             continue
         k, _, pace = rows[-1]
         pace_dot = (rows[-1][2] - rows[0][2]) / ((rows[-1][0] - rows[0][0]) * dt_s) if len(rows) == 2 else 0.0
+        # the last row with an estimate (none before the first trusted report): a second read
+        # of a file of at most one mission, once per restart
         est = last_rows(path, ("t_s", "s_obstacle_s", "pace_o"))
         return StationResume(int(k), pace, pace_dot, est[-1] if est else None)
     return None
