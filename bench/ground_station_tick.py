@@ -8,7 +8,8 @@ obstacle to the others in the pace law.
 
     python3 bench/ground_station_tick.py [--ticks 2000] [--fleets 12,48,100] [--profile]
 
-Prints a table (and with --profile the top functions) and writes
+Prints CPU per tick (this thread's CPU time: a busy host stretches the wall time, not the work) and
+the wall time, with --profile the top functions, and writes
 bench/results/ground_station_tick.json. At speed-up 4 and dt 0.02 s a tick has 5 ms of real time.
 """
 
@@ -92,7 +93,7 @@ def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: floa
         pub = MemoryTransport(bus)
         ob = ObstacleSim(mission)
         dt = mission.dt_s
-        times = []
+        times, cpu = [], []  # wall and this thread's CPU (the figure: a busy host stretches wall time)
         for k in range(ticks):
             t = k * dt
             now["t"] = t
@@ -106,16 +107,18 @@ def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: floa
                 gs.trust._suspect_until_s = t + 10.0
             if profile is not None:
                 profile.enable()
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             gs.step(k, t)
+            cpu.append(time.thread_time() - c0)
             times.append(time.perf_counter() - t0)
             if profile is not None:
                 profile.disable()
         gs.close()
-    ms = np.array(times) * 1e3
+    ms, cpu_ms = np.array(times) * 1e3, np.array(cpu) * 1e3
     return {"robots": robots, "sensor": "suspect" if suspect else "trusted", "lag_s": lag_s, "ticks": ticks,
-            "median_ms": float(np.median(ms)),
-            "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean())}
+            "cpu_median_ms": float(np.median(cpu_ms)), "cpu_mean_ms": float(cpu_ms.mean()),
+            "cpu_p99_ms": float(np.percentile(cpu_ms, 99)),
+            "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean())}
 
 
 def main() -> None:
@@ -130,10 +133,11 @@ def main() -> None:
     rows = [run(args.ticks, False, prof), run(args.ticks, True, None), run(args.ticks, False, None, LAG_S)]
     # larger fleets (fewer ticks: the figure is per tick), trusted sensor, everyone on plan
     rows += [run(max(200, args.ticks // 4), False, None, robots=n) for n in args.fleets]
-    print(f"{'robots':>6} {'sensor':10} {'robot lag s':>11} {'median ms':>10} {'p99 ms':>8} {'mean ms':>8}")
+    print(f"{'robots':>6} {'sensor':10} {'robot lag s':>11} {'CPU median ms':>13} {'CPU mean ms':>11} "
+          f"{'CPU p99 ms':>10} {'wall median ms':>14}")
     for r in rows:
-        print(f"{r['robots']:6d} {r['sensor']:10} {r['lag_s']:11.1f} {r['median_ms']:10.3f} {r['p99_ms']:8.3f} "
-              f"{r['mean_ms']:8.3f}")
+        print(f"{r['robots']:6d} {r['sensor']:10} {r['lag_s']:11.1f} {r['cpu_median_ms']:13.3f} {r['cpu_mean_ms']:11.3f} "
+              f"{r['cpu_p99_ms']:10.3f} {r['median_ms']:14.3f}")
     if prof is not None:
         pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
     out = ROOT / "bench" / "results" / "ground_station_tick.json"

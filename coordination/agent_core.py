@@ -122,11 +122,7 @@ class AgentCore:
         if hold and not self.holding:
             pos = np.asarray(self.pos if pos_enu_m is None else pos_enu_m, dtype=float).reshape(-1)[:3]
             vel = np.asarray(self.vel if vel_enu_mps is None else vel_enu_mps, dtype=float).reshape(-1)[:3]
-            speed = float(np.linalg.norm(vel))
-            amax = float(self.spec.model.max_accel_mps2)
-            # where it comes to rest braking at its limit: a point behind it would turn a rover round
-            braking_s = speed / (2.0 * amax) if np.isfinite(amax) and amax > 0 and speed > 0 else 0.0
-            self.hold_pos = (pos + vel * braking_s)[None, :]
+            self.hold_pos = law.braking_points_enu_m(pos[None, :], vel[None, :], self.spec.model.max_accel_mps2)
         if hold:
             self.holding, self.resuming = True, False
         elif self.holding:
@@ -142,17 +138,11 @@ class AgentCore:
         ``gamma_dot`` is 0 (the target stops where it is and the vehicle brakes to it);
         resuming, it rises at ``gamma_ddot_max`` to the slowest nominal rate ``1 - gamma_dot_max``,
         where the law takes over again."""
-        b, dt = self.mission.bounds, self.mission.dt_s
-        gd = float(self.state.gamma_dot[0])
-        if self.holding:
-            new_gd = 0.0
-        else:
-            new_gd = min(gd + b.gamma_ddot_max * dt, b.gamma_dot_low)
-            if new_gd >= b.gamma_dot_low:
-                self.resuming = False
-        state = law.CoordState(self.state.gamma + 0.5 * (gd + new_gd) * dt, np.array([new_gd]), self.state.chi_i,
-                               self.state.is_leader)
-        self.finish(state, (new_gd - gd) / dt)
+        b = self.mission.bounds
+        gamma, gd, gdd, resuming = law.hold_steps(self.state.gamma, self.state.gamma_dot, np.array([self.holding]),
+                                                  b.gamma_ddot_max, b.gamma_dot_low, self.mission.dt_s)
+        self.resuming = bool(resuming[0])
+        self.finish(law.CoordState(gamma, gd, self.state.chi_i, self.state.is_leader), float(gdd[0]))
 
     def resume_at(self, vehicle_pos_enu_m=None) -> None:
         """Rejoin without neighbours (after a freeze): its own rate, and gamma where its vehicle

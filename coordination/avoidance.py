@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .law import Bounds
+from .vec import clip
 
 
 class AvoidanceError(ValueError):
@@ -29,9 +30,9 @@ def rho(omega, eta, case):
     """
     x = (np.asarray(omega, dtype=float) - 1.0) / eta
     one = np.asarray(case) == 1
-    x = np.clip(x, np.where(one, -1.0, 0.0), np.where(one, 0.0, 1.0))
+    x = clip(x, np.where(one, -1.0, 0.0), np.where(one, 0.0, 1.0))
     ax = np.abs(x)
-    return np.clip(1.0 - 3.0 * ax**2 + 2.0 * ax**3, 0.0, 1.0)  # clip: rounding at the ends
+    return clip(1.0 - 3.0 * ax**2 + 2.0 * ax**3, 0.0, 1.0)  # clip: rounding at the ends
 
 
 def rho_derivative(omega, eta: float, case: int):
@@ -135,6 +136,9 @@ def combine_paces_by_run(paces, cases, run, n_runs: int) -> np.ndarray:
     asking = paces != 1.0
 
     def reduce(mask, ufunc, empty):
+        if n_runs == 1:  # one run (the networked station's tick): the same reduction, without the scatter
+            sel = paces[mask]
+            return np.array([ufunc.reduce(sel) if sel.size else empty]), np.array([sel.size > 0])
         out = np.full(n_runs, empty)
         ufunc.at(out, run[mask], paces[mask])
         return out, np.bincount(run[mask], minlength=n_runs) > 0

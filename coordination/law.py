@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .vec import clip, row_norms
+
 
 class CoordinationError(ValueError):
     """Invalid gains, bounds or state passed to the coordination law."""
@@ -145,10 +147,10 @@ def step(
     u_cmd = ref - state.gamma_dot
     u_cmd *= gains.b
     u_cmd -= gains.a * disagreement_s
-    u = np.clip(u_cmd, -bounds.gamma_ddot_max, bounds.gamma_ddot_max)
+    u = clip(u_cmd, -bounds.gamma_ddot_max, bounds.gamma_ddot_max)
     gd_raw = u * dt_s
     gd_raw += state.gamma_dot
-    gd_new = np.clip(gd_raw, bounds.gamma_dot_low, bounds.gamma_dot_high)
+    gd_new = clip(gd_raw, bounds.gamma_dot_low, bounds.gamma_dot_high)
     u_eff = (gd_new - state.gamma_dot) / dt_s
     # Exact double integration of the constant acceleration u_eff over the step.
     gamma_new = state.gamma + (0.5 * dt_s) * (state.gamma_dot + gd_new)
@@ -166,13 +168,38 @@ def step(
         # Freeze the integrator when it would drive the reference further into the active bound.
         wind_up = saturated & (np.sign(chi_rate) == sat_dir)
         np.copyto(chi_new, state.chi_i, where=wind_up)
-        np.clip(chi_new, bounds.gamma_dot_low, bounds.gamma_dot_high, out=chi_new)
+        clip(chi_new, bounds.gamma_dot_low, bounds.gamma_dot_high, out=chi_new)
     np.copyto(chi_new, ref, where=leader)
     return StepResult(
         state=CoordState(gamma_new, gd_new, chi_new, leader),
         gamma_ddot=u_eff,
         saturated=saturated,
     )
+
+
+def hold_steps(gamma: np.ndarray, gamma_dot: np.ndarray, holding: np.ndarray, gamma_ddot_max, gamma_dot_low,
+               dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A tick of the safe state, or of the ramp out of it, instead of eq. 18 (docs/law.md, safe
+    state), elementwise: holding, ``gamma_dot`` is 0 (the target stops where it is and the
+    vehicle brakes to it); resuming, it rises at ``gamma_ddot_max`` to the slowest nominal rate
+    ``gamma_dot_low``, where the law takes over again. Returns ``(gamma, gamma_dot, gamma_ddot,
+    still_resuming)``."""
+    holding = np.asarray(holding, dtype=bool)
+    new_gd = np.where(holding, 0.0, np.minimum(gamma_dot + gamma_ddot_max * dt_s, gamma_dot_low))
+    gamma_new = gamma + 0.5 * (gamma_dot + new_gd) * dt_s
+    return gamma_new, new_gd, (new_gd - gamma_dot) / dt_s, ~holding & (new_gd < gamma_dot_low)
+
+
+def braking_points_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, max_accel_mps2) -> np.ndarray:
+    """Where each vehicle comes to rest braking at its limit from ``pos`` at ``vel`` (rows): the
+    point a vehicle that begins to hold stops at (one behind it would turn a rover round)."""
+    pos = np.asarray(pos_enu_m, dtype=float)
+    vel = np.asarray(vel_enu_mps, dtype=float)
+    speed = row_norms(vel)
+    amax = np.broadcast_to(np.asarray(max_accel_mps2, dtype=float), speed.shape)
+    ok = np.isfinite(amax) & (amax > 0) & (speed > 0)
+    braking_s = np.where(ok, speed / (2.0 * np.where(ok, amax, 1.0)), 0.0)
+    return pos + vel * braking_s[:, None]
 
 
 @dataclass(frozen=True)
@@ -195,7 +222,7 @@ def along_path_lag_m(tangent_enu: np.ndarray, tracking_error_enu_m: np.ndarray, 
     - p_hat_i`` (eq. 4): positive while the vehicle is behind its target along its path [m]."""
     tangent = np.asarray(tangent_enu, dtype=float)
     along = np.einsum("ij,ij->i", tangent, np.asarray(tracking_error_enu_m, dtype=float))
-    return along / (np.linalg.norm(tangent, axis=1) + delta_mps)
+    return along / (row_norms(tangent) + delta_mps)
 
 
 def pace_reductions(worst_lag_m, on, gain_per_m, deadband_m) -> np.ndarray:

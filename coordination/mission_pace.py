@@ -34,6 +34,7 @@ def decide_pace(
     gamma_by_vehicle_s: dict | None = None,
     lag_m=None,
     pair_terms=None,
+    table: "ConflictTable | None" = None,
 ) -> PaceDecision:
     """Raw mission pace at ``t_s``: the schedule, capped (case 2) or floored (case 1) by avoidance.
     ``decide_paces`` on one run: the same code, not a twin of it.
@@ -45,7 +46,9 @@ def decide_pace(
     its target (``law.along_path_lag_m``), for Remark 4's tracking-error term: the pace drops
     with the worst lag beyond a dead zone, so a vehicle that cannot keep up slows the fleet.
     ``pair_terms``: the vehicles off their schedule, as obstacles to the others
-    (``vehicle_conflicts.pair_terms``); the most restrictive of them and the obstacle's wins."""
+    (``vehicle_conflicts.pair_terms``); the most restrictive of them and the obstacle's wins.
+    ``table``: ``conflict_table(mission, conflicts)``, for a caller that decides every tick on the
+    same conflicts (built here otherwise)."""
     schedule_pace = mission.pace.target(t_s) - pace_reduction(lag_m, mission.tracking)
     pair_terms = list(pair_terms or ())
     if (estimate is None or not conflicts) and not pair_terms:
@@ -53,7 +56,10 @@ def decide_pace(
     av = mission.avoidance
     active = avoidance_on and (av.switch_off_s is None or t_s < av.switch_off_s)
     vids = list(conflicts) if estimate is not None else []
-    table = ConflictTable.build([(0, i, conflicts[v], av.epsilon_s, av.eta) for i, v in enumerate(vids)])
+    if estimate is None:
+        table = conflict_table(mission, {})
+    elif table is None:
+        table = conflict_table(mission, conflicts)
     gammas = np.array([gamma_leader_s if gamma_by_vehicle_s is None else gamma_by_vehicle_s.get(v, gamma_leader_s)
                        for v in vids], dtype=float)
     one = np.zeros(1, dtype=np.int64)
@@ -65,6 +71,12 @@ def decide_pace(
         extra=(np.repeat(one, len(pair_terms)), np.array([t.pace for t in pair_terms], dtype=float),
                np.array([t.case for t in pair_terms], dtype=np.int64)))
     return PaceDecision(float(raw[0]), {v: float(d) for v, d in zip(vids, deltas)}, bool(law_active[0]))
+
+
+def conflict_table(mission: Mission, conflicts: dict[str, Conflict]) -> "ConflictTable":
+    """One run's conflicts as ``decide_paces`` takes them, in the order of ``conflicts``."""
+    av = mission.avoidance
+    return ConflictTable.build([(0, i, c, av.epsilon_s, av.eta) for i, c in enumerate(conflicts.values())])
 
 
 def next_pace(mission: Mission, prev: PaceState, decision: PaceDecision, ticks: int = 1) -> PaceState:

@@ -14,6 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from .trajectories import Trajectory
+from .vec import finite, norm, row_norms
 
 
 class ConflictError(ValueError):
@@ -151,7 +152,7 @@ def project_on_path(
     pos = np.asarray(pos_enu_m, dtype=float)
     lo = max(0.0, s_guess_s - window_s)
     s = np.arange(lo, s_guess_s + window_s + step_s, step_s)
-    d = np.linalg.norm(obstacle_path.position_enu_m(s) - pos, axis=1)
+    d = row_norms(obstacle_path.position_enu_m(s) - pos)
     i = int(np.argmin(d))
     # Refine between the grid neighbours with a parabola through three samples.
     if 0 < i < s.size - 1:
@@ -174,13 +175,13 @@ def estimate_obstacle(
     """One estimator update from a measured position and velocity (eq. 13-14)."""
     pos = np.asarray(pos_enu_m, dtype=float)
     vel = np.asarray(vel_enu_mps, dtype=float)
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+    if not (finite(pos) and finite(vel)):
         return prev  # a bad measurement changes nothing
     s = project_on_path(obstacle_path, pos, prev.s_s)
-    nominal_speed = float(np.linalg.norm(obstacle_path.velocity_enu_mps(s)[0]))
+    nominal_speed = norm(obstacle_path.velocity_enu_mps(s)[0])
     if nominal_speed <= 0:
         return ObstacleEstimate(s, prev.pace_o)
-    return ObstacleEstimate(s, obstacle_pace(float(np.linalg.norm(vel)), nominal_speed))
+    return ObstacleEstimate(s, obstacle_pace(norm(vel), nominal_speed))
 
 
 def gamma_delta_s(gamma_s: float, s_obstacle_s: float, conflict: Conflict) -> float:

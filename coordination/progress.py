@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .trajectories import Trajectory
+from .vec import clip, norm, row_norms
 
 
 def gamma_from_position(trajectory: Trajectory, pos_enu_m, gamma_guess_s: float, *, window_s: float = 10.0,
@@ -28,7 +29,7 @@ def gamma_from_position(trajectory: Trajectory, pos_enu_m, gamma_guess_s: float,
     lo = max(gamma_min_s, gamma_guess_s - window_s)
     hi = max(lo, gamma_guess_s + (window_s if ahead_s is None else ahead_s))
     grid = np.arange(lo, hi + 0.5 * step_s, step_s)
-    d = np.linalg.norm(trajectory.position_enu_m(grid) - pos[None, :], axis=1)
+    d = row_norms(trajectory.position_enu_m(grid) - pos[None, :])
     near = np.flatnonzero(d <= float(d.min()) + tie_m)
     j = int(near[np.argmin(np.abs(grid[near] - gamma_guess_s))])
     while j > 0 and d[j - 1] < d[j]:  # down to this lap's own minimum
@@ -40,8 +41,8 @@ def gamma_from_position(trajectory: Trajectory, pos_enu_m, gamma_guess_s: float,
         y0, y1, y2 = d[j - 1] ** 2, d[j] ** 2, d[j + 1] ** 2
         den = y0 - 2 * y1 + y2
         if den > 0:
-            g = float(np.clip(g + 0.5 * step_s * (y0 - y2) / den, grid[j - 1], grid[j + 1]))
-    dist = float(np.linalg.norm(trajectory.position_enu_m(g)[0] - pos))
+            g = float(clip(g + 0.5 * step_s * (y0 - y2) / den, grid[j - 1], grid[j + 1]))
+    dist = norm(trajectory.position_enu_m(g)[0] - pos)
     if dist > best:  # the refinement never makes it worse
         g, dist = float(grid[j]), best
     return g, dist
@@ -54,4 +55,4 @@ def progress_rate(trajectory: Trajectory, gamma_s: float, vel_enu_mps, rate_max:
     tangent = trajectory.velocity_enu_mps(gamma_s)[0]
     speed2 = float(np.dot(tangent, tangent))
     rate = float(np.dot(np.asarray(vel_enu_mps, dtype=float), tangent) / speed2) if speed2 > 1e-9 else 0.0
-    return float(np.clip(rate, 0.0, rate_max))
+    return float(clip(rate, 0.0, rate_max))

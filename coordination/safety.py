@@ -10,70 +10,173 @@ vehicles' own telemetry), not on the plans or on what the agents say.
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
+
 import numpy as np
+
+from .vec import clip, finite, row_norms
 
 
 def closest_approach_m(dp: np.ndarray, dv: np.ndarray, horizon_s: float) -> np.ndarray:
     """Min over ``tau`` in ``[0, horizon]`` of ``|dp + dv tau|``, for rows of relative position
     and velocity (closed form: the unconstrained minimiser clipped to the horizon)."""
     vv = np.einsum("ij,ij->i", dv, dv)
-    tau = np.where(vv > 1e-12, -np.einsum("ij,ij->i", dp, dv) / np.where(vv > 1e-12, vv, 1.0), 0.0)
-    tau = np.clip(tau, 0.0, horizon_s)
-    return np.linalg.norm(dp + dv * tau[:, None], axis=1)
+    moving = vv > 1e-12
+    tau = np.where(moving, -np.einsum("ij,ij->i", dp, dv) / np.where(moving, vv, 1.0), 0.0)
+    tau = clip(tau, 0.0, horizon_s)
+    return row_norms(dp + dv * tau[:, None])
+
+
+@functools.lru_cache(maxsize=64)
+def pairs_of(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair of ``n`` rows, ``np.triu_indices(n, 1)``, made once per fleet size (read-only:
+    shared by every call)."""
+    iu, ju = np.triu_indices(n, 1)
+    iu.flags.writeable = ju.flags.writeable = False
+    return iu, ju
+
+
+CLOSING_MPS2 = 1e-9  # a vehicle's own motion closes a gap when v . gap exceeds this [m^2/s]
+
+
+@dataclass(frozen=True)
+class HoldNeeds:
+    """Which vehicles must hold, per vehicle row, by the two rules of the measured motion:
+
+    - against another vehicle: ``pair_other`` (its row, -1: none), ``pair_m`` (the predicted
+      closest approach) and ``pair_rank`` (the order the reasons are reported in: each pair in
+      its order, a vehicle's own motion first, then a held vehicle's resume motion in row order);
+    - against the obstacle: ``obstacle_m`` (the predicted closest approach, NaN: no hold)."""
+
+    pair_other: np.ndarray
+    pair_m: np.ndarray
+    pair_rank: np.ndarray
+    obstacle_m: np.ndarray
+
+    @property
+    def need(self) -> np.ndarray:
+        return (self.pair_other >= 0) | np.isfinite(self.obstacle_m)
+
+
+def _pick(values, keep):
+    v = np.asarray(values)
+    return v[keep] if v.ndim else v
+
+
+def hold_needs(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, pairs: tuple[np.ndarray, np.ndarray], *,
+               horizon_s, threshold_m, resume_enu_mps: np.ndarray | None = None, holding: np.ndarray | None = None,
+               obstacle_enu_m: np.ndarray | None = None, obstacle_vel_enu_mps: np.ndarray | None = None,
+               obstacle_threshold_m=None, obstacle_horizon_s=None, finite: bool = False) -> HoldNeeds:
+    """The safe state's decision for rows of vehicles, of one fleet or of a batch of runs
+    (``pairs``: the row pairs ``(a, b)`` that may meet, each run's within itself, in order).
+
+    A vehicle of a pair whose predicted closest approach within ``horizon_s`` (constant velocity,
+    ``closest_approach_m``) is below ``threshold_m`` holds if its own velocity closes the gap: one
+    that moves away or stands still does not (holding it would not help, and a parked vehicle is
+    the very thing the others hold for). A vehicle that is ``holding`` is judged again on
+    ``resume_enu_mps``, the motion it would resume with, among the others as they move: it goes
+    only when that is safe. Against the obstacle (its position and velocity per row, NaN rows:
+    none), which never holds, the same rule with ``obstacle_threshold_m``. Thresholds and
+    horizons are one for all or one per pair (per row for the obstacle). Rows with a non-finite
+    position or velocity (no telemetry) take no part; ``finite``: the caller's rows are all finite
+    (a simulator's models), so none is looked for."""
+    pos = np.asarray(pos_enu_m, dtype=float)
+    vel = np.asarray(vel_enu_mps, dtype=float)
+    n = pos.shape[0]
+    fin = np.ones(n, dtype=bool) if finite else np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+    other, dist, rank = np.full(n, -1, dtype=np.int64), np.full(n, np.nan), np.full(n, np.iinfo(np.int64).max)
+    a, b = pairs
+    if a.size:
+        keep = None if finite else fin[a] & fin[b]
+        if keep is not None and not keep.all():
+            a, b, horizon_s, threshold_m = a[keep], b[keep], _pick(horizon_s, keep), _pick(threshold_m, keep)
+        gap = pos[b] - pos[a]
+        d = closest_approach_m(gap, vel[b] - vel[a], horizon_s)
+        close = np.flatnonzero(d < threshold_m)
+        if close.size:  # my own motion closes the gap: v_a . gap > 0, v_b . (-gap) > 0
+            g = gap[close]
+            _first(other, dist, rank, a[close], b[close], d[close], 2 * close,
+                   np.einsum("ij,ij->i", vel[a[close]], g) > CLOSING_MPS2)
+            _first(other, dist, rank, b[close], a[close], d[close], 2 * close + 1,
+                   -np.einsum("ij,ij->i", vel[b[close]], g) > CLOSING_MPS2)
+        if holding is not None and resume_enu_mps is not None:
+            res = np.asarray(resume_enu_mps, dtype=float)
+            judge = np.asarray(holding, dtype=bool) & (other < 0) & np.isfinite(res).all(axis=1)
+            if judge.any():
+                # ranked after every pair's own reason, by row, then by the pair that stops it first
+                n_pairs = a.size
+                for me, you, sign in ((a, b, 1.0), (b, a, -1.0)):
+                    sel = np.flatnonzero(judge[me])
+                    if not sel.size:
+                        continue
+                    g = sign * gap[sel]  # from me to you
+                    d_res = closest_approach_m(g, vel[you[sel]] - res[me[sel]], _pick(horizon_s, sel))
+                    closes = (d_res < _pick(threshold_m, sel)) & (np.einsum("ij,ij->i", res[me[sel]], g) > CLOSING_MPS2)
+                    key = (2 * n_pairs + me[sel]) * (n_pairs + 1) + sel
+                    _first(other, dist, rank, me[sel], you[sel], d_res, key, closes)
+    ob_m = np.full(n, np.nan)
+    if obstacle_enu_m is not None:  # one row for all (3,), or one per row (n, 3)
+        ob_p = np.asarray(obstacle_enu_m, dtype=float)
+        ob_v = np.asarray(obstacle_vel_enu_mps, dtype=float)
+        rows = np.flatnonzero(fin & np.isfinite(ob_p).all(axis=-1) & np.isfinite(ob_v).all(axis=-1))
+        if rows.size:
+            if ob_p.ndim == 2:
+                ob_p, ob_v = ob_p[rows], ob_v[rows]
+            to_ob = ob_p - pos[rows]
+            d = closest_approach_m(to_ob, ob_v - vel[rows], _pick(obstacle_horizon_s, rows))
+            hit = (d < _pick(obstacle_threshold_m, rows)) & (np.einsum("ij,ij->i", vel[rows], to_ob) > CLOSING_MPS2)
+            ob_m[rows[hit]] = d[hit]
+    return HoldNeeds(other, dist, rank, ob_m)
+
+
+def _first(other, dist, rank, me, you, d, key, closes) -> None:
+    """For each row ``me`` whose motion ``closes``, keep the reason of the lowest ``key``."""
+    idx = np.flatnonzero(closes)
+    for j in idx[np.argsort(key[idx], kind="stable")]:
+        m = int(me[j])
+        if key[j] < rank[m]:
+            rank[m], other[m], dist[m] = key[j], int(you[j]), float(d[j])
+
+
+SAFE_RELEASE_S = 0.5  # mission seconds a hold stays after it was last needed (no chatter at the edge)
+
+
+def update_holds(last_needed_s: np.ndarray, need: np.ndarray, t_s: float,
+                 release_s: float = SAFE_RELEASE_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The holds after a decision: ``last_needed_s`` per row (the mission time its hold was last
+    needed, NaN: not holding), ``need`` this tick's. A hold stays ``release_s`` after it was last
+    needed, so it does not chatter at the edge. Returns ``(last_needed_s, began, released)``."""
+    holding = np.isfinite(last_needed_s)
+    need = np.asarray(need, dtype=bool)
+    released = holding & ~need & (t_s - last_needed_s >= release_s)
+    last = np.where(need, t_s, np.where(released, np.nan, last_needed_s))
+    return last, need & ~holding, released
 
 
 def vehicles_to_hold(ids: list[str], pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, *, horizon_s: float,
                      threshold_m: float) -> dict[str, str]:
-    """Vehicle id -> why it holds: every vehicle of a pair whose predicted closest approach
-    within ``horizon_s`` is below ``threshold_m`` and whose own velocity closes the gap. A
-    vehicle that is moving away, or standing still, does not hold (holding it would not help,
-    and a parked vehicle is the very thing the others hold for).
-
-    ``vel_enu_mps`` of a vehicle that is holding is the velocity it would have if it resumed
-    (its path's velocity at its gamma), so a hold is only released when resuming is safe.
-    Rows with a non-finite position (no telemetry) are left out.
-    """
+    """``hold_needs`` between the vehicles of one fleet, as vehicle id -> why it holds (in the
+    order of the reasons). ``vel_enu_mps`` of a vehicle that is holding is the velocity it would
+    have if it resumed, so a hold is only released when resuming is safe."""
     pos = np.asarray(pos_enu_m, dtype=float)
-    vel = np.asarray(vel_enu_mps, dtype=float)
-    ok = np.flatnonzero(np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1))
-    if ok.size < 2:
-        return {}
-    iu, ju = np.triu_indices(ok.size, 1)
-    a, b = ok[iu], ok[ju]
-    dp = pos[b] - pos[a]
-    dv = vel[b] - vel[a]
-    d = closest_approach_m(dp, dv, horizon_s)
-    out: dict[str, str] = {}
-    for k in np.flatnonzero(d < threshold_m):
-        i, j = int(a[k]), int(b[k])
-        gap = pos[j] - pos[i]
-        for me, other, towards in ((i, j, gap), (j, i, -gap)):
-            if float(np.dot(vel[me], towards)) > 1e-9:  # my own motion closes the gap
-                out.setdefault(ids[me], f"{ids[other]} predicted {d[k]:.2f} m away within {horizon_s:g} s")
-    return out
+    h = hold_needs(pos, vel_enu_mps, pairs_of(pos.shape[0]), horizon_s=horizon_s, threshold_m=threshold_m)
+    return {ids[i]: f"{ids[h.pair_other[i]]} predicted {h.pair_m[i]:.2f} m away within {horizon_s:g} s"
+            for i in sorted(np.flatnonzero(h.pair_other >= 0), key=lambda i: h.pair_rank[i])}
 
 
 def vehicles_to_hold_for_obstacle(ids: list[str], pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, obstacle_pos_enu_m,
                                   obstacle_vel_enu_mps, *, horizon_s: float, threshold_m) -> dict[str, str]:
-    """The same rule against the non-cooperative obstacle, which never holds: a vehicle holds if
-    its predicted closest approach to the obstacle is below ``threshold_m`` (one for all, or one
-    per vehicle) and its own motion closes the gap (an obstacle coming at a vehicle that stands
-    still is not helped by holding)."""
-    pos = np.asarray(pos_enu_m, dtype=float)
-    vel = np.asarray(vel_enu_mps, dtype=float)
-    ob_p = np.asarray(obstacle_pos_enu_m, dtype=float)
-    ob_v = np.asarray(obstacle_vel_enu_mps, dtype=float)
-    ok = np.flatnonzero(np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1))
-    if ok.size == 0 or not (np.all(np.isfinite(ob_p)) and np.all(np.isfinite(ob_v))):
-        return {}
-    d = closest_approach_m(ob_p[None, :] - pos[ok], ob_v[None, :] - vel[ok], horizon_s)
-    threshold = np.broadcast_to(np.asarray(threshold_m, dtype=float), (len(ids),))[ok]
-    out = {}
-    for k in np.flatnonzero(d < threshold):
-        i = int(ok[k])
-        if float(np.dot(vel[i], ob_p - pos[i])) > 1e-9:
-            out[ids[i]] = f"the obstacle predicted {d[k]:.2f} m away within {horizon_s:g} s"
-    return out
+    """``hold_needs`` against the non-cooperative obstacle (one position and velocity for all),
+    as vehicle id -> why it holds; ``threshold_m``: one for all, or one per vehicle."""
+    h = hold_needs(pos_enu_m, vel_enu_mps, _NO_PAIRS, horizon_s=horizon_s, threshold_m=np.inf,
+                   obstacle_enu_m=obstacle_pos_enu_m, obstacle_vel_enu_mps=obstacle_vel_enu_mps,
+                   obstacle_threshold_m=threshold_m, obstacle_horizon_s=horizon_s)
+    return {ids[i]: f"the obstacle predicted {h.obstacle_m[i]:.2f} m away within {horizon_s:g} s"
+            for i in np.flatnonzero(np.isfinite(h.obstacle_m))}
+
+
+_NO_PAIRS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
 
 
 def obstacle_s_bounds(s_est: float, pace_o: float, age_s, pace_ddot_max: float,

@@ -18,6 +18,7 @@ import numpy as np
 
 from .obstacle import project_on_path
 from .safety import obstacle_s_bounds
+from .vec import finite, norm
 
 PACE_TOLERANCE = 0.1  # measurement quantisation (ADS-B velocities are in cm/s)
 SUSPECT_S = 10.0  # mission seconds of caution after an implausible obstacle report
@@ -46,7 +47,7 @@ def check_report(obstacle, t_s: float, pos_enu_m, vel_enu_mps, last: PlausibleRe
     backlog read at once after a stall is not mistaken for a jump."""
     pos = np.asarray(pos_enu_m, dtype=float)
     vel = np.asarray(vel_enu_mps, dtype=float)
-    if pos.shape != (3,) or vel.shape != (3,) or not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+    if pos.shape != (3,) or vel.shape != (3,) or not (finite(pos) and finite(vel)):
         return None, "non_finite"
     ref = last or PlausibleReport(0.0, 0.0, 1.0)
     if t_s < ref.t_first_s:
@@ -58,23 +59,23 @@ def check_report(obstacle, t_s: float, pos_enu_m, vel_enu_mps, last: PlausibleRe
     if last is None:  # at the start its pace is anywhere within eq. 15's band
         low = obstacle_s_bounds(0.0, 1.0 - obstacle.pace_dev_max, dt_lo, obstacle.pace_ddot_max, pace_max)[0]
         high = obstacle_s_bounds(0.0, pace_max, dt_hi, obstacle.pace_ddot_max, pace_max)[1]
-    else:
-        low = obstacle_s_bounds(ref.s_s, ref.pace_o, dt_lo, obstacle.pace_ddot_max, pace_max)[0]
-        high = obstacle_s_bounds(ref.s_s, ref.pace_o, dt_hi, obstacle.pace_ddot_max, pace_max)[1]
+    else:  # both ages in one pass (each entry's arithmetic is its own)
+        lows, highs = obstacle_s_bounds(ref.s_s, ref.pace_o, np.array([dt_lo, dt_hi]), obstacle.pace_ddot_max, pace_max)
+        low, high = float(lows[0]), float(highs[1])
     path = obstacle.trajectory
-    speed_ref = float(np.linalg.norm(path.velocity_enu_mps(ref.s_s)[0]))
+    speed_ref = norm(path.velocity_enu_mps(ref.s_s)[0])
     tol_s = tolerance_m / max(speed_ref, 1e-3)
     s = project_on_path(path, pos, 0.5 * (low + high), window_s=0.5 * (high - low) + tol_s + 5.0)
-    if float(np.linalg.norm(path.position_enu_m(s)[0] - pos)) > tolerance_m:
+    if norm(path.position_enu_m(s)[0] - pos) > tolerance_m:
         return None, "off_path"
     if not (low - tol_s <= s <= high + tol_s):
         return None, "unreachable"
     tangent = path.velocity_enu_mps(s)[0]
-    nominal = float(np.linalg.norm(tangent))
-    pace = float(np.linalg.norm(vel)) / nominal if nominal > 0 else 0.0
+    nominal = norm(tangent)
+    pace = norm(vel) / nominal if nominal > 0 else 0.0
     if pace > pace_max + PACE_TOLERANCE:
         return None, "too_fast"
-    if float(np.linalg.norm(vel - pace * tangent)) > PACE_TOLERANCE * max(nominal, 1e-3):
+    if norm(vel - pace * tangent) > PACE_TOLERANCE * max(nominal, 1e-3):
         return None, "off_tangent"  # not moving along its path
     if last is not None and abs(pace - ref.pace_o) > obstacle.pace_ddot_max * dt_hi + PACE_TOLERANCE:
         return None, "pace_jump"

@@ -28,23 +28,25 @@ import numpy as np
 from .avoidance import PaceState
 from .law import along_path_lag_m
 from .mission import Mission
-from .mission_pace import PaceDecision, decide_pace, next_pace
+from .mission_pace import PaceDecision, conflict_table, decide_pace, next_pace
 from .obstacle import ObstacleEstimate, estimate_obstacle
 from .progress import gamma_from_position, progress_rate
-from .safety import hold_for_uncertain_obstacle, vehicles_to_hold, vehicles_to_hold_for_obstacle
+from .safety import (SAFE_RELEASE_S, hold_for_uncertain_obstacle, hold_needs, pairs_of, update_holds,
+                     vehicles_to_hold_for_obstacle)
 from .sensing import SensorTrust
+from .vec import finite, norm
 from .vehicle_conflicts import OffSchedule, pair_terms
 
 SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
 PAIR_EVERY = 10  # ticks between two looks at the vehicles off their schedule (0.2 s at 50 Hz)
 SUSPECT_EVERY = 5  # ... every this many ticks (0.1 s at 50 Hz), the decision held between
 OFF_SCHEDULE_S = 0.5  # virtual seconds off the leader's gamma before a vehicle's own gamma decides its conflict
-SAFE_RELEASE_S = 0.5  # mission seconds a hold stays after it was last needed (no chatter at the edge)
 OBSTACLE_EVERY = 5  # ticks between two publications of the obstacle estimate
 # A lost vehicle (its agent silent and its own telemetry too: a dead autopilot) is taken to be
 # anywhere within its last speed times its age, for at most this long: the time its failsafe
 # takes to stop it once nobody drives it (ArduPilot's guided timeout, 3 s, and braking)
 LOST_STOP_S = 3.0
+_NAN3 = (math.nan,) * 3  # the row of a vehicle without fresh telemetry
 
 
 @dataclass(frozen=True)
@@ -127,6 +129,7 @@ class StationCore:
         if self.trust is None and m.obstacle is not None:
             self.trust = SensorTrust(m.obstacle)
         self.conflict_ids = list(self.conflicts)
+        self._table = conflict_table(m, self.conflicts)  # the same conflicts every tick
         self.held_ticks = {v: 0 for v in self.remote}
         self.proxied_ticks = {v: 0 for v in self.remote}
 
@@ -169,7 +172,8 @@ class StationCore:
         known = math.isfinite(gamma_leader)
         decision = decide_pace(mission, self.conflicts, t_s, gamma_leader if known else 0.0,
                                self.estimate if known else None, self.avoidance_on, off_schedule,
-                               lag_m=self._lags(snap), pair_terms=self._pair_terms(snap, events))
+                               lag_m=self._lags(snap), pair_terms=self._pair_terms(snap, events),
+                               table=self._table)
         if k > 0:
             self.pace = next_pace(mission, self.pace, decision, max(1, k - self._last_k))
         self._last_k = k
@@ -209,21 +213,24 @@ class StationCore:
                 out[vid] = g
         return out or None
 
-    def _lags(self, snap: StationSnapshot) -> list[float] | None:
+    def _lags(self, snap: StationSnapshot) -> np.ndarray | None:
         """Each live agent's vehicle's lag behind its target along its path, from the vehicle's own
         telemetry and the agent's gamma: Remark 4's tracking-error term slows the pace with it."""
         if snap.truth is None or not self.mission.tracking.on:
             return None
-        out = []
+        tangents, errors = [], []
         for vid in self.remote:
             m, seen = snap.states.get(vid), snap.truth.get(vid)
             if m is None or seen is None or vid in snap.down:
                 continue
             traj = self.mission.vehicle(vid).trajectory
             g = m.gamma_at(snap.t_s)
-            out.append(float(along_path_lag_m(traj.velocity_enu_mps(g), traj.position_enu_m(g) - seen.pos_enu_m[None, :],
-                                              self.mission.tracking.delta_mps)[0]))
-        return out or None
+            tangents.append(traj.velocity_enu_mps(g)[0])
+            errors.append(traj.position_enu_m(g)[0] - seen.pos_enu_m)
+        if not tangents:
+            return None
+        # one row per vehicle, in one call (each row's arithmetic is its own)
+        return along_path_lag_m(np.array(tangents), np.array(errors), self.mission.tracking.delta_mps)
 
     def _pair_terms(self, snap: StationSnapshot, events: list) -> list | None:
         """Every vehicle off the fleet's schedule (by more than ``safety.off_schedule_s``, from
@@ -288,7 +295,7 @@ class StationCore:
         """How far a lost vehicle may be from where it was last seen: its last speed for as long as
         it can have gone on before its failsafe stopped it."""
         _, vel, seen_s = self.lost[vid]
-        return float(np.linalg.norm(vel)) * min(max(0.0, t_s - seen_s), LOST_STOP_S)
+        return norm(vel) * min(max(0.0, t_s - seen_s), LOST_STOP_S)
 
     def _proxies(self, snap: StationSnapshot) -> tuple:
         """While an agent is down, frozen or stale, its vehicle is still in the fleet: a state for
@@ -343,34 +350,42 @@ class StationCore:
         vehicles that begin to hold."""
         mission, sf, k, t_s, states = self.mission, self.mission.safety, snap.k, snap.t_s, snap.states
         n = len(self.remote)
-        pos, vel = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
-        resume = np.full((n, 3), np.nan)
+        seen = [snap.truth.get(vid) for vid in self.remote]
+        pos = np.array([_NAN3 if s is None else s.pos_enu_m for s in seen], dtype=float).reshape(n, 3)
+        vel = np.array([_NAN3 if s is None else s.vel_enu_mps for s in seen], dtype=float).reshape(n, 3)
+        resume = vel
         for i, vid in enumerate(self.remote):
-            seen = snap.truth.get(vid)
-            if seen is None:
-                continue
-            pos[i], vel[i] = seen.pos_enu_m, seen.vel_enu_mps
-            resume[i] = vel[i]
-            if vid in self.hold:  # whether it may go: judged on the motion it would resume with
+            if vid in self.hold and seen[i] is not None:  # whether it may go: judged on the motion it would resume with
                 m = states.get(vid)
                 g = self.proxy_gamma.get(vid, m.gamma if m is not None else None)
                 if g is not None:
+                    resume = vel.copy() if resume is vel else resume
                     resume[i] = mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * mission.bounds.gamma_dot_low
         threshold = mission.d_safe_m + sf.margin_m
+        holding = np.array([vid in self.hold for vid in self.remote])
+        meas = self.trust.trusted if self.trust is not None else None
+        ob_pos = ob_vel = limits = None
+        if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
+            age = t_s - meas.t_s
+            ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age
+            ob_vel = np.asarray(meas.vel_enu_mps, dtype=float)
+            # the avoidance law keeps d_safe from the obstacle; this only catches what it cannot. A
+            # vehicle off the fleet's schedule flies at the coupling's rate, not the pace, so the
+            # law cannot slow it: it is held with the margin its braking needs, as between
+            # vehicles (at d_safe alone, one held by a spoofer and catching up came 0.4035 m
+            # from the obstacle at d_safe 0.4 m; docs/law.md, safe state)
+            limits = np.array([mission.d_safe_m + (sf.margin_m if vid in self.off_schedule else 0.0)
+                               for vid in self.remote])
         # whether the others must stop: on how the vehicles really move, a held one standing still
         # (judged on its resume motion, a held vehicle seemed to be leaving, and one closing on it
-        # from behind held too late: 0.396 m at d_safe 0.4 m)
-        need = vehicles_to_hold(self.remote, pos, vel, horizon_s=sf.horizon_s, threshold_m=threshold)
-        for i, vid in enumerate(self.remote):
-            # a held vehicle goes only if it can resume among the others as they move (a held
-            # neighbour stands, and does not resume with it)
-            if vid in self.hold and vid not in need and np.all(np.isfinite(resume[i])):
-                v = vel.copy()
-                v[i] = resume[i]
-                why = vehicles_to_hold(self.remote, pos, v, horizon_s=sf.horizon_s, threshold_m=threshold).get(vid)
-                if why is not None:
-                    need[vid] = why
-        meas = self.trust.trusted if self.trust is not None else None
+        # from behind held too late: 0.396 m at d_safe 0.4 m); a held one goes only if it can
+        # resume among the others as they move (a held neighbour stands, and does not resume with it)
+        h = hold_needs(pos, vel, pairs_of(n), horizon_s=sf.horizon_s, threshold_m=threshold, resume_enu_mps=resume,
+                       holding=holding, obstacle_enu_m=ob_pos, obstacle_vel_enu_mps=ob_vel,
+                       obstacle_threshold_m=limits, obstacle_horizon_s=sf.horizon_s)
+        need = {self.remote[i]: f"{self.remote[h.pair_other[i]]} predicted {h.pair_m[i]:.2f} m away within "
+                                f"{sf.horizon_s:g} s"
+                for i in sorted(np.flatnonzero(h.pair_other >= 0), key=lambda i: h.pair_rank[i])}
         if self.trust is not None and (self.trust.suspect(t_s) or self.unsure_since_restart):
             # every SUSPECT_EVERY ticks: 20 s of look-ahead against the obstacle's whole reach
             # is a millisecond a vehicle, and a spoofer who makes the sensor suspect must not
@@ -381,18 +396,8 @@ class StationCore:
                 need.setdefault(vid, why)
         else:
             self._suspect_holds = None
-        if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
-            age = t_s - meas.t_s
-            ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age
-            # the avoidance law keeps d_safe from the obstacle; this only catches what it cannot. A
-            # vehicle off the fleet's schedule flies at the coupling's rate, not the pace, so the
-            # law cannot slow it: it is held with the margin its braking needs, as between
-            # vehicles (at d_safe alone, one held by a spoofer and catching up came 0.4035 m
-            # from the obstacle at d_safe 0.4 m; docs/law.md, safe state)
-            limits = [mission.d_safe_m + (sf.margin_m if vid in self.off_schedule else 0.0) for vid in self.remote]
-            for vid, why in vehicles_to_hold_for_obstacle(self.remote, pos, vel, ob_pos, meas.vel_enu_mps,
-                                                          horizon_s=sf.horizon_s, threshold_m=limits).items():
-                need.setdefault(vid, why)
+        for i in np.flatnonzero(np.isfinite(h.obstacle_m)):
+            need.setdefault(self.remote[i], f"the obstacle predicted {h.obstacle_m[i]:.2f} m away within {sf.horizon_s:g} s")
         for lost in self.lost:  # where a lost vehicle may be, for the others
             where, _, _ = self.lost[lost]
             limit = mission.d_safe_m + sf.margin_m + self._lost_radius_m(lost, t_s)
@@ -400,17 +405,18 @@ class StationCore:
                                                           horizon_s=sf.horizon_s, threshold_m=limit).items():
                 if vid != lost:
                     need.setdefault(vid, f"{lost} is lost near its path: " + why.replace("the obstacle", "where it may be"))
-        began = []
-        for vid, why in need.items():
-            if vid not in self.hold:
-                self.safe_engagements += 1
-                events.append(("hold", vid, why))
-                began.append(vid)
-            self.hold[vid] = t_s
-        for vid in [v for v, last in self.hold.items() if v not in need and t_s - last >= SAFE_RELEASE_S]:
+        row = {vid: i for i, vid in enumerate(self.remote)}
+        last, began, released = update_holds(np.array([self.hold.get(vid, np.nan) for vid in self.remote]),
+                                             np.array([vid in need for vid in self.remote]), t_s, SAFE_RELEASE_S)
+        for vid in [v for v in self.hold if released[row[v]]]:
             del self.hold[vid]
-            events.append(("release", vid, None))
+        for vid in need:
+            self.hold[vid] = float(last[row[vid]])
+        new = [vid for vid in need if began[row[vid]]]
+        self.safe_engagements += len(new)
+        events += [("hold", vid, need[vid]) for vid in new]
+        events += [("release", vid, None) for vid in self.remote if released[row[vid]]]
         for vid in self.hold:
             self.held_ticks[vid] += 1
-        return tuple(began)
+        return tuple(new)
 

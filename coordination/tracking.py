@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .vec import clip
+
 
 
 def clip_norm(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
@@ -126,10 +128,10 @@ def unicycle_step(pos_ned: np.ndarray, vel_ned: np.ndarray, yaw_rad: np.ndarray,
     want_speed = np.sqrt(want_ne_mps[:, 0] * want_ne_mps[:, 0] + want_ne_mps[:, 1] * want_ne_mps[:, 1])
     moving = want_speed > 1e-3
     err = _wrap_many(np.arctan2(want_ne_mps[:, 1], want_ne_mps[:, 0]) - yaw_rad)
-    yaw_rate = np.where(moving, np.clip(4.0 * err, -wmax, wmax), 0.0)
+    yaw_rate = np.where(moving, clip(4.0 * err, -wmax, wmax), 0.0)
     target_speed = np.where(moving, np.minimum(want_speed * np.maximum(np.cos(err), 0.0), vmax), 0.0)
     step = amax * dt
-    speed = speed + np.clip(target_speed - speed, -step, step)
+    speed = speed + clip(target_speed - speed, -step, step)
     yaw = _wrap_many(yaw_rad + yaw_rate * dt)
     vel = np.zeros_like(pos_ned)
     vel[:, 0] = speed * np.cos(yaw)

@@ -7,17 +7,31 @@ Functions accept a scalar or a 1-D array of gammas and return arrays of shape (n
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from math import comb
 
 import numpy as np
+
+from .vec import clip
 
 
 class TrajectoryError(ValueError):
     """A path definition that cannot be evaluated."""
 
 
+def _one(gamma) -> float | None:
+    """A single finite gamma as a float, else None. A tick evaluates paths at one gamma a few
+    dozen times: those take a short path, with the array path's arithmetic in its order (numpy's
+    own cos and sin), so both give the same numbers to the bit (tests/test_trajectories.py)."""
+    if isinstance(gamma, (float, int)) and math.isfinite(gamma):
+        return float(gamma)
+    return None
+
+
 def _gammas(gamma) -> np.ndarray:
+    if isinstance(gamma, (float, int)):  # one gamma (np.float64 too): most calls of a tick
+        return np.array((gamma,), dtype=float)
     return np.atleast_1d(np.asarray(gamma, dtype=float))
 
 
@@ -55,10 +69,14 @@ class Hover(Trajectory):
         object.__setattr__(self, "position_m", _vec3(self.position_m, "position_m"))
 
     def position_enu_m(self, gamma) -> np.ndarray:
+        if _one(gamma) is not None:
+            return self.position_m[None, :].copy()
         g = _gammas(gamma)
         return np.broadcast_to(self.position_m, (g.size, 3)).copy()
 
     def velocity_enu_mps(self, gamma) -> np.ndarray:
+        if _one(gamma) is not None:
+            return np.zeros((1, 3))
         return np.zeros((_gammas(gamma).size, 3))
 
 
@@ -80,6 +98,10 @@ class Circle(Trajectory):
             raise TrajectoryError(f"omega_radps must be finite and non-zero, got {self.omega_radps!r}")
 
     def position_enu_m(self, gamma) -> np.ndarray:
+        if (g := _one(gamma)) is not None:
+            th = self.omega_radps * g + self.phase_rad
+            c = self.center_m
+            return np.array([[c[0] + self.radius_m * np.cos(th), c[1] + self.radius_m * np.sin(th), c[2]]])
         th = self.omega_radps * _gammas(gamma) + self.phase_rad
         out = np.empty((th.size, 3))
         out[:, 0] = self.center_m[0] + self.radius_m * np.cos(th)
@@ -88,6 +110,10 @@ class Circle(Trajectory):
         return out
 
     def velocity_enu_mps(self, gamma) -> np.ndarray:
+        if (g := _one(gamma)) is not None:
+            th = self.omega_radps * g + self.phase_rad
+            return np.array([[-self.radius_m * self.omega_radps * np.sin(th),
+                              self.radius_m * self.omega_radps * np.cos(th), 0.0]])
         th = self.omega_radps * _gammas(gamma) + self.phase_rad
         out = np.zeros((th.size, 3))
         out[:, 0] = -self.radius_m * self.omega_radps * np.sin(th)
@@ -119,13 +145,19 @@ class Line(Trajectory):
         return cls(start, (end - start) / length * speed_mps, end_s=length / speed_mps)
 
     def _clip(self, g: np.ndarray) -> np.ndarray:
-        return g if self.end_s is None else np.clip(g, 0.0, self.end_s)
+        return g if self.end_s is None else clip(g, 0.0, self.end_s)
 
     def position_enu_m(self, gamma) -> np.ndarray:
+        if (g := _one(gamma)) is not None:
+            g = g if self.end_s is None else min(max(g, 0.0), self.end_s)
+            return (self.start_m + g * self.velocity_mps)[None, :]
         g = self._clip(_gammas(gamma))
         return self.start_m + g[:, None] * self.velocity_mps
 
     def velocity_enu_mps(self, gamma) -> np.ndarray:
+        if (g := _one(gamma)) is not None:
+            moving = self.end_s is None or 0 <= g <= self.end_s
+            return self.velocity_mps[None, :].copy() if moving else np.zeros((1, 3))
         g = _gammas(gamma)
         moving = np.ones_like(g, dtype=bool) if self.end_s is None else (g >= 0) & (g <= self.end_s)
         return np.where(moving[:, None], self.velocity_mps, 0.0)
@@ -156,18 +188,18 @@ class Polyline(Trajectory):
         object.__setattr__(self, "_t", np.concatenate([[0.0], np.cumsum(seg) / self.speed_mps]))
 
     def _segment(self, g: np.ndarray):
-        idx = np.clip(np.searchsorted(self._t, g, side="right") - 1, 0, len(self._t) - 2)
+        idx = clip(np.searchsorted(self._t, g, side="right") - 1, 0, len(self._t) - 2)
         return idx
 
     def position_enu_m(self, gamma) -> np.ndarray:
-        g = np.clip(_gammas(gamma), 0.0, self._t[-1])
+        g = clip(_gammas(gamma), 0.0, self._t[-1])
         i = self._segment(g)
         frac = (g - self._t[i]) / (self._t[i + 1] - self._t[i])
         return self.waypoints_m[i] + frac[:, None] * (self.waypoints_m[i + 1] - self.waypoints_m[i])
 
     def velocity_enu_mps(self, gamma) -> np.ndarray:
         g = _gammas(gamma)
-        i = self._segment(np.clip(g, 0.0, self._t[-1]))
+        i = self._segment(clip(g, 0.0, self._t[-1]))
         vel = (self.waypoints_m[i + 1] - self.waypoints_m[i]) / (self._t[i + 1] - self._t[i])[:, None]
         moving = (g >= 0) & (g < self._t[-1])
         return np.where(moving[:, None], vel, 0.0)
@@ -201,12 +233,12 @@ class Bezier(Trajectory):
         return basis @ pts
 
     def position_enu_m(self, gamma) -> np.ndarray:
-        u = np.clip(_gammas(gamma) / self.duration_s, 0.0, 1.0)
+        u = clip(_gammas(gamma) / self.duration_s, 0.0, 1.0)
         return self._bernstein(self.control_points_m, u)
 
     def velocity_enu_mps(self, gamma) -> np.ndarray:
         g = _gammas(gamma)
-        u = np.clip(g / self.duration_s, 0.0, 1.0)
+        u = clip(g / self.duration_s, 0.0, 1.0)
         n = self.control_points_m.shape[0] - 1
         deriv_pts = n * np.diff(self.control_points_m, axis=0) / self.duration_s
         vel = self._bernstein(deriv_pts, u)

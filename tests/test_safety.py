@@ -137,3 +137,88 @@ def test_the_obstacle_rule_takes_one_threshold_per_vehicle():
     out = vehicles_to_hold_for_obstacle(["on", "off"], pos, vel, (2.0, 0.0, 0.0), (-1.0, 0.0, 0.0),
                                         horizon_s=2.0, threshold_m=[0.4, 0.5])
     assert list(out) == ["off"]
+
+
+def _reference_needs(pos, vel, resume, holding, horizon_s, threshold_m, ob_p, ob_v, ob_threshold_m):
+    """The safe state's rule written out pair by pair, vehicle by vehicle (the ground station's
+    loops before the rule was one batched function): row -> (other row or -1, distance)."""
+
+    def approach(dp, dv):
+        vv = float(dv @ dv)
+        tau = min(max(-float(dp @ dv) / vv if vv > 1e-12 else 0.0, 0.0), horizon_s)
+        return float(np.linalg.norm(dp + dv * tau))
+
+    n = len(pos)
+    ok = [i for i in range(n) if np.all(np.isfinite(pos[i])) and np.all(np.isfinite(vel[i]))]
+
+    def pairs_rule(v):
+        out = {}
+        for x in range(len(ok)):
+            for y in range(x + 1, len(ok)):
+                i, j = ok[x], ok[y]
+                d = approach(pos[j] - pos[i], v[j] - v[i])
+                if d < threshold_m:
+                    for me, other, towards in ((i, j, pos[j] - pos[i]), (j, i, pos[i] - pos[j])):
+                        if float(v[me] @ towards) > 1e-9:
+                            out.setdefault(me, (other, d))
+        return out
+
+    need = pairs_rule(vel)
+    for i in range(n):
+        if holding[i] and i not in need and np.all(np.isfinite(resume[i])):
+            v = vel.copy()
+            v[i] = resume[i]
+            if i in (again := pairs_rule(v)):
+                need[i] = again[i]
+    obstacle = {}
+    for i in ok:
+        d = approach(ob_p - pos[i], ob_v - vel[i])
+        if d < ob_threshold_m[i] and float(vel[i] @ (ob_p - pos[i])) > 1e-9:
+            obstacle[i] = d
+    return need, obstacle
+
+
+def test_hold_needs_is_the_rule_pair_by_pair():
+    """The batched rule (the station's and the simulator's) against the rule written out in loops,
+    on random fleets: the same vehicles hold, for the same vehicle, at the same distance."""
+    from coordination.safety import hold_needs, pairs_of
+
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(400):
+        n = int(rng.integers(2, 7))
+        pos = rng.uniform(-1.5, 1.5, (n, 3)) * [1, 1, 0.1]
+        vel = rng.normal(0, 0.3, (n, 3)) * [1, 1, 0]
+        vel[rng.random(n) < 0.2] = 0.0  # some stand still
+        pos[rng.random(n) < 0.1] = np.nan  # some have no telemetry
+        holding = rng.random(n) < 0.4
+        resume = np.where(holding[:, None], rng.normal(0, 0.3, (n, 3)), vel)
+        ob_p, ob_v = rng.uniform(-1.5, 1.5, 3), rng.normal(0, 0.3, 3)
+        limits = rng.uniform(0.2, 0.6, n)
+        h = hold_needs(pos, vel, pairs_of(n), horizon_s=2.0, threshold_m=0.5, resume_enu_mps=resume, holding=holding,
+                       obstacle_enu_m=np.broadcast_to(ob_p, (n, 3)), obstacle_vel_enu_mps=np.broadcast_to(ob_v, (n, 3)),
+                       obstacle_threshold_m=limits, obstacle_horizon_s=2.0)
+        need, obstacle = _reference_needs(pos, vel, resume, holding, 2.0, 0.5, ob_p, ob_v, limits)
+        assert {i: int(h.pair_other[i]) for i in np.flatnonzero(h.pair_other >= 0)} == {i: o for i, (o, _) in need.items()}
+        for i, (_, d) in need.items():
+            assert h.pair_m[i] == pytest.approx(d, abs=1e-12)
+        # reported in the loops' order: every pair's own reason first, then the resumes by row
+        assert sorted(need, key=lambda i: h.pair_rank[i]) == list(need)
+        assert set(np.flatnonzero(np.isfinite(h.obstacle_m))) == set(obstacle)
+        for i, d in obstacle.items():
+            assert h.obstacle_m[i] == pytest.approx(d, abs=1e-12)
+        checked += len(need) + len(obstacle)
+    assert checked > 200  # the draws do make vehicles hold
+
+
+def test_update_holds_keeps_a_hold_its_release_time():
+    from coordination.safety import update_holds
+
+    last = np.array([np.nan, 1.0, 1.0, np.nan])
+    need = np.array([True, False, True, False])
+    last2, began, released = update_holds(last, need, 1.3, 0.5)
+    assert began.tolist() == [True, False, False, False] and not released.any()
+    assert last2[0] == 1.3 and last2[1] == 1.0 and last2[2] == 1.3 and np.isnan(last2[3])
+    last3, began, released = update_holds(last2, np.zeros(4, dtype=bool), 1.5, 0.5)
+    assert released.tolist() == [False, True, False, False] and not began.any()
+    assert np.isnan(last3[1]) and last3[0] == 1.3

@@ -80,3 +80,34 @@ def test_bad_paths_raise():
         tr.Polyline([[0, 0]], 1.0)
     with pytest.raises(tr.TrajectoryError):
         tr.Line([0, 0, 0], [0, 0, 0])
+
+
+@pytest.mark.parametrize("name", sorted(PATHS))
+def test_one_gamma_is_the_array_path_to_the_bit(name):
+    """A single gamma takes a short path (a tick's many single evaluations): the same numbers,
+    signs of zero included, as the array path, before, along and after the path."""
+    path = PATHS[name]
+    end = path.nominal_end_s() or 30.0
+    gammas = [-3.0, -0.0, 0.0, 1e-300, end, end + 2.5, *np.random.default_rng(7).uniform(-5.0, end + 5.0, 400)]
+    for g in gammas:
+        for f in (path.position_enu_m, path.velocity_enu_mps):
+            one, arr = f(float(g)), f(np.array([g]))
+            assert one.shape == (1, 3)
+            np.testing.assert_array_equal(one, arr)
+            assert (np.signbit(one) == np.signbit(arr)).all(), (name, f.__name__, g)
+        assert path.position_enu_m(int(round(g))).tolist() == path.position_enu_m(np.array([round(g)], dtype=float)).tolist()
+
+
+def test_small_vector_helpers_are_numpys_to_the_bit():
+    from coordination import vec
+
+    rng = np.random.default_rng(11)
+    rows = rng.normal(size=(4000, 3)) * 10.0 ** rng.uniform(-8, 8, size=(4000, 1))
+    np.testing.assert_array_equal(vec.row_norms(rows), np.linalg.norm(rows, axis=1))
+    assert all(vec.norm(r) == float(np.linalg.norm(r)) for r in rows)
+    x = np.array([np.nan, -2.0, 0.5, 3.0, -np.inf])
+    np.testing.assert_array_equal(vec.clip(x, -1.0, 1.0), np.clip(x, -1.0, 1.0))
+    out = x.copy()
+    vec.clip(out, -1.0, 1.0, out=out)
+    np.testing.assert_array_equal(out, np.clip(x, -1.0, 1.0))
+    assert vec.finite(rows) and not vec.finite(x)
