@@ -44,6 +44,7 @@ from coordination.graph import PE_BIN_S, PE_MAX_N, LinkSchedule
 from coordination.mission import Mission
 from coordination.mission_pace import ConflictTable, decide_paces
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle
+from coordination.safety import hold_needs, update_holds
 from coordination.tracking import UnicycleGroup, track
 from coordination.trajectories import TrajectoryBank
 from sim.errors import BatchError
@@ -62,6 +63,9 @@ class Options:
     record: bool = True
     baseline: bool = True  # also run without avoidance, for the paper's light-blue line
     kernel: str = "auto"  # numba (sim/kernels.py), numpy (the reference), auto: numba when installed
+    # the ground station's safe state (coordination.safety) on the vehicles' truth; None: as the
+    # mission's safety.policy says. The run without avoidance never holds: it shows the conflict.
+    safe_state: bool | None = None
 
 
 @dataclass
@@ -102,8 +106,9 @@ def simulate(mission: Mission, options: Options | None = None) -> SimResult:
     with_baseline = bool(options.baseline and _conflicts(mission) and mission.avoidance.enabled
                          and options.avoidance is not False)
     runs = [mission, mission] if with_baseline else [mission]
+    safe = mission.safety.policy == "hold" if options.safe_state is None else options.safe_state
     results = simulate_batch(runs, avoidance=[avoid, False][:len(runs)], record=options.record,
-                             progress=options.progress, kernel=options.kernel)
+                             progress=options.progress, kernel=options.kernel, safe_state=[safe, False][:len(runs)])
     result = results[0]
     if with_baseline:
         result.baseline = results[1]
@@ -115,11 +120,13 @@ def simulate(mission: Mission, options: Options | None = None) -> SimResult:
 
 
 def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = None, record: bool = False,
-                   progress: Callable[[float], None] | None = None, kernel: str = "auto") -> list[SimResult]:
+                   progress: Callable[[float], None] | None = None, kernel: str = "auto",
+                   safe_state: list[bool] | None = None) -> list[SimResult]:
     """Every mission's run (in order), advanced together: runs with the same tick length,
     duration, record rate, anti-wind-up and fault-draw block (``faults.block_rows``) form one
-    batch; each result is the one ``simulate`` gives that mission alone with ``baseline=False``. ``avoidance``: per run, None as the mission
-    says. ``kernel``: as ``Options.kernel``."""
+    batch; each result is the one ``simulate`` gives that mission alone with ``baseline=False``.
+    ``avoidance`` and ``safe_state``: per run, None as the mission says. ``kernel``: as
+    ``Options.kernel``."""
     if kernel not in KERNELS:
         raise BatchError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
     if kernel == "numba" and not kernels_available():
@@ -127,8 +134,11 @@ def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = No
     fast = kernel == "numba" or (kernel == "auto" and kernels_available())
     if avoidance is None:
         avoidance = [m.avoidance.enabled for m in missions]
-    if len(avoidance) != len(missions):
-        raise BatchError(f"{len(missions)} missions but {len(avoidance)} avoidance switches")
+    if safe_state is None:
+        safe_state = [m.safety.policy == "hold" for m in missions]
+    if len(avoidance) != len(missions) or len(safe_state) != len(missions):
+        raise BatchError(f"{len(missions)} missions but {len(avoidance)} avoidance and {len(safe_state)} "
+                         "safe-state switches")
     groups: dict = {}
     links = [2 * len(m.network.edges) for m in missions]  # directed links per run
     for i, m in enumerate(missions):
@@ -141,7 +151,8 @@ def simulate_batch(missions: list[Mission], *, avoidance: list[bool] | None = No
         for members in _split(group, [links[i] * block for i in group]):
             def part(f, first=done, size=len(members)):
                 progress((first + f * size) / len(missions))
-            batch = _Batch([missions[i] for i in members], [bool(avoidance[i]) for i in members], fast)
+            batch = _Batch([missions[i] for i in members], [bool(avoidance[i]) for i in members], fast,
+                           [bool(safe_state[i]) for i in members])
             for i, r in zip(members, batch.run(record, part if progress is not None else None)):
                 results[i] = r
             done += len(members)
@@ -221,7 +232,7 @@ def _segments(sizes) -> np.ndarray:
 class _Batch:
     """The block-diagonal fleet of one batch and everything a tick needs, laid out once."""
 
-    def __init__(self, missions: list[Mission], avoidance: list[bool], fast: bool):
+    def __init__(self, missions: list[Mission], avoidance: list[bool], fast: bool, safe_state: list[bool] | None = None):
         self.missions, self.avoid, self.fast = missions, np.array(avoidance, dtype=bool), fast
         m0 = missions[0]
         self.R = R = len(missions)
@@ -364,6 +375,27 @@ class _Batch:
         self.lag_delta = np.array([m.tracking.delta_mps for m in missions])[self.run_real]
         self.lag_gain = np.array([m.tracking.gain_per_m for m in missions])
         self.lag_deadband = np.array([m.tracking.deadband_m for m in missions])
+        self._safe_layout(missions, [False] * R if safe_state is None else safe_state)
+
+    def _safe_layout(self, missions: list[Mission], safe_state: list[bool]) -> None:
+        """The ground station's safe state, for the runs that have it: the pairs of real vehicles
+        it judges (a run's separation pairs, so up to SEPARATION_MAX_N vehicles), each pair's and
+        each vehicle's threshold and horizon (coordination.safety.hold_needs)."""
+        self.safe_run = np.array(safe_state, dtype=bool) & self.positions_each_tick_run
+        self.safe_v = self.safe_run[self.run_v] & ~self.virtual
+        self.any_safe = bool(np.any(self.safe_run))
+        if not self.any_safe:
+            return
+        per_run = lambda f: np.array([f(m) for m in missions], dtype=float)  # noqa: E731
+        horizon, margin, d_safe = (per_run(lambda m: m.safety.horizon_s), per_run(lambda m: m.safety.margin_m),
+                                   per_run(lambda m: m.d_safe_m))
+        a, b = self.sep if self.sep is not None else (np.zeros(0, dtype=np.int64),) * 2
+        mine = self.safe_run[self.run_v[a]]
+        self.safe_pairs = (a[mine], b[mine])
+        pair_run = self.run_v[self.safe_pairs[0]]
+        self.safe_pair_horizon, self.safe_pair_threshold = horizon[pair_run], (d_safe + margin)[pair_run]
+        self.safe_horizon_v, self.safe_ob_threshold_v = horizon[self.run_v], d_safe[self.run_v]
+        self.gamma_dot_low_v = 1.0 - self.bounds.gamma_dot_max
 
     # ------------------------------------------------------------------------------------------
     def run(self, record: bool, progress) -> list[SimResult]:
@@ -379,6 +411,8 @@ class _Batch:
         est = [ObstacleEstimate(0.0, 1.0) for _ in obs]
         ob_pos_g = np.full((len(obs), 3), np.nan)
         ob_pos_r = np.full((R, 3), np.nan)
+        ob_vel_g, ob_vel_r = np.full((len(obs), 3), np.nan), np.full((R, 3), np.nan)
+        safe = _SafeState(self) if self.any_safe else None
         est_s, est_pace_o = np.zeros(R), np.ones(R)
         has_ob, ob_group = self.has_ob, self.ob_group
         pace = np.array([p.target(0.0) for p in self.paces])[self.pace_group]
@@ -422,13 +456,14 @@ class _Batch:
             # 3. obstacles and mission pace (the ground station of every run)
             for g, ob in enumerate(obs):
                 ob_pos_g[g] = ob.trajectory.position_enu_m(ob_s[g])[0]
-                ob_vel = ob.trajectory.velocity_enu_mps(ob_s[g])[0] * ob_pace[g]
+                ob_vel_g[g] = ob_vel = ob.trajectory.velocity_enu_mps(ob_s[g])[0] * ob_pace[g]
                 if k == 0:
                     est[g] = ObstacleEstimate(ob_s[g], ob_pace[g])
                 est[g] = estimate_obstacle(ob.trajectory, ob_pos_g[g], ob_vel, est[g])
             if obs:
                 sel = ob_group[has_ob]
                 ob_pos_r[has_ob] = ob_pos_g[sel]
+                ob_vel_r[has_ob] = ob_vel_g[sel]
                 est_s[has_ob] = np.array([e.s_s for e in est])[sel]
                 est_pace_o[has_ob] = np.array([e.pace_o for e in est])[sel]
             for g, p in enumerate(self.paces):
@@ -507,8 +542,17 @@ class _Batch:
             if k == steps:
                 break
 
-            # 4. coordination law
+            # the safe state: the agents take up the holds the ground station sent on the tick
+            # before, and it decides the next on the vehicles' truth now (as over the network)
+            if safe is not None:
+                safe.take_up(self.pos, self.vel)
+                safe.decide(t, self.pos, self.vel, self.dpdg, ob_pos_r[self.run_v], ob_vel_r[self.run_v])
+
+            # 4. coordination law (outside it, a held vehicle's tick of the safe state)
+            before = state
             state, gdd = net.law_step(state, disagreement, pace[self.run_v], bound_violations, saturated_ticks)
+            if safe is not None:
+                state, gdd = safe.outside_law(before, state, gdd, dt)
 
             # obstacles move at their actual (unknown to the fleet) pace
             for g, ob in enumerate(obs):
@@ -523,16 +567,17 @@ class _Batch:
                 continue
             self.bank.evaluate(state.gamma, self.target, self.dpdg)
             ff = self.dpdg * state.gamma_dot[:, None]
+            goal = self.target if safe is None else safe.goal(self.target, ff)  # a held vehicle stops
             if self.all_ideal:
-                self.pos[:] = self.target
+                self.pos[:] = goal
                 self.vel[:] = ff
             else:
                 for kind, idx in self.model_groups:
-                    self.pos[idx], self.vel[idx] = track(kind, self.pos[idx], self.vel[idx], self.target[idx], ff[idx],
+                    self.pos[idx], self.vel[idx] = track(kind, self.pos[idx], self.vel[idx], goal[idx], ff[idx],
                                                          self.kp[idx], self.kd[idx], self.vmax[idx], self.amax[idx], dt)
                 if self.unicycles is not None:
                     u = self.uni_idx
-                    self.pos[u], self.vel[u] = self.unicycles.step(self.target[u], ff[u], dt)
+                    self.pos[u], self.vel[u] = self.unicycles.step(goal[u], ff[u], dt)
 
         if progress is not None:
             progress(1.0)
@@ -540,7 +585,8 @@ class _Batch:
         metrics = dict(max_coord_err=max_coord_err, min_ob_dist=min_ob_dist, track_err_max=track_err_max,
                        track_err_mean=track_err_sum / max(track_err_ticks, 1), min_sep=min_sep,
                        min_sep_pair=min_sep_pair, bound_violations=bound_violations, saturated=saturated_ticks,
-                       pace_err_last10=pace_err_last10, worst=worst, pace=pace, net=net, schedule=schedule)
+                       pace_err_last10=pace_err_last10, worst=worst, pace=pace, net=net, schedule=schedule,
+                       safe=safe)
         return [self._result(r, rec, metrics) for r in range(R)]
 
     # ------------------------------------------------------------------------------------------
@@ -592,6 +638,11 @@ class _Batch:
                                  for vid in real_ids},
             # the simulator's vehicle models are the truth, and it records them on every tick
             "record": {"complete": True, "truth": {vid: "model" for vid in real_ids}, "missing_ticks": {}},
+            # the ground station's last resort, as the networked fleet's summary has it
+            "safe_state": {"policy": m.safety.policy if self.safe_run[r] else "none",
+                           "engagements": int(mx["safe"].engagements[r]) if mx["safe"] is not None else 0,
+                           "held_ticks": {vid: int(mx["safe"].held_ticks[v0 + index[vid]]) if mx["safe"] is not None
+                                          else 0 for vid in real_ids}},
             "bound_violations": int(mx["bound_violations"][r]),
             "saturated_steps": int(mx["saturated"][r]),
             "conflicts": {vid: c.summary(None if np.isnan(worst[vid]) else float(worst[vid]))
@@ -610,6 +661,81 @@ class _Batch:
         } if n_links <= TRACK_LINKS_MAX and dropped_per_link is not None else None
         return SimResult(m, ids, [v.role for v in m.vehicles], self.virtual[v0:v1].copy(),
                          _run_record(rec, r, v0, v1, self.R == 1) if rec is not None else None, summary, conflicts)
+
+
+class _SafeState:
+    """The safe state of a batch's runs (docs/law.md, safe state), with the networked fleet's own
+    code: the ground station's decision (``coordination.safety.hold_needs`` on the vehicles'
+    truth, ``update_holds``' release) and the agents' ticks outside the law (``law.hold_steps``,
+    ``law.braking_points_enu_m``). As over the network, a hold decided on tick ``k`` is taken up
+    by the agents on tick ``k + 1``."""
+
+    def __init__(self, b: "_Batch"):
+        self.b = b
+        V = b.V
+        self.last_needed_s = np.full(V, np.nan)  # the station's holds
+        self.sent = np.zeros(V, dtype=bool)  # what it sent on the last tick
+        self.holding, self.resuming = np.zeros(V, dtype=bool), np.zeros(V, dtype=bool)  # the agents'
+        self.hold_pos = np.full((V, 3), np.nan)
+        self.engagements, self.held_ticks = np.zeros(b.R, dtype=np.int64), np.zeros(V, dtype=np.int64)
+        self.any_sent = self.any_holding = False
+
+    def take_up(self, pos: np.ndarray, vel: np.ndarray) -> None:
+        """The agents' ``set_hold``: a vehicle that begins to hold stops where braking brings it."""
+        b, hold = self.b, self.sent
+        if not (self.any_sent or self.any_holding):
+            return  # nobody holds, nobody begins to (the healthy fleet's every tick)
+        begins = hold & ~self.holding
+        if begins.any():
+            self.hold_pos[begins] = law.braking_points_enu_m(pos[begins], vel[begins], b.amax[begins])
+        self.resuming = (self.resuming | (self.holding & ~hold)) & ~hold
+        self.holding = hold.copy()
+        self.any_holding = self.any_sent
+
+    def decide(self, t_s: float, pos, vel, dpdg, ob_pos, ob_vel) -> None:
+        """The station's tick: who must hold, on how the vehicles move now (a held one judged on
+        the motion it would resume with, its path's at eq. 5's floor)."""
+        b = self.b
+        held = self.sent  # the station's holds: those it sent on the last tick
+        resume = np.where(held[:, None], dpdg * b.gamma_dot_low_v[:, None], vel) if self.any_sent else None
+        h = hold_needs(pos, vel, b.safe_pairs, horizon_s=b.safe_pair_horizon, threshold_m=b.safe_pair_threshold,
+                       resume_enu_mps=resume, holding=held if self.any_sent else None, obstacle_enu_m=ob_pos,
+                       obstacle_vel_enu_mps=ob_vel, obstacle_threshold_m=b.safe_ob_threshold_v,
+                       obstacle_horizon_s=b.safe_horizon_v, finite=True)
+        need = h.need & b.safe_v
+        if not (self.any_sent or need.any()):
+            return  # nobody held and nobody must hold: the holds stay as they are (none)
+        self.last_needed_s, began, _ = update_holds(self.last_needed_s, need, t_s)
+        if began.any():
+            self.engagements += np.bincount(b.run_v[began], minlength=b.R)
+        self.sent = np.isfinite(self.last_needed_s)
+        self.any_sent = bool(self.sent.any())
+        self.held_ticks += self.sent
+
+    def outside_law(self, before: law.CoordState, after: law.CoordState, gdd: np.ndarray, dt_s: float):
+        """The law's step, but a held or resuming vehicle's tick of the safe state instead."""
+        if not (self.any_holding or self.resuming.any()):
+            return after, gdd
+        out = self.holding | self.resuming
+        bd = self.b.bounds
+        g, gd, acc, resuming = law.hold_steps(before.gamma[out], before.gamma_dot[out], self.holding[out],
+                                              bd.gamma_ddot_max[out], bd.gamma_dot_low[out], dt_s)
+        state = law.CoordState(after.gamma.copy(), after.gamma_dot.copy(), after.chi_i.copy(), after.is_leader)
+        state.gamma[out], state.gamma_dot[out], state.chi_i[out] = g, gd, before.chi_i[out]
+        gdd = gdd.copy()
+        gdd[out] = acc
+        self.resuming[out] = resuming
+        return state, gdd
+
+    def goal(self, target: np.ndarray, ff: np.ndarray) -> np.ndarray:
+        """Where each vehicle is driven: its target, or while holding where it stops (``ff`` set to
+        zero for it, in place)."""
+        if not self.any_holding:
+            return target
+        goal = target.copy()
+        goal[self.holding] = self.hold_pos[self.holding]
+        ff[self.holding] = 0.0
+        return goal
 
 
 class _Network:

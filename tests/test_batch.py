@@ -93,7 +93,8 @@ def test_a_batch_gives_every_run_bit_for_bit_what_it_gives_alone():
 def test_simulate_flies_the_run_without_avoidance_in_its_batch():
     m = mission_from_dict(_paper72(seed=1), "paper")
     r = simulate(m, Options(record=True))
-    off = simulate(m, Options(avoidance=False, baseline=False, record=True))
+    # the run beside it shows the conflict: no avoidance, and no safe state to hold anyone
+    off = simulate(m, Options(avoidance=False, baseline=False, record=True, safe_state=False))
     assert _same(r.baseline, off) == []
     assert r.summary["without_avoidance"]["min_obstacle_distance_m"] == off.summary["min_obstacle_distance_m"]
     assert r.summary["min_obstacle_distance_m"]["robot1"] > m.d_safe_m > off.summary["min_obstacle_distance_m"]["robot1"]

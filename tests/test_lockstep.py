@@ -204,7 +204,8 @@ def test_a_lockstep_run_is_the_simulator_to_the_bit(tmp_path, mission_72_data):
 
     mission = mission_from_dict(mission_72_data)
     net = Launch(mission, tmp_path / "net", mavlink=False, report=False).run()
-    sim = simulate(mission, Options(baseline=False))
+    # without the vehicles' telemetry (mavlink=False) the station has no safe state: nor has the simulator
+    sim = simulate(mission, Options(baseline=False, safe_state=False))
 
     def gammas(rows):
         return {(round(float(r["t_s"]), 6), r["vehicle"]): float(r["gamma"]) for r in rows if r["gamma"]}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -132,7 +133,8 @@ def test_cli_sim_writes_the_run_layout(tmp_path, capsys):
     # an unsafe simulated run says so and exits non-zero, as a networked one does
     assert main(["sim", "configs/paper-7.2-collision-avoidance.yaml", "--out", str(tmp_path / "unsafe"), "--quiet",
                  "--no-avoidance", "--no-plots"]) == 3
-    assert "pacekeeper: UNSAFE: robot1 came 0.039 m from the obstacle" in capsys.readouterr().err
+    # the safe state holds robot1 (0.039 m without it) but cannot keep an obstacle off a vehicle that stands
+    assert "pacekeeper: UNSAFE: robot1 came 0.303 m from the obstacle" in capsys.readouterr().err
 
 
 def test_cli_check_prints_derived_quantities(capsys):
@@ -166,3 +168,25 @@ def test_vehicle_models_respect_their_limits(mission_71_data, model):
     # the path's nominal speed is 0.225 m/s: a 0.2 m/s first-order vehicle falls behind its target
     err = np.linalg.norm(rec.pos_enu_m - rec.target_enu_m, axis=2)
     assert err.max() > 0.01
+
+
+def test_the_simulator_holds_as_the_ground_station_does():
+    """Paper 7.2 with avoidance off: the ground station's safe state (the same code, on the
+    simulator's truth) holds robot1, and only it, before the obstacle reaches it (0.039 m
+    without the hold); the run without avoidance flown beside a run never holds."""
+    from sim.simulator import Options, simulate
+
+    from pacekeeper.missionfile import load_mission
+
+    m = load_mission(Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml")
+    bare = simulate(m, Options(avoidance=False, safe_state=False, baseline=False)).summary
+    held = simulate(m, Options(avoidance=False, baseline=False)).summary
+    assert bare["min_obstacle_distance_m"]["robot1"] < 0.05 and bare["safe_state"]["engagements"] == 0
+    assert held["safe_state"]["engagements"] >= 1
+    assert held["safe_state"]["held_ticks"]["robot1"] > 0
+    assert held["safe_state"]["held_ticks"]["robot2"] == held["safe_state"]["held_ticks"]["robot3"] == 0
+    assert held["min_obstacle_distance_m"]["robot1"] > 0.25
+    with_avoidance = simulate(m)
+    assert with_avoidance.summary["safe_state"]["engagements"] == 0
+    assert with_avoidance.baseline.summary["safe_state"]["engagements"] == 0
+    assert with_avoidance.baseline.summary["min_obstacle_distance_m"]["robot1"] < 0.05

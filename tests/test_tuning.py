@@ -93,13 +93,13 @@ def test_gains_auto_resolves_to_numbers_that_reload_unchanged():
         mission_from_dict({**data, "gains": "automatic"}, source="fleet.yaml")
 
 
-def _fly(n, topology, loss, delay_s, gains="auto", duration_s=None, ideal=False):
+def _fly(n, topology, loss, delay_s, gains="auto", duration_s=None, ideal=False, safe_state=None):
     data = paper_fleet(n, topology=topology, loss=loss, delay_s=delay_s, gains=gains, duration_s=duration_s)
     if ideal:  # the coordination alone: vehicles exactly on their targets, and a quicker run
         for v in data["vehicles"]:
             v.pop("model", None)
     m = mission_from_dict(data, source=f"fleet-{n}")
-    r = simulate(m, Options(baseline=False))
+    r = simulate(m, Options(baseline=False, safe_state=safe_state))
     rec = r.record
     quiet = rec.t_s > rec.t_s[-1] - 10.0
     saturated = np.abs(np.abs(rec.gamma_ddot[quiet]) - m.bounds.gamma_ddot_max) < 1e-9
@@ -130,9 +130,13 @@ def test_auto_gains_converge_under_loss_and_delay_without_steady_saturation(n, t
 @pytest.mark.timeout(300)
 def test_the_issues_twelve_robots_collide_with_the_paper_gains_and_not_with_auto():
     """12 followers with a = 1 drag the leader: gamma_delta only reaches -1.12 s of the -2 s the
-    avoidance asks, robot 1 comes within 0.26 m (d_safe 0.4 m); auto gains give back the paper's 0.51 m."""
-    paper, _ = _fly(12, "all_to_all", 0.0, 0.0, gains=PAPER)
-    auto, _ = _fly(12, "all_to_all", 0.0, 0.0)
+    avoidance asks, robot 1 comes within 0.26 m (d_safe 0.4 m); auto gains give back the paper's 0.51 m.
+    The law alone (no safe state); with it, the paper gains' fleet is kept clear only by holding."""
+    paper, _ = _fly(12, "all_to_all", 0.0, 0.0, gains=PAPER, safe_state=False)
+    auto, _ = _fly(12, "all_to_all", 0.0, 0.0, safe_state=False)
     assert not paper["collision_free"] and paper["min_obstacle_distance_m"]["robot1"] < 0.3
     assert auto["collision_free"] and auto["min_obstacle_distance_m"]["robot1"] > 0.5
     assert auto["conflicts"]["robot1"]["gamma_safe_kept"]
+    held, _ = _fly(12, "all_to_all", 0.0, 0.0, gains=PAPER)
+    assert held["safe_state"]["engagements"] >= 1 and not held["conflicts"]["robot1"]["gamma_safe_kept"]
+    assert _fly(12, "all_to_all", 0.0, 0.0)[0]["safe_state"]["engagements"] == 0
