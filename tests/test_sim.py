@@ -190,3 +190,8 @@ def test_the_simulator_holds_as_the_ground_station_does():
     assert with_avoidance.summary["safe_state"]["engagements"] == 0
     assert with_avoidance.baseline.summary["safe_state"]["engagements"] == 0
     assert with_avoidance.baseline.summary["min_obstacle_distance_m"]["robot1"] < 0.05
+    # and so the networked run's comparison line (its report's "without avoidance it would have been")
+    from pacekeeper.report.merge import baseline_for
+
+    line = baseline_for(m, None).summary
+    assert line["safe_state"]["engagements"] == 0 and line["min_obstacle_distance_m"]["robot1"] < 0.05

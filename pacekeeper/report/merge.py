@@ -477,12 +477,13 @@ def wants_baseline(mission: Mission, avoidance: bool | None) -> bool:
 
 def baseline_for(mission: Mission, avoidance: bool | None):
     """The same mission in the simulator without avoidance (the paper's comparison line), when
-    the run itself avoids; else None."""
+    the run itself avoids; else None. Nobody holds in it either: it shows the conflict the
+    avoidance law resolves, as the simulator's own comparison run does."""
     if not wants_baseline(mission, avoidance):
         return None
     from sim.simulator import Options, simulate
 
-    return simulate(mission, Options(avoidance=False, baseline=False))
+    return simulate(mission, Options(avoidance=False, baseline=False, safe_state=False))
 
 
 def finish_run(run_dir: Path, mission: Mission, *, avoidance: bool | None, wait_s: float = 20.0,
