@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .vec import clip, finite, row_norms
+from .vec import clip, row_norms
 
 
 def closest_approach_m(dp: np.ndarray, dv: np.ndarray, horizon_s: float) -> np.ndarray:
@@ -58,6 +58,16 @@ class HoldNeeds:
     def need(self) -> np.ndarray:
         return (self.pair_other >= 0) | np.isfinite(self.obstacle_m)
 
+    def pair_reasons(self, ids: list[str], horizon_s: float) -> dict[str, str]:
+        """Vehicle id -> why it holds for another vehicle, in the order of the reasons."""
+        return {ids[i]: f"{ids[self.pair_other[i]]} predicted {self.pair_m[i]:.2f} m away within {horizon_s:g} s"
+                for i in sorted(np.flatnonzero(self.pair_other >= 0), key=lambda i: self.pair_rank[i])}
+
+    def obstacle_reasons(self, ids: list[str], horizon_s: float) -> dict[str, str]:
+        """Vehicle id -> why it holds for the obstacle, in row order."""
+        return {ids[i]: f"the obstacle predicted {self.obstacle_m[i]:.2f} m away within {horizon_s:g} s"
+                for i in np.flatnonzero(np.isfinite(self.obstacle_m))}
+
 
 def _pick(values, keep):
     v = np.asarray(values)
@@ -67,7 +77,7 @@ def _pick(values, keep):
 def hold_needs(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, pairs: tuple[np.ndarray, np.ndarray], *,
                horizon_s, threshold_m, resume_enu_mps: np.ndarray | None = None, holding: np.ndarray | None = None,
                obstacle_enu_m: np.ndarray | None = None, obstacle_vel_enu_mps: np.ndarray | None = None,
-               obstacle_threshold_m=None, obstacle_horizon_s=None, finite: bool = False) -> HoldNeeds:
+               obstacle_threshold_m=None, obstacle_horizon_s=None, all_finite: bool = False) -> HoldNeeds:
     """The safe state's decision for rows of vehicles, of one fleet or of a batch of runs
     (``pairs``: the row pairs ``(a, b)`` that may meet, each run's within itself, in order).
 
@@ -79,16 +89,16 @@ def hold_needs(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, pairs: tuple[np.n
     only when that is safe. Against the obstacle (its position and velocity per row, NaN rows:
     none), which never holds, the same rule with ``obstacle_threshold_m``. Thresholds and
     horizons are one for all or one per pair (per row for the obstacle). Rows with a non-finite
-    position or velocity (no telemetry) take no part; ``finite``: the caller's rows are all finite
+    position or velocity (no telemetry) take no part; ``all_finite``: the caller's rows are all finite
     (a simulator's models), so none is looked for."""
     pos = np.asarray(pos_enu_m, dtype=float)
     vel = np.asarray(vel_enu_mps, dtype=float)
     n = pos.shape[0]
-    fin = np.ones(n, dtype=bool) if finite else np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+    fin = np.ones(n, dtype=bool) if all_finite else np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
     other, dist, rank = np.full(n, -1, dtype=np.int64), np.full(n, np.nan), np.full(n, np.iinfo(np.int64).max)
     a, b = pairs
     if a.size:
-        keep = None if finite else fin[a] & fin[b]
+        keep = None if all_finite else fin[a] & fin[b]
         if keep is not None and not keep.all():
             a, b, horizon_s, threshold_m = a[keep], b[keep], _pick(horizon_s, keep), _pick(threshold_m, keep)
         gap = pos[b] - pos[a]
@@ -161,8 +171,7 @@ def vehicles_to_hold(ids: list[str], pos_enu_m: np.ndarray, vel_enu_mps: np.ndar
     have if it resumed, so a hold is only released when resuming is safe."""
     pos = np.asarray(pos_enu_m, dtype=float)
     h = hold_needs(pos, vel_enu_mps, pairs_of(pos.shape[0]), horizon_s=horizon_s, threshold_m=threshold_m)
-    return {ids[i]: f"{ids[h.pair_other[i]]} predicted {h.pair_m[i]:.2f} m away within {horizon_s:g} s"
-            for i in sorted(np.flatnonzero(h.pair_other >= 0), key=lambda i: h.pair_rank[i])}
+    return h.pair_reasons(ids, horizon_s)
 
 
 def vehicles_to_hold_for_obstacle(ids: list[str], pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, obstacle_pos_enu_m,
@@ -172,8 +181,7 @@ def vehicles_to_hold_for_obstacle(ids: list[str], pos_enu_m: np.ndarray, vel_enu
     h = hold_needs(pos_enu_m, vel_enu_mps, _NO_PAIRS, horizon_s=horizon_s, threshold_m=np.inf,
                    obstacle_enu_m=obstacle_pos_enu_m, obstacle_vel_enu_mps=obstacle_vel_enu_mps,
                    obstacle_threshold_m=threshold_m, obstacle_horizon_s=horizon_s)
-    return {ids[i]: f"the obstacle predicted {h.obstacle_m[i]:.2f} m away within {horizon_s:g} s"
-            for i in np.flatnonzero(np.isfinite(h.obstacle_m))}
+    return h.obstacle_reasons(ids, horizon_s)
 
 
 _NO_PAIRS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))

@@ -34,7 +34,7 @@ from .progress import gamma_from_position, progress_rate
 from .safety import (SAFE_RELEASE_S, hold_for_uncertain_obstacle, hold_needs, pairs_of, update_holds,
                      vehicles_to_hold_for_obstacle)
 from .sensing import SensorTrust
-from .vec import finite, norm
+from .vec import norm
 from .vehicle_conflicts import OffSchedule, pair_terms
 
 SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
@@ -383,9 +383,7 @@ class StationCore:
         h = hold_needs(pos, vel, pairs_of(n), horizon_s=sf.horizon_s, threshold_m=threshold, resume_enu_mps=resume,
                        holding=holding, obstacle_enu_m=ob_pos, obstacle_vel_enu_mps=ob_vel,
                        obstacle_threshold_m=limits, obstacle_horizon_s=sf.horizon_s)
-        need = {self.remote[i]: f"{self.remote[h.pair_other[i]]} predicted {h.pair_m[i]:.2f} m away within "
-                                f"{sf.horizon_s:g} s"
-                for i in sorted(np.flatnonzero(h.pair_other >= 0), key=lambda i: h.pair_rank[i])}
+        need = h.pair_reasons(self.remote, sf.horizon_s)
         if self.trust is not None and (self.trust.suspect(t_s) or self.unsure_since_restart):
             # every SUSPECT_EVERY ticks: 20 s of look-ahead against the obstacle's whole reach
             # is a millisecond a vehicle, and a spoofer who makes the sensor suspect must not
@@ -396,8 +394,8 @@ class StationCore:
                 need.setdefault(vid, why)
         else:
             self._suspect_holds = None
-        for i in np.flatnonzero(np.isfinite(h.obstacle_m)):
-            need.setdefault(self.remote[i], f"the obstacle predicted {h.obstacle_m[i]:.2f} m away within {sf.horizon_s:g} s")
+        for vid, why in h.obstacle_reasons(self.remote, sf.horizon_s).items():
+            need.setdefault(vid, why)
         for lost in self.lost:  # where a lost vehicle may be, for the others
             where, _, _ = self.lost[lost]
             limit = mission.d_safe_m + sf.margin_m + self._lost_radius_m(lost, t_s)

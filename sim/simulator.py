@@ -395,7 +395,6 @@ class _Batch:
         pair_run = self.run_v[self.safe_pairs[0]]
         self.safe_pair_horizon, self.safe_pair_threshold = horizon[pair_run], (d_safe + margin)[pair_run]
         self.safe_horizon_v, self.safe_ob_threshold_v = horizon[self.run_v], d_safe[self.run_v]
-        self.gamma_dot_low_v = 1.0 - self.bounds.gamma_dot_max
 
     # ------------------------------------------------------------------------------------------
     def run(self, record: bool, progress) -> list[SimResult]:
@@ -678,45 +677,43 @@ class _SafeState:
         self.holding, self.resuming = np.zeros(V, dtype=bool), np.zeros(V, dtype=bool)  # the agents'
         self.hold_pos = np.full((V, 3), np.nan)
         self.engagements, self.held_ticks = np.zeros(b.R, dtype=np.int64), np.zeros(V, dtype=np.int64)
-        self.any_sent = self.any_holding = False
 
     def take_up(self, pos: np.ndarray, vel: np.ndarray) -> None:
         """The agents' ``set_hold``: a vehicle that begins to hold stops where braking brings it."""
         b, hold = self.b, self.sent
-        if not (self.any_sent or self.any_holding):
+        if not (hold.any() or self.holding.any()):
             return  # nobody holds, nobody begins to (the healthy fleet's every tick)
         begins = hold & ~self.holding
         if begins.any():
             self.hold_pos[begins] = law.braking_points_enu_m(pos[begins], vel[begins], b.amax[begins])
         self.resuming = (self.resuming | (self.holding & ~hold)) & ~hold
         self.holding = hold.copy()
-        self.any_holding = self.any_sent
 
     def decide(self, t_s: float, pos, vel, dpdg, ob_pos, ob_vel) -> None:
         """The station's tick: who must hold, on how the vehicles move now (a held one judged on
         the motion it would resume with, its path's at eq. 5's floor)."""
         b = self.b
         held = self.sent  # the station's holds: those it sent on the last tick
-        resume = np.where(held[:, None], dpdg * b.gamma_dot_low_v[:, None], vel) if self.any_sent else None
+        any_held = bool(held.any())
+        resume = np.where(held[:, None], dpdg * b.bounds.gamma_dot_low[:, None], vel) if any_held else None
         h = hold_needs(pos, vel, b.safe_pairs, horizon_s=b.safe_pair_horizon, threshold_m=b.safe_pair_threshold,
-                       resume_enu_mps=resume, holding=held if self.any_sent else None, obstacle_enu_m=ob_pos,
+                       resume_enu_mps=resume, holding=held if any_held else None, obstacle_enu_m=ob_pos,
                        obstacle_vel_enu_mps=ob_vel, obstacle_threshold_m=b.safe_ob_threshold_v,
-                       obstacle_horizon_s=b.safe_horizon_v, finite=True)
+                       obstacle_horizon_s=b.safe_horizon_v, all_finite=True)
         need = h.need & b.safe_v
-        if not (self.any_sent or need.any()):
+        if not (any_held or need.any()):
             return  # nobody held and nobody must hold: the holds stay as they are (none)
         self.last_needed_s, began, _ = update_holds(self.last_needed_s, need, t_s)
         if began.any():
             self.engagements += np.bincount(b.run_v[began], minlength=b.R)
         self.sent = np.isfinite(self.last_needed_s)
-        self.any_sent = bool(self.sent.any())
         self.held_ticks += self.sent
 
     def outside_law(self, before: law.CoordState, after: law.CoordState, gdd: np.ndarray, dt_s: float):
         """The law's step, but a held or resuming vehicle's tick of the safe state instead."""
-        if not (self.any_holding or self.resuming.any()):
-            return after, gdd
         out = self.holding | self.resuming
+        if not out.any():
+            return after, gdd
         bd = self.b.bounds
         g, gd, acc, resuming = law.hold_steps(before.gamma[out], before.gamma_dot[out], self.holding[out],
                                               bd.gamma_ddot_max[out], bd.gamma_dot_low[out], dt_s)
@@ -730,7 +727,7 @@ class _SafeState:
     def goal(self, target: np.ndarray, ff: np.ndarray) -> np.ndarray:
         """Where each vehicle is driven: its target, or while holding where it stops (``ff`` set to
         zero for it, in place)."""
-        if not self.any_holding:
+        if not self.holding.any():
             return target
         goal = target.copy()
         goal[self.holding] = self.hold_pos[self.holding]
