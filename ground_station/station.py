@@ -142,13 +142,18 @@ class GroundStation:
         write_note(self.run_dir, "ready.json", {"ready": True, "after_s": monotonic() - start})
 
     def _know_vehicles(self, monotonic=time.monotonic, sleep=time.sleep) -> None:
-        """Its own link to every vehicle answering (their sysids known: lockstep reads by them), or
-        VEHICLES_KNOWN_S real seconds."""
+        """Its own link to every vehicle answering, or VEHICLES_KNOWN_S real seconds: their sysids
+        known (lockstep reads by them) and their position streams acknowledged. In lockstep a
+        stream asked for after the vehicles froze for the start began on whichever tick the
+        request came, so a held run's records differed beside CPU hogs (one tick later, 0.337 m
+        against 0.340 m); asked for before, every stream starts at mission time 0."""
         until = monotonic() + VEHICLES_KNOWN_S
-        while (self.vehicles is not None and monotonic() < until
-               and not all(v in self.vehicles.sysid for v in self.vehicles.peers)):
+        while self.vehicles is not None and monotonic() < until and not self.vehicles.answering:
             self.vehicles.poll()
             sleep(0.02)
+        if self.vehicles is not None and not self.vehicles.answering:
+            log.warning("vehicles whose link to this station does not answer yet: %s",
+                        ", ".join(v for v in self.vehicles.peers if v not in self.vehicles.stream_result))
 
     def step(self, k: int, t_s: float) -> None:
         """One tick: read (the snapshot), decide (``StationCore.step``), act (publish, command, record)."""

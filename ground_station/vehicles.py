@@ -60,7 +60,9 @@ class VehicleWatch:
         self.sysid: dict[str, int] = {}
         self.received = {vid: 0 for vid in endpoints}
         self._last_hb = -math.inf
-        self._asked: set[str] = set()
+        # each vehicle's answer (MAV_RESULT) to this link's position stream: asked again, with
+        # every heartbeat, until it answers (a request lost on a radio left the station blind)
+        self.stream_result: dict[str, int] = {}
 
     def poll(self) -> None:
         now_real = self.monotonic()
@@ -69,14 +71,18 @@ class VehicleWatch:
             for vid, peer in self.peers.items():
                 peer.send(peer.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                                     mavlink.MAV_STATE_ACTIVE))
-                if vid not in self._asked and vid in self.sysid:
+                if vid not in self.stream_result and vid in self.sysid:
                     # its position at STREAM_HZ on this link (autopilots keep stream rates per link)
                     peer.send(peer.mav.command_long_encode(self.sysid[vid], 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                                                            1e6 / STREAM_HZ, 0, 0, 0, 0, 0))
-                    self._asked.add(vid)
         for vid, peer in self.peers.items():
             self._absorb(vid, peer.poll(0.0))
+
+    @property
+    def answering(self) -> bool:
+        """Every vehicle's link known (its system id) and its position stream answered."""
+        return all(v in self.sysid and v in self.stream_result for v in self.peers)
 
     def take(self, vid: str, limit: int | None) -> int:
         """Lockstep's counted read of one vehicle's link: at most ``limit`` messages (None: all)."""
@@ -101,6 +107,11 @@ class VehicleWatch:
                     self.seen[vid] = Seen(pos, vel, t_s)
                     if vid in self.truth_records:
                         self.truth_records[vid].add((f"{self.monotonic():.6f}", *(f"{x:.6f}" for x in (*pos, *vel))))
+            elif kind == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                if vid not in self.stream_result and m.result != mavlink.MAV_RESULT_ACCEPTED:
+                    log.warning("%s refuses this link's position stream (MAV_RESULT %d): its own rate is used",
+                                vid, m.result)
+                self.stream_result[vid] = m.result
             elif kind == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 self.mav_type[vid] = m.type
                 self.autopilot[vid] = m.autopilot

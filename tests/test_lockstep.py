@@ -189,6 +189,46 @@ def test_a_lockstep_run_is_the_same_run_beside_six_cpu_hogs(tmp_path, mission_72
         assert stats["done"] and stats["misses"] == {}, stats
 
 
+def _held_mission(data: dict):
+    """Paper 7.2 without avoidance, moved on 30 s (the robots' phases, the obstacle's start, its
+    slowed pace from the start), 14 s long: the obstacle meets robot1 at about 8 s and the
+    ground station's safe state, deciding on the vehicles' MAVLink telemetry, holds it."""
+    from coordination.mission import mission_from_dict
+
+    data = {**data, "duration_s": 14.0, "avoidance": {**data["avoidance"], "enabled": False}}
+    data["vehicles"] = [dict(v) for v in data["vehicles"]]
+    for v in data["vehicles"][1:]:
+        v["trajectory"] = {**v["trajectory"], "phase_rad": v["trajectory"]["phase_rad"] + 0.15 * 30.0}
+    line = data["obstacle"]["trajectory"]
+    start = [x + v * 27.8 for x, v in zip(line["start_m"], line["velocity_mps"])]
+    data["obstacle"] = {**data["obstacle"], "trajectory": {**line, "start_m": start},
+                        "pace_profile": [{"t_s": 0, "pace": 0.85}]}
+    return mission_from_dict(data)
+
+
+@pytest.mark.zenoh
+@pytest.mark.mavlink
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_lockstep_run_where_the_safe_state_acts_is_the_same_beside_six_cpu_hogs(tmp_path, mission_72_data):
+    """A run whose ground station holds a vehicle on its MAVLink telemetry: the same records
+    idle and beside six CPU hogs. It was not (one run in three): the station asked for its
+    position stream in real time, and a request that came after the vehicles froze for the
+    start set the stream's phase, so the hold came a tick later (0.337 m against 0.340 m)."""
+    from pacekeeper.deploy.launcher import Launch
+
+    mission = _held_mission(mission_72_data)
+    first = Launch(mission, tmp_path / "first", report=False).run()
+    hogs = _hogs(6, 600.0)
+    try:
+        busy = Launch(mission, tmp_path / "busy", report=False).run()
+    finally:
+        _stop(hogs)
+    assert first["safe_state"]["engagements"] >= 1 and first["safe_state"]["held_ticks"]["robot1"] > 0
+    assert (tmp_path / "first" / "timeseries.csv").read_bytes() == (tmp_path / "busy" / "timeseries.csv").read_bytes()
+    assert _same_run(first, busy) == []
+
+
 @pytest.mark.zenoh
 @pytest.mark.slow
 @pytest.mark.timeout(600)

@@ -526,3 +526,37 @@ def test_mission_upload_and_download():
         assert p.wait_for("MISSION_ACK", 2).type == mavlink.MAV_MISSION_ACCEPTED and v.ap.mission_items == []
     finally:
         v.close()
+
+
+def test_the_stations_link_asks_for_its_position_stream_until_the_vehicle_answers(vehicle, monkeypatch):
+    """The ground station's own link (``VehicleWatch``) asks for LOCAL_POSITION_NED at its rate
+    and keeps asking, with each heartbeat, until the vehicle acknowledges: the first request
+    lost (here dropped by the vehicle), the link is not ``answering``, and the next one is. The
+    station starts a mission only once it is (a stream asked for after a lockstep fleet froze
+    began on whichever tick it came)."""
+    from ground_station.vehicles import STREAM_HZ, VehicleWatch
+
+    srv, dropped = vehicle.srv, []
+    command = srv._command
+
+    def lossy(msg, p, frame, ep):
+        if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and not dropped:
+            dropped.append(msg)  # lost on the way: no answer
+            return
+        command(msg, p, frame, ep)
+
+    monkeypatch.setattr(srv, "_command", lossy)
+    clock = {"t": 0.0}
+    watch = VehicleWatch({"v": ("127.0.0.1", srv.gcs_port)}, lambda: clock["t"], monotonic=lambda: clock["t"])
+    try:
+        deadline = time.monotonic() + 10.0
+        while not watch.answering and time.monotonic() < deadline:
+            watch.poll()
+            clock["t"] += 0.05  # heartbeats (and requests) every 0.5 s of this clock
+            time.sleep(0.05)
+        assert len(dropped) == 1 and watch.answering
+        assert watch.stream_result == {"v": mavlink.MAV_RESULT_ACCEPTED}
+        ep = next(e for e in srv.endpoints if e.intervals)
+        assert ep.intervals[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(1.0 / STREAM_HZ)
+    finally:
+        watch.close()
