@@ -54,6 +54,9 @@ def _free_instances(n: int, taken: set | None = None) -> list[int]:
     raise RuntimeError("no free SITL instance ports on loopback")
 
 
+BOOT_SPEEDUP = 10  # SIM_SPEEDUP until the pre-arm checks pass (ArduPilot's autotest boots faster still)
+
+
 class Sitl:
     """One ArduPilot SITL process, started in its own folder, stopped by its PID."""
 
@@ -89,7 +92,45 @@ class Sitl:
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"SITL -I{self.instance} did not start: {(self.workdir / 'sitl.log').read_text()[-500:]}")
             time.sleep(0.1)
+        self._boot_fast()
         return self
+
+    def _boot_fast(self, timeout_s: float = 60.0) -> None:
+        """Until its pre-arm checks pass (the EKF has an absolute position after about 40 s of
+        vehicle time) the SITL runs at ``SIM_SPEEDUP`` BOOT_SPEEDUP, as MAVProxy's
+        sitl_autospeedup module does; then at 1 again, read back, before any test flies: every
+        flight here is real time, as the argv (``--speedup 1``) the docs give says."""
+        from pymavlink import mavutil
+
+        conn = mavutil.mavlink_connection(self.serial0, source_system=245, source_component=190)
+        try:
+            if conn.wait_heartbeat(timeout=30) is None:
+                raise RuntimeError(f"SITL -I{self.instance}: no heartbeat on serial 0")
+            self._speedup(conn, BOOT_SPEEDUP)
+            deadline, asked = time.monotonic() + timeout_s, 0.0
+            while True:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"SITL -I{self.instance}: pre-arm checks still failing after {timeout_s:g} s")
+                if time.monotonic() - asked > 0.5:
+                    asked = time.monotonic()
+                    conn.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                               mavutil.mavlink.MAVLINK_MSG_ID_SYS_STATUS, 0, 0, 0, 0, 0, 0)
+                m = conn.recv_match(type="SYS_STATUS", blocking=True, timeout=0.5)
+                if m is not None and m.onboard_control_sensors_health & mavutil.mavlink.MAV_SYS_STATUS_PREARM_CHECK:
+                    break
+            self._speedup(conn, 1)
+        finally:
+            conn.close()
+
+    def _speedup(self, conn, factor: int) -> None:
+        for _ in range(10):
+            conn.param_set_send("SIM_SPEEDUP", factor)
+            m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0)
+            while m is not None and m.param_id != "SIM_SPEEDUP":
+                m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0)
+            if m is not None and m.param_value == factor:
+                return
+        raise RuntimeError(f"SITL -I{self.instance}: SIM_SPEEDUP did not become {factor}")
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
