@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from .trajectories import Trajectory
 from .vec import finite, norm, row_norms
@@ -89,6 +88,8 @@ def find_conflicts(
     A region below zero is case 1. ``gamma_safe`` is the region's boundary in gamma_delta, pushed
     out by one grid step so the grid can only make it more conservative.
     """
+    from scipy import ndimage  # here: a process that never builds the table starts without scipy
+
     n_g = int(np.ceil(gamma_end_s / step_s)) + 1
     n_t = int(np.ceil(t_end_s / step_s)) + 1
     while n_g * n_t > max_cells:

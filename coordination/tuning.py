@@ -31,7 +31,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg as sla
 
 from . import law
 from .avoidance import PaceState, limit_pace
@@ -123,6 +122,8 @@ def analyse_loop(n: int, edges, leaders, gains: Gains, dt_s: float, link_scale: 
     if n < 2:
         raise TuningError("a loop needs at least two vehicles")
     A = closed_loop_matrix(n, edges, leaders, gains, link_scale)
+    import scipy.linalg as sla  # here: missions with numeric gains load without scipy
+
     ev = sla.eigvals(A)
     i0 = int(np.argmin(np.abs(ev)))  # the common offset
     modes = np.delete(ev, i0)
