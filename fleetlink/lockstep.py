@@ -267,10 +267,14 @@ class LockstepClock:
             self.on_drain()
         self.report(DRAIN)
         self._wait(PRIME)
+        # read before reporting PRIME: once every member has, tick 0 may be granted at once, and a
+        # fresh member that read the grant after its report took itself for a restart (the
+        # ground station skipped tick 0, recorded nothing for it, and read its links uncounted:
+        # a run under heavy load differed from the idle one from the first row)
+        joined = self.granted_k
         if self.on_prime is not None:
             self.on_prime()
         self.report(PRIME)
-        joined = self.granted_k
         if joined is not None and joined >= 0:
             # joined a mission under way (a restart): the tick it found counts as done, and its
             # first is the next one, which the authority grants once it has said so

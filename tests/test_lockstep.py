@@ -63,6 +63,39 @@ def test_every_tick_waits_for_every_member_and_carries_the_counts():
 
 
 @pytest.mark.timeout(60)
+def test_a_member_slow_after_its_start_up_report_still_steps_tick_0():
+    """Once every member has reported PRIME the authority grants tick 0 at once. A member whose
+    thread is descheduled right after its own PRIME report (a loaded host) finds tick 0 already
+    granted: it is still a member from the start, steps tick 0 and is counted, never taken for
+    a restart joining the mission under way (which skipped tick 0: the ground station's record
+    began at tick 1 in a run beside a pip install)."""
+    from fleetlink.lockstep import PRIME
+
+    bus = MemoryBus()
+    auth = TickAuthority(MemoryTransport(bus), KEYS, DT, 5, ["a", "b"], step_timeout_s=5.0)
+    log = []
+    slow, tb = _participant(bus, "b", 5, log)
+    _, ta = _participant(bus, "a", 5, log)
+    report = slow.report
+
+    def descheduled(k):
+        report(k)
+        if k == PRIME:  # b reports PRIME last (a already has): it resumes only once tick 0 is out
+            deadline = time.monotonic() + 5.0
+            while slow.granted_k != 0 and time.monotonic() < deadline:
+                time.sleep(0.001)
+
+    slow.report = descheduled
+    ta.start()
+    time.sleep(0.3)  # a is ready, drained and primed first
+    tb.start()
+    stats = auth.run()
+    ta.join(5), tb.join(5)
+    assert [k for name, k, _ in log if name == "b"] == list(range(6))
+    assert slow.counted and stats["misses"] == {}
+
+
+@pytest.mark.timeout(60)
 def test_a_member_that_stalls_misses_ticks_and_is_waited_for_again_once_back():
     bus = MemoryBus()
     auth = TickAuthority(MemoryTransport(bus), KEYS, DT, 60, ["a", "b"], step_timeout_s=0.2)
@@ -140,6 +173,17 @@ def _stop(procs) -> None:
         p.wait(timeout=10)
 
 
+def _idle_then_beside_hogs(launch, mission, tmp_path) -> tuple[dict, dict]:
+    """``mission`` flown as it comes (``first``), then beside six CPU-bound processes (``busy``)."""
+    first = launch(mission, tmp_path / "first", report=False).run()
+    hogs = _hogs(6, 600.0)
+    try:
+        busy = launch(mission, tmp_path / "busy", report=False).run()
+    finally:
+        _stop(hogs)
+    return first, busy
+
+
 def _same_run(a: dict, b: dict) -> list:
     """Where two summaries of lockstep runs differ, but for what is real time by nature: the
     wall time, the message counters (they count what was still in flight when each process
@@ -172,12 +216,7 @@ def test_a_lockstep_run_is_the_same_run_beside_six_cpu_hogs(tmp_path, mission_72
 
     # the first 40 s: the approach and the avoidance (a lockstep run is the same run at any length)
     mission = mission_from_dict({**mission_72_data, "duration_s": 40.0})
-    first = Launch(mission, tmp_path / "first", report=False).run()
-    hogs = _hogs(6, 600.0)
-    try:
-        busy = Launch(mission, tmp_path / "busy", report=False).run()
-    finally:
-        _stop(hogs)
+    first, busy = _idle_then_beside_hogs(Launch, mission, tmp_path)
     assert first["clock"] == busy["clock"] == "lockstep"
     assert first["collision_free"] and first["record"]["complete"] and first["failed_processes"] == []
     assert (tmp_path / "first" / "timeseries.csv").read_bytes() == (tmp_path / "busy" / "timeseries.csv").read_bytes()
@@ -218,12 +257,7 @@ def test_a_lockstep_run_where_the_safe_state_acts_is_the_same_beside_six_cpu_hog
     from pacekeeper.deploy.launcher import Launch
 
     mission = _held_mission(mission_72_data)
-    first = Launch(mission, tmp_path / "first", report=False).run()
-    hogs = _hogs(6, 600.0)
-    try:
-        busy = Launch(mission, tmp_path / "busy", report=False).run()
-    finally:
-        _stop(hogs)
+    first, busy = _idle_then_beside_hogs(Launch, mission, tmp_path)
     assert first["safe_state"]["engagements"] >= 1 and first["safe_state"]["held_ticks"]["robot1"] > 0
     assert (tmp_path / "first" / "timeseries.csv").read_bytes() == (tmp_path / "busy" / "timeseries.csv").read_bytes()
     assert _same_run(first, busy) == []
