@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -123,6 +125,31 @@ def install_stop_signals() -> None:
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    _stop_with_launcher()
+
+
+PARENT_ENV = "PACEKEEPER_PARENT_PID"  # set by the launcher for the processes it starts
+PARENT_CHECK_S = 0.5
+
+
+def _stop_with_launcher() -> None:
+    """A process the launcher started stops (SIGTERM to itself: the same clean exit) once the
+    launcher is gone, however it went: a SIGKILLed launcher had left its router and vehicles
+    running, each using CPU, until someone found them. Only with ``PACEKEEPER_PARENT_PID``:
+    a process a user starts by hand, or a container's, lives on its own."""
+    try:
+        parent = int(os.environ.get(PARENT_ENV, ""))
+    except ValueError:
+        return
+    if os.getppid() != parent:
+        return  # not started by that launcher (an inherited variable)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(PARENT_CHECK_S)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="launcher-watch", daemon=True).start()
 
 
 def wait_for(predicate: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.01):

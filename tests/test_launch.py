@@ -242,3 +242,57 @@ def test_mission_time_0_is_put_further_out_for_a_vehicle_that_rolls_into_its_sta
     gs.wait_for_fleet(60.0, 1.0, monotonic=fake.monotonic, sleep=fake.sleep)
     assert clock.epoch_s == pytest.approx(fake.t + 1.0 + ROVER_LEAD_IN_S / 2.0)
     gs.close()
+
+
+@pytest.mark.zenoh
+@pytest.mark.mavlink
+@pytest.mark.timeout(120)
+def test_a_sigkilled_launcher_leaves_no_process_behind(tmp_path, mission_72_data):
+    """The launcher SIGKILLed (no chance to stop its children) once the mission runs: every
+    process it started (router, ground station, obstacle, vehicles, agents) stops by itself
+    within a few seconds. A killed profiler's launcher had left its router and vehicles running,
+    5 % of a core each, through a whole test suite."""
+    import os
+    import signal
+    import time
+
+    data = {**mission_72_data, "duration_s": 600.0}
+    (tmp_path / "m.json").write_text(json.dumps(data))
+    code = ("import json, sys; from coordination.mission import mission_from_dict; "
+            "from pacekeeper.deploy.launcher import Launch; "
+            f"Launch(mission_from_dict(json.load(open({str(tmp_path / 'm.json')!r}))), "
+            f"{str(tmp_path / 'run')!r}, report=False).run()")
+    launcher = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: set[int] = set()
+    try:
+        deadline = time.monotonic() + 90.0
+        while not (tmp_path / "run" / "parts" / "epoch.json").exists():
+            assert launcher.poll() is None and time.monotonic() < deadline, "the mission never started"
+            time.sleep(0.2)
+        for task in os.listdir(f"/proc/{launcher.pid}/task"):
+            with open(f"/proc/{launcher.pid}/task/{task}/children") as fh:
+                children |= {int(p) for p in fh.read().split()}
+        assert len(children) >= 8, children  # router, station, obstacle, 3 vehicles, 3 agents
+        launcher.send_signal(signal.SIGKILL)
+        launcher.wait(timeout=10)
+
+        def alive(pid: int) -> bool:
+            try:
+                with open(f"/proc/{pid}/stat") as fh:
+                    return fh.read().split(") ")[-1][0] != "Z"  # a zombie has exited
+            except FileNotFoundError:
+                return False
+
+        until = time.monotonic() + 15.0
+        while any(alive(p) for p in children) and time.monotonic() < until:
+            time.sleep(0.2)
+        assert not [p for p in children if alive(p)]
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+        for pid in children:  # by PID, whatever the outcome
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

@@ -28,6 +28,7 @@ from pacekeeper.report.merge import baseline_for, merge_run, wants_baseline
 from fleetlink.clock import ClockError, ClockFault
 from pacekeeper.missionfile import dump_mission, with_clock
 from fleetlink.lockstep import release_held_tick
+from fleetlink.runtime import PARENT_ENV
 from records.run_dir import clear_run_dir
 from fleetlink.security import (FleetPki, client_config, fleet_grants, router_acl, router_config, write_config,
                                 write_secret)
@@ -184,7 +185,8 @@ class Child:
     def start(self, extra: list | None = None) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = self.log_path.open("ab")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        # PARENT_ENV: the child stops if this launcher dies without stopping it (fleetlink.runtime)
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}
         self.proc = subprocess.Popen(self.argv + (extra or []), stdout=log, stderr=subprocess.STDOUT, env=env,
                                      stdin=subprocess.DEVNULL)
         self.pids.append(self.proc.pid)
