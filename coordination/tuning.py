@@ -119,11 +119,11 @@ def pace_lag_s(gains: Gains, n_followers: int, n_leaders: int) -> float:
 
 
 def analyse_loop(n: int, edges, leaders, gains: Gains, dt_s: float, link_scale: float = 1.0) -> LoopAnalysis:
+    import scipy.linalg as sla  # here: a mission with numeric gains loads without scipy
+
     if n < 2:
         raise TuningError("a loop needs at least two vehicles")
     A = closed_loop_matrix(n, edges, leaders, gains, link_scale)
-    import scipy.linalg as sla  # here: missions with numeric gains load without scipy
-
     ev = sla.eigvals(A)
     i0 = int(np.argmin(np.abs(ev)))  # the common offset
     modes = np.delete(ev, i0)

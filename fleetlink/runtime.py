@@ -118,7 +118,8 @@ def install_stop_signals() -> None:
     """SIGTERM and SIGINT behave like Ctrl-C, so ``finally`` blocks close sessions and flush
     records. SIGINT explicitly too: a process started from a background shell job inherits it
     ignored, and Python then installs no handler, so the launcher's SIGINT went unheard and its
-    vehicles were SIGKILLed and reported failed (a fresh-clone run started with `&`)."""
+    vehicles were SIGKILLed and reported failed (a fresh-clone run started with `&`). A process
+    the launcher started also stops this way once the launcher is gone (``_stop_with_launcher``)."""
 
     def handler(signum, frame):
         raise KeyboardInterrupt(f"signal {signum}")

@@ -80,15 +80,13 @@ def test_a_member_slow_after_its_start_up_report_still_steps_tick_0():
 
     def descheduled(k):
         report(k)
-        if k == PRIME:  # b reports PRIME last (a already has): it resumes only once tick 0 is out
+        if k == PRIME:  # b resumes only once tick 0 is out, whichever of a and b reported last
             deadline = time.monotonic() + 5.0
             while slow.granted_k != 0 and time.monotonic() < deadline:
                 time.sleep(0.001)
 
     slow.report = descheduled
-    ta.start()
-    time.sleep(0.3)  # a is ready, drained and primed first
-    tb.start()
+    ta.start(), tb.start()
     stats = auth.run()
     ta.join(5), tb.join(5)
     assert [k for name, k, _ in log if name == "b"] == list(range(6))
