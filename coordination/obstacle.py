@@ -8,12 +8,13 @@ the obstacle's measured position, and its pace is ``|v_measured| / |d p_hat_o / 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .trajectories import Trajectory
-from .vec import finite, norm, row_norms
+from .vec import clip, finite, norm, row_norms
 
 
 class ConflictError(ValueError):
@@ -143,17 +144,22 @@ def obstacle_pace(speed_mps: float, nominal_speed_mps: float) -> float:
     return float(speed_mps / nominal_speed_mps)
 
 
+COARSE_STEPS = 10  # grid steps between two samples of project_on_path's first, coarse look
+
+
 def project_on_path(
     obstacle_path: Trajectory, pos_enu_m, s_guess_s: float, window_s: float = 5.0, step_s: float = 0.01
 ) -> float:
     """Nominal time ``s`` near ``s_guess`` at which ``p_hat_o(s)`` is closest to ``pos_enu_m``.
 
-    A local search keeps the estimate on the right branch of a path that crosses itself.
+    A local search keeps the estimate on the right branch of a path that crosses itself. The
+    nearest grid point is found exactly as a look at every point would find it, looking at
+    about a fifth of them (``_grid_distances_m``).
     """
     pos = np.asarray(pos_enu_m, dtype=float)
     lo = max(0.0, s_guess_s - window_s)
     s = np.arange(lo, s_guess_s + window_s + step_s, step_s)
-    d = row_norms(obstacle_path.position_enu_m(s) - pos)
+    d = _grid_distances_m(obstacle_path, s, pos, step_s)
     i = int(np.argmin(d))
     # Refine between the grid neighbours with a parabola through three samples.
     if 0 < i < s.size - 1:
@@ -162,6 +168,37 @@ def project_on_path(
         if denom > 0:
             return float(s[i] + 0.5 * step_s * (d0 - d2) / denom)
     return float(s[i])
+
+
+def _grid_distances_m(path: Trajectory, s: np.ndarray, pos: np.ndarray, step_s: float) -> np.ndarray:
+    """``|p(s) - pos|`` on the grid ``s``, inf where the nearest point cannot be.
+
+    Every COARSE_STEPS-th point first (and the last): each grid point is within half that many
+    steps of one of them, and the distance changes by at most the path's speed bound times the
+    change in ``s``, so the nearest point lies near a coarse one within that much of the coarse
+    minimum. Those neighbourhoods are then looked at point by point, with the same arithmetic, so
+    the argmin and its two neighbours are the full grid's to the bit (tests/test_obstacle.py)."""
+    n = s.size
+    bound = path.speed_bound_mps()
+    if bound is None or n <= 4 * COARSE_STEPS:
+        return row_norms(path.position_enu_m(s) - pos)
+    coarse = np.minimum(np.arange(0, n - 1 + COARSE_STEPS, COARSE_STEPS), n - 1)  # the last point too
+    dc = row_norms(path.position_enu_m(s[coarse]) - pos)
+    nearest_m = float(dc.min())
+    if not math.isfinite(nearest_m):
+        return row_norms(path.position_enu_m(s) - pos)
+    # the slack covers the grid's own round-off in its spacing and in the distances
+    reach_m = bound * 0.5 * COARSE_STEPS * step_s * (1 + 1e-6) + 1e-9
+    near = coarse[dc <= nearest_m + reach_m]
+    # each candidate's whole neighbourhood: the nearest point is within half a coarse step of
+    # one, and its two neighbours (the parabola's) within a coarse step (overlaps are looked at
+    # twice, with the same result)
+    j = int(near[0])
+    idx = (np.arange(max(0, j - COARSE_STEPS), min(n, j + COARSE_STEPS + 1)) if near.size == 1 else
+           clip(near[:, None] + np.arange(-COARSE_STEPS, COARSE_STEPS + 1), 0, n - 1).ravel())
+    d = np.full(n, np.inf)
+    d[idx] = row_norms(path.position_enu_m(s[idx]) - pos)
+    return d
 
 
 @dataclass(frozen=True)

@@ -59,6 +59,12 @@ class Trajectory:
         """Virtual time after which the path holds still, or None if it never ends."""
         return None
 
+    def speed_bound_mps(self) -> float | None:
+        """An upper bound on ``|dp/dgamma|`` over every gamma, for paths whose ``position_enu_m``
+        is elementwise (a point's value does not depend on the others evaluated with it); None:
+        not known (a local search then looks at every point of its grid)."""
+        return None
+
 
 @dataclass(frozen=True, eq=False)
 class Hover(Trajectory):
@@ -78,6 +84,9 @@ class Hover(Trajectory):
         if _one(gamma) is not None:
             return np.zeros((1, 3))
         return np.zeros((_gammas(gamma).size, 3))
+
+    def speed_bound_mps(self) -> float:
+        return 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,6 +128,9 @@ class Circle(Trajectory):
         out[:, 0] = -self.radius_m * self.omega_radps * np.sin(th)
         out[:, 1] = self.radius_m * self.omega_radps * np.cos(th)
         return out
+
+    def speed_bound_mps(self) -> float:
+        return abs(self.radius_m * self.omega_radps)
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,6 +177,9 @@ class Line(Trajectory):
     def nominal_end_s(self) -> float | None:
         return self.end_s
 
+    def speed_bound_mps(self) -> float:
+        return float(np.linalg.norm(self.velocity_mps))
+
 
 @dataclass(frozen=True, eq=False)
 class Polyline(Trajectory):
@@ -206,6 +221,9 @@ class Polyline(Trajectory):
 
     def nominal_end_s(self) -> float | None:
         return float(self._t[-1])
+
+    def speed_bound_mps(self) -> float:
+        return float(self.speed_mps)
 
 
 @dataclass(frozen=True, eq=False)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from coordination import obstacle as ob
-from coordination.trajectories import Circle, Line
+from coordination.trajectories import Bezier, Circle, Hover, Line, Polyline
 
 
 def crossing(vr=0.3, vo=0.5, gamma_cross=10.0, t_cross=6.0):
@@ -61,6 +61,42 @@ def test_estimator_recovers_position_and_pace(pace):
         est = ob.estimate_obstacle(path, pos, vel, est)
     assert est.s_s == pytest.approx(s_true, abs=1e-3)
     assert est.pace_o == pytest.approx(pace, rel=1e-9)
+
+
+def _projection_on_every_point(path, pos, s_guess_s, window_s=5.0, step_s=0.01):
+    """project_on_path as it was written first: the distance at every point of the grid."""
+    s = np.arange(max(0.0, s_guess_s - window_s), s_guess_s + window_s + step_s, step_s)
+    d = np.linalg.norm(path.position_enu_m(s) - np.asarray(pos, dtype=float), axis=1)
+    i = int(np.argmin(d))
+    if 0 < i < s.size - 1 and (den := d[i - 1] - 2 * d[i] + d[i + 1]) > 0:
+        return float(s[i] + 0.5 * step_s * (d[i - 1] - d[i + 1]) / den)
+    return float(s[i])
+
+
+PATHS = {
+    "line that stops": Line.between([-3, 1, 0], [9, -4, 0], 0.5),
+    "line": Line([0, 0, 1], [0.4, -0.3, 0]),
+    # its windows span more than a lap: two branches near the point, as on a path that crosses itself
+    "circle": Circle([1, 2, 0], 1.5, 0.9, 0.3),
+    "polyline": Polyline([[0, 0], [4, 0], [4, 3], [0.5, 0.2]], 0.7),
+    "hover": Hover([1, 1, 0]),
+    "bezier": Bezier([[0, 0], [5, 4], [9, -2], [12, 1]], 30.0),  # no speed bound: every point
+}
+
+
+@pytest.mark.parametrize("kind", sorted(PATHS))
+def test_the_projection_is_the_every_point_searchs_to_the_bit(kind):
+    """The coarse first look must never change the answer: on the path, near it, far from it,
+    with guesses near and far and windows of every size, it finds what a look at every point
+    of the grid finds, to the bit."""
+    path, rng = PATHS[kind], np.random.default_rng(7)
+    for _ in range(300):
+        s_true = rng.uniform(-2.0, 40.0)
+        pos = path.position_enu_m(s_true)[0] + rng.normal(0.0, rng.choice([0.0, 0.05, 0.5, 3.0]), 3)
+        guess, window = abs(s_true + rng.normal(0.0, 3.0)), rng.choice([0.3, 5.0, 12.0, 40.0])
+        step = rng.choice([0.01, 0.013])
+        assert ob.project_on_path(path, pos, guess, window, step) == _projection_on_every_point(path, pos, guess,
+                                                                                                window, step)
 
 
 def test_estimator_ignores_nan_measurements():
