@@ -29,9 +29,9 @@ services:
   ground-station:
     image: ${PACEKEEPER_IMAGE:-pacekeeper:latest}
     command: [pacekeeper, ground-station, --mission, /mission/mission.yaml, --zenoh-config, /secrets/zenoh.json5, --connect-timeout,
-      '30', --run-dir, /data/run, --speedup, '${SPEEDUP:-4}', --ready-timeout, '180', --merge, --traffic-port, '14550', --traffic-bind,
-      0.0.0.0, --vehicle-gcs, 'robot1=vehicle-robot1:14561', --vehicle-gcs, 'robot2=vehicle-robot2:14561', --vehicle-gcs,
-      'robot3=vehicle-robot3:14561', --signing-key, robot1=/secrets/mavlink-robot1.key, --signing-key, robot2=/secrets/mavlink-robot2.key,
+      '30', --run-dir, /data/run, --speedup, '${SPEEDUP:-4}', --ready-timeout, '180', --merge, --incarnation, auto, --traffic-port,
+      '14550', --traffic-bind, 0.0.0.0, --vehicle-gcs, 'robot1=vehicle-robot1:14561', --vehicle-gcs, 'robot2=vehicle-robot2:14561',
+      --vehicle-gcs, 'robot3=vehicle-robot3:14561', --signing-key, robot1=/secrets/mavlink-robot1.key, --signing-key, robot2=/secrets/mavlink-robot2.key,
       --signing-key, robot3=/secrets/mavlink-robot3.key, --live, '0.0.0.0:8765']
     environment: {PACEKEEPER_LOSS: '${LOSS:-}', PACEKEEPER_DELAY_MS: '${DELAY_MS:-}', PACEKEEPER_JITTER_MS: '${JITTER_MS:-}',
       PYTHONUNBUFFERED: '1', PACEKEEPER_RUN_DIR_ON_HOST: ./runs/compose, PACEKEEPER_CLOCK: '${CLOCK:-lockstep}'}

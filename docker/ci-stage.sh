@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# CI's docker stage: build the offline image, run the default compose mission and one
-# container-fault scenario (an agent killed and started again), check both summaries and the
-# agreement with the local launcher, and leave no container, network or volume behind.
+# CI's docker stage: build the offline image, run the default compose mission and the
+# container-fault scenarios (an agent, then the ground station, killed and started again),
+# check the summaries and the agreement with the local launcher, and leave no container,
+# network or volume behind.
 # Without a reachable Docker engine it says so and exits 0.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -64,6 +65,22 @@ rm -rf runs/ci-compose-kill && cp -r runs/compose runs/ci-compose-kill
 # completeness on the vehicles' true states are what this run must show
 check runs/ci-compose-kill --max-coordination-error 25 --max-final-coordination-error 10 \
     --max-tracking-error 5 --rejoined robot3
+echo "== docker stage: compose, the ground station killed at 25 s (inside the avoidance), started again at 28 s"
+"${COMPOSE[@]}" --fault kill:ground_station@25:restart@28
+rm -rf runs/ci-compose-gs && cp -r runs/compose runs/ci-compose-gs
+# the protected vehicles hold by the ground-station-loss rule while it is gone (4.03 s of
+# coordination error, measured with the local launcher and in compose); the restarted container
+# (its command's --incarnation auto) takes the mission up at the restart's exact tick
+check runs/ci-compose-gs --max-coordination-error 5 --max-final-coordination-error 0.01
+python3 - <<'PY'
+import json
+s = json.load(open("runs/ci-compose-gs/summary.json"))
+runs = s["ground_station"]["incarnations"]
+assert [r["incarnation"] for r in runs] == [0, 1] and runs[1]["first_tick"] == 1400, runs
+events = [(e["event"], e["who"]) for e in s["fleet_events"]]
+assert ("resumed", "ground_station") in events, events
+print("ground station restarted in its container: incarnations", [(r["first_tick"], r["last_tick"]) for r in runs])
+PY
 echo "== docker stage: compose, LOSS=0.3 DELAY_MS=100 JITTER_MS=20 from the environment"
 LOSS=0.3 DELAY_MS=100 JITTER_MS=20 "${COMPOSE[@]}"
 rm -rf runs/ci-compose-lossy && cp -r runs/compose runs/ci-compose-lossy

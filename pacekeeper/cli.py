@@ -12,6 +12,8 @@ from pathlib import Path
 
 DEFAULT_MISSION = Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml"
 DEFAULT_LIVE_PORT = 8765  # Foxglove's own default for a WebSocket connection
+# a container's own file system, kept by a restart (docker start), new in a new container
+STARTED_NOTE = "/var/tmp/pacekeeper-ground-station.started"
 
 
 def live_args(p, default: int | None) -> None:
@@ -150,6 +152,19 @@ def _setup_logging(verbose: bool = False) -> None:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+def _incarnation(text: str):
+    """``--incarnation``: a number, or ``auto``."""
+    if text == "auto":
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or auto, got {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {n}")
+    return n
+
+
 def _keys(args, mission):
     from fleetlink.wire import Keys
 
@@ -283,6 +298,13 @@ def cmd_ground_station(args) -> int:
     run_dir = Path(args.run_dir) if args.run_dir else None
     if args.incarnation and run_dir is None:
         raise MissionError("--incarnation", "--run-dir", "a restarted ground station takes the mission up from its record")
+    if args.incarnation == "auto":  # a container's command, the same on a restart
+        from pacekeeper.deploy.containers import container_incarnation
+
+        args.incarnation = container_incarnation(run_dir, Path(args.started_note))
+        if args.incarnation:
+            print(f"pacekeeper ground-station: restarted (incarnation {args.incarnation}): taking the mission "
+                  "up from the fleet and the record", file=sys.stderr, flush=True)
     when_ready = args.epoch_monotonic is None and args.start_in is None and not args.incarnation
     if args.incarnation and not mission.clock.lockstep:
         # mission time 0 as the first incarnation put it (the host's monotonic clock, which a
@@ -824,9 +846,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-lead", type=float, default=1.0, metavar="S",
                    help="real seconds from 'everyone is ready' to mission time 0")
     p.add_argument("--epoch-monotonic", type=float, help=argparse.SUPPRESS)
-    p.add_argument("--incarnation", type=int, default=0,
+    p.add_argument("--incarnation", type=_incarnation, default=0,
                    help="a restart's number (1, 2, ...): take the mission under way up from the run directory's "
-                        "record and the fleet, instead of starting it")
+                        "record and the fleet, instead of starting it; auto (a container's command): 0 the first "
+                        "time, the next free one after a restart, as --started-note tells")
+    p.add_argument("--started-note", metavar="FILE", default=STARTED_NOTE,
+                   help="with --incarnation auto: the file that says this ground station has started before, "
+                        "outside the run directory (a container's own file system; default %(default)s)")
     p.add_argument("--no-avoidance", action="store_true", help="fly the schedule without the collision-avoidance law")
     p.add_argument("--stop-at", type=float, help="stop at this mission time (fault injection)")
     p.add_argument("--traffic-port", type=int, help="sense the obstacle as MAVLink ADSB_VEHICLE traffic on this UDP port")

@@ -16,8 +16,8 @@ from agent.process import next_incarnation
 from coordination.mission import MissionError, mission_from_dict
 from pacekeeper.report.verify import Tolerances, check_run, compare, freeze_note
 from pacekeeper.deploy.compose import compose_spec, default_clock, relative_mission_path, render
-from pacekeeper.deploy.containers import (ComposeRun, ContainerError, ContainerFault, deployment_clock,
-                                          lockstep_holds)
+from pacekeeper.deploy.containers import (ComposeRun, ContainerError, ContainerFault, container_incarnation,
+                                          deployment_clock, lockstep_holds)
 from pacekeeper.report.merge import records_complete
 from pacekeeper.missionfile import env_fault_overrides, load_mission
 
@@ -217,6 +217,9 @@ def test_fault_specs():
     assert ContainerFault.parse("kill:robot1@5", SERVICES).until_s is None  # killed for good
     assert ContainerFault.parse("pause:vehicle-robot1@1:resume@2.5", SERVICES).target == "vehicle-robot1"
     assert ContainerFault.parse("disconnect:robot1@40:reconnect@50", SERVICES).steps()[1] == (50.0, "reconnect")
+    # the launcher's name for the ground station names its service too
+    assert ContainerFault.parse("kill:ground_station@25:restart@28", SERVICES) == \
+        ContainerFault("kill", "ground-station", 25.0, 28.0)
 
 
 @pytest.mark.parametrize("spec,match", [
@@ -313,6 +316,9 @@ class FakeLockstepDeployment(FakeProject):
         (self.run_dir / "parts" / "router" / "lockstep.json").write_text(json.dumps({"k": self.k, **extra}))
 
     def exit_code(self, service):
+        return self.advance()
+
+    def advance(self):
         parts = self.run_dir / "parts" / "router"
         if self.holds and self.k == self.holds[0] - 1:
             go = parts / f"lockstep-go-{self.holds[0]}"
@@ -350,6 +356,72 @@ def test_on_the_lockstep_clock_faults_land_at_their_exact_ticks(tmp_path):
     assert project.releases == {1000: "gone:agent-robot2", 2000: "", 2250: "back:agent-robot1"}
     assert [a["action"] for a in summary["container_faults"]] == ["kill", "restart", "pause", "resume"]
     assert json.loads((tmp_path / "summary.json").read_text())["container_faults"] == summary["container_faults"]
+
+
+class FakeStationRestart(FakeLockstepDeployment):
+    """The ground station killed: its container's exit code is 137 until it is started again,
+    while the router's clock goes on (here: on each of compose-run's sleeps)."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.killed = False
+
+    def exit_code(self, service):
+        return 137 if self.killed else self.advance()
+
+    def apply(self, verb, service):
+        super().apply(verb, service)
+        if service == "ground-station":
+            self.killed = verb == "kill"
+
+
+def test_a_ground_station_killed_and_restarted_is_held_for_and_waited_for(tmp_path):
+    """kill:ground_station@25:restart@28: the clock holds at both ticks (the fleet flies without
+    its station for exactly 3 s of mission time); the restart's tick is released once the new
+    incarnation is back; the killed container's exit code is not taken for the mission's end."""
+    (tmp_path / "parts" / "router").mkdir(parents=True)
+    faults = [ContainerFault.parse("kill:ground_station@25:restart@28", SERVICES)]
+    holds = lockstep_holds(faults, 0.02)
+    assert holds == [1250, 1400]
+    clock = {"t": 0.0}
+    project = FakeStationRestart(tmp_path, clock, holds)
+
+    def sleep(s):
+        clock["t"] += s
+        if project.killed:
+            project.advance()
+
+    run = ComposeRun(project, tmp_path, faults, timeout_s=200.0, wall=lambda: clock["t"], sleep=sleep, dt_s=0.02)
+    summary = run.run()
+    assert [(v, s, k) for v, s, k in project.calls if v not in ("up", "down")] == [
+        ("kill", "ground-station", 1249), ("restart", "ground-station", 1399)]
+    assert project.releases == {1250: "gone:ground_station", 1400: "back:ground_station"}
+    assert [a["action"] for a in summary["container_faults"]] == ["kill", "restart"]
+
+
+def test_a_ground_station_killed_for_good_ends_the_run_as_an_error(tmp_path):
+    (tmp_path / "parts" / "router").mkdir(parents=True)
+    faults = [ContainerFault.parse("kill:ground_station@25", SERVICES)]
+    clock = {"t": 0.0}
+    project = FakeStationRestart(tmp_path, clock, lockstep_holds(faults, 0.02))
+    run = ComposeRun(project, tmp_path, faults, timeout_s=200.0, wall=lambda: clock["t"],
+                     sleep=lambda s: clock.__setitem__("t", clock["t"] + s), dt_s=0.02)
+    with pytest.raises(ContainerError, match="exited with 137"):
+        run.run()
+    assert project.calls[-1][0] == "down"
+
+
+def test_a_restarted_ground_station_container_takes_the_next_incarnation(tmp_path):
+    """0 the first time a container runs the command (its note is new); after a restart the
+    next free one; an earlier deployment's records in the run directory do not count as a start."""
+    parts = tmp_path / "run" / "parts"
+    parts.mkdir(parents=True)
+    (parts / "ground_station.csv").write_text("k\n")  # an earlier deployment's
+    note = tmp_path / "container" / "var" / "started"
+    assert container_incarnation(tmp_path / "run", note) == 0 and note.exists()
+    assert container_incarnation(tmp_path / "run", note) == 1
+    (parts / "ground_station-1.csv").write_text("k\n")
+    assert container_incarnation(tmp_path / "run", note) == 2
 
 
 def test_a_failed_ground_station_is_an_error_and_still_torn_down(tmp_path):

@@ -214,8 +214,10 @@ def compose_spec(mission: Mission, mission_path: str, run_dir: str = "./runs/com
         "router": service("router", ["router", *(["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--insecure"] if insecure
                                                  else ["--zenoh-config", f"{SECRETS_IN_CONTAINER}/zenoh.json5"]),
                                      *clock]),
+        # --incarnation auto: started again (compose-run's kill:ground_station@T:restart@T2), it
+        # takes the mission under way up instead of starting it afresh
         "ground-station": service("ground-station", ["ground-station", *fleet, "--speedup", speedup, "--ready-timeout",
-                                                     str(READY_TIMEOUT_S), "--merge"]
+                                                     str(READY_TIMEOUT_S), "--merge", "--incarnation", "auto"]
                                   + (["--traffic-port", str(TRAFFIC_PORT), "--traffic-bind", "0.0.0.0"]
                                      if mission.obstacle is not None else [])
                                   + [a for vid in simulated

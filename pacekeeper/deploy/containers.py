@@ -24,7 +24,7 @@ from typing import Callable
 import yaml
 
 from coordination.mission import Mission
-from records.run_dir import clear_run_dir
+from records.run_dir import clear_run_dir, station_record_path
 from pacekeeper.missionfile import dump_mission, load_mission
 from pacekeeper.report.output import write_summary
 
@@ -60,7 +60,8 @@ class ContainerFault:
         except ValueError:
             raise ContainerError(f"--fault {text!r}: {usage}") from None
         if services is not None and fault.target not in services:
-            service = agent_service(fault.target)
+            # the launcher's names: the ground station's, or an agent's by its vehicle
+            service = GROUND_STATION_SERVICE if fault.target == "ground_station" else agent_service(fault.target)
             if service not in services:
                 raise ContainerError(f"--fault {text!r}: no service {fault.target!r} or {service!r} in the compose file")
             fault = cls(fault.action, service, fault.at_s, fault.until_s)
@@ -266,9 +267,15 @@ def deployment_clock(compose_file: str | Path, environ) -> tuple[str, float]:
 
 def lockstep_holds(faults: list, dt_s: float) -> list[int]:
     """The ticks the deployment's clock holds at, for compose-run to apply a fault exactly there:
-    every step but a restart, which is started at its tick and joins when it is up (as the local
-    launcher does)."""
-    return sorted({tick_of(t, dt_s) for f in faults for t, verb in f.steps() if verb != "restart"})
+    every step but an agent's restart, which is started at its tick and joins when it is up (as
+    the local launcher does). A ground station's restart is held until it is back: the fleet
+    flies without it for the fault's mission time, not for however long a container takes to
+    start."""
+    return sorted({tick_of(t, dt_s) for f in faults for t, verb in f.steps() if not _joins_when_up(verb, f.target)})
+
+
+def _joins_when_up(verb: str, service: str) -> bool:
+    return verb == "restart" and service != GROUND_STATION_SERVICE
 
 
 def tick_of(t_s: float, dt_s: float) -> int:
@@ -330,6 +337,7 @@ class ComposeRun:
         """Up, faults, wait for the ground station to finish, logs, down. Returns the summary."""
         p, out = self.project, Path(self.run_dir)
         applied = []
+        self._station_down = False  # killed, its restart to come: its exit code is the fault's, not the end
         clear_epoch(out)
         for service in p.services():  # each container's own folder, before docker makes it
             if service != GROUND_STATION_SERVICE:
@@ -376,7 +384,7 @@ class ComposeRun:
             t_s = (self.wall() - ep["epoch_unix_s"]) * ep["speedup"]
             while schedule and t_s >= schedule[0][0]:
                 when, verb, service = schedule.pop(0)
-                p.apply(verb, service)
+                self._apply(verb, service)
                 applied.append({"t_s": round(t_s, 3), "planned_s": when, "action": verb, "service": service})
             code = self._poll(t_s / end_s, deadline, "")
             if code is not None:
@@ -404,23 +412,23 @@ class ComposeRun:
             except (OSError, ValueError):
                 state = {}
             k = int(state.get("k", -1))
-            for step in [s for s in schedule if s[2] == "restart" and k + 1 >= s[0]]:
+            for step in [s for s in schedule if _joins_when_up(s[2], s[3]) and k + 1 >= s[0]]:
                 schedule.remove(step)
-                p.apply("restart", step[3])
+                self._apply("restart", step[3])
                 applied.append({"t_s": round((k + 1) * dt, 3), "planned_s": step[1], "action": "restart",
                                 "service": step[3]})
             held = state.get("held_at")
-            due = [s for s in schedule if s[0] == held and s[2] != "restart"]
+            due = [s for s in schedule if s[0] == held and not _joins_when_up(s[2], s[3])]
             if due:
                 waits = []
                 for step in due:
                     schedule.remove(step)
                     _, when, verb, service = step
-                    p.apply(verb, service)
+                    self._apply(verb, service)
                     applied.append({"t_s": round(held * dt, 3), "planned_s": when, "action": verb, "service": service})
                     if verb == "kill":
                         waits.append(("gone", cert_name(service)))
-                    elif verb in ("resume", "reconnect"):
+                    elif verb in ("resume", "reconnect", "restart"):  # a restart here: the ground station's
                         waits.append(("back", cert_name(service)))
                 release_held_tick(parts, held, waits)
             code = self._poll((k + 1) / (k_end + 1), deadline, f" (lockstep tick {k})")
@@ -428,15 +436,38 @@ class ComposeRun:
                 return code
             self.sleep(0.1)
 
+    def _apply(self, verb: str, service: str) -> None:
+        self.project.apply(verb, service)
+        if service == GROUND_STATION_SERVICE and verb in ("kill", "restart"):
+            restart_due = any(f.target == service and f.action == "kill" and f.until_s is not None for f in self.faults)
+            self._station_down = verb == "kill" and restart_due
+
     def _poll(self, fraction: float, deadline: float, where: str) -> int | None:
-        """Progress shown, the ground station's exit code once it has ended (None while it runs);
-        past ``deadline`` the mission did not finish."""
+        """Progress shown, the ground station's exit code once it has ended (None while it runs,
+        or while it is down with its restart to come); past ``deadline`` the mission did not
+        finish."""
         if self.progress is not None:
             self.progress(min(1.0, max(0.0, fraction)))
-        code = self.project.exit_code("ground-station")
+        code = None if self._station_down else self.project.exit_code("ground-station")
         if code is None and self.wall() > deadline:
             raise ContainerError(f"the mission did not finish within {self.timeout_s:g} s{where}")
         return code
+
+
+def container_incarnation(run_dir: Path, started_note: Path) -> int:
+    """Which incarnation a ground station started by its container's command is: 0 the first
+    time that container runs it, and after a restart (``docker start``: the same command, the
+    same file system) the next free one in the run directory. ``started_note`` lies in the
+    container's own file system, which a restart keeps and a new container (a new deployment,
+    ``compose up`` after ``down``) does not have, so an earlier run's records are never taken
+    for this one's."""
+    note = Path(started_note)
+    if not note.exists():
+        note.parent.mkdir(parents=True, exist_ok=True)
+        note.write_text("started\n", encoding="utf-8")
+        return 0
+    parts = Path(run_dir) / "parts"
+    return next(n for n in range(1, 10_000) if not station_record_path(parts, n).exists())
 
 
 def open_run_dir(run_dir: Path, mission: Mission) -> None:
