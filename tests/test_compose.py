@@ -400,15 +400,22 @@ def test_a_ground_station_killed_and_restarted_is_held_for_and_waited_for(tmp_pa
 
 
 def test_a_ground_station_killed_for_good_ends_the_run_as_an_error(tmp_path):
+    """Killed and restarted once, then killed for good: the second kill's exit code ends the run
+    (it is not taken for a restart to wait for)."""
     (tmp_path / "parts" / "router").mkdir(parents=True)
-    faults = [ContainerFault.parse("kill:ground_station@25", SERVICES)]
+    faults = [ContainerFault.parse(f, SERVICES) for f in ("kill:ground_station@10:restart@15", "kill:ground_station@40")]
     clock = {"t": 0.0}
     project = FakeStationRestart(tmp_path, clock, lockstep_holds(faults, 0.02))
-    run = ComposeRun(project, tmp_path, faults, timeout_s=200.0, wall=lambda: clock["t"],
-                     sleep=lambda s: clock.__setitem__("t", clock["t"] + s), dt_s=0.02)
+
+    def sleep(s):
+        clock["t"] += s
+        if project.killed:
+            project.advance()
+
+    run = ComposeRun(project, tmp_path, faults, timeout_s=200.0, wall=lambda: clock["t"], sleep=sleep, dt_s=0.02)
     with pytest.raises(ContainerError, match="exited with 137"):
         run.run()
-    assert project.calls[-1][0] == "down"
+    assert [v for v, _, _ in project.calls] == ["up", "kill", "restart", "kill", "down"]
 
 
 def test_a_restarted_ground_station_container_takes_the_next_incarnation(tmp_path):

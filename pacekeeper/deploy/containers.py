@@ -384,7 +384,7 @@ class ComposeRun:
             t_s = (self.wall() - ep["epoch_unix_s"]) * ep["speedup"]
             while schedule and t_s >= schedule[0][0]:
                 when, verb, service = schedule.pop(0)
-                self._apply(verb, service)
+                self._apply(verb, service, schedule)
                 applied.append({"t_s": round(t_s, 3), "planned_s": when, "action": verb, "service": service})
             code = self._poll(t_s / end_s, deadline, "")
             if code is not None:
@@ -414,7 +414,7 @@ class ComposeRun:
             k = int(state.get("k", -1))
             for step in [s for s in schedule if _joins_when_up(s[2], s[3]) and k + 1 >= s[0]]:
                 schedule.remove(step)
-                self._apply("restart", step[3])
+                self._apply("restart", step[3], schedule)
                 applied.append({"t_s": round((k + 1) * dt, 3), "planned_s": step[1], "action": "restart",
                                 "service": step[3]})
             held = state.get("held_at")
@@ -424,7 +424,7 @@ class ComposeRun:
                 for step in due:
                     schedule.remove(step)
                     _, when, verb, service = step
-                    self._apply(verb, service)
+                    self._apply(verb, service, schedule)
                     applied.append({"t_s": round(held * dt, 3), "planned_s": when, "action": verb, "service": service})
                     if verb == "kill":
                         waits.append(("gone", cert_name(service)))
@@ -436,11 +436,12 @@ class ComposeRun:
                 return code
             self.sleep(0.1)
 
-    def _apply(self, verb: str, service: str) -> None:
+    def _apply(self, verb: str, service: str, schedule: list) -> None:
+        """One step; ``schedule``: the steps still to come (each ending ``verb, service``)."""
         self.project.apply(verb, service)
         if service == GROUND_STATION_SERVICE and verb in ("kill", "restart"):
-            restart_due = any(f.target == service and f.action == "kill" and f.until_s is not None for f in self.faults)
-            self._station_down = verb == "kill" and restart_due
+            # down until its restart; killed for good, its exit code ends the run
+            self._station_down = verb == "kill" and any(s[-2:] == ("restart", service) for s in schedule)
 
     def _poll(self, fraction: float, deadline: float, where: str) -> int | None:
         """Progress shown, the ground station's exit code once it has ended (None while it runs,
