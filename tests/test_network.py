@@ -30,7 +30,8 @@ PACE_TOL = 0.01
 
 
 def disturbed(summary: dict) -> bool:
-    """The machine stalled a process past what it can make up (a recorded freeze, or a lag
+    """A realtime run only (lockstep runs are judged as they are: the machine cannot disturb
+    them). The machine stalled a process past what it can make up (a recorded freeze, or a lag
     beyond safety.max_lag_s), or starved one so that it skipped more than 5 % of its ticks: the
     safety and the record are still judged, but agreement with the simulator is not, since the
     run has lived through something the simulator has not (a ground station 2 s behind makes the
@@ -301,13 +302,14 @@ def test_the_demo_flies_as_the_simulator_and_shows_it_live(tmp_path, mission_72_
     sim = simulate(mission, Options(baseline=False)).summary
     assert net["failed_processes"] == []
     assert net["collision_free"] and net["record"]["complete"]
-    if not disturbed(net):
-        for vid, d in sim["min_obstacle_distance_m"].items():
-            assert net["min_obstacle_distance_m"][vid] == pytest.approx(d, abs=DIST_TOL_M)
-        assert abs(net["max_coordination_error_s"] - sim["max_coordination_error_s"]) < COORD_TOL_S
-        assert net["final_coordination_error_s"] < sim["final_coordination_error_s"] + COORD_TOL_S
-        assert net["final_pace"] == pytest.approx(sim["final_pace"], abs=PACE_TOL)
-        assert net["pace_tracking_error"] < sim["pace_tracking_error"] + PACE_TOL
+    # lockstep: however busy the machine, no process missed a tick, and the run is judged as it is
+    assert net["clock"] == "lockstep" and net["lockstep"]["misses"] == {}, net["lockstep"]
+    for vid, d in sim["min_obstacle_distance_m"].items():
+        assert net["min_obstacle_distance_m"][vid] == pytest.approx(d, abs=DIST_TOL_M)
+    assert abs(net["max_coordination_error_s"] - sim["max_coordination_error_s"]) < COORD_TOL_S
+    assert net["final_coordination_error_s"] < sim["final_coordination_error_s"] + COORD_TOL_S
+    assert net["final_pace"] == pytest.approx(sim["final_pace"], abs=PACE_TOL)
+    assert net["pace_tracking_error"] < sim["pace_tracking_error"] + PACE_TOL
     for name in ("mission.yaml", "timeseries.csv", "summary.json", "messages.json", "pace.png", "obstacle_distance.png",
                  "snapshots.png", "report.html", "run.mcap"):
         assert (out / name).exists(), name
@@ -360,9 +362,8 @@ def test_twelve_robots_on_a_lossy_ring_converge_with_auto_gains(tmp_path):
                      report=False).run()
     assert summary["failed_processes"] == []
     assert summary["collision_free"] and summary["record"]["complete"]
-    frozen = disturbed(summary)
-    # a freeze of the machine near the end leaves a lag the bounds may not have closed yet
-    assert summary["final_coordination_error_s"] < (0.1 if frozen else 1e-2)
+    assert summary["clock"] == "lockstep" and summary["lockstep"]["misses"] == {}, summary["lockstep"]
+    assert summary["final_coordination_error_s"] < 1e-2
     import csv
 
     with (tmp_path / "net" / "timeseries.csv").open() as fh:
