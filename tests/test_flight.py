@@ -275,11 +275,13 @@ def test_run_flies_an_external_autopilot_over_tcp(tmp_path):
     path = tmp_path / "m.yaml"
     path.write_text(yaml.safe_dump(data))
     tcp = free_port()
+    # real time at speed-up 1, as a real autopilot is flown: at 4, beside six CPU hogs, an agent
+    # lost a tick of its record and the run was rightly incomplete (not collision-free)
     ext = subprocess.Popen([sys.executable, "-m", "pacekeeper.cli", "vehicle", "--mission", str(path), "--id", "b",
                             "--port", str(free_port()), "--gcs-port", str(free_port()), "--tcp-port", str(tcp),
-                            "--speedup", "4"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            "--speedup", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        summary = Launch(mission, tmp_path / "run", speedup=4.0, insecure=True,
+        summary = Launch(mission, tmp_path / "run", speedup=1.0, insecure=True,
                          external_vehicles={"b": f"tcp:127.0.0.1:{tcp}"}, report=False).run()
     finally:
         ext.terminate()
