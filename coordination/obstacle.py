@@ -193,9 +193,7 @@ def _grid_distances_m(path: Trajectory, s: np.ndarray, pos: np.ndarray, step_s: 
     # each candidate's whole neighbourhood: the nearest point is within half a coarse step of
     # one, and its two neighbours (the parabola's) within a coarse step (overlaps are looked at
     # twice, with the same result)
-    j = int(near[0])
-    idx = (np.arange(max(0, j - COARSE_STEPS), min(n, j + COARSE_STEPS + 1)) if near.size == 1 else
-           clip(near[:, None] + np.arange(-COARSE_STEPS, COARSE_STEPS + 1), 0, n - 1).ravel())
+    idx = clip(near[:, None] + np.arange(-COARSE_STEPS, COARSE_STEPS + 1), 0, n - 1).ravel()
     d = np.full(n, np.inf)
     d[idx] = row_norms(path.position_enu_m(s[idx]) - pos)
     return d

@@ -375,23 +375,29 @@ class FakeStationRestart(FakeLockstepDeployment):
             self.killed = verb == "kill"
 
 
-def test_a_ground_station_killed_and_restarted_is_held_for_and_waited_for(tmp_path):
-    """kill:ground_station@25:restart@28: the clock holds at both ticks (the fleet flies without
-    its station for exactly 3 s of mission time); the restart's tick is released once the new
-    incarnation is back; the killed container's exit code is not taken for the mission's end."""
+def _station_restart_run(tmp_path, specs):
+    """A ComposeRun on FakeStationRestart: the clock goes on during compose-run's sleeps while
+    the station's container is down, as the router's does."""
     (tmp_path / "parts" / "router").mkdir(parents=True)
-    faults = [ContainerFault.parse("kill:ground_station@25:restart@28", SERVICES)]
-    holds = lockstep_holds(faults, 0.02)
-    assert holds == [1250, 1400]
+    faults = [ContainerFault.parse(f, SERVICES) for f in specs]
     clock = {"t": 0.0}
-    project = FakeStationRestart(tmp_path, clock, holds)
+    project = FakeStationRestart(tmp_path, clock, lockstep_holds(faults, 0.02))
 
     def sleep(s):
         clock["t"] += s
         if project.killed:
             project.advance()
 
-    run = ComposeRun(project, tmp_path, faults, timeout_s=200.0, wall=lambda: clock["t"], sleep=sleep, dt_s=0.02)
+    return project, ComposeRun(project, tmp_path, faults, timeout_s=200.0, wall=lambda: clock["t"], sleep=sleep,
+                               dt_s=0.02)
+
+
+def test_a_ground_station_killed_and_restarted_is_held_for_and_waited_for(tmp_path):
+    """kill:ground_station@25:restart@28: the clock holds at both ticks (the fleet flies without
+    its station for exactly 3 s of mission time); the restart's tick is released once the new
+    incarnation is back; the killed container's exit code is not taken for the mission's end."""
+    assert lockstep_holds([ContainerFault.parse("kill:ground_station@25:restart@28", SERVICES)], 0.02) == [1250, 1400]
+    project, run = _station_restart_run(tmp_path, ["kill:ground_station@25:restart@28"])
     summary = run.run()
     assert [(v, s, k) for v, s, k in project.calls if v not in ("up", "down")] == [
         ("kill", "ground-station", 1249), ("restart", "ground-station", 1399)]
@@ -402,17 +408,7 @@ def test_a_ground_station_killed_and_restarted_is_held_for_and_waited_for(tmp_pa
 def test_a_ground_station_killed_for_good_ends_the_run_as_an_error(tmp_path):
     """Killed and restarted once, then killed for good: the second kill's exit code ends the run
     (it is not taken for a restart to wait for)."""
-    (tmp_path / "parts" / "router").mkdir(parents=True)
-    faults = [ContainerFault.parse(f, SERVICES) for f in ("kill:ground_station@10:restart@15", "kill:ground_station@40")]
-    clock = {"t": 0.0}
-    project = FakeStationRestart(tmp_path, clock, lockstep_holds(faults, 0.02))
-
-    def sleep(s):
-        clock["t"] += s
-        if project.killed:
-            project.advance()
-
-    run = ComposeRun(project, tmp_path, faults, timeout_s=200.0, wall=lambda: clock["t"], sleep=sleep, dt_s=0.02)
+    project, run = _station_restart_run(tmp_path, ["kill:ground_station@10:restart@15", "kill:ground_station@40"])
     with pytest.raises(ContainerError, match="exited with 137"):
         run.run()
     assert [v for v, _, _ in project.calls] == ["up", "kill", "restart", "kill", "down"]
