@@ -76,7 +76,7 @@ class AgentHost:
                        mission.seed, clock.now_s, pace=self.cores[vid].is_leader, local_senders=hosted,
                        from_ground_station={**extra, **({"obstacle": (keys.obstacle(ob.id), decode_obstacle)}
                                                         if vid in self.conflicts else {})},
-                       dt_s=mission.dt_s)
+                       dt_s=mission.dt_s, end_s=mission.duration_s)
             for vid in ids
         }
         self._gs_loss_hold: dict[str, bool] = {}

@@ -82,8 +82,15 @@ class FleetWatch:
             return
         if self.alive.get(who) != alive:
             self.alive[who] = alive
-            if not (self.quiet and alive):
+            if not (self.quiet and alive) and (alive or not self._mission_over()):
                 self.events.add("joined" if alive else "left", who)
+
+    def _mission_over(self) -> bool:
+        """From the last tick but one: a process that has done the last tick leaves, and the
+        station may see it go before its own clock has that tick's grant (two subscriptions,
+        no order between them: 79.98 s in one run, 80.0 s in another). Its going is the
+        mission's end, not a fleet event."""
+        return self.now_s() >= self.mission.duration_s - self.mission.dt_s - 1e-9
 
     def missing(self, expected: list[str]) -> list[str]:
         return [w for w in expected if not self.alive.get(w)]

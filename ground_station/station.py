@@ -68,13 +68,14 @@ class GroundStation:
         # a restarted station's virtual leaders take up the fleet's gamma, as a restarted agent does
         self.cores = {vid: AgentCore(mission, vid, rejoin=incarnation > 0) for vid in self.virtual}
         self.inboxes = {vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
-                                   mission.seed, clock.now_s, dt_s=mission.dt_s) for vid in self.virtual}
+                                   mission.seed, clock.now_s, dt_s=mission.dt_s, end_s=mission.duration_s)
+                        for vid in self.virtual}
         self.remote = [v for v in mission.ids if v not in self.cores]
         self.leader = next(v.id for v in mission.vehicles if v.role == "leader")
         # Every remote agent's state (no fault injection: the ground station is an observer here,
         # not a link of the law): the leader's gamma, and where a proxied vehicle was.
         self.watch = Inbox(transport, keys, GROUND_STATION, self.remote, mission.ids, FaultSpec(), mission.seed,
-                           clock.now_s, dt_s=mission.dt_s)
+                           clock.now_s, dt_s=mission.dt_s, end_s=mission.duration_s)
         # The vehicles' own telemetry over MAVLink (their GCS endpoints): the truth for proxies
         # and for the safe state, and an external autopilot's truth record.
         truth_paths = ({vid: self.run_dir / "parts" / f"autopilot-{vid}.csv" for vid in record_truth}

@@ -183,22 +183,13 @@ def _idle_then_beside_hogs(launch, mission, tmp_path) -> tuple[dict, dict]:
 
 
 def _same_run(a: dict, b: dict) -> list:
-    """Where two summaries of lockstep runs differ, but for what is real time by nature: the
-    wall time, the message counters (they count what was still in flight when each process
-    closed after the last tick: a few messages), and the fleet events of the shutdown (who
-    the ground station saw leave before it left itself, in the last two ticks)."""
-    real_time = {"scheduling", "clocks", "lockstep", "messages", "fleet_events"}
-
+    """Where two summaries of lockstep runs differ, but for the one figure that is real time by
+    nature: the wall time the ticks took."""
     def flown(s):
-        # a process that has done the last tick leaves; the station may see it go before its own
-        # clock has the last grant (two subscriptions, no order between them): 39.98 s, not 40.0,
-        # beside twelve CPU hogs
-        end = s["duration_s"] - 2.0 / s["rate_hz"]
-        return [e for e in s.get("fleet_events") or []
-                if e.get("t_s") is None or e["t_s"] < (end if e.get("event") == "left" else s["duration_s"])]
+        return {**s, "lockstep": {k: v for k, v in (s.get("lockstep") or {}).items() if k != "wall_s"}}
 
-    return [k for k in set(a) | set(b) if k not in real_time and a.get(k) != b.get(k)] + (
-        ["fleet_events"] if flown(a) != flown(b) else [])
+    fa, fb = flown(a), flown(b)
+    return [k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k)]
 
 
 @pytest.mark.zenoh
@@ -219,8 +210,6 @@ def test_a_lockstep_run_is_the_same_run_beside_six_cpu_hogs(tmp_path, mission_72
     assert first["collision_free"] and first["record"]["complete"] and first["failed_processes"] == []
     assert (tmp_path / "first" / "timeseries.csv").read_bytes() == (tmp_path / "busy" / "timeseries.csv").read_bytes()
     assert _same_run(first, busy) == []
-    sent = [r["messages"]["sent"] for r in (first, busy)]
-    assert abs(sent[0] - sent[1]) < 0.001 * sent[0], sent
     for run in ("first", "busy"):
         stats = json.loads((tmp_path / run / "parts" / "lockstep.json").read_text())
         assert stats["done"] and stats["misses"] == {}, stats

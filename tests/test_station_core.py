@@ -222,3 +222,29 @@ def test_a_restarted_station_holds_the_protected_until_it_hears_the_obstacle(mis
     released = [k for k in ks if "robot1" not in core.step(StationSnapshot(k, k * dt, 26.9, states, truth)).hold]
     # last needed at k0, the tick before the report: released SAFE_RELEASE_S after it, to the tick
     assert released and released[0] == k0 + int(round(SAFE_RELEASE_S / dt))
+
+
+def test_the_fleet_watch_says_who_left_during_the_mission_not_at_its_end(mission):
+    """The shell's view of liveliness: a process that goes in the mission is a fleet event; one
+    that goes from the last tick but one (it did the last tick, and the station's clock may not
+    have that tick's grant yet) is the mission's end, so a lockstep run's events are the same on
+    any machine (the obstacle "left" at 80.0 s in one run and 79.98 s in another, before)."""
+    from fleetlink.transport import MemoryBus, MemoryTransport
+    from fleetlink.wire import Keys
+    from ground_station.fleet import FleetEvents, FleetWatch
+
+    keys, now = Keys("pk", "t"), [-np.inf]  # before the epoch
+    with MemoryTransport(MemoryBus()) as link:
+        events = FleetEvents(lambda: now[0])
+        watch = FleetWatch(mission, link, keys, ["robot1", "robot2", "robot3"], lambda: now[0], events)
+        tokens = {who: link.declare_token(keys.alive(who)) for who in ("robot1", "robot2", "robot3")}
+        now[0] = 12.0
+        tokens["robot2"].undeclare()
+        now[0] = mission.duration_s - mission.dt_s
+        tokens["robot1"].undeclare()
+        now[0] = mission.duration_s
+        tokens["robot3"].undeclare()
+        watch.close()
+    said = [(e["event"], e["who"], e["t_s"]) for e in events]
+    assert said == [("joined", v, None) for v in ("robot1", "robot2", "robot3")] + [("left", "robot2", 12.0)]
+    assert watch.gone("robot1") and watch.gone("robot3")  # gone all the same, for what is decided on it
