@@ -16,7 +16,7 @@ from fleetlink.inbox import Inbox, LatestValue
 from fleetlink.transport import Transport
 from coordination.agent_core import AgentCore, step_agents
 from coordination.conflicts import conflicts_for
-from coordination.safety import hold_for_uncertain_obstacle
+from coordination.safety import GroundStationLoss
 from fleetlink.runtime import MissionClock, TickStats, first_tick, frozen_s, wait_for
 from records.run_dir import (AGENT_COLUMNS, CsvRecorder, agent_incarnations, agent_record_path,
                              last_recorded_position, record_row)
@@ -31,7 +31,6 @@ log = logging.getLogger("pacekeeper.agent")
 EPOCH_TIMEOUT_S = 30.0
 READY_TIMEOUT_S = 300.0  # real seconds a ready agent waits for the mission to start (the whole fleet coming up)
 TELEMETRY_EVERY = 5
-GS_LOSS_EVERY = 5  # ticks between two looks at the obstacle without the ground station
 LATE_START_S = 0.5  # mission seconds: an agent that starts later than this rejoins
 # A realtime agent more than this many ticks behind its schedule and falling further behind (too
 # slow for its ticks) has lost real time: counted and said, which makes the run DEGRADED beyond
@@ -76,14 +75,14 @@ class AgentHost:
                        mission.seed, clock.now_s, pace=self.cores[vid].is_leader, local_senders=hosted,
                        from_ground_station={**extra, **({"obstacle": (keys.obstacle(ob.id), decode_obstacle)}
                                                         if vid in self.conflicts else {})},
-                       dt_s=mission.dt_s, end_s=mission.duration_s)
+                       dt_s=mission.dt_s)
             for vid in ids
         }
-        self._gs_loss_hold: dict[str, bool] = {}
+        self._gs_loss = {vid: GroundStationLoss(mission, vid, vid in self.conflicts, pace_stale_s(mission))
+                         for vid in ids}
         self._regained: dict[str, int] = {}
         # vehicles whose autopilot went quiet: lost, no gamma published for them until it speaks again
         self._silent: set[str] = set()
-        self._standing_clear: dict[str, bool] = {}
         # sender -> the hosted agents that have it as a neighbour (handed its state directly)
         self._local_receivers = {vid: [r for r in ids if vid in mission.neighbours(r)] for vid in ids}
         # liveliness: "ready, holding its vehicle"; run_agents declares it before the epoch exists
@@ -216,39 +215,17 @@ class AgentHost:
                 self.recorders[vid].add(record_row(rec, vid, core.spec.role))
 
     def must_hold(self, vid: str, k: int, t_s: float) -> bool:
-        """Whether this vehicle holds: if the ground station says it must; after the ground
-        station is lost (its safe-state message stale on this vehicle's link), its last word
-        stands, and a protected vehicle with a conflict still ahead holds clear of the obstacle's
-        path until the last estimate, extrapolated with its growing uncertainty, says the
-        obstacle is past (docs/law.md, ground-station loss)."""
-        inbox = self.inboxes[vid]
-        msg = inbox.from_ground_station("safe", t_s)
-        if msg is None:
-            return False
-        said = vid in msg.hold
-        if self.mission.safety.policy == "none" or t_s - msg.t_s <= pace_stale_s(self.mission):
-            self._gs_loss_hold.pop(vid, None)
-            self._standing_clear.pop(vid, None)
-            return said
-        if vid in self.conflicts and k % GS_LOSS_EVERY == 0:
-            est = inbox.from_ground_station("obstacle", t_s)
-            if est is not None:
-                m, core = self.mission, self.cores[vid]
-                was = self._gs_loss_hold.get(vid, False)
-                verdict, d_here, why = hold_for_uncertain_obstacle(
-                    m, vid, float(core.state.gamma[0]), float(core.state.gamma_dot[0]), (est.t_s, est.s_s, est.pace_o),
-                    t_s, holding=was)
-                self._standing_clear[vid] = d_here >= m.d_safe_m + m.safety.margin_m
-                if verdict != was:
-                    log.warning("%s: ground station lost at t=%.2f s: %s", vid, t_s, why)
-                self._gs_loss_hold[vid] = verdict
-        if self._gs_loss_hold.get(vid, False):
-            return True
-        # Nobody watches the separations now: the plan keeps vehicles apart only while their gammas
-        # agree, so a vehicle whose neighbour holds (gamma_dot exactly 0) holds with it, if where
-        # it stands is clear of the obstacle.
-        fresh = inbox.neighbours(t_s, self.mission.network.freshness_s)
-        return said or (self._standing_clear.get(vid, True) and any(nb.gamma_dot == 0.0 for nb in fresh.values()))
+        """Whether this vehicle holds: the ground station's word, or without it
+        ``coordination.safety.GroundStationLoss``'s rule on what this vehicle's links hold."""
+        inbox, core = self.inboxes[vid], self.cores[vid]
+        hold, why = self._gs_loss[vid].must_hold(
+            k, t_s, inbox.from_ground_station("safe", t_s),
+            lambda: inbox.from_ground_station("obstacle", t_s),
+            float(core.state.gamma[0]), float(core.state.gamma_dot[0]),
+            lambda: [nb.gamma_dot for nb in inbox.neighbours(t_s, self.mission.network.freshness_s).values()])
+        if why is not None:
+            log.warning("%s: ground station lost at t=%.2f s: %s", vid, t_s, why)
+        return hold
 
     def hold_until_start(self) -> None:
         """Before mission time 0, keep the vehicles' setpoint streams alive (their failsafe would
@@ -305,6 +282,8 @@ class AgentHost:
             self.clock.start_up()
         dt = self.mission.dt_s
         k = first_tick(self.clock.now_s(), dt)
+        for inbox in self.inboxes.values():
+            inbox.last_tick = k_end
         for core in [c for c in self.cores.values() if k > 0 and c.joined and c.rejoined_at_s is None]:
             if k * dt > LATE_START_S:  # the fleet is already flying: gamma(0) would drag it back
                 core.joined = False

@@ -283,3 +283,55 @@ def flying_on_and_standing_m(path, gamma_s: float, rate: float, obstacle_path, r
     here = path.position_enu_m(gamma_s)[0]
     return (float(np.linalg.norm(ob - mine[:, None, :], axis=2).min()),
             float(np.linalg.norm(ob - here[None, None, :], axis=2).min()))
+
+
+GS_LOSS_EVERY = 5  # ticks between two looks at the obstacle without the ground station
+
+
+@dataclass
+class GroundStationLoss:
+    """One vehicle's safe state as its agent keeps it, with or without its ground station
+    (docs/law.md, ground-station loss): pure, the agent's shell feeds it what its links hold.
+
+    While the station's safe-state message is fresh (``stale_s``: the pace's staleness), its word
+    is the vehicle's. Once it is stale its last word stands, and a protected vehicle
+    (``protected``: it has a conflict) with a conflict still ahead holds clear of the obstacle's
+    path until the last estimate, its uncertainty growing with its age, says the obstacle is past
+    (``hold_for_uncertain_obstacle``, looked at every GS_LOSS_EVERY ticks). Nobody watches the
+    separations then: the plan keeps vehicles apart only while their gammas agree, so a vehicle
+    whose neighbour holds (``gamma_dot`` exactly 0) holds with it, if where it stands is clear of
+    the obstacle."""
+
+    mission: object  # the Mission
+    vid: str
+    protected: bool
+    stale_s: float
+    holding_for_obstacle: bool = False
+    standing_clear: bool = True  # where it stands is clear of where the obstacle can be (last look)
+
+    def must_hold(self, k: int, t_s: float, safe, estimate, gamma_s: float, gamma_dot: float,
+                  neighbours_rates) -> tuple[bool, str | None]:
+        """Whether the vehicle holds at tick ``k``, and what changed to say (None: nothing).
+        ``safe``: the station's newest safe-state message (``t_s``, ``hold``), None: none yet;
+        ``estimate()``: its newest obstacle estimate (``t_s``, ``s_s``, ``pace_o``) or None, and
+        ``neighbours_rates()``: the fresh neighbours' ``gamma_dot``, each asked for only when the
+        rule needs it (a read of the shell's links counts what it delivers and what is stale)."""
+        if safe is None:
+            return False, None
+        said = self.vid in safe.hold
+        if self.mission.safety.policy == "none" or t_s - safe.t_s <= self.stale_s:
+            self.holding_for_obstacle, self.standing_clear = False, True
+            return said, None
+        why = None
+        if self.protected and k % GS_LOSS_EVERY == 0 and (est := estimate()) is not None:
+            m = self.mission
+            verdict, d_here, reason = hold_for_uncertain_obstacle(
+                m, self.vid, gamma_s, gamma_dot, (est.t_s, est.s_s, est.pace_o), t_s,
+                holding=self.holding_for_obstacle)
+            self.standing_clear = d_here >= m.d_safe_m + m.safety.margin_m
+            if verdict != self.holding_for_obstacle:
+                why = reason
+            self.holding_for_obstacle = verdict
+        if self.holding_for_obstacle:
+            return True, why
+        return said or (self.standing_clear and any(rate == 0.0 for rate in neighbours_rates())), why

@@ -91,18 +91,17 @@ class Inbox:
         local_senders: frozenset = frozenset(),
         from_ground_station: dict | None = None,
         dt_s: float | None = None,
-        end_s: float | None = None,
     ):
         """``local_senders``: neighbours hosted by the same process, whose states the host hands
         over with ``deliver`` instead of through a subscription (the same checks and faults
         apply; it spares zenoh a local subscription, whose cost per put grows with their number).
         ``dt_s``: the mission's tick, which every sender's ``seq`` counts; with it, a ``seq``
-        ahead of the receiver's own tick is refused and each sender's rate is accounted.
-        ``end_s``: the mission's last tick; what is stamped with it is read by no step, and comes
-        or not before the receiver closes as the scheduler has it, so it is neither kept nor
-        counted (the counters of a lockstep run are then the same on any machine)."""
+        ahead of the receiver's own tick is refused and each sender's rate is accounted."""
         self.keys, self.receiver, self.now_s, self.dt_s = keys, receiver, now_s, dt_s
-        self.end_s = end_s
+        # What a sender sent in the receiver's last tick or later (its seq) is read by no step,
+        # and comes or not before the receiver closes as the scheduler has it: it is neither kept
+        # nor counted, so the counters of a lockstep run are the same on any machine.
+        self.last_tick: int | None = None  # the receiver's last tick: its ``run`` sets it
         self.rate_burst = RATE_FACTOR * RATE_BURST_S / dt_s if dt_s else math.inf
         self.known = set(known_ids)
         self._lock = threading.Lock()
@@ -208,8 +207,8 @@ class Inbox:
         return True
 
     def _accept(self, ch: _Channel, msg) -> None:
-        if self.end_s is not None and msg.t_s >= self.end_s - 1e-9:
-            ch.counters.received -= 1  # the last tick's: not the mission's (``end_s``)
+        if self.last_tick is not None and msg.seq >= self.last_tick:
+            ch.counters.received -= 1  # sent for no step of this receiver's (``last_tick``)
             return
         now = self.now_s()
         if msg.t_s > now + AHEAD_S:

@@ -68,14 +68,13 @@ class GroundStation:
         # a restarted station's virtual leaders take up the fleet's gamma, as a restarted agent does
         self.cores = {vid: AgentCore(mission, vid, rejoin=incarnation > 0) for vid in self.virtual}
         self.inboxes = {vid: Inbox(transport, keys, vid, mission.neighbours(vid), mission.ids, mission.network.faults,
-                                   mission.seed, clock.now_s, dt_s=mission.dt_s, end_s=mission.duration_s)
-                        for vid in self.virtual}
+                                   mission.seed, clock.now_s, dt_s=mission.dt_s) for vid in self.virtual}
         self.remote = [v for v in mission.ids if v not in self.cores]
         self.leader = next(v.id for v in mission.vehicles if v.role == "leader")
         # Every remote agent's state (no fault injection: the ground station is an observer here,
         # not a link of the law): the leader's gamma, and where a proxied vehicle was.
         self.watch = Inbox(transport, keys, GROUND_STATION, self.remote, mission.ids, FaultSpec(), mission.seed,
-                           clock.now_s, dt_s=mission.dt_s, end_s=mission.duration_s)
+                           clock.now_s, dt_s=mission.dt_s)
         # The vehicles' own telemetry over MAVLink (their GCS endpoints): the truth for proxies
         # and for the safe state, and an external autopilot's truth record.
         truth_paths = ({vid: self.run_dir / "parts" / f"autopilot-{vid}.csv" for vid in record_truth}
@@ -256,6 +255,9 @@ class GroundStation:
 
     def run(self, k_end: int, stop_at_s: float | None = None) -> None:
         dt = self.mission.dt_s
+        last = k_end if stop_at_s is None else min(k_end, math.ceil(stop_at_s / dt - 1e-9) - 1)
+        for inbox in [*self.inboxes.values(), self.watch]:
+            inbox.last_tick = last
         ls = (StationLockstep(self.clock, self.vehicles, self.sensor, [*self.inboxes.values(), self.watch],
                               self.epoch.announce) if self._lockstep else None)
         if self.incarnation == 0:

@@ -128,17 +128,19 @@ def test_delay_holds_messages_back():
         inbox.close()
 
 
-def test_what_is_stamped_with_the_last_tick_is_not_the_missions():
-    """The last tick's messages are read by no step, and come before the receiver closes or not
-    as the scheduler has it: neither kept nor counted, so a lockstep run's counters are the same
-    on any machine (62,407 against 62,405 received beside CPU hogs, before)."""
+def test_what_is_sent_in_the_receivers_last_tick_is_not_the_missions():
+    """What is sent in the receiver's last tick is read by no step, and comes before the receiver
+    closes or not as the scheduler has it: neither kept nor counted, so a lockstep run's counters
+    are the same on any machine (62,407 against 62,405 received beside CPU hogs, before)."""
     mission = three_vehicle_mission()
     bus = MemoryBus()
     with MemoryTransport(bus) as tb:
-        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 10.0, dt_s=0.02, end_s=10.0)
-        tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 499, 9.98, 3.0, 1.0, "leader")))
-        tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 500, 10.0, 3.02, 1.0, "leader")))
-        assert inbox.latest(10.0)["a"].seq == 499
+        inbox = Inbox(tb, KEYS, "b", ["a"], mission.ids, FaultSpec(), 0, lambda: 10.0, dt_s=0.02)
+        inbox.last_tick = 500  # at 10 s
+        # stamped, as states are, with the tick they are for: 499's is read at the last tick, 500's never
+        tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 499, 10.0, 3.0, 1.0, "leader")))
+        tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 500, 10.02, 3.02, 1.0, "leader")))
+        assert inbox.neighbours(10.0, 0.5)["a"].seq == 499
         c = inbox.counters()["a->b"]
         assert (c["received"], c["delivered"], c["rejected_total"]) == (1, 1, 0)
         assert inbox.arrived(KEYS.state("a")) == 2  # what lockstep settles on still counts every arrival

@@ -222,3 +222,61 @@ def test_update_holds_keeps_a_hold_its_release_time():
     last3, began, released = update_holds(last2, np.zeros(4, dtype=bool), 1.5, 0.5)
     assert released.tolist() == [False, True, False, False] and not began.any()
     assert np.isnan(last3[1]) and last3[0] == 1.3
+
+
+def test_an_agent_without_its_ground_station_keeps_the_safe_state_by_one_pure_rule(mission_72_data):
+    """``GroundStationLoss`` on plain messages, no sockets: the station's word while it is fresh;
+    stale, a protected vehicle on its way to meet the obstacle (robot1, its crossing at gamma
+    40 s and the obstacle's at 36.5 s) holds by the last estimate, looked at every
+    GS_LOSS_EVERY ticks, and a vehicle whose neighbour holds holds with it; fresh again, the
+    station's word. The links are read only when the rule needs them."""
+    from types import SimpleNamespace as Msg
+
+    from coordination.safety import GS_LOSS_EVERY, GroundStationLoss
+
+    m = mission_from_dict(mission_72_data)
+    reads = {"estimate": 0, "neighbours": 0}
+
+    def estimate(at):
+        def read():
+            reads["estimate"] += 1
+            return at
+        return read
+
+    def rates(values):
+        def read():
+            reads["neighbours"] += 1
+            return values
+        return read
+
+    r1 = GroundStationLoss(m, "robot1", True, stale_s=2.0)
+    k, t = 1500, 30.0
+    safe = Msg(t_s=t, hold=("robot3",))
+    ob = Msg(t_s=t, s_s=36.5 - 10.0, pace_o=1.0)  # 10 s from the crossing, as robot1 is
+    assert r1.must_hold(k, t, safe, estimate(ob), 30.0, 1.0, rates([0.0])) == (False, None)
+    assert r1.must_hold(k, t, Msg(t_s=t, hold=("robot1",)), estimate(ob), 30.0, 1.0, rates([])) == (True, None)
+    assert reads == {"estimate": 0, "neighbours": 0}  # fresh: nothing else is read
+    assert r1.must_hold(k, t, None, estimate(ob), 30.0, 1.0, rates([])) == (False, None)  # no word yet
+
+    # the station silent for 3 s (stale after 2 s): at the next look robot1 holds, and says so once
+    t2 = t + 3.0
+    k2 = k + 150 + (-(k + 150)) % GS_LOSS_EVERY
+    hold, why = r1.must_hold(k2, t2, safe, estimate(ob), 30.0, 1.0, rates([1.0]))
+    assert hold and "holding" in why and reads["estimate"] == 1
+    assert r1.must_hold(k2 + 1, t2 + 0.02, safe, estimate(ob), 30.0, 0.0, rates([1.0])) == (True, None)
+    assert reads["estimate"] == 1  # between two looks, the last verdict stands
+
+    # an unprotected vehicle: its neighbour holding (gamma_dot exactly 0) holds it, moving does not
+    r2 = GroundStationLoss(m, "robot2", False, stale_s=2.0)
+    assert r2.must_hold(k2, t2, safe, estimate(ob), 30.0, 1.0, rates([1.0, 0.0])) == (True, None)
+    assert r2.must_hold(k2, t2, safe, estimate(ob), 30.0, 1.0, rates([1.0, 1.0])) == (False, None)
+    assert r2.must_hold(k2, t2, Msg(t_s=t, hold=("robot2",)), estimate(ob), 30.0, 1.0, rates([])) == (True, None)
+
+    # the obstacle past the crossing by the last estimate: robot1 flies on at its next look
+    past = Msg(t_s=t, s_s=36.5 + 5.0, pace_o=1.0)
+    hold, why = r1.must_hold(k2 + GS_LOSS_EVERY, t2 + 0.1, safe, estimate(past), 30.0, 0.0, rates([1.0]))
+    assert not hold and "keeps" in why
+    # the station back: its word again, the loss forgotten
+    r1.holding_for_obstacle = True
+    assert r1.must_hold(k2 + 7, t2 + 0.2, Msg(t_s=t2 + 0.2, hold=()), estimate(ob), 30.0, 0.0, rates([0.0])) == (False, None)
+    assert not r1.holding_for_obstacle and r1.standing_clear
