@@ -20,6 +20,7 @@ from .graph import TOPOLOGIES, GraphError, topology_edges
 from .law import Bounds, Gains, TrackingTerm
 from .tuning import TRIAL_DELAY_S, TuningError, tune
 
+GROUND_STATION = "ground_station"  # the station's name on the links, in faults and fault specs
 SCHEMA_VERSION = 1
 VEHICLE_MODELS = ("ideal", "first_order", "second_order", "unicycle")
 _MISSING = object()
@@ -734,13 +735,13 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
             item.number("restart_s", gt=at)
         else:
             item.raw("restart_s", None)
-        if action == "kill" and target == "ground_station":
+        if action == "kill" and target == GROUND_STATION:
             pass  # a ground station killed (and restarted: it takes the mission up from its record)
         elif action in ("kill", "pause") and (target not in known_ids or vehicles[ids.index(target)].virtual):
             item.fail("target", f"unknown or virtual agent {target!r}")
         if action == "pause" and not item.has("restart_s"):
             item.fail("restart_s", "a pause needs the time it resumes")
-        if action == "stop" and target != "ground_station":
+        if action == "stop" and target != GROUND_STATION:
             item.fail("target", "only the ground_station can be stopped")
         item.done()
     r.done()

@@ -21,11 +21,11 @@ from typing import Callable
 import numpy as np
 
 from coordination.faults import FaultSpec, LinkFaultModel
+from coordination.mission import GROUND_STATION
 
 from .transport import Transport
 from .wire import (PaceMsg, StateMsg, WireError, decode_pace, decode_sensor, decode_state)
 
-GROUND_STATION = "ground_station"
 log = logging.getLogger("fleetlink.inbox")
 
 

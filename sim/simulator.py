@@ -41,10 +41,11 @@ from coordination.avoidance import limit_paces
 from coordination.conflicts import conflicts_for
 from coordination.faults import LinkFaultModel, block_rows
 from coordination.graph import PE_BIN_S, PE_MAX_N, LinkSchedule
-from coordination.mission import Mission
+from coordination.mission import GROUND_STATION, Mission
 from coordination.mission_pace import ConflictTable, decide_paces
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle
-from coordination.safety import hold_needs, update_holds
+from coordination.safety import GroundStationLoss, hold_needs, update_holds
+from coordination.station_core import OBSTACLE_EVERY
 from coordination.tracking import UnicycleGroup, track
 from coordination.trajectories import TrajectoryBank
 from sim.errors import BatchError
@@ -544,8 +545,10 @@ class _Batch:
             # the safe state: the agents take up the holds the ground station sent on the tick
             # before, and it decides the next on the vehicles' truth now (as over the network)
             if safe is not None:
-                safe.take_up(self.pos, self.vel)
+                safe.take_up(self.pos, self.vel, k, t, state, net)
                 safe.decide(t, self.pos, self.vel, self.dpdg, ob_pos_r[self.run_v], ob_vel_r[self.run_v])
+                if safe.links is not None:  # what it sends them, through each run's faults
+                    safe.links.send(k, safe.sent, est_s, est_pace_o if obs else None)
 
             # 4. coordination law (outside it, a held vehicle's tick of the safe state)
             before = state
@@ -677,10 +680,14 @@ class _SafeState:
         self.holding, self.resuming = np.zeros(V, dtype=bool), np.zeros(V, dtype=bool)  # the agents'
         self.hold_pos = np.full((V, 3), np.nan)
         self.engagements, self.held_ticks = np.zeros(b.R, dtype=np.int64), np.zeros(V, dtype=np.int64)
+        # the station's links to the agents of the runs whose faults reach them (None: no run's do)
+        self.links = _StationLinks.build(b)
 
-    def take_up(self, pos: np.ndarray, vel: np.ndarray) -> None:
-        """The agents' ``set_hold``: a vehicle that begins to hold stops where braking brings it."""
-        b, hold = self.b, self.sent
+    def take_up(self, pos: np.ndarray, vel: np.ndarray, k: int, t_s: float, state, net) -> None:
+        """The agents' ``set_hold``: a vehicle that begins to hold stops where braking brings it.
+        What each agent holds by: the station's word as it reached it (``_StationLinks``)."""
+        b = self.b
+        hold = self.sent if self.links is None else self.links.holds(k, t_s, self.sent, state, net)
         if not (hold.any() or self.holding.any()):
             return  # nobody holds, nobody begins to (the healthy fleet's every tick)
         begins = hold & ~self.holding
@@ -733,6 +740,127 @@ class _SafeState:
         goal[self.holding] = self.hold_pos[self.holding]
         ff[self.holding] = 0.0
         return goal
+
+
+class _StationLinks:
+    """The ground station's links to the agents of the runs whose faults reach them, as each
+    agent's inbox keeps them: the safe state's message every tick and the obstacle estimate every
+    OBSTACLE_EVERY ticks, each lost, delayed or cut by the run's ``network.faults`` on the link
+    ``ground_station -> vehicle`` (its own generator per run and channel: in distribution the
+    fleet's, whose every link draws from its own). An agent holds by the newest word that reached
+    it; once that is stale (``safety.max_lag_s``) by the fleet's own rule,
+    ``coordination.safety.GroundStationLoss``, on the vehicle's gamma and its neighbours' rates
+    (their rates now, where a neighbour's link copy is fresh: the fleet reads the copy)."""
+
+    SAFE, OBSTACLE = 0, 1
+
+    def __init__(self, b: "_Batch", vehicles: np.ndarray):
+        self.b, self.v = b, vehicles  # the vehicles whose station link is faulty, in batch order
+        n = vehicles.size
+        self.row = np.full(b.V, -1, dtype=np.int64)
+        self.row[vehicles] = np.arange(n)
+        self.models = []  # per channel: [(rows, combined model)] grouped by draw block
+        for channel in (self.SAFE, self.OBSTACLE):
+            groups: dict = {}
+            for r in np.unique(b.run_v[vehicles]):
+                m, mine = b.missions[r], vehicles[b.run_v[vehicles] == r]
+                ids = [m.ids[i - int(b.voff[r])] for i in mine]
+                model = LinkFaultModel([GROUND_STATION] * len(ids), ids, m.network.faults,
+                                       np.random.default_rng([m.seed, 0x5A7E, channel]))
+                groups.setdefault(model.block, []).append((self.row[mine], model))
+            self.models.append([(np.concatenate([rows for rows, _ in g]), LinkFaultModel.combined([m for _, m in g]))
+                                for g in groups.values()])
+        self.stale_s = np.array([m.safety.max_lag_s for m in b.missions])[b.run_v[vehicles]]
+        self.heard_t = np.full(n, np.nan)  # stamp of the newest safe-state message that reached it
+        self.heard_seq = np.full(n, -1, dtype=np.int64)
+        self.heard_hold = np.zeros(n, dtype=bool)
+        self.ob_seq = np.full(n, -1, dtype=np.int64)
+        self.ob = np.full((n, 3), np.nan)  # the newest estimate that reached it: (t_s, s_s, pace_o)
+        self.pending: dict = {}  # due tick -> [(channel, rows, seq, values)]
+        self.rules: dict = {}  # row -> GroundStationLoss, made when first needed
+        self.judged = np.zeros(n, dtype=bool)  # stale on the last tick: the rule's, and told when fresh again
+        self.in_links = {}
+
+    @classmethod
+    def build(cls, b: "_Batch") -> "_StationLinks | None":
+        faulty = np.array([m.network.faults.any for m in b.missions])
+        vehicles = np.flatnonzero(b.safe_v & faulty[b.run_v])
+        return cls(b, vehicles) if vehicles.size else None
+
+    def send(self, k: int, sent: np.ndarray, est_s: np.ndarray, est_pace_o: np.ndarray | None) -> None:
+        """What the station sends on tick ``k``: the holds (stamped with the tick they are for), and
+        on every OBSTACLE_EVERY-th tick the estimate (stamped with its own)."""
+        dt = self.b.dt
+        self._send(self.SAFE, k, (k + 1) * dt, sent[self.v])
+        if est_pace_o is not None and k % OBSTACLE_EVERY == 0:
+            r = self.b.run_v[self.v]
+            self._send(self.OBSTACLE, k, k * dt, np.stack([np.full(self.v.size, k * dt), est_s[r], est_pace_o[r]], 1))
+
+    def _send(self, channel: int, k: int, stamp_s: float, values: np.ndarray) -> None:
+        dt = self.b.dt
+        for rows, model in self.models[channel]:
+            delivered, delay_s = model.sample(stamp_s)
+            # read on the first tick at or after its stamp plus its delay, and never before the next
+            due = np.maximum(k + 1, np.ceil((stamp_s + delay_s) / dt - 1e-9).astype(np.int64))
+            due = np.broadcast_to(due, rows.shape)
+            for d in np.unique(due[delivered]):
+                sel = delivered & (due == d)
+                self.pending.setdefault(int(d), []).append((channel, rows[sel], k, values[rows[sel]]))
+
+    def holds(self, k: int, t_s: float, sent: np.ndarray, state, net) -> np.ndarray:
+        """Who holds on tick ``k``: ``sent`` for the vehicles whose link is healthy, the word that
+        reached the others, or their own rule once it is stale."""
+        for channel, rows, seq, values in self.pending.pop(k, []):
+            if channel == self.SAFE:
+                newer = seq > self.heard_seq[rows]
+                got = rows[newer]
+                self.heard_seq[got], self.heard_t[got], self.heard_hold[got] = seq, (seq + 1) * self.b.dt, values[newer]
+            else:
+                newer = seq > self.ob_seq[rows]
+                self.ob_seq[rows[newer]], self.ob[rows[newer]] = seq, values[newer]
+        hold = sent.copy()
+        hold[self.v] = self.heard_hold
+        stale = t_s - self.heard_t > self.stale_s  # NaN (nothing heard yet): not stale, no hold
+        judge = np.flatnonzero(stale | self.judged)
+        self.judged = stale
+        for i in judge:
+            hold[self.v[i]] = self._rule(i, k, t_s, state, net)
+        return hold
+
+    def _rule(self, i: int, k: int, t_s: float, state, net) -> bool:
+        b, v = self.b, int(self.v[i])
+        r = int(b.run_v[v])
+        m = b.missions[r]
+        vid = m.ids[v - int(b.voff[r])]
+        if i not in self.rules:
+            self.rules[i] = GroundStationLoss(m, vid, vid in b.conflicts[r], float(self.stale_s[i]))
+        safe = _Word(float(self.heard_t[i]), (vid,) if self.heard_hold[i] else ())
+        ob = self.ob[i]
+        estimate = (lambda: _Estimate(*ob)) if self.ob_seq[i] >= 0 else (lambda: None)
+        hold, _ = self.rules[i].must_hold(k, t_s, safe, estimate, float(state.gamma[v]), float(state.gamma_dot[v]),
+                                          lambda: self._rates(v, k, state, net))
+        return hold
+
+    def _rates(self, v: int, k: int, state, net) -> np.ndarray:
+        b = self.b
+        if v not in self.in_links:
+            self.in_links[v] = np.flatnonzero(b.dst == v)
+        e = self.in_links[v]
+        fresh = b.ideal[b.run_l[e]] | (net.last_stamp[e] >= k - b.fresh_ticks[e])
+        return state.gamma_dot[b.src[e[fresh]]]
+
+
+@dataclass(frozen=True)
+class _Word:
+    t_s: float
+    hold: tuple
+
+
+@dataclass(frozen=True)
+class _Estimate:
+    t_s: float
+    s_s: float
+    pace_o: float
 
 
 class _Network:

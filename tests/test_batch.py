@@ -54,6 +54,8 @@ def _variants() -> list:
             d["obstacle"]["pace_profile"][1]["pace"] = 0.8  # its own obstacle
             d["pace"] = {"schedule": [{"t_s": 0, "pace": 1.0}, {"t_s": 20, "pace": 0.9}]}  # its own mission pace
             d["network"]["faults"] = {"default": {"loss": {"model": "bernoulli", "p": 0.1}}}
+        if seed == 4:  # robot1 cut from the fleet and the ground station: its own rule holds it
+            d["network"]["faults"] = {"partitions": [{"start_s": 22, "end_s": 32, "groups": [["robot1"]]}]}
         out.append((mission_from_dict(d, f"variant{seed}"), kind != 3 or seed == 7))
     two = minimal_mission(duration_s=45, record_hz=10, seed=3,  # two vehicles, a ring's worth of links less
                           network={"faults": {"default": {"loss": {"model": "bernoulli", "p": 0.2}}}})

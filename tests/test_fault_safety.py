@@ -54,6 +54,31 @@ def test_the_fleet_keeps_d_safe_through_the_fault(tmp_path, mission_72_data, sce
         only_the_safe_state_kept_d_safe(s)
     if scenario.name == "kill-gs-25":
         the_ground_station_came_back(s, tmp_path / "run", mission)
+    if scenario.name == "partition-robot1":
+        the_simulator_holds_the_cut_off_robot_as_the_fleet_does(s, tmp_path / "run", mission)
+
+
+def the_simulator_holds_the_cut_off_robot_as_the_fleet_does(s: dict, run_dir, mission) -> None:
+    """Cut from the ground station, robot1 keeps the safe state by its agent's rule here and in the
+    simulator, which sends the station's word through the same faults (sim/simulator.py:
+    _StationLinks): the same first held tick, and as close to the obstacle within 0.03 m (measured
+    0.528 m here, 0.543 m there: the fleet's station holds it again 32.1-32.7 s with the margin
+    it gives a vehicle off the fleet's schedule, which the simulator's does not)."""
+    import csv
+
+    import numpy as np
+
+    from sim.simulator import Options, simulate
+
+    sim = simulate(mission, Options(baseline=False))
+    j = sim.ids.index("robot1")
+    sim_held = sim.record.t_s[sim.record.gamma_dot[:, j] == 0.0]
+    with (run_dir / "timeseries.csv").open() as fh:
+        net_held = [float(r["t_s"]) for r in csv.DictReader(fh)
+                    if r["vehicle"] == "robot1" and r["gamma_dot"] and float(r["gamma_dot"]) == 0.0]
+    assert net_held and sim_held.size
+    assert np.isclose(net_held[0], sim_held[0], atol=1e-6), (net_held[0], sim_held[0])
+    assert abs(s["min_obstacle_distance_m"]["robot1"] - sim.summary["min_obstacle_distance_m"]["robot1"]) < 0.03
 
 
 def the_ground_station_came_back(s: dict, run_dir, mission) -> None:

@@ -195,3 +195,28 @@ def test_the_simulator_holds_as_the_ground_station_does():
 
     line = baseline_for(m, None).summary
     assert line["safe_state"]["engagements"] == 0 and line["min_obstacle_distance_m"]["robot1"] < 0.05
+
+
+def test_an_agent_cut_from_the_ground_station_holds_in_the_simulator_as_in_the_fleet(mission_72_data):
+    """The `partition-robot1` scenario (robot1 cut from everyone, the ground station too, from
+    22 s to 32 s, no loss): the station's word no longer reaches robot1, goes stale after
+    safety.max_lag_s (2 s), and robot1 keeps the safe state by the fleet's own rule
+    (coordination.safety.GroundStationLoss): it holds at its first look after that, 25.6 s
+    (robot1's path would meet the obstacle's reach), until the station is heard again at 32 s.
+    The lockstep fleet held it from 25.6 s to 32.0 s by the same rule (its agent's log). Before,
+    the simulator's station reached robot1 through the partition: it held only at 37.6 s. A run
+    whose link to the station is healthy holds by the station's word alone (unchanged)."""
+    from pacekeeper.deploy.scenarios import SCENARIOS
+
+    sc = next(s for s in SCENARIOS if s.name == "partition-robot1")
+    m = sc.mission(mission_72_data, 9)
+    r = simulate(m, Options(baseline=False))
+    j = r.ids.index("robot1")
+    t, gd = r.record.t_s, r.record.gamma_dot[:, j]
+    held = t[gd == 0.0]
+    assert held.size and held[0] == pytest.approx(25.7, abs=1e-9) and held[-1] == pytest.approx(32.0, abs=1e-9)
+    assert np.all(gd[(t > 25.65) & (t < 31.95)] == 0.0)  # held through, not chattering
+    assert r.summary["collision_free"] and r.summary["min_obstacle_distance_m"]["robot1"] > m.d_safe_m
+    # the other robots never lost the station: nobody else held
+    for other in ("robot2", "robot3"):
+        assert not np.any(r.record.gamma_dot[:, r.ids.index(other)] == 0.0)
