@@ -35,7 +35,7 @@ from .safety import (SAFE_RELEASE_S, hold_for_uncertain_obstacle, hold_needs, pa
                      vehicles_to_hold_for_obstacle)
 from .sensing import SensorTrust
 from .vec import norm
-from .vehicle_conflicts import OffSchedule, pair_terms
+from .vehicle_conflicts import gammas_off_schedule, off_schedule_look, pair_terms
 
 SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
 PAIR_EVERY = 10  # ticks between two looks at the vehicles off their schedule (0.2 s at 50 Hz)
@@ -197,21 +197,12 @@ class StationCore:
 
     def _gammas_off_schedule(self, t_s: float, states: dict, gamma_leader: float) -> dict | None:
         """The virtual time of each protected vehicle that is off the fleet's (by more than
-        ``OFF_SCHEDULE_S``): its proxy while its agent is down, else its own latest state. None
-        while everyone is with the leader, so a coordinated fleet is judged as the paper does."""
+        ``OFF_SCHEDULE_S``): its proxy while its agent is down, else its own latest state."""
         if not self.watching or not math.isfinite(gamma_leader):
             return None
-        out = {}
-        for vid in self.conflicts:
-            if vid in self.proxy_gamma:
-                g = self.proxy_gamma[vid]
-            elif vid in states:
-                g = states[vid].gamma_at(t_s)
-            else:
-                continue
-            if abs(g - gamma_leader) > OFF_SCHEDULE_S:
-                out[vid] = g
-        return out or None
+        gammas = {vid: self.proxy_gamma[vid] if vid in self.proxy_gamma else states[vid].gamma_at(t_s)
+                  for vid in self.conflicts if vid in self.proxy_gamma or vid in states}
+        return gammas_off_schedule(gammas, gamma_leader, OFF_SCHEDULE_S)
 
     def _lags(self, snap: StationSnapshot) -> np.ndarray | None:
         """Each live agent's vehicle's lag behind its target along its path, from the vehicle's own
@@ -248,24 +239,17 @@ class StationCore:
         return self._pair_last
 
     def _pair_look(self, snap: StationSnapshot, events: list) -> list | None:
-        mission, sf, t_s, gamma_leader = self.mission, self.mission.safety, snap.t_s, snap.gamma_leader_s
-        where, off = {}, []
-        for vid in self.remote:
-            seen = snap.truth.get(vid)
-            if seen is None:
-                continue
-            spec = mission.vehicle(vid)
-            m = snap.states.get(vid)
-            guess = self.proxy_gamma.get(vid, m.gamma_at(t_s) if m is not None else gamma_leader)
-            g, _ = gamma_from_position(spec.trajectory, seen.pos_enu_m, guess, window_s=5.0, gamma_min_s=spec.gamma0_s)
-            where[vid] = g
-            if abs(g - gamma_leader) > sf.off_schedule_s:
-                off.append(OffSchedule(vid, g, progress_rate(spec.trajectory, g, seen.vel_enu_mps,
-                                                             mission.bounds.gamma_dot_high)))
+        mission, t_s, gamma_leader = self.mission, snap.t_s, snap.gamma_leader_s
+        seen = {vid: snap.truth[vid] for vid in self.remote if vid in snap.truth}
+        truth = {vid: (s.pos_enu_m, s.vel_enu_mps) for vid, s in seen.items()}
+        states = snap.states
+        guesses = {vid: self.proxy_gamma.get(vid, states[vid].gamma_at(t_s) if vid in states else gamma_leader)
+                   for vid in truth}
+        where, off = off_schedule_look(mission, truth, guesses, gamma_leader)
         if not off:
             self._pair_limiting.clear()
             return None
-        terms = pair_terms(mission, off, where, sf.look_ahead_s)
+        terms = pair_terms(mission, off, where, mission.safety.look_ahead_s)
         limiting = {(t.vehicle, t.other) for t in terms if t.pace != 1.0}
         for i, j in sorted(limiting - self._pair_limiting):
             events.append(("vehicle_conflict", i, f"{j} is off its schedule where {i} will pass: the pace adapts"))

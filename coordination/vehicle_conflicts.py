@@ -109,3 +109,29 @@ def pair_terms(mission: Mission, off: list[OffSchedule], gamma_by_vehicle_s: dic
             pace = 1.0 + (law - 1.0) * fade(entry, look_ahead_s)
             out.append(PairTerm(vid, o.vid, pace, case, delta, gamma_safe, entry))
     return out
+
+
+def off_schedule_look(mission: Mission, truth: dict, guesses: dict, gamma_leader_s: float
+                      ) -> tuple[dict[str, float], list[OffSchedule]]:
+    """Where each vehicle's own telemetry puts it on its path (``truth``: vid -> its
+    ``(pos_enu_m, vel_enu_mps)``; ``guesses``: vid -> the gamma to look near), and those more than
+    ``safety.off_schedule_s`` off the leader's gamma, with the pace they progress at: the
+    ground station's look, every PAIR_EVERY ticks, and the simulator's."""
+    from .progress import gamma_from_position, progress_rate
+
+    where, off = {}, []
+    for vid, (pos, vel) in truth.items():
+        spec = mission.vehicle(vid)
+        g, _ = gamma_from_position(spec.trajectory, pos, guesses[vid], window_s=5.0, gamma_min_s=spec.gamma0_s)
+        where[vid] = g
+        if abs(g - gamma_leader_s) > mission.safety.off_schedule_s:
+            off.append(OffSchedule(vid, g, progress_rate(spec.trajectory, g, vel, mission.bounds.gamma_dot_high)))
+    return where, off
+
+
+def gammas_off_schedule(gammas: dict[str, float], gamma_leader_s: float, off_schedule_s: float) -> dict | None:
+    """The protected vehicles' gammas that are off the leader's by more than ``off_schedule_s``
+    (their own decide their conflicts then), or None while everyone is with the leader, so a
+    coordinated fleet is judged as the paper does."""
+    out = {vid: g for vid, g in gammas.items() if abs(g - gamma_leader_s) > off_schedule_s}
+    return out or None

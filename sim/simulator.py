@@ -45,7 +45,8 @@ from coordination.mission import GROUND_STATION, Mission
 from coordination.mission_pace import ConflictTable, decide_paces
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle
 from coordination.safety import GroundStationLoss, hold_needs, update_holds
-from coordination.station_core import OBSTACLE_EVERY
+from coordination.station_core import OBSTACLE_EVERY, OFF_SCHEDULE_S, PAIR_EVERY
+from coordination.vehicle_conflicts import off_schedule_look, pair_terms
 from coordination.tracking import UnicycleGroup, track
 from coordination.trajectories import TrajectoryBank
 from sim.errors import BatchError
@@ -396,6 +397,23 @@ class _Batch:
         pair_run = self.run_v[self.safe_pairs[0]]
         self.safe_pair_horizon, self.safe_pair_threshold = horizon[pair_run], (d_safe + margin)[pair_run]
         self.safe_horizon_v, self.safe_ob_threshold_v = horizon[self.run_v], d_safe[self.run_v]
+        self.safe_margin_v = margin[self.run_v]
+
+    def _off_schedule(self, state: law.CoordState):
+        """Each conflict's gamma where its vehicle is more than OFF_SCHEDULE_S off its leader's in a
+        run with the safe state (``StationCore``'s rule, ``vehicle_conflicts.gammas_off_schedule``),
+        and those vehicles; ``(None, None)`` while every such vehicle is with its leader."""
+        table = self.table
+        if not table.run.size:
+            return None, None
+        mine = state.gamma[table.vehicle]
+        leader = state.gamma[self.leader][table.run]
+        off = self.safe_run[table.run] & (np.abs(mine - leader) > OFF_SCHEDULE_S)
+        if not off.any():
+            return None, None
+        off_v = np.zeros(self.V, dtype=bool)
+        off_v[table.vehicle[off]] = True
+        return np.where(off, mine, leader), off_v
 
     # ------------------------------------------------------------------------------------------
     def run(self, record: bool, progress) -> list[SimResult]:
@@ -413,6 +431,7 @@ class _Batch:
         ob_pos_r = np.full((R, 3), np.nan)
         ob_vel_g, ob_vel_r = np.full((len(obs), 3), np.nan), np.full((R, 3), np.nan)
         safe = _SafeState(self) if self.any_safe else None
+        pairs = _PairLook(self) if self.any_safe else None
         est_s, est_pace_o = np.zeros(R), np.ones(R)
         has_ob, ob_group = self.has_ob, self.ob_group
         pace = np.array([p.target(0.0) for p in self.paces])[self.pace_group]
@@ -477,9 +496,17 @@ class _Batch:
                 schedule_pace = schedule_pace - law.pace_reductions(worst_lag, self.track_lag, self.lag_gain,
                                                                     self.lag_deadband)
             active = self.avoid & (t < self.switch_off)
-            if table.run.size:
+            # a station that watches its vehicles (the safe state's runs): a protected vehicle off the
+            # fleet's schedule meets its conflict on its own gamma, and a vehicle its telemetry puts
+            # off its schedule is an obstacle to the others (the station's rules, coordination/)
+            entry_gamma, off_v = self._off_schedule(state) if self.any_safe else (None, None)
+            if pairs is not None and k % PAIR_EVERY == 0:
+                pairs.look(state, self.pos, self.vel)
+            extra = pairs.extra if pairs is not None else None
+            if table.run.size or extra is not None:
                 raw_pace, deltas, _ = decide_paces(table, schedule_pace, state.gamma[self.leader], est_s, est_pace_o,
-                                                   active, self.epsilon, self.eta)
+                                                   active, self.epsilon, self.eta, gamma_entry_s=entry_gamma,
+                                                   extra=extra)
                 gamma_delta[table.vehicle] = deltas
             else:
                 raw_pace = schedule_pace  # no conflict: the schedule (decide_pace's first return)
@@ -546,7 +573,7 @@ class _Batch:
             # before, and it decides the next on the vehicles' truth now (as over the network)
             if safe is not None:
                 safe.take_up(self.pos, self.vel, k, t, state, net)
-                safe.decide(t, self.pos, self.vel, self.dpdg, ob_pos_r[self.run_v], ob_vel_r[self.run_v])
+                safe.decide(t, self.pos, self.vel, self.dpdg, ob_pos_r[self.run_v], ob_vel_r[self.run_v], off_v)
                 if safe.links is not None:  # what it sends them, through each run's faults
                     safe.links.send(k, safe.sent, est_s, est_pace_o if obs else None)
 
@@ -696,7 +723,7 @@ class _SafeState:
         self.resuming = (self.resuming | (self.holding & ~hold)) & ~hold
         self.holding = hold.copy()
 
-    def decide(self, t_s: float, pos, vel, dpdg, ob_pos, ob_vel) -> None:
+    def decide(self, t_s: float, pos, vel, dpdg, ob_pos, ob_vel, off_v=None) -> None:
         """The station's tick: who must hold, on how the vehicles move now (a held one judged on
         the motion it would resume with, its path's at eq. 5's floor)."""
         b = self.b
@@ -705,7 +732,9 @@ class _SafeState:
         resume = np.where(held[:, None], dpdg * b.bounds.gamma_dot_low[:, None], vel) if any_held else None
         h = hold_needs(pos, vel, b.safe_pairs, horizon_s=b.safe_pair_horizon, threshold_m=b.safe_pair_threshold,
                        resume_enu_mps=resume, holding=held if any_held else None, obstacle_enu_m=ob_pos,
-                       obstacle_vel_enu_mps=ob_vel, obstacle_threshold_m=b.safe_ob_threshold_v,
+                       # off the fleet's schedule the pace cannot slow it: held with the margin, as by the station
+                       obstacle_vel_enu_mps=ob_vel, obstacle_threshold_m=b.safe_ob_threshold_v if off_v is None
+                       else b.safe_ob_threshold_v + np.where(off_v, b.safe_margin_v, 0.0),
                        obstacle_horizon_s=b.safe_horizon_v, all_finite=True)
         need = h.need & b.safe_v
         if not (any_held or need.any()):
@@ -740,6 +769,58 @@ class _SafeState:
         goal[self.holding] = self.hold_pos[self.holding]
         ff[self.holding] = 0.0
         return goal
+
+
+class _PairLook:
+    """The station's look at the vehicles off their schedule, every PAIR_EVERY ticks, in each run
+    with the safe state: where each vehicle's truth puts it on its path, and the pace terms of
+    the others against those off it (``vehicle_conflicts.off_schedule_look``, ``pair_terms``:
+    the ground station's own code, one run at a time). ``extra``: the terms as ``decide_paces``
+    takes them, kept between two looks (None: no run has any)."""
+
+    def __init__(self, b: "_Batch"):
+        self.b = b
+        self.real = np.flatnonzero(b.safe_v)  # the vehicles looked at: the real ones of those runs
+        self.off_s = np.array([m.safety.off_schedule_s for m in b.missions])
+        self.extra = None
+        self.looked = 0  # runs looked at (the others were nowhere near leaving their schedule)
+
+    def _near(self, state: law.CoordState, pos: np.ndarray) -> np.ndarray:
+        """The runs one of whose vehicles may be off its schedule: its agent's gamma off the
+        leader's plus its along-path lag behind its target (to first order, in virtual seconds)
+        beyond half the bound. The look (a search along each vehicle's path, ~40 us a vehicle)
+        would find none off it in the others: 2.4x the CPU of a 50-run batch of paper 7.2 when
+        every run was looked at, with the same result."""
+        b, v = self.b, self.real
+        r = b.run_v[v]
+        d = b.target[v] - pos[v]
+        speed2 = np.einsum("ij,ij->i", b.dpdg[v], b.dpdg[v])
+        lag_s = np.abs(np.einsum("ij,ij->i", d, b.dpdg[v])) / np.maximum(speed2, 1e-12)
+        lag_s = np.where(speed2 > 1e-12, lag_s, np.inf)  # a standing stretch: no time scale, look
+        margin = np.abs(state.gamma[v] - state.gamma[b.leader[r]]) + lag_s
+        near = np.zeros(b.R, dtype=bool)
+        near[r[margin > 0.5 * self.off_s[r]]] = True
+        return np.flatnonzero(near)
+
+    def look(self, state: law.CoordState, pos: np.ndarray, vel: np.ndarray) -> None:
+        b = self.b
+        runs, paces, cases = [], [], []
+        for r in self._near(state, pos):
+            self.looked += 1
+            m, v0 = b.missions[r], int(b.voff[r])
+            real = [i for i in range(v0, int(b.voff[r + 1])) if not b.virtual[i]]
+            ids = {i: m.ids[i - v0] for i in real}
+            gamma_leader = float(state.gamma[b.leader[r]])
+            where, off = off_schedule_look(m, {ids[i]: (pos[i], vel[i]) for i in real},
+                                           {ids[i]: float(state.gamma[i]) for i in real}, gamma_leader)
+            if not off:
+                continue
+            for term in pair_terms(m, off, where, m.safety.look_ahead_s):
+                runs.append(r)
+                paces.append(term.pace)
+                cases.append(term.case)
+        self.extra = ((np.array(runs, dtype=np.int64), np.array(paces, dtype=float), np.array(cases, dtype=np.int64))
+                      if runs else None)
 
 
 class _StationLinks:

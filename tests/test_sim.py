@@ -61,9 +61,18 @@ def test_72_avoidance_keeps_every_robot_clear(mission_72_data):
 
 
 def test_72_no_avoidance_option(mission_72_data):
-    res = run(mission_72_data, avoidance=False)
-    assert res.summary["min_obstacle_distance_m"]["robot1"] < 0.4
-    assert np.allclose(res.record.pace, 1.0)
+    """Avoidance off, the obstacle's law asks for nothing: the pace is the schedule's, 1, and
+    robot1 meets the obstacle. With the safe state on (the mission's policy) the station holds
+    robot1 before it does; the held robot is then off its schedule, an obstacle to the others,
+    and the pace slows for them (docs/law.md, several obstacles) only from its hold on."""
+    bare = run(mission_72_data, avoidance=False, safe_state=False)
+    assert bare.summary["min_obstacle_distance_m"]["robot1"] < 0.4
+    assert np.allclose(bare.record.pace, 1.0)
+    held = run(mission_72_data, avoidance=False)
+    assert held.summary["safe_state"]["engagements"] >= 1
+    j = held.ids.index("robot1")
+    first_hold = held.record.t_s[np.flatnonzero(held.record.gamma_dot[:, j] == 0.0)[0]]
+    assert np.all(held.record.pace[held.record.t_s < first_hold] == 1.0)
 
 
 def _faulty(data):
