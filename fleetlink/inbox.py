@@ -207,14 +207,15 @@ class Inbox:
         return True
 
     def _accept(self, ch: _Channel, msg) -> None:
-        if self.last_tick is not None and msg.seq >= self.last_tick:
-            ch.counters.received -= 1  # sent for no step of this receiver's (``last_tick``)
-            return
         now = self.now_s()
         if msg.t_s > now + AHEAD_S:
             return self._reject(ch, "future", f"t {msg.t_s:.3f} s at {now:.3f} s")
         if self.dt_s is not None and msg.seq * self.dt_s > now + AHEAD_S + self.dt_s:
             return self._reject(ch, "seq_ahead", f"seq {msg.seq} at {now:.3f} s")
+        # after the checks: a forged far-ahead seq is still refused and counted, never taken for this
+        if self.last_tick is not None and msg.seq >= self.last_tick:
+            ch.counters.received -= 1  # sent for no step of this receiver's (``last_tick``)
+            return
         if msg.seq <= ch.last_seq:
             return self._reject(ch, "old_seq", f"{msg.seq} <= {ch.last_seq}")
         ch.last_seq = msg.seq

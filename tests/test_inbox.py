@@ -144,6 +144,9 @@ def test_what_is_sent_in_the_receivers_last_tick_is_not_the_missions():
         c = inbox.counters()["a->b"]
         assert (c["received"], c["delivered"], c["rejected_total"]) == (1, 1, 0)
         assert inbox.arrived(KEYS.state("a")) == 2  # what lockstep settles on still counts every arrival
+        # a forged seq far beyond the last tick is refused and counted, as at any time
+        tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 10**6, 10.0, 9.0, 1.0, "leader")))
+        assert inbox.counters()["a->b"]["rejected"] == {"seq_ahead": 1}
         inbox.close()
 
 
