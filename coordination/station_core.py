@@ -35,7 +35,7 @@ from .safety import (SAFE_RELEASE_S, hold_for_uncertain_obstacle, hold_needs, pa
                      vehicles_to_hold_for_obstacle)
 from .sensing import SensorTrust
 from .vec import norm
-from .vehicle_conflicts import gammas_off_schedule, off_schedule_look, pair_terms
+from .vehicle_conflicts import off_schedule_look, off_schedule_mask, pair_terms
 
 SENSOR_STALE_S = 1.0  # mission seconds after which an obstacle measurement is not used
 PAIR_EVERY = 10  # ticks between two looks at the vehicles off their schedule (0.2 s at 50 Hz)
@@ -202,7 +202,8 @@ class StationCore:
             return None
         gammas = {vid: self.proxy_gamma[vid] if vid in self.proxy_gamma else states[vid].gamma_at(t_s)
                   for vid in self.conflicts if vid in self.proxy_gamma or vid in states}
-        return gammas_off_schedule(gammas, gamma_leader, OFF_SCHEDULE_S)
+        off = off_schedule_mask(list(gammas.values()), gamma_leader, OFF_SCHEDULE_S)
+        return {vid: g for (vid, g), o in zip(gammas.items(), off) if o} or None
 
     def _lags(self, snap: StationSnapshot) -> np.ndarray | None:
         """Each live agent's vehicle's lag behind its target along its path, from the vehicle's own

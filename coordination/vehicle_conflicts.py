@@ -30,6 +30,7 @@ import numpy as np
 from .avoidance import avoidance_pace
 from .mission import Mission
 from .obstacle import grid_distance_m
+from .progress import gamma_from_position, progress_rate
 
 GRID_STEP_S = 0.1  # virtual seconds between the samples of both paths in the window
 S_SAMPLES_MAX = 60
@@ -117,8 +118,6 @@ def off_schedule_look(mission: Mission, truth: dict, guesses: dict, gamma_leader
     ``(pos_enu_m, vel_enu_mps)``; ``guesses``: vid -> the gamma to look near), and those more than
     ``safety.off_schedule_s`` off the leader's gamma, with the pace they progress at: the
     ground station's look, every PAIR_EVERY ticks, and the simulator's."""
-    from .progress import gamma_from_position, progress_rate
-
     where, off = {}, []
     for vid, (pos, vel) in truth.items():
         spec = mission.vehicle(vid)
@@ -129,9 +128,9 @@ def off_schedule_look(mission: Mission, truth: dict, guesses: dict, gamma_leader
     return where, off
 
 
-def gammas_off_schedule(gammas: dict[str, float], gamma_leader_s: float, off_schedule_s: float) -> dict | None:
-    """The protected vehicles' gammas that are off the leader's by more than ``off_schedule_s``
-    (their own decide their conflicts then), or None while everyone is with the leader, so a
-    coordinated fleet is judged as the paper does."""
-    out = {vid: g for vid, g in gammas.items() if abs(g - gamma_leader_s) > off_schedule_s}
-    return out or None
+def off_schedule_mask(gamma_s, gamma_leader_s, off_schedule_s) -> np.ndarray:
+    """Which protected vehicles are off the leader's gamma by more than ``off_schedule_s`` (their
+    own gamma decides their conflicts then; everyone with the leader: judged as the paper does),
+    for arrays of vehicles of one fleet or of a batch of runs: the station's rule and the
+    simulator's."""
+    return np.abs(np.asarray(gamma_s, dtype=float) - gamma_leader_s) > off_schedule_s

@@ -255,6 +255,7 @@ class GroundStation:
 
     def run(self, k_end: int, stop_at_s: float | None = None) -> None:
         dt = self.mission.dt_s
+        # the last tick this incarnation steps: the mission's, or the one before a stop
         last = k_end if stop_at_s is None else min(k_end, math.ceil(stop_at_s / dt - 1e-9) - 1)
         for inbox in [*self.inboxes.values(), self.watch]:
             inbox.last_tick = last
@@ -278,7 +279,7 @@ class GroundStation:
         if self.incarnation:
             self._take_up(k)
         while k <= k_end:
-            if stop_at_s is not None and k * dt >= stop_at_s:
+            if k > last:
                 self.events.add("stopped", GROUND_STATION)
                 break
             late = self.clock.sleep_until(k * dt)

@@ -46,7 +46,7 @@ from coordination.mission_pace import ConflictTable, decide_paces
 from coordination.obstacle import Conflict, ObstacleEstimate, estimate_obstacle
 from coordination.safety import GroundStationLoss, hold_needs, update_holds
 from coordination.station_core import OBSTACLE_EVERY, OFF_SCHEDULE_S, PAIR_EVERY
-from coordination.vehicle_conflicts import off_schedule_look, pair_terms
+from coordination.vehicle_conflicts import off_schedule_look, off_schedule_mask, pair_terms
 from coordination.tracking import UnicycleGroup, track
 from coordination.trajectories import TrajectoryBank
 from sim.errors import BatchError
@@ -401,14 +401,14 @@ class _Batch:
 
     def _off_schedule(self, state: law.CoordState):
         """Each conflict's gamma where its vehicle is more than OFF_SCHEDULE_S off its leader's in a
-        run with the safe state (``StationCore``'s rule, ``vehicle_conflicts.gammas_off_schedule``),
+        run with the safe state (``StationCore``'s rule, ``vehicle_conflicts.off_schedule_mask``),
         and those vehicles; ``(None, None)`` while every such vehicle is with its leader."""
         table = self.table
         if not table.run.size:
             return None, None
         mine = state.gamma[table.vehicle]
         leader = state.gamma[self.leader][table.run]
-        off = self.safe_run[table.run] & (np.abs(mine - leader) > OFF_SCHEDULE_S)
+        off = self.safe_run[table.run] & off_schedule_mask(mine, leader, OFF_SCHEDULE_S)
         if not off.any():
             return None, None
         off_v = np.zeros(self.V, dtype=bool)
@@ -783,7 +783,6 @@ class _PairLook:
         self.real = np.flatnonzero(b.safe_v)  # the vehicles looked at: the real ones of those runs
         self.off_s = np.array([m.safety.off_schedule_s for m in b.missions])
         self.extra = None
-        self.looked = 0  # runs looked at (the others were nowhere near leaving their schedule)
 
     def _near(self, state: law.CoordState, pos: np.ndarray) -> np.ndarray:
         """The runs one of whose vehicles may be off its schedule: its agent's gamma off the
@@ -806,7 +805,6 @@ class _PairLook:
         b = self.b
         runs, paces, cases = [], [], []
         for r in self._near(state, pos):
-            self.looked += 1
             m, v0 = b.missions[r], int(b.voff[r])
             real = [i for i in range(v0, int(b.voff[r + 1])) if not b.virtual[i]]
             ids = {i: m.ids[i - v0] for i in real}
@@ -838,8 +836,8 @@ class _StationLinks:
     def __init__(self, b: "_Batch", vehicles: np.ndarray):
         self.b, self.v = b, vehicles  # the vehicles whose station link is faulty, in batch order
         n = vehicles.size
-        self.row = np.full(b.V, -1, dtype=np.int64)
-        self.row[vehicles] = np.arange(n)
+        row = np.full(b.V, -1, dtype=np.int64)  # each of them, its row here
+        row[vehicles] = np.arange(n)
         self.models = []  # per channel: [(rows, combined model)] grouped by draw block
         for channel in (self.SAFE, self.OBSTACLE):
             groups: dict = {}
@@ -848,7 +846,7 @@ class _StationLinks:
                 ids = [m.ids[i - int(b.voff[r])] for i in mine]
                 model = LinkFaultModel([GROUND_STATION] * len(ids), ids, m.network.faults,
                                        np.random.default_rng([m.seed, 0x5A7E, channel]))
-                groups.setdefault(model.block, []).append((self.row[mine], model))
+                groups.setdefault(model.block, []).append((row[mine], model))
             self.models.append([(np.concatenate([rows for rows, _ in g]), LinkFaultModel.combined([m for _, m in g]))
                                 for g in groups.values()])
         self.stale_s = np.array([m.safety.max_lag_s for m in b.missions])[b.run_v[vehicles]]
