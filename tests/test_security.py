@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -282,38 +283,67 @@ def _wait_for_the_mission(run_dir, stop) -> None:
         time.sleep(0.05)
 
 
+class _MissionTicks:
+    """The mission's tick as the lockstep clock grants it, heard with the stolen certificate (an
+    agent's may read the grants). The attacker acts in mission time: in lockstep the fleet runs
+    as fast as the host allows, so an attack timed in real seconds lands at a mission time that
+    depends on the machine, or after the mission is over."""
+
+    def __init__(self, transport, keys, stop):
+        self.tick, self._stop, self._cv = -10, stop, threading.Condition()
+        self._sub = transport.subscribe(keys.clock_grant, self._on_grant)
+
+    def _on_grant(self, key, payload):
+        try:
+            seq = wire.decode_grant(payload).seq
+        except wire.WireError:
+            return
+        with self._cv:
+            self.tick = max(self.tick, seq)
+            self._cv.notify_all()
+
+    def wait_for(self, tick: int, timeout_s: float = 60.0) -> None:
+        with self._cv:
+            self._cv.wait_for(lambda: self.tick >= tick or self._stop.is_set(), timeout_s)
+
+    def close(self):
+        self._sub.undeclare()
+
+
 def _attack(run_dir, stop, report):
-    """From the moment the mission starts: an outsider tries to join; then an insider holding
-    robot2's stolen certificate forges others' keys, sends robot2's state with a far-future seq,
-    10 MB payloads and a flood of garbage on its own key."""
+    """From mission time 8 s: an outsider tries to join; then an insider holding robot2's stolen
+    certificate forges others' keys, sends robot2's state with a far-future seq, 10 MB payloads
+    and a flood of garbage on its own key, each step a few ticks of mission time after the last,
+    and reads the fleet's memory while the mission still has most of its time to go."""
     import msgpack
 
     _wait_for_the_mission(run_dir, stop)
-    time.sleep(2.0)  # mission time ~8 s: the fleet is moving, the avoidance is ahead
     stolen = run_dir / "secrets" / "zenoh-agent-robot2.json5"
     conf = json.loads(stolen.read_text())
     outsider = json.loads(stolen.read_text())
     tls = outsider["transport"]["link"]["tls"]
     del tls["connect_certificate"], tls["connect_private_key"]
-    try:
-        ZenohTransport(ZenohOptions(config_file=str(write_config(run_dir / "outsider.json5", outsider)))).close()
-        report["outsider"] = "joined"
-    except LinkError:
-        report["outsider"] = "refused"
     t = ZenohTransport(ZenohOptions(config_file=str(write_config(run_dir / "insider.json5", conf))))
-    keys = report["keys"]
-    before = _fleet_rss_mb(run_dir)
+    keys, per_s = report["keys"], round(1.0 / report["dt_s"])
+    ticks = _MissionTicks(t, keys, stop)
     try:
+        ticks.wait_for(8 * per_s)  # the fleet is moving, the avoidance is ahead
+        try:
+            ZenohTransport(ZenohOptions(config_file=str(write_config(run_dir / "outsider.json5", outsider)))).close()
+            report["outsider"] = "joined"
+        except LinkError:
+            report["outsider"] = "refused"
+        before = _fleet_rss_mb(run_dir)
         forged = wire.encode_state(wire.StateMsg("robot1", 2**62, 1e6 - 1, 1e5, 2.0, "follower"))
         for _ in range(20):
             t.put(keys.state("robot1"), forged)
             t.put(f"{keys.root}/agent/*/state", forged)
             t.put(keys.pace, wire.encode_pace(wire.PaceMsg(2**62, 1e6 - 1, 0.0, 0.0)))
             t.put(keys.state("robot2"), wire.encode_state(wire.StateMsg("robot2", 2**62, 50.0, 60.0, 2.0, "follower")))
-            time.sleep(0.05)
-        for _ in range(14):  # 1-10 MB on its own key, within 7 s
+            ticks.wait_for(ticks.tick + 1)
+        for _ in range(14):  # 10 MB each on its own key, one per few ticks
             t.put(keys.state("robot2"), b"\xc4" + b"x" * (10 * 1024 * 1024))
-            time.sleep(0.5)
+            ticks.wait_for(ticks.tick + 3)
         deadline = time.monotonic() + 0.5
         n = 0
         junk = msgpack.packb({"v": wire.SCHEMA, "type": "state", "junk": "y" * 200})
@@ -321,10 +351,12 @@ def _attack(run_dir, stop, report):
             t.put(keys.state("robot2"), junk)
             n += 1
         report["flood"] = n
-        time.sleep(1.0)
+        ticks.wait_for(ticks.tick + per_s // 2)  # every process has read what it was sent
         after = _fleet_rss_mb(run_dir)
         report["rss_growth_mb"] = {pid: after[pid] - mb for pid, mb in before.items() if pid in after}
+        report["attack_over_s"] = ticks.tick / per_s
     finally:
+        ticks.close()
         t.close()
 
 
@@ -352,7 +384,6 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     """The paper-7.2 mission over mutual TLS with its ACL, attacked from outside and from a
     stolen robot2 certificate: nobody gets in, no forgery moves gamma beyond the stated tolerance of
     the simulator's answer, and the run stays collision free."""
-    import threading
 
     from coordination.mission import mission_from_dict
     from pacekeeper.deploy.launcher import Launch
@@ -360,7 +391,7 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
 
     mission = mission_from_dict(mission_72_data)
     out = tmp_path / "run"
-    report = {"keys": wire.Keys("pk", mission.name)}
+    report = {"keys": wire.Keys("pk", mission.name), "dt_s": mission.dt_s}
     stop = threading.Event()
     attacker = threading.Thread(target=_attack, args=(out, stop, report), daemon=True)
     attacker.start()
@@ -375,6 +406,7 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     # bounded memory: fourteen 10 MB payloads and the flood leave every process within 96 MB of
     # where it was (the ground station grew by 228 MB before the size cap)
     growth = report["rss_growth_mb"]
+    assert report["attack_over_s"] < mission.duration_s - 10.0  # the fleet was alive to be measured
     # (a bound that tells the cap from none, with room for the allocator: 64 MB once measured 64.2)
     assert len(growth) >= 5 and max(growth.values()) < 96.0, growth
     assert net["failed_processes"] == []
@@ -440,7 +472,6 @@ def test_an_insider_lying_within_the_plausible_band_is_accepted_and_the_run_says
     0.4 m). What holds is that the run says so, judged on the vehicles' own records: a run
     that came inside d_safe is UNSAFE and never exits 0 (docs/security.md: a defence would
     check each state against its vehicle's own telemetry)."""
-    import threading
 
     from coordination.mission import mission_from_dict
     from pacekeeper.deploy.launcher import Launch
@@ -890,7 +921,6 @@ def _spoof_adsb(launch, run_dir, stop, report, mission, speedup):
 @pytest.mark.timeout(600)
 def test_spoofed_adsb_does_not_move_the_obstacle_estimate(tmp_path, mission_72_data):
     import csv
-    import threading
 
     from coordination.mission import mission_from_dict
     from pacekeeper.deploy.launcher import Launch
