@@ -37,6 +37,7 @@ def pairs_of(n: int) -> tuple[np.ndarray, np.ndarray]:
     return iu, ju
 
 
+_UNRANKED = np.iinfo(np.int64).max  # a row with no reason yet (np.iinfo costs microseconds a call)
 CLOSING_MPS2 = 1e-9  # a vehicle's own motion closes a gap when v . gap exceeds this [m^2/s]
 
 
@@ -95,7 +96,7 @@ def hold_needs(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, pairs: tuple[np.n
     vel = np.asarray(vel_enu_mps, dtype=float)
     n = pos.shape[0]
     fin = np.ones(n, dtype=bool) if all_finite else np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
-    other, dist, rank = np.full(n, -1, dtype=np.int64), np.full(n, np.nan), np.full(n, np.iinfo(np.int64).max)
+    other, dist, rank = np.full(n, -1, dtype=np.int64), np.full(n, np.nan), np.full(n, _UNRANKED, dtype=np.int64)
     a, b = pairs
     if a.size:
         keep = None if all_finite else fin[a] & fin[b]
@@ -194,16 +195,28 @@ def obstacle_s_bounds(s_est: float, pace_o: float, age_s, pace_ddot_max: float,
     uncertainty the last estimate carries grows quadratically with its age. ``age_s`` may be an
     array (one bound per age, in one pass: the ground station asks for 200 of them a tick)."""
     a = max(pace_ddot_max, 1e-9)
-    tau = np.maximum(np.asarray(age_s, dtype=float), 0.0)
     p0 = min(max(pace_o, 0.0), pace_max)
-    t_stop = p0 / a  # slowing as hard as it may, it stops then
-    low = s_est + np.where(tau < t_stop, p0 * tau - 0.5 * a * tau * tau, p0 * p0 / (2 * a))
-    t_top = (pace_max - p0) / a
-    high = s_est + np.where(tau < t_top, p0 * tau + 0.5 * a * tau * tau,
-                            p0 * t_top + 0.5 * a * t_top * t_top + pace_max * (tau - t_top))
+    if isinstance(age_s, (float, int)):  # one age (a sensor check's): the same arithmetic on floats
+        return _reach(s_est, p0, a, pace_max, max(float(age_s), 0.0), _pick_one)
+    low, high = _reach(s_est, p0, a, pace_max, np.maximum(np.asarray(age_s, dtype=float), 0.0), np.where)
     if low.ndim == 0:
         return float(low), float(high)
     return low, high
+
+
+def _reach(s_est, p0, a, pace_max, tau, where):
+    """``obstacle_s_bounds``' formula, once for floats and arrays (``where``: how to choose); each
+    IEEE operation is the same on both, so a float gives an array entry's bits."""
+    t_stop = p0 / a  # slowing as hard as it may, it stops then
+    low = s_est + where(tau < t_stop, p0 * tau - 0.5 * a * tau * tau, p0 * p0 / (2 * a))
+    t_top = (pace_max - p0) / a
+    high = s_est + where(tau < t_top, p0 * tau + 0.5 * a * tau * tau,
+                         p0 * t_top + 0.5 * a * t_top * t_top + pace_max * (tau - t_top))
+    return low, high
+
+
+def _pick_one(cond: bool, if_true: float, if_false: float) -> float:
+    return if_true if cond else if_false
 
 
 def hold_clearances_m(d_safe_m: float, margin_m: float, *, holding: bool) -> tuple[float, float]:

@@ -59,9 +59,9 @@ def check_report(obstacle, t_s: float, pos_enu_m, vel_enu_mps, last: PlausibleRe
     if last is None:  # at the start its pace is anywhere within eq. 15's band
         low = obstacle_s_bounds(0.0, 1.0 - obstacle.pace_dev_max, dt_lo, obstacle.pace_ddot_max, pace_max)[0]
         high = obstacle_s_bounds(0.0, pace_max, dt_hi, obstacle.pace_ddot_max, pace_max)[1]
-    else:  # both ages in one pass (each entry's arithmetic is its own)
-        lows, highs = obstacle_s_bounds(ref.s_s, ref.pace_o, np.array([dt_lo, dt_hi]), obstacle.pace_ddot_max, pace_max)
-        low, high = float(lows[0]), float(highs[1])
+    else:
+        low = obstacle_s_bounds(ref.s_s, ref.pace_o, dt_lo, obstacle.pace_ddot_max, pace_max)[0]
+        high = obstacle_s_bounds(ref.s_s, ref.pace_o, dt_hi, obstacle.pace_ddot_max, pace_max)[1]
     path = obstacle.trajectory
     speed_ref = norm(path.velocity_enu_mps(ref.s_s)[0])
     tol_s = tolerance_m / max(speed_ref, 1e-3)

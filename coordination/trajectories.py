@@ -145,8 +145,10 @@ class Line(Trajectory):
     def __post_init__(self) -> None:
         object.__setattr__(self, "start_m", _vec3(self.start_m, "start_m"))
         object.__setattr__(self, "velocity_mps", _vec3(self.velocity_mps, "velocity_mps"))
-        if not np.linalg.norm(self.velocity_mps) > 0:
+        speed = float(np.linalg.norm(self.velocity_mps))
+        if not speed > 0:
             raise TrajectoryError("a line needs a non-zero speed")
+        object.__setattr__(self, "_speed_mps", speed)  # asked for at every projection on it
 
     @classmethod
     def between(cls, start_m, end_m, speed_mps: float) -> "Line":
@@ -178,7 +180,7 @@ class Line(Trajectory):
         return self.end_s
 
     def speed_bound_mps(self) -> float:
-        return float(np.linalg.norm(self.velocity_mps))
+        return self._speed_mps
 
 
 @dataclass(frozen=True, eq=False)

@@ -280,3 +280,21 @@ def test_an_agent_without_its_ground_station_keeps_the_safe_state_by_one_pure_ru
     r1.holding_for_obstacle = True
     assert r1.must_hold(k2 + 7, t2 + 0.2, Msg(t_s=t2 + 0.2, hold=()), estimate(ob), 30.0, 0.0, rates([0.0])) == (False, None)
     assert not r1.holding_for_obstacle and r1.standing_clear
+
+
+def test_one_age_gives_the_bits_of_an_array_of_ages():
+    """``obstacle_s_bounds`` takes one age on floats (a sensor check's) and many on arrays (the
+    reach of a look ahead), by one formula: each float result is its array entry to the bit,
+    before, inside and after both turning points (stopped, at the top pace), and for a negative age."""
+    from coordination.safety import obstacle_s_bounds
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        s0, p0 = rng.uniform(0, 60), rng.uniform(-0.2, 1.4)
+        ddot, top = rng.uniform(0.01, 0.2), rng.uniform(1.0, 1.5)
+        ages = np.concatenate([rng.uniform(-1.0, 40.0, 8), [0.0, 0, p0 / ddot if p0 > 0 else 1.0]])
+        lows, highs = obstacle_s_bounds(s0, p0, ages, ddot, top)
+        for age, low, high in zip(ages, lows, highs):
+            one = obstacle_s_bounds(s0, p0, float(age), ddot, top)
+            assert one == (low, high) and all(type(x) is float for x in one)
+        assert obstacle_s_bounds(s0, p0, 3, ddot, top) == obstacle_s_bounds(s0, p0, 3.0, ddot, top)  # an int age
