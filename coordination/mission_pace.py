@@ -14,7 +14,7 @@ import numpy as np
 from .avoidance import PaceState, avoidance_paces, check_parameters, combine_paces_by_run, limit_pace
 from .law import pace_reduction
 from .mission import Mission
-from .obstacle import Conflict, ObstacleEstimate, gamma_delta_s
+from .obstacle import Conflict, ObstacleEstimate
 
 
 @dataclass(frozen=True)

@@ -219,8 +219,6 @@ def tune(n: int, edges, leaders, bounds: Bounds, dt_s: float, *, pace_lag_max_s:
         raise TuningError("the graph has no leader")
     if not _connected(n, edges):
         raise TuningError("the graph is not connected: no gains make it converge")
-    n_l = len(leaders)
-    n_f = n - n_l
     b_max = STIFFNESS_MAX / dt_s
     linear = []
     tried = 0

@@ -4,7 +4,6 @@ ticks, the summary judged on it, and the verdict a run exits with."""
 from __future__ import annotations
 
 import csv
-import json
 import threading
 import time
 

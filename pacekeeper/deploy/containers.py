@@ -376,7 +376,6 @@ class ComposeRun:
 
     def _realtime(self, ep: dict, applied: list) -> int:
         """Faults at mission times on the wall clock, from the epoch; the ground station's exit code."""
-        p = self.project
         schedule = sorted((t, verb, f.target) for f in self.faults for t, verb in f.steps())
         deadline = self.wall() + self.timeout_s
         end_s = ep["duration_s"]
@@ -402,7 +401,7 @@ class ComposeRun:
 
         if self.dt_s is None:
             raise ContainerError("a deployment on the lockstep clock needs the mission's tick (dt_s)")
-        p, dt = self.project, self.dt_s
+        dt = self.dt_s
         k_end = tick_of(ep["duration_s"], dt)
         schedule = sorted((tick_of(t, dt), t, verb, f.target) for f in self.faults for t, verb in f.steps())
         deadline = self.wall() + self.timeout_s
