@@ -303,6 +303,8 @@ class _MissionTicks:
             self._cv.notify_all()
 
     def wait_for(self, tick: int, timeout_s: float = 60.0) -> None:
+        """Until the clock has granted ``tick``; a clock that went quiet, or the test's stop, ends
+        the wait (the test then finds the attack's mission times short of what it requires)."""
         with self._cv:
             self._cv.wait_for(lambda: self.tick >= tick or self._stop.is_set(), timeout_s)
 
@@ -328,6 +330,7 @@ def _attack(run_dir, stop, report):
     ticks = _MissionTicks(t, keys, stop)
     try:
         ticks.wait_for(8 * per_s)  # the fleet is moving, the avoidance is ahead
+        report["attack_from_s"] = ticks.tick / per_s
         try:
             ZenohTransport(ZenohOptions(config_file=str(write_config(run_dir / "outsider.json5", outsider)))).close()
             report["outsider"] = "joined"
@@ -406,7 +409,8 @@ def test_a_fleet_under_attack_keeps_its_course(tmp_path, mission_72_data):
     # bounded memory: fourteen 10 MB payloads and the flood leave every process within 96 MB of
     # where it was (the ground station grew by 228 MB before the size cap)
     growth = report["rss_growth_mb"]
-    assert report["attack_over_s"] < mission.duration_s - 10.0  # the fleet was alive to be measured
+    # in mission time: from 8 s (the grants were heard), and over while the fleet was alive to be measured
+    assert 8.0 <= report["attack_from_s"] <= report["attack_over_s"] < mission.duration_s - 10.0, report
     # (a bound that tells the cap from none, with room for the allocator: 64 MB once measured 64.2)
     assert len(growth) >= 5 and max(growth.values()) < 96.0, growth
     assert net["failed_processes"] == []
