@@ -12,19 +12,6 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
 
 
-def pytest_collection_modifyitems(config, items):
-    """The real-autopilot flights first, as one group (pytest-xdist's ``loadgroup``): they fly
-    in real time and use little CPU, so one worker flies them while the other runs the
-    CPU-bound lockstep fleets beside them (they pass beside six CPU hogs: docs/benchmarks.md)."""
-    sitl = [item for item in items if item.get_closest_marker("sitl") is not None]
-    if not sitl:
-        return
-    for item in sitl:
-        item.add_marker(pytest.mark.xdist_group("sitl"))
-    rest = [item for item in items if item.get_closest_marker("sitl") is None]
-    items[:] = sitl + rest
-
-
 class MachineDisturbance(UserWarning):
     """A real-time run the machine stalled (a freeze, a lag, a starved process): reported in the
     test summary, never an error (pyproject.toml's filterwarnings shows it once)."""
