@@ -11,28 +11,35 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 from .law import Bounds
-from .vec import clip
+from .vec import FLOATS
 
 
 class AvoidanceError(ValueError):
     """Invalid avoidance parameters."""
 
 
-def rho(omega, eta, case):
+def rho(omega, eta, case, xp=np):
     """C1 blend on ``[1 - eta, 1]`` (case 1) or ``[1, 1 + eta]`` (case 2), 1 at omega = 1, 0 at the far end.
 
     Case 1: rho(1-eta)=0, rho'(1-eta)=0, rho(1)=1, rho'(1)=0 (paper's example polynomial).
     Case 2: rho(1)=1, rho'(1)=0, rho(1+eta)=0, rho'(1+eta)=0.
-    Elementwise: ``omega``, ``eta`` and ``case`` may be arrays (one entry per conflict).
+    Elementwise: ``omega``, ``eta`` and ``case`` may be arrays (one entry per conflict), or one
+    conflict's floats with ``xp = vec.FLOATS``.
     """
-    x = (np.asarray(omega, dtype=float) - 1.0) / eta
-    one = np.asarray(case) == 1
-    x = clip(x, np.where(one, -1.0, 0.0), np.where(one, 0.0, 1.0))
-    ax = np.abs(x)
-    return clip(1.0 - 3.0 * ax**2 + 2.0 * ax**3, 0.0, 1.0)  # clip: rounding at the ends
+    if xp is np:
+        omega, case = np.asarray(omega, dtype=float), np.asarray(case)
+    x = (omega - 1.0) / eta
+    one = case == 1
+    x = xp.minimum(xp.maximum(x, xp.where(one, -1.0, 0.0)), xp.where(one, 0.0, 1.0))
+    ax = xp.abs(x)
+    # products, not powers: numpy's vectorised power and libm's differ in the last bit
+    ax2 = ax * ax
+    return xp.minimum(xp.maximum(1.0 - 3.0 * ax2 + 2.0 * (ax2 * ax), 0.0), 1.0)  # clipped: rounding at the ends
 
 
 def rho_derivative(omega, eta: float, case: int):
@@ -45,20 +52,25 @@ def rho_derivative(omega, eta: float, case: int):
     return np.where(inside, (-6.0 * ax + 6.0 * ax**2) * sign / eta, 0.0)
 
 
-def omega(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, case):
-    """``omega(t)`` of eq. 22 (case 1) or of section 5.2.2 (case 2), elementwise."""
-    gd = np.asarray(gamma_delta_s, dtype=float)
-    one = np.asarray(case) == 1
+def omega(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, case, xp=np):
+    """``omega(t)`` of eq. 22 (case 1) or of section 5.2.2 (case 2), elementwise (arrays, or one
+    conflict's floats with ``xp = vec.FLOATS``)."""
+    if xp is np:
+        gamma_delta_s, case = np.asarray(gamma_delta_s, dtype=float), np.asarray(case)
+    gd, one = gamma_delta_s, case == 1
     # As the paper writes it, case 1: gamma_delta < 0 gives omega < 0 and so the nominal pace (the
     # law asks nothing once the vehicle is behind the obstacle's point; the safe state, not the
     # pace, acts then). gamma_delta = 0, where the formula divides by zero, is taken from below:
-    # any omega <= 0 gives the same pace 1. Both cases are evaluated and one kept per entry, so
-    # the other's division may meet a zero, or overflow on a subnormal gamma_delta, never used.
-    safe = np.where(gd != 0.0, gd, 1.0)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        case1 = np.where(gd != 0.0, (gamma_safe_s + epsilon_s) / safe * pace_o, -1.0)
-        case2 = gd / (gamma_safe_s - epsilon_s) * pace_o
-    return np.where(one, case1, case2)
+    # any omega <= 0 gives the same pace 1. Each entry's own case picks its numerator and
+    # denominator before the one division, so no denominator is ever zero (case 1 divides by
+    # gamma_delta, made 1 where it is 0; case 2 by gamma_safe - epsilon < 0). A subnormal
+    # gamma_delta may still overflow to an infinite omega, which the pace takes as any large one.
+    num = xp.where(one, gamma_safe_s + epsilon_s, gd)
+    den = xp.where(one, xp.where(gd != 0.0, gd, 1.0), gamma_safe_s - epsilon_s)
+    if xp is not np:
+        return xp.where(one and gd == 0.0, -1.0, num / den * pace_o)
+    with np.errstate(over="ignore"):
+        return np.where(one & (gd == 0.0), -1.0, num / den * pace_o)
 
 
 def avoidance_pace(gamma_delta_s, pace_o, gamma_safe_s: float, epsilon_s: float, eta: float, case: int):
@@ -67,17 +79,25 @@ def avoidance_pace(gamma_delta_s, pace_o, gamma_safe_s: float, epsilon_s: float,
     return avoidance_paces(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, eta, case)
 
 
-def avoidance_paces(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, eta, case):
+def avoidance_paces(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, eta, case, xp=np):
     """``avoidance_pace`` elementwise over conflicts (arrays of cases and parameters, already
-    checked): the batched simulator's, entry for entry the same numbers."""
-    w = omega(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, case)
-    r = rho(w, eta, case)
+    checked): the batched simulator's, entry for entry the same numbers. With ``xp =
+    vec.FLOATS``, one conflict's floats (the networked station's), to the same bits."""
+    if xp is not np:
+        return _avoidance_paces(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, eta, case, xp)
     # every branch is evaluated and one kept: an infinite omega (a subnormal gamma_delta) makes
-    # (w - 1) rho = inf * 0 in a branch it never takes
-    with np.errstate(invalid="ignore"):
-        extra1 = np.where(w < 1.0 - eta, 0.0, np.where(w <= 1.0, (w - 1.0) * r, w - 1.0))
-        extra2 = np.where(w < 1.0, w - 1.0, np.where(w <= 1.0 + eta, (w - 1.0) * r, 0.0))
-    return 1.0 + np.where(np.asarray(case) == 1, extra1, extra2)
+    # (w - 1) rho = inf * 0 in a branch it never takes (floats do not warn of it)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _avoidance_paces(np.asarray(gamma_delta_s, dtype=float), pace_o, gamma_safe_s, epsilon_s, eta,
+                                np.asarray(case), xp)
+
+
+def _avoidance_paces(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, eta, case, xp):
+    w = omega(gamma_delta_s, pace_o, gamma_safe_s, epsilon_s, case, xp)
+    r = rho(w, eta, case, xp)
+    extra1 = xp.where(w < 1.0 - eta, 0.0, xp.where(w <= 1.0, (w - 1.0) * r, w - 1.0))
+    extra2 = xp.where(w < 1.0, w - 1.0, xp.where(w <= 1.0 + eta, (w - 1.0) * r, 0.0))
+    return 1.0 + xp.where(case == 1, extra1, extra2)
 
 
 def check_parameters(gamma_safe_s: float, epsilon_s: float, eta: float, case: int) -> None:
@@ -105,17 +125,19 @@ def limit_pace(prev: PaceState, raw_pace: float, bounds: Bounds, dt_s: float) ->
     A rate-limited pace never asks the followers for a jump, so a commanded step (1 -> 0.9) is
     flown as a ramp of ``0.1 / pace_ddot_max`` seconds.
     """
-    pace, pace_dot = limit_paces(prev.pace, raw_pace, bounds.pace_dot_max, bounds.pace_ddot_max, dt_s)
-    return PaceState(pace=float(pace), pace_dot=float(pace_dot))
+    pace, pace_dot = limit_paces(float(prev.pace), float(raw_pace), bounds.pace_dot_max, bounds.pace_ddot_max, dt_s,
+                                 FLOATS)
+    return PaceState(pace=pace, pace_dot=pace_dot)
 
 
-def limit_paces(prev_pace, raw_pace, pace_dot_max, pace_ddot_max, dt_s: float):
-    """``limit_pace`` elementwise (one pace per run of a batch): (pace, pace_dot)."""
-    raw = np.where(np.isfinite(raw_pace), raw_pace, prev_pace)  # hold: a NaN estimate must not move the mission
-    # np.minimum(np.maximum(...)) is np.clip to the bit (NaN passes through both), at a fraction of its call cost
-    target = np.minimum(np.maximum(raw, 1.0 - np.asarray(pace_dot_max)), 1.0 + np.asarray(pace_dot_max))
-    max_change = np.asarray(pace_ddot_max) * dt_s
-    change = np.minimum(np.maximum(target - prev_pace, -max_change), max_change)
+def limit_paces(prev_pace, raw_pace, pace_dot_max, pace_ddot_max, dt_s: float, xp=np):
+    """``limit_pace`` elementwise (one pace per run of a batch, or one run's floats with ``xp =
+    vec.FLOATS``): (pace, pace_dot)."""
+    raw = xp.where(xp.isfinite(raw_pace), raw_pace, prev_pace)  # hold: a NaN estimate must not move the mission
+    # minimum(maximum(...)) is np.clip to the bit (NaN passes through both), at a fraction of its call cost
+    target = xp.minimum(xp.maximum(raw, 1.0 - pace_dot_max), 1.0 + pace_dot_max)
+    max_change = pace_ddot_max * dt_s
+    change = xp.minimum(xp.maximum(target - prev_pace, -max_change), max_change)
     return prev_pace + change, change / dt_s
 
 
@@ -131,29 +153,46 @@ def combine_paces_by_run(paces, cases, run, n_runs: int) -> np.ndarray:
     wins (stopping short is recoverable, rushing is not), then the speed-up, else 1.
     """
     paces = np.asarray(paces, dtype=float)
-    cases = np.asarray(cases)
     run = np.asarray(run, dtype=np.int64)
-    asking = paces != 1.0
-
-    def reduce(mask, ufunc, empty):
-        if n_runs == 1:  # one run (the networked station's tick): the same reduction, without the scatter
+    out = []
+    for mask, ufunc, empty in zip(_asking(paces, np.asarray(cases)), _REDUCE, _EMPTY):
+        if n_runs == 1:  # one run: the same reduction, without the scatter
             sel = paces[mask]
-            return np.array([ufunc.reduce(sel) if sel.size else empty]), np.array([sel.size > 0])
-        out = np.full(n_runs, empty)
-        ufunc.at(out, run[mask], paces[mask])
-        return out, np.bincount(run[mask], minlength=n_runs) > 0
-
-    slowest2, any2 = reduce(asking & (cases == 2), np.minimum, np.inf)
-    fastest1, any1 = reduce(asking & (cases == 1), np.maximum, -np.inf)
-    slow, any_slow = reduce(asking & (cases == 2) & (paces < 1.0), np.minimum, np.inf)
-    fast, any_fast = reduce(asking & (cases == 1) & (paces > 1.0), np.maximum, -np.inf)
-    both = np.where(any_slow, slow, np.where(any_fast, fast, 1.0))  # slow-down wins, then speed-up
-    return np.where(any2 & ~any1, slowest2, np.where(any1 & ~any2, fastest1, np.where(any1 & any2, both, 1.0)))
+            out += [np.array([ufunc.reduce(sel) if sel.size else empty]), np.array([sel.size > 0])]
+        else:
+            least = np.full(n_runs, empty)
+            ufunc.at(least, run[mask], paces[mask])
+            out += [least, np.bincount(run[mask], minlength=n_runs) > 0]
+    return _combined(*out, np)
 
 
-def combine_paces(paces: list[float], cases: list[int]) -> float:
-    """``combine_paces_by_run`` for one run (the networked ground station's tick): the same
-    code, not a twin of it."""
-    if len(paces) == 0:
-        return 1.0
-    return float(combine_paces_by_run(paces, cases, np.zeros(len(paces), dtype=np.int64), 1)[0])
+def combine_paces(paces, cases) -> float:
+    """``combine_paces_by_run`` for one run, on floats (the networked ground station's tick): its
+    groups (``_asking``) and its rule (``_combined``), the same code, entry by entry."""
+    out = [math.inf, False, -math.inf, False, math.inf, False, -math.inf, False]
+    for p, c in zip(paces, cases):
+        p = float(p)
+        for g, (asks, fold) in enumerate(zip(_asking(p, c), (FLOATS.minimum, FLOATS.maximum) * 2)):
+            if asks:
+                out[2 * g] = fold(out[2 * g], p) if out[2 * g + 1] else p
+                out[2 * g + 1] = True
+    return float(_combined(*out, FLOATS))
+
+
+def _asking(paces, cases):
+    """The four groups of conflicts that ask for a pace (arrays or one entry's floats): case 2,
+    case 1, case 2 slowing, case 1 hurrying."""
+    asking = paces != 1.0
+    two, one = asking & (cases == 2), asking & (cases == 1)
+    return two, one, two & (paces < 1.0), one & (paces > 1.0)
+
+
+_REDUCE = (np.minimum, np.maximum, np.minimum, np.maximum)
+_EMPTY = (np.inf, -np.inf, np.inf, -np.inf)
+
+
+def _combined(slowest2, any2, fastest1, any1, slow, any_slow, fast, any_fast, xp):
+    """The rule on the groups' reductions: one kind asking, its most cautious; both kinds, the
+    slow-down, then the speed-up; none, 1."""
+    both = xp.where(any_slow, slow, xp.where(any_fast, fast, 1.0))
+    return xp.where(any1, xp.where(any2, both, fastest1), xp.where(any2, slowest2, 1.0))

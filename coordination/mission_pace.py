@@ -11,10 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .avoidance import PaceState, avoidance_paces, check_parameters, combine_paces_by_run, limit_pace
+from .avoidance import (PaceState, avoidance_paces, check_parameters, combine_paces, combine_paces_by_run,
+                        limit_pace)
 from .law import pace_reduction
 from .mission import Mission
-from .obstacle import Conflict, ObstacleEstimate
+from .obstacle import Conflict, ObstacleEstimate, gamma_deltas_s
+from .vec import FLOATS
 
 
 @dataclass(frozen=True)
@@ -56,21 +58,25 @@ def decide_pace(
     av = mission.avoidance
     active = avoidance_on and (av.switch_off_s is None or t_s < av.switch_off_s)
     vids = list(conflicts) if estimate is not None else []
-    if estimate is None:
-        table = conflict_table(mission, {})
-    elif table is None:
+    if vids and table is None:
         table = conflict_table(mission, conflicts)
-    gammas = np.array([gamma_leader_s if gamma_by_vehicle_s is None else gamma_by_vehicle_s.get(v, gamma_leader_s)
-                       for v in vids], dtype=float)
-    one = np.zeros(1, dtype=np.int64)
-    raw, deltas, law_active = decide_paces(
-        table, np.array([schedule_pace]), np.array([gamma_leader_s], dtype=float),
-        np.array([estimate.s_s if estimate is not None else 0.0]),
-        np.array([estimate.pace_o if estimate is not None else 1.0]), np.array([active]),
-        np.array([av.epsilon_s]), np.array([av.eta]), gamma_entry_s=gammas,
-        extra=(np.repeat(one, len(pair_terms)), np.array([t.pace for t in pair_terms], dtype=float),
-               np.array([t.case for t in pair_terms], dtype=np.int64)))
-    return PaceDecision(float(raw[0]), {v: float(d) for v, d in zip(vids, deltas)}, bool(law_active[0]))
+    # decide_paces on one run, entry by entry on floats: its eq. 13 (``gamma_deltas_s``), its
+    # avoidance law (``avoidance_paces``), its combination and its choice (``_raw_pace``); a
+    # float gives the array entry's bits (tests/test_avoidance.py), for a tenth of the cost
+    deltas, paces, cases = [], [], []
+    for j, v in enumerate(vids):
+        g = gamma_leader_s if gamma_by_vehicle_s is None else gamma_by_vehicle_s.get(v, gamma_leader_s)
+        d = gamma_deltas_s(float(g), estimate.s_s, table.gamma_o0_list[j])
+        deltas.append(d)
+        case = table.case_list[j]
+        paces.append(avoidance_paces(d, estimate.pace_o, table.gamma_safe_list[j], av.epsilon_s, av.eta, case, FLOATS)
+                     if active else 1.0)  # a conflict whose law is off asks for nothing, as one whose pace is 1
+        cases.append(case)
+    paces += [float(t.pace) for t in pair_terms]
+    cases += [int(t.case) for t in pair_terms]
+    raw = _raw_pace(schedule_pace, combine_paces(paces, cases), FLOATS)
+    law_active = (active and bool(vids)) or any(t.pace != 1.0 for t in pair_terms)
+    return PaceDecision(float(raw), dict(zip(vids, deltas)), law_active)
 
 
 def conflict_table(mission: Mission, conflicts: dict[str, Conflict]) -> "ConflictTable":
@@ -96,6 +102,10 @@ class ConflictTable:
     gamma_safe_s: np.ndarray
     case: np.ndarray  # 1 or 2
 
+    def __post_init__(self) -> None:  # the same, as floats and ints (a networked tick's, entry by entry)
+        for name in ("gamma_o0_s", "gamma_safe_s", "case"):
+            object.__setattr__(self, name.removesuffix("_s") + "_list", getattr(self, name).tolist())
+
     @classmethod
     def build(cls, entries: list[tuple[int, int, Conflict, float, float]]) -> "ConflictTable":
         """From ``(run, vehicle index, conflict, epsilon_s, eta)`` (each conflict's parameters checked
@@ -120,7 +130,7 @@ def decide_paces(table: ConflictTable, schedule_pace, gamma_leader_s, s_obstacle
     n_runs = schedule_pace.shape[0]
     run = table.run
     gamma = gamma_leader_s[run] if gamma_entry_s is None else np.asarray(gamma_entry_s, dtype=float)
-    deltas = gamma - (s_obstacle_s[run] + table.gamma_o0_s)  # eq. 13, as gamma_delta_s
+    deltas = gamma_deltas_s(gamma, s_obstacle_s[run], table.gamma_o0_s)
     on = active[run]
     paces = avoidance_paces(deltas, pace_o[run], table.gamma_safe_s, epsilon_s[run], eta[run], table.case)
     # a conflict whose law is off asks for nothing, as one whose pace is 1
@@ -131,6 +141,10 @@ def decide_paces(table: ConflictTable, schedule_pace, gamma_leader_s, s_obstacle
         run, paces, cases = np.concatenate([run, x_run]), np.concatenate([paces, x_pace]), np.concatenate([cases, x_case])
         law_active = law_active | (np.bincount(x_run[x_pace != 1.0], minlength=n_runs) > 0)
     adjust = combine_paces_by_run(paces, cases, run, n_runs)
-    raw = np.where(adjust < 1.0, np.minimum(schedule_pace, adjust),
-                   np.where(adjust > 1.0, np.maximum(schedule_pace, adjust), schedule_pace))
-    return raw, deltas, law_active
+    return _raw_pace(schedule_pace, adjust, np), deltas, law_active
+
+
+def _raw_pace(schedule_pace, adjust, xp):
+    """The schedule, capped by a slow-down (case 2) or floored by a speed-up (case 1)."""
+    return xp.where(adjust < 1.0, xp.minimum(schedule_pace, adjust),
+                    xp.where(adjust > 1.0, xp.maximum(schedule_pace, adjust), schedule_pace))

@@ -222,4 +222,9 @@ def estimate_obstacle(
 
 def gamma_delta_s(gamma_s: float, s_obstacle_s: float, conflict: Conflict) -> float:
     """``gamma_delta = gamma - gamma_o`` with ``gamma_o = s + gamma_* - t_*`` (eq. 13)."""
-    return gamma_s - (s_obstacle_s + conflict.gamma_o0_s)
+    return gamma_deltas_s(gamma_s, s_obstacle_s, conflict.gamma_o0_s)
+
+
+def gamma_deltas_s(gamma_s, s_obstacle_s, gamma_o0_s):
+    """``gamma_delta_s`` on numbers: floats, or arrays of conflicts (``gamma_o0_s``: ``gamma_* - t_*``)."""
+    return gamma_s - (s_obstacle_s + gamma_o0_s)

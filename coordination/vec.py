@@ -35,3 +35,30 @@ def clip(a, low, high, out=None):
         return np.minimum(np.maximum(a, low), high)
     np.maximum(a, low, out=out)
     return np.minimum(out, high, out=out)
+
+
+class FloatOps:
+    """``np.where``, ``np.minimum``, ``np.maximum``, ``np.abs`` and ``np.isfinite`` for Python floats, with numpy's
+    rules (a NaN operand wins a minimum or maximum). A formula written with ``xp.where`` and
+    arithmetic runs on arrays (``xp = np``) and on one entry's floats (``xp = FLOATS``) with the
+    same IEEE operations, so a float gives the array entry's bits (tests/test_avoidance.py), at
+    a tenth of the call cost on the one or two numbers a networked tick has. Both branches of a
+    ``where`` are evaluated, as numpy's are: a formula keeps its denominators non-zero."""
+
+    @staticmethod
+    def where(cond, if_true, if_false):
+        return if_true if cond else if_false
+
+    @staticmethod
+    def minimum(a, b):
+        return a if (a < b or a != a) else b  # as numpy's loops do: of two equal (0.0 and -0.0), the second
+
+    @staticmethod
+    def maximum(a, b):
+        return a if (a > b or a != a) else b
+
+    abs = staticmethod(abs)
+    isfinite = staticmethod(math.isfinite)
+
+
+FLOATS = FloatOps()

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from coordination import avoidance as av
 from coordination.law import Bounds
+from coordination.vec import FLOATS
 
 
 @pytest.mark.parametrize("eta", [0.05, 0.1, 0.5])
@@ -140,3 +141,51 @@ def test_a_subnormal_gamma_delta_warns_nothing_in_either_case():
     tiny = 1.1125369292536007e-308
     assert float(av.avoidance_pace(tiny, 1.0, -3.0, 1.0, 0.5, 2)) == pytest.approx(0.0, abs=1e-300)
     assert float(av.avoidance_pace(-tiny, 1.0, 3.0, 1.0, 0.5, 1)) == 1.0  # behind the point: nominal
+
+
+_EDGES = [0.0, -0.0, 1.1125369292536007e-308, -1.1125369292536007e-308, 5e-324, 1e300, -1e300]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([1, 2]), st.one_of(st.floats(-40, 40), st.sampled_from(_EDGES)),
+                          st.floats(0.0, 3.0), st.floats(0.05, 6.0), st.floats(0.01, 2.0), st.floats(0.01, 0.99)),
+                min_size=1, max_size=8))
+def test_one_conflicts_floats_give_its_array_entrys_bits(entries):
+    """The networked tick runs the law on floats (``vec.FLOATS``), the simulator on arrays: the
+    same formula, so each float is its array entry to the bit, at the band's edges, at
+    gamma_delta = 0 and for subnormal and huge gamma_delta (an epsilon equal to gamma_safe too:
+    case 2's denominator for a case-1 conflict, which is never divided by)."""
+    case = np.array([e[0] for e in entries])
+    gs = np.array([e[3] if c == 1 else -e[3] for c, e in zip(case, entries)])
+    gd, po, eta = (np.array([e[i] for e in entries]) for i in (1, 2, 5))
+    eps = np.where(np.arange(len(entries)) % 3 == 0, np.abs(gs), [e[4] for e in entries])
+    arrays = av.avoidance_paces(gd, po, gs, eps, eta, case)
+    for j in range(len(entries)):
+        one = av.avoidance_paces(float(gd[j]), float(po[j]), float(gs[j]), float(eps[j]), float(eta[j]), int(case[j]),
+                                 FLOATS)
+        assert type(one) is float
+        assert one == arrays[j] or (one != one and arrays[j] != arrays[j]), j
+        assert np.signbit(one) == np.signbit(arrays[j])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([0.8, 0.95, 1.0, 1.0, 1.03, 1.2, float("nan")]) | st.floats(0.5, 1.5),
+                          st.sampled_from([1, 2])), max_size=7))
+def test_combining_floats_is_combining_one_runs_arrays(entries):
+    """``combine_paces`` (one run, floats) is ``combine_paces_by_run`` on one run: its groups
+    and its rule, NaN included."""
+    paces, cases = [p for p, _ in entries], [c for _, c in entries]
+    want = av.combine_paces_by_run(np.array(paces, dtype=float), np.array(cases, dtype=np.int64),
+                                   np.zeros(len(paces), dtype=np.int64), 1)[0] if paces else 1.0
+    got = av.combine_paces(paces, cases)
+    assert got == want or (got != got and want != want)
+
+
+def test_floats_take_the_minimum_and_maximum_as_numpy_does():
+    nan = float("nan")
+    for a, b in [(1.0, 2.0), (2.0, 1.0), (nan, 1.0), (1.0, nan), (-0.0, 0.0), (0.0, -0.0), (-np.inf, 3.0)]:
+        for mine, theirs in ((FLOATS.minimum, np.minimum), (FLOATS.maximum, np.maximum)):
+            got, want = mine(a, b), float(theirs(a, b))
+            wide = theirs(np.full(37, a), np.full(37, b))  # numpy's vectorised loop too
+            assert np.array_equal(np.signbit(wide), np.full(37, np.signbit(want))) and np.array_equal(wide, np.full(37, want), equal_nan=True)
+            assert (got == want and np.signbit(got) == np.signbit(want)) or (got != got and want != want), (a, b)
