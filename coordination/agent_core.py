@@ -171,9 +171,11 @@ class AgentCore:
         if self.outside_law:
             self.hold_step()
             return rec
-        res = law.step(self.state, np.array([dis]), self.pace.pace, self.mission.gains, self.mission.bounds,
-                       self.mission.dt_s, self.mission.anti_windup)
-        self.finish(res.state, float(res.gamma_ddot[0]))
+        st, m = self.state, self.mission
+        gamma, gamma_dot, chi, gdd = law.step_one(float(st.gamma[0]), float(st.gamma_dot[0]), float(st.chi_i[0]),
+                                                  bool(st.is_leader[0]), dis, self.pace.pace, m.gains, m.bounds,
+                                                  m.dt_s, m.anti_windup)
+        self.finish(law.CoordState(np.array([gamma]), np.array([gamma_dot]), np.array([chi]), st.is_leader), gdd)
         return rec
 
     def begin(self, k: int, t_s: float, neighbours: dict, pace_target: float | None) -> tuple[TickRecord, float]:

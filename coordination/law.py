@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .vec import clip, row_norms
+from .vec import FLOATS, row_norms
 
 
 class CoordinationError(ValueError):
@@ -142,39 +142,44 @@ def step(
     """
     if not dt_s > 0.0:
         raise CoordinationError(f"dt must be > 0, got {dt_s!r}")
-    leader = state.is_leader
-    ref = np.where(leader, pace, state.chi_i)
-    u_cmd = ref - state.gamma_dot
-    u_cmd *= gains.b
-    u_cmd -= gains.a * disagreement_s
-    u = clip(u_cmd, -bounds.gamma_ddot_max, bounds.gamma_ddot_max)
-    gd_raw = u * dt_s
-    gd_raw += state.gamma_dot
-    gd_new = clip(gd_raw, bounds.gamma_dot_low, bounds.gamma_dot_high)
-    u_eff = (gd_new - state.gamma_dot) / dt_s
+    gamma, gamma_dot, chi, u_eff, saturated = _step(state.gamma, state.gamma_dot, state.chi_i, state.is_leader,
+                                                    np.asarray(disagreement_s, dtype=float), pace, gains, bounds,
+                                                    dt_s, anti_windup, np)
+    return StepResult(state=CoordState(gamma, gamma_dot, chi, state.is_leader), gamma_ddot=u_eff, saturated=saturated)
+
+
+def step_one(gamma: float, gamma_dot: float, chi_i: float, is_leader: bool, disagreement_s: float, pace: float,
+             gains: Gains, bounds: Bounds, dt_s: float, anti_windup: bool = True) -> tuple[float, float, float, float]:
+    """``step`` for one vehicle on floats (an agent's tick): the same formula (``vec.FLOATS``),
+    so the same bits as its entry of ``step``. Returns ``(gamma, gamma_dot, chi_i, gamma_ddot)``."""
+    if not dt_s > 0.0:
+        raise CoordinationError(f"dt must be > 0, got {dt_s!r}")
+    return _step(gamma, gamma_dot, chi_i, is_leader, disagreement_s, pace, gains, bounds, dt_s, anti_windup, FLOATS)[:4]
+
+
+def _step(gamma, gamma_dot, chi_i, leader, dis, pace, gains, bounds, dt_s, anti_windup, xp):
+    ref = xp.where(leader, pace, chi_i)
+    u_cmd = (ref - gamma_dot) * gains.b - gains.a * dis
+    u = xp.minimum(xp.maximum(u_cmd, -bounds.gamma_ddot_max), bounds.gamma_ddot_max)
+    gd_raw = u * dt_s + gamma_dot
+    gd_new = xp.minimum(xp.maximum(gd_raw, bounds.gamma_dot_low), bounds.gamma_dot_high)
+    u_eff = (gd_new - gamma_dot) / dt_s
     # Exact double integration of the constant acceleration u_eff over the step.
-    gamma_new = state.gamma + (0.5 * dt_s) * (state.gamma_dot + gd_new)
+    gamma_new = gamma + (0.5 * dt_s) * (gamma_dot + gd_new)
 
     # Saturation direction: +1 while a bound holds the vehicle below what the law asks, -1 above
     # (the acceleration bound and the rate bound always push the same way when both act).
-    sat_dir = np.sign(u_cmd - u)
-    sat_dir += np.sign(gd_raw - gd_new)
-    np.sign(sat_dir, out=sat_dir)
+    sat_dir = xp.sign(xp.sign(u_cmd - u) + xp.sign(gd_raw - gd_new))
     saturated = sat_dir != 0.0
-    chi_rate = disagreement_s * (-gains.k)
-    chi_new = chi_rate * dt_s
-    chi_new += state.chi_i
+    chi_rate = dis * (-gains.k)
+    chi_new = chi_rate * dt_s + chi_i
     if anti_windup:
         # Freeze the integrator when it would drive the reference further into the active bound.
-        wind_up = saturated & (np.sign(chi_rate) == sat_dir)
-        np.copyto(chi_new, state.chi_i, where=wind_up)
-        clip(chi_new, bounds.gamma_dot_low, bounds.gamma_dot_high, out=chi_new)
-    np.copyto(chi_new, ref, where=leader)
-    return StepResult(
-        state=CoordState(gamma_new, gd_new, chi_new, leader),
-        gamma_ddot=u_eff,
-        saturated=saturated,
-    )
+        wind_up = saturated & (xp.sign(chi_rate) == sat_dir)
+        chi_new = xp.where(wind_up, chi_i, chi_new)
+        chi_new = xp.minimum(xp.maximum(chi_new, bounds.gamma_dot_low), bounds.gamma_dot_high)
+    chi_new = xp.where(leader, ref, chi_new)
+    return gamma_new, gd_new, chi_new, u_eff, saturated
 
 
 def hold_steps(gamma: np.ndarray, gamma_dot: np.ndarray, holding: np.ndarray, gamma_ddot_max, gamma_dot_low,

@@ -38,7 +38,7 @@ def clip(a, low, high, out=None):
 
 
 class FloatOps:
-    """``np.where``, ``np.minimum``, ``np.maximum``, ``np.abs`` and ``np.isfinite`` for Python floats, with numpy's
+    """``np.where``, ``np.minimum``, ``np.maximum``, ``np.abs``, ``np.isfinite`` and ``np.sign`` for Python floats, with numpy's
     rules (a NaN operand wins a minimum or maximum). A formula written with ``xp.where`` and
     arithmetic runs on arrays (``xp = np``) and on one entry's floats (``xp = FLOATS``) with the
     same IEEE operations, so a float gives the array entry's bits (tests/test_avoidance.py), at
@@ -59,6 +59,10 @@ class FloatOps:
 
     abs = staticmethod(abs)
     isfinite = staticmethod(math.isfinite)
+
+    @staticmethod
+    def sign(x):
+        return 1.0 if x > 0.0 else -1.0 if x < 0.0 else x  # a zero and a NaN are their own
 
 
 FLOATS = FloatOps()

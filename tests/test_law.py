@@ -131,6 +131,27 @@ def test_bounds_eq5_eq6_hold_for_any_state_and_input(gdmax, gddmax, frac, chi_fr
     assert np.isfinite(res.state.gamma[0])
 
 
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.tuples(st.floats(-1.2, 1.2), st.floats(-1.2, 1.2), st.one_of(st.floats(-50, 50), st.just(0.0)),
+                          st.floats(0.0, 2.5), st.booleans()), min_size=1, max_size=6),
+       st.floats(0.05, 0.9), st.floats(0.01, 5.0), st.sampled_from([0.002, 0.02, 0.1]), st.booleans())
+def test_one_vehicles_floats_give_its_entry_of_the_vectorised_step(rows, gdmax, gddmax, dt, anti_windup):
+    """``step_one`` (an agent's tick, on floats) is its vehicle's entry of ``step`` (the batch's
+    and the packed agents'), to the bit, in and out of the bounds, leaders and followers."""
+    bounds, gains = law.Bounds(gdmax, gddmax, 0.5, 0.5), law.Gains(1.0, 1.5, 0.5)
+    gd = np.array([1 + r[0] * gdmax for r in rows])
+    chi = np.array([1 + r[1] * gdmax for r in rows])
+    dis, pace = np.array([r[2] for r in rows]), np.array([r[3] for r in rows])
+    lead = np.array([r[4] for r in rows])
+    gamma = np.linspace(3.0, 7.0, len(rows))
+    res = law.step(law.CoordState(gamma, gd, chi, lead), dis, pace, gains, bounds, dt, anti_windup)
+    for i in range(len(rows)):
+        one = law.step_one(float(gamma[i]), float(gd[i]), float(chi[i]), bool(lead[i]), float(dis[i]), float(pace[i]),
+                           gains, bounds, dt, anti_windup)
+        assert all(type(x) is float for x in one)
+        assert one == (res.state.gamma[i], res.state.gamma_dot[i], res.state.chi_i[i], res.gamma_ddot[i]), i
+
+
 def test_integrator_does_not_wind_up_while_saturated():
     """A follower held at the upper rate bound for a long time must not store more than it can fly."""
     bounds = law.Bounds(0.2, 0.1, 0.2, 0.1)
