@@ -24,6 +24,7 @@ excess. Outside saturation the law is exactly eq. 18.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -230,23 +231,23 @@ def along_path_lag_m(tangent_enu: np.ndarray, tracking_error_enu_m: np.ndarray, 
     return along / (row_norms(tangent) + delta_mps)
 
 
-def pace_reductions(worst_lag_m, on, gain_per_m, deadband_m) -> np.ndarray:
+def pace_reductions(worst_lag_m, on, gain_per_m, deadband_m, xp=np) -> np.ndarray:
     """``gain * dz(worst lag)`` per run: how much the worst lag beyond the dead zone takes off the
     mission pace (a vehicle ahead of its target never speeds the fleet up; ``-inf``: no lag
     known). 0 where every vehicle is in the dead zone, and the pace law is then the paper's to
-    the bit."""
-    beyond = np.asarray(worst_lag_m, dtype=float) - deadband_m
-    return np.where(np.asarray(on) & (beyond > 0.0), np.asarray(gain_per_m) * beyond, 0.0)
+    the bit. One run's floats with ``xp = vec.FLOATS``."""
+    if xp is np:
+        worst_lag_m, on, gain_per_m = np.asarray(worst_lag_m, dtype=float), np.asarray(on), np.asarray(gain_per_m)
+    beyond = worst_lag_m - deadband_m
+    return xp.where(on & (beyond > 0.0), gain_per_m * beyond, 0.0)
 
 
 def pace_reduction(lag_m, term: TrackingTerm) -> float:
     """``pace_reductions`` for one run (the networked ground station's), from each vehicle's lag."""
     if not term.on or lag_m is None:
         return 0.0
-    lag = np.asarray(lag_m, dtype=float)
-    lag = lag[np.isfinite(lag)]
-    worst = float(lag.max()) if lag.size else -np.inf
-    return float(pace_reductions(np.array([worst]), np.array([True]), term.gain_per_m, term.deadband_m)[0])
+    worst = max((x for x in np.asarray(lag_m, dtype=float).tolist() if math.isfinite(x)), default=-math.inf)
+    return pace_reductions(worst, True, term.gain_per_m, term.deadband_m, FLOATS)
 
 
 def coordination_error_s(gamma: np.ndarray) -> float:

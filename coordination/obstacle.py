@@ -159,11 +159,13 @@ def project_on_path(
     pos = np.asarray(pos_enu_m, dtype=float)
     lo = max(0.0, s_guess_s - window_s)
     s = np.arange(lo, s_guess_s + window_s + step_s, step_s)
-    d = _grid_distances_m(obstacle_path, s, pos, step_s)
-    i = int(np.argmin(d))
+    near = _window_distances_m(obstacle_path, s, pos, step_s)
+    first, d = near if near is not None else (0, _grid_distances_m(obstacle_path, s, pos, step_s))
+    j = int(np.argmin(d))
+    i = first + j
     # Refine between the grid neighbours with a parabola through three samples.
     if 0 < i < s.size - 1:
-        d0, d1, d2 = d[i - 1], d[i], d[i + 1]
+        d0, d1, d2 = d[j - 1], d[j], d[j + 1]
         denom = d0 - 2 * d1 + d2
         if denom > 0:
             return float(s[i] + 0.5 * step_s * (d0 - d2) / denom)
@@ -197,6 +199,43 @@ def _grid_distances_m(path: Trajectory, s: np.ndarray, pos: np.ndarray, step_s: 
     d = np.full(n, np.inf)
     d[idx] = row_norms(path.position_enu_m(s[idx]) - pos)
     return d
+
+
+LINE_WINDOW = 3  # grid points each side of a line's nearest point that _window_distances_m looks at
+
+
+def _window_distances_m(path: Trajectory, s: np.ndarray, pos: np.ndarray, step_s: float):
+    """``_grid_distances_m`` on a path whose distance to ``pos`` falls and then rises along it (a
+    line, stopping or not): ``(first, distances)`` of a few grid points around where it is least
+    (``nearest_gamma_s``), or None where they cannot be shown to hold the full grid's answer.
+
+    The proof: if both ends of the window exceed its least distance, no point beyond either end
+    comes as close (a value beyond an end at most the least would put the end above both, which
+    a function that falls and then rises cannot do). Every computed distance is within ``err``
+    of the exact distance at its grid point, so the ends must exceed it by ``2 err``: then the
+    argmin, its two neighbours and their bits are the full grid's (tests/test_obstacle.py)."""
+    near_s = path.nearest_gamma_s(pos)
+    if near_s is None or not math.isfinite(near_s):
+        return None
+    n = s.size
+    i = min(max(int(round((near_s - float(s[0])) / step_s)), 0), n - 1)
+    lo, hi = max(i - LINE_WINDOW, 0), min(i + LINE_WINDOW + 1, n)
+    g = np.empty(hi - lo + 1)
+    g[0], g[1:] = 0.0, s[lo:hi]  # the path's start too: its size bounds the round-off
+    rows = path.position_enu_m(g)
+    d = row_norms(rows[1:] - pos)
+    least = float(d.min())
+    # each distance: a product, two sums, three squares, their sum and a root, from numbers no
+    # larger than the start, the points, the point measured and the distance (a line's product
+    # is at most a point and its start): 64 units of round-off of their sum bound it with room
+    size = float(np.add.reduce(np.abs(rows), axis=None) + np.add.reduce(np.abs(pos))) + least
+    err = 64 * _EPS * size
+    if not ((lo == 0 or d[0] > least + 2 * err) and (hi == n or d[-1] > least + 2 * err)):
+        return None
+    return lo, d
+
+
+_EPS = float(np.finfo(float).eps)
 
 
 @dataclass(frozen=True)

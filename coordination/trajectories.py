@@ -59,6 +59,11 @@ class Trajectory:
         """Virtual time after which the path holds still, or None if it never ends."""
         return None
 
+    def nearest_gamma_s(self, pos_enu_m: np.ndarray) -> float | None:
+        """Where the path comes closest to ``pos_enu_m``, for a path whose distance to a point
+        falls and then rises along it (a line): a projection's first guess. None otherwise."""
+        return None
+
     def speed_bound_mps(self) -> float | None:
         """An upper bound on ``|dp/dgamma|`` over every gamma, for paths whose ``position_enu_m``
         is elementwise (a point's value does not depend on the others evaluated with it); None:
@@ -181,6 +186,10 @@ class Line(Trajectory):
 
     def speed_bound_mps(self) -> float:
         return self._speed_mps
+
+    def nearest_gamma_s(self, pos_enu_m: np.ndarray) -> float | None:
+        g = float((pos_enu_m - self.start_m).dot(self.velocity_mps)) / (self._speed_mps * self._speed_mps)
+        return g if self.end_s is None else min(max(g, 0.0), self.end_s)
 
 
 @dataclass(frozen=True, eq=False)

@@ -99,6 +99,28 @@ def test_the_projection_is_the_every_point_searchs_to_the_bit(kind):
                                                                                                 window, step)
 
 
+@pytest.mark.parametrize("kind", ["line", "line that stops"])
+def test_a_lines_projection_looks_at_a_few_points_where_it_can_prove_them_enough(kind):
+    """On a line the distance falls and then rises: seven grid points around its nearest point,
+    once their ends are shown to exceed their least (and the answer is then the every-point
+    search's, above). Where that cannot be shown (the point measured so far that the
+    distances are flat to round-off), the coarse look answers instead."""
+    path, rng = PATHS[kind], np.random.default_rng(8)
+    s = np.arange(0.0, 30.0, 0.01)
+    used = 0
+    for _ in range(200):
+        pos = path.position_enu_m(rng.uniform(0.0, 25.0))[0] + rng.normal(0.0, rng.choice([0.0, 0.05, 3.0]), 3)
+        near = ob._window_distances_m(path, s, pos, 0.01)
+        if near is not None:
+            used += 1
+            first, d = near
+            assert d.size <= 2 * ob.LINE_WINDOW + 1
+            assert first + int(np.argmin(d)) == int(np.argmin(np.linalg.norm(path.position_enu_m(s) - pos, axis=1)))
+    assert used >= 190
+    far = path.position_enu_m(10.0)[0] + 1e13 * np.array([0.3, 0.4, 0.0]) / 0.5  # across the line, very far
+    assert ob._window_distances_m(path, s, far, 0.01) is None
+
+
 def test_estimator_ignores_nan_measurements():
     path = Line([0, 0, 0], [0.5, 0, 0])
     prev = ob.ObstacleEstimate(3.0, 0.8)

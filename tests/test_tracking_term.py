@@ -62,3 +62,18 @@ def test_a_vehicle_that_cannot_keep_up_slows_its_fleet_instead_of_falling_behind
     assert with_term.summary["tracking_error_m"]["b"]["mean"] < 0.6 and lag_with < 0.7
     assert with_term.summary["bound_violations"] == 0
     assert with_term.record.gamma[-1, 0] < 54.0 and with_term.summary["final_coordination_error_s"] < 1e-3
+
+
+def test_one_runs_reduction_on_floats_is_the_batchs_to_the_bit():
+    """``pace_reduction`` (the station's, floats) against ``pace_reductions`` (the batch's) on
+    the worst finite lag: non-finite lags are no lag, and none known takes nothing off."""
+    rng = np.random.default_rng(11)
+    term = law.TrackingTerm(gain_per_m=0.7, deadband_m=0.25)
+    for _ in range(500):
+        lags = rng.normal(0.3, 0.4, rng.integers(0, 5))
+        lags[rng.random(lags.size) < 0.2] = np.nan
+        finite_lags = lags[np.isfinite(lags)]
+        worst = finite_lags.max() if finite_lags.size else -np.inf
+        want = law.pace_reductions(np.array([worst]), np.array([True]), term.gain_per_m, term.deadband_m)[0]
+        got = law.pace_reduction(lags, term)
+        assert type(got) is float and got == want
