@@ -95,8 +95,8 @@ def hold_needs(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, pairs: tuple[np.n
     pos = np.asarray(pos_enu_m, dtype=float)
     vel = np.asarray(vel_enu_mps, dtype=float)
     n = pos.shape[0]
-    fin = np.ones(n, dtype=bool) if all_finite else np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
-    other, dist, rank = np.full(n, -1, dtype=np.int64), np.full(n, np.nan), np.full(n, _UNRANKED, dtype=np.int64)
+    fin = np.ones(n, dtype=bool) if all_finite else _rows_finite(pos) & _rows_finite(vel)
+    other, dist, rank = _filled(n, -1, np.int64), _filled(n, np.nan, float), _filled(n, _UNRANKED, np.int64)
     a, b = pairs
     if a.size:
         keep = None if all_finite else fin[a] & fin[b]
@@ -113,7 +113,7 @@ def hold_needs(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, pairs: tuple[np.n
                    -np.einsum("ij,ij->i", vel[b[close]], g) > CLOSING_MPS2)
         if holding is not None and resume_enu_mps is not None:
             res = np.asarray(resume_enu_mps, dtype=float)
-            judge = np.asarray(holding, dtype=bool) & (other < 0) & np.isfinite(res).all(axis=1)
+            judge = np.asarray(holding, dtype=bool) & (other < 0) & _rows_finite(res)
             if judge.any():
                 # ranked after every pair's own reason, by row, then by the pair that stops it first
                 n_pairs = a.size
@@ -126,11 +126,11 @@ def hold_needs(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, pairs: tuple[np.n
                     closes = (d_res < _pick(threshold_m, sel)) & (np.einsum("ij,ij->i", res[me[sel]], g) > CLOSING_MPS2)
                     key = (2 * n_pairs + me[sel]) * (n_pairs + 1) + sel
                     _first(other, dist, rank, me[sel], you[sel], d_res, key, closes)
-    ob_m = np.full(n, np.nan)
+    ob_m = _filled(n, np.nan, float)
     if obstacle_enu_m is not None:  # one row for all (3,), or one per row (n, 3)
         ob_p = np.asarray(obstacle_enu_m, dtype=float)
         ob_v = np.asarray(obstacle_vel_enu_mps, dtype=float)
-        rows = np.flatnonzero(fin & np.isfinite(ob_p).all(axis=-1) & np.isfinite(ob_v).all(axis=-1))
+        rows = np.flatnonzero(fin & _rows_finite(ob_p) & _rows_finite(ob_v))
         if rows.size:
             if ob_p.ndim == 2:
                 ob_p, ob_v = ob_p[rows], ob_v[rows]
@@ -139,6 +139,18 @@ def hold_needs(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, pairs: tuple[np.n
             hit = (d < _pick(obstacle_threshold_m, rows)) & (np.einsum("ij,ij->i", vel[rows], to_ob) > CLOSING_MPS2)
             ob_m[rows[hit]] = d[hit]
     return HoldNeeds(other, dist, rank, ob_m)
+
+
+def _rows_finite(a: np.ndarray):
+    """Each row's entries all finite (``np.isfinite(a).all(axis=-1)``, without its method's call cost)."""
+    return np.logical_and.reduce(np.isfinite(a), axis=-1)
+
+
+def _filled(n: int, value, dtype) -> np.ndarray:
+    """``np.full(n, value, dtype)``, at a third of its call's cost."""
+    a = np.empty(n, dtype=dtype)
+    a.fill(value)
+    return a
 
 
 def _first(other, dist, rank, me, you, d, key, closes) -> None:
