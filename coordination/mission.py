@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import functools
 import math
 from dataclasses import dataclass
 
@@ -296,10 +297,16 @@ class Mission:
         return sum(v.role == "leader" for v in self.vehicles)
 
     def vehicle(self, vid: str) -> VehicleSpec:
-        for v in self.vehicles:
-            if v.id == vid:
-                return v
-        raise KeyError(vid)
+        try:
+            return self._by_id[vid]
+        except KeyError:
+            raise KeyError(vid) from None
+
+    @functools.cached_property
+    def _by_id(self) -> dict[str, VehicleSpec]:
+        """The vehicles by id (unique: the schema says so), made once: a 100-vehicle station
+        looked a vehicle up 110 times a tick, each a search through the list."""
+        return {v.id: v for v in self.vehicles}
 
     def mavlink(self, vid: str) -> dict:
         """Vehicle ``vid``'s resolved ``mavlink`` section (defaults filled in), a copy."""

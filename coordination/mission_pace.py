@@ -60,6 +60,9 @@ def decide_pace(
     vids = list(conflicts) if estimate is not None else []
     if vids and table is None:
         table = conflict_table(mission, conflicts)
+    if len(vids) + len(pair_terms) > FLOATS_UP_TO:
+        return _decide_on_arrays(mission, table, t_s, schedule_pace, gamma_leader_s, estimate, active, vids,
+                                 gamma_by_vehicle_s, pair_terms)
     # decide_paces on one run, entry by entry on floats: its eq. 13 (``gamma_deltas_s``), its
     # avoidance law (``avoidance_paces``), its combination and its choice (``_raw_pace``); a
     # float gives the array entry's bits (tests/test_avoidance.py), for a tenth of the cost
@@ -77,6 +80,30 @@ def decide_pace(
     raw = _raw_pace(schedule_pace, combine_paces(paces, cases), FLOATS)
     law_active = (active and bool(vids)) or any(t.pace != 1.0 for t in pair_terms)
     return PaceDecision(float(raw), dict(zip(vids, deltas)), law_active)
+
+
+# entries (conflicts and pair terms) up to which one run is decided on floats: beyond, numpy's
+# call cost is shared by enough of them that arrays are cheaper (24 entries: 52 us either way)
+FLOATS_UP_TO = 16
+
+
+def _decide_on_arrays(mission, table, t_s, schedule_pace, gamma_leader_s, estimate, active, vids, gamma_by_vehicle_s,
+                      pair_terms) -> PaceDecision:
+    """``decide_pace`` for a large fleet: ``decide_paces`` itself, on a batch of one run."""
+    av = mission.avoidance
+    if not vids:
+        table = conflict_table(mission, {})
+    gammas = np.array([gamma_leader_s if gamma_by_vehicle_s is None else gamma_by_vehicle_s.get(v, gamma_leader_s)
+                       for v in vids], dtype=float)
+    one = np.zeros(1, dtype=np.int64)
+    raw, deltas, law_active = decide_paces(
+        table, np.array([schedule_pace]), np.array([gamma_leader_s], dtype=float),
+        np.array([estimate.s_s if estimate is not None else 0.0]),
+        np.array([estimate.pace_o if estimate is not None else 1.0]), np.array([active]),
+        np.array([av.epsilon_s]), np.array([av.eta]), gamma_entry_s=gammas,
+        extra=(np.repeat(one, len(pair_terms)), np.array([t.pace for t in pair_terms], dtype=float),
+               np.array([t.case for t in pair_terms], dtype=np.int64)))
+    return PaceDecision(float(raw[0]), {v: float(d) for v, d in zip(vids, deltas)}, bool(law_active[0]))
 
 
 def conflict_table(mission: Mission, conflicts: dict[str, Conflict]) -> "ConflictTable":

@@ -61,13 +61,17 @@ class HoldNeeds:
 
     def pair_reasons(self, ids: list[str], horizon_s: float) -> dict[str, str]:
         """Vehicle id -> why it holds for another vehicle, in the order of the reasons."""
+        rows = np.nonzero(self.pair_other >= 0)[0]
+        if not rows.size:  # most ticks
+            return {}
         return {ids[i]: f"{ids[self.pair_other[i]]} predicted {self.pair_m[i]:.2f} m away within {horizon_s:g} s"
-                for i in sorted(np.flatnonzero(self.pair_other >= 0), key=lambda i: self.pair_rank[i])}
+                for i in sorted(rows.tolist(), key=lambda i: self.pair_rank[i])}
 
     def obstacle_reasons(self, ids: list[str], horizon_s: float) -> dict[str, str]:
         """Vehicle id -> why it holds for the obstacle, in row order."""
+        rows = np.nonzero(np.isfinite(self.obstacle_m))[0]
         return {ids[i]: f"the obstacle predicted {self.obstacle_m[i]:.2f} m away within {horizon_s:g} s"
-                for i in np.flatnonzero(np.isfinite(self.obstacle_m))}
+                for i in rows.tolist()} if rows.size else {}
 
 
 def _pick(values, keep):

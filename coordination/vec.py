@@ -24,8 +24,8 @@ def row_norms(a: np.ndarray) -> np.ndarray:
 
 
 def finite(a: np.ndarray) -> bool:
-    """Every entry finite (``np.all(np.isfinite(a))``)."""
-    return bool(np.isfinite(a).all())
+    """Every entry finite (``np.all(np.isfinite(a))``, without ``ndarray.all``'s Python wrapper)."""
+    return bool(np.logical_and.reduce(np.isfinite(a), axis=None))
 
 
 def clip(a, low, high, out=None):

@@ -14,9 +14,11 @@ import pytest
 
 from coordination.faults import BLOCK_MESSAGES, DelaySpec, DownWindow, FaultSpec, LinkFault, LinkFaultModel, LossSpec
 from coordination.mission import PaceSchedule, mission_from_dict
+from coordination import mission_pace
 from coordination.mission_pace import ConflictTable, decide_pace, decide_paces
 from coordination.obstacle import Conflict, ObstacleEstimate
 from coordination.geo import enu_to_ned, ned_to_enu
+from coordination.vehicle_conflicts import PairTerm
 from coordination.tracking import Dynamics, Limits, Setpoint, UnicycleGroup
 from pacekeeper.missionfile import read_mission_data
 from sim.simulator import Options, simulate, simulate_batch
@@ -132,10 +134,13 @@ def test_a_combined_fault_model_draws_each_models_own_numbers():
                                   np.broadcast_to(delay_alone, d_alone.shape)), (tick, i)
 
 
-def test_the_batched_pace_decision_is_the_ground_stations_entry_for_entry():
+@pytest.mark.parametrize("floats_up_to", [16, 0])
+def test_the_batched_pace_decision_is_the_ground_stations_entry_for_entry(floats_up_to, monkeypatch):
     """``decide_paces`` (the simulator's, vectorised over runs) against ``decide_pace`` (the
-    networked ground station's, one run), with case-1 and case-2 conflicts mixed so every branch
-    of the combination rule is met: the same numbers, to the bit."""
+    networked ground station's, one run: on floats for a small fleet, on arrays for a large
+    one), with case-1 and case-2 conflicts mixed so every branch of the combination rule is met:
+    the same numbers, to the bit."""
+    monkeypatch.setattr(mission_pace, "FLOATS_UP_TO", floats_up_to)
     mission = mission_from_dict(_paper72(), "paper")
     c2 = Conflict("robot1", 40.0, 43.5, 0.1, 1.0, 6.0, 2, -2.0)
     c1 = Conflict("robot2", 30.0, 27.0, 0.2, -5.0, -1.0, 1, 1.5)
@@ -170,6 +175,26 @@ def test_the_batched_pace_decision_is_the_ground_stations_entry_for_entry():
         assert bool(law_on[r]) == (bool(picks[r]) and bool(active[r]))
         asked += want.raw_pace != schedule[r]
     assert asked > runs // 10  # the avoidance law did decide a good share of them
+
+
+def test_a_small_fleets_floats_and_a_large_fleets_arrays_decide_alike_with_pair_terms(monkeypatch):
+    """With vehicles off their schedule as further terms (either case, asking or not), one run
+    decided entry by entry on floats and as ``decide_paces`` on arrays: the same, to the bit."""
+    mission = mission_from_dict(_paper72(), "paper")
+    c2 = Conflict("robot1", 40.0, 43.5, 0.1, 1.0, 6.0, 2, -2.0)
+    c1 = Conflict("robot2", 30.0, 27.0, 0.2, -5.0, -1.0, 1, 1.5)
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        terms = [PairTerm("robot3", "robot1", float(rng.choice([1.0, rng.uniform(0.0, 1.3)])), int(rng.integers(1, 3)),
+                          0.0, 0.0, 0.0) for _ in range(rng.integers(0, 4))]
+        conflicts = [{"robot1": c2, "robot2": c1}, {}][int(rng.integers(0, 2))]
+        est = ObstacleEstimate(float(rng.uniform(20, 50)), float(rng.uniform(0.8, 1.2))) if rng.random() < 0.8 else None
+        t, g = float(rng.uniform(0, 80)), float(rng.uniform(0, 80))
+        got = []
+        for up_to in (16, 0):
+            monkeypatch.setattr(mission_pace, "FLOATS_UP_TO", up_to)
+            got.append(decide_pace(mission, conflicts, t, g, est, True, pair_terms=terms))
+        assert got[0] == got[1]
 
 
 def test_the_simulators_unicycles_are_the_mavlink_rovers_robot_for_robot():
