@@ -6,11 +6,17 @@ sensor suspect (a spoofer's doing), when the station also checks every protected
 path against the obstacle's whole reach; a third with one robot 1 s behind its plan, an
 obstacle to the others in the pace law.
 
-    python3 bench/ground_station_tick.py [--ticks 2000] [--fleets 12,48,100] [--profile]
+    python3 bench/ground_station_tick.py [--ticks 2000] [--fleets 12,48,100] [--profile] [--instructions]
 
 Prints CPU per tick (this thread's CPU time: a busy host stretches the wall time, not the work) and
 the wall time, with --profile the top functions, and writes
 bench/results/ground_station_tick.json. At speed-up 4 and dt 0.02 s a tick has 5 ms of real time.
+
+A shared virtual machine's CPU time still moves with its host's load (the same code took 0.32 ms
+and 0.70 ms a tick an hour apart), so the figures come with the time a fixed pure-Python loop
+took beside them, and --instructions counts the instructions the station executes a tick under
+valgrind (cachegrind; the trusted pass), which no load changes: the count of a longer run minus
+a shorter one's, less the same difference with the station's step a no-op (this harness's own).
 """
 
 from __future__ import annotations
@@ -19,8 +25,12 @@ import argparse
 import cProfile
 import json
 import logging
+import os
 import platform
 import pstats
+import re
+import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -121,29 +131,76 @@ def run(ticks: int, suspect: bool, profile: cProfile.Profile | None, lag_s: floa
             "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean())}
 
 
+def reference_loop_ms() -> float:
+    """This thread's CPU time for a fixed pure-Python loop: how fast the host runs Python now."""
+    c0, acc = time.thread_time(), 0.0
+    for i in range(300_000):
+        acc += i * 0.5
+    return (time.thread_time() - c0) * 1e3
+
+
+def instructions_per_tick(robots: int, short: int, long: int) -> int | None:
+    """The station's instructions a tick under valgrind, or None without valgrind."""
+    if shutil.which("valgrind") is None:
+        return None
+
+    def count(ticks: int, harness: bool) -> int:
+        argv = ["valgrind", "--tool=cachegrind", "--cache-sim=no", "--cachegrind-out-file=/dev/null",
+                sys.executable, __file__, "--count-ticks", str(ticks), "--count-robots", str(robots)]
+        out = subprocess.run(argv + (["--count-harness"] if harness else []), capture_output=True, text=True,
+                             timeout=3600, check=True, env=dict(os.environ, PYTHONHASHSEED="0"))
+        return int(re.search(r"I\s+refs:\s+([\d,]+)", out.stderr).group(1).replace(",", ""))
+
+    station = count(long, False) - count(short, False) - (count(long, True) - count(short, True))
+    return station // (long - short)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=2000, help="ticks per pass (50 per mission second)")
     ap.add_argument("--profile", action="store_true", help="print the top 25 functions by cumulative time")
     ap.add_argument("--fleets", type=lambda t: [int(x) for x in t.split(",") if x], default=[12, 48, 100],
                     metavar="N,N", help="further fleet sizes to time (default 12,48,100)")
+    ap.add_argument("--instructions", action="store_true",
+                    help="also count the station's instructions a tick under valgrind (minutes)")
+    ap.add_argument("--count-ticks", type=int, help=argparse.SUPPRESS)  # one run for the count, under valgrind
+    ap.add_argument("--count-robots", type=int, default=3, help=argparse.SUPPRESS)
+    ap.add_argument("--count-harness", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    if args.count_ticks is not None:
+        if args.count_harness:
+            GroundStation.step = lambda self, k, t_s: None
+        run(args.count_ticks, False, None, robots=args.count_robots)
+        return
     prof = cProfile.Profile() if args.profile else None
+    loop_before_ms = reference_loop_ms()
     rows = [run(args.ticks, False, prof), run(args.ticks, True, None), run(args.ticks, False, None, LAG_S)]
     # larger fleets (fewer ticks: the figure is per tick), trusted sensor, everyone on plan
     rows += [run(max(200, args.ticks // 4), False, None, robots=n) for n in args.fleets]
+    loop_ms = [loop_before_ms, reference_loop_ms()]
+    if args.instructions:  # ticks 100 to 600 of paper 7.2 (the larger fleets: 50 to 250)
+        for r in rows:
+            if r["sensor"] == "trusted" and r["lag_s"] == 0.0:
+                r["instructions_per_tick"] = instructions_per_tick(r["robots"], *((100, 600) if r["robots"] <= 12
+                                                                                   else (50, 250)))
     print(f"{'robots':>6} {'sensor':10} {'robot lag s':>11} {'CPU median ms':>13} {'CPU mean ms':>11} "
           f"{'CPU p99 ms':>10} {'wall median ms':>14}")
     for r in rows:
         print(f"{r['robots']:6d} {r['sensor']:10} {r['lag_s']:11.1f} {r['cpu_median_ms']:13.3f} {r['cpu_mean_ms']:11.3f} "
               f"{r['cpu_p99_ms']:10.3f} {r['median_ms']:14.3f}")
+    print(f"the host: a fixed pure-Python loop took {loop_ms[0]:.1f} ms of CPU before and {loop_ms[1]:.1f} ms after")
+    for r in rows:
+        if r.get("instructions_per_tick") is not None:
+            print(f"{r['robots']:6d} robots: {r['instructions_per_tick']:,} instructions a tick (valgrind)")
+        elif "instructions_per_tick" in r:
+            print("instructions: valgrind is not installed")
     if prof is not None:
         pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
     out = ROOT / "bench" / "results" / "ground_station_tick.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"machine": platform.platform(), "python": platform.python_version(),
-                               "rows": rows}, indent=1))
+                               "reference_loop_ms": loop_ms, "rows": rows}, indent=1))
     print(f"wrote {out}")
 
 
