@@ -34,6 +34,7 @@ from .progress import gamma_from_position, progress_rate
 from .safety import (SAFE_RELEASE_S, hold_for_uncertain_obstacle, hold_needs, pairs_of, update_holds,
                      vehicles_to_hold_for_obstacle)
 from .sensing import SensorTrust
+from .trajectories import TrajectoryBank
 from .vec import norm
 from .vehicle_conflicts import off_schedule_look, off_schedule_mask, pair_terms
 
@@ -132,6 +133,9 @@ class StationCore:
         self._table = conflict_table(m, self.conflicts)  # the same conflicts every tick
         self.held_ticks = {v: 0 for v in self.remote}
         self.proxied_ticks = {v: 0 for v in self.remote}
+        n = len(self.remote)  # the protected vehicles' paths, evaluated together (the simulator's bank)
+        self._bank = TrajectoryBank([m.vehicle(v).trajectory for v in self.remote])
+        self._bank_gamma, self._bank_pos, self._bank_vel = np.zeros(n), np.empty((n, 3)), np.empty((n, 3))
 
     @property
     def truth_age_s(self) -> float:
@@ -210,19 +214,20 @@ class StationCore:
         telemetry and the agent's gamma: Remark 4's tracking-error term slows the pace with it."""
         if snap.truth is None or not self.mission.tracking.on:
             return None
-        tangents, errors = [], []
-        for vid in self.remote:
+        rows, measured, gammas = [], [], self._bank_gamma
+        for i, vid in enumerate(self.remote):
             m, seen = snap.states.get(vid), snap.truth.get(vid)
             if m is None or seen is None or vid in snap.down:
                 continue
-            traj = self.mission.vehicle(vid).trajectory
-            g = m.gamma_at(snap.t_s)
-            tangents.append(traj.velocity_enu_mps(g)[0])
-            errors.append(traj.position_enu_m(g)[0] - seen.pos_enu_m)
-        if not tangents:
+            rows.append(i)
+            measured.append(seen.pos_enu_m)
+            gammas[i] = m.gamma_at(snap.t_s)
+        if not rows:
             return None
-        # one row per vehicle, in one call (each row's arithmetic is its own)
-        return along_path_lag_m(np.array(tangents), np.array(errors), self.mission.tracking.delta_mps)
+        # every path at once (each row's arithmetic is its own, as one path's alone), one row per vehicle
+        pos, vel = self._bank_pos, self._bank_vel
+        self._bank.evaluate(gammas, pos, vel)
+        return along_path_lag_m(vel[rows], pos[rows] - np.array(measured, dtype=float), self.mission.tracking.delta_mps)
 
     def _pair_terms(self, snap: StationSnapshot, events: list) -> list | None:
         """Every vehicle off the fleet's schedule (by more than ``safety.off_schedule_s``, from

@@ -51,15 +51,19 @@ def test_polyline_speed_is_constant():
     np.testing.assert_allclose(np.linalg.norm(poly.velocity_enu_mps(g), axis=1), 0.4, atol=1e-12)
 
 
-def test_bank_matches_individual_paths():
-    paths = list(PATHS.values())
+def test_bank_matches_individual_paths_to_the_bit():
+    """The bank (the simulator's, the ground station's tracking lag) gives each path's own
+    one-gamma evaluation (an agent's), to the bit, before, on and past each path's ends."""
+    paths = list(PATHS.values()) * 3
     bank = tr.TrajectoryBank(paths)
-    gamma = np.linspace(1.0, 9.0, len(paths))
+    rng = np.random.default_rng(9)
     pos, vel = np.zeros((len(paths), 3)), np.zeros((len(paths), 3))
-    bank.evaluate(gamma, pos, vel)
-    for i, p in enumerate(paths):
-        np.testing.assert_allclose(pos[i], p.position_enu_m(gamma[i])[0], atol=1e-12)
-        np.testing.assert_allclose(vel[i], p.velocity_enu_mps(gamma[i])[0], atol=1e-12)
+    for _ in range(200):
+        gamma = rng.uniform(-2.0, 40.0, len(paths))
+        bank.evaluate(gamma, pos, vel)
+        for i, p in enumerate(paths):
+            g = float(gamma[i])
+            assert np.array_equal(pos[i], p.position_enu_m(g)[0]) and np.array_equal(vel[i], p.velocity_enu_mps(g)[0])
 
 
 def test_eq1_min_pairwise_distance():
