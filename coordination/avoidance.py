@@ -9,9 +9,8 @@ The resulting raw pace is then bounded and rate limited by eq. 19-20 (``limit_pa
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -169,13 +168,13 @@ def combine_paces_by_run(paces, cases, run, n_runs: int) -> np.ndarray:
 def combine_paces(paces, cases) -> float:
     """``combine_paces_by_run`` for one run, on floats (the networked ground station's tick): its
     groups (``_asking``) and its rule (``_combined``), the same code, entry by entry."""
+    # each group's fold starts from its reduction's identity (the empty group's value, unread)
     out = [math.inf, False, -math.inf, False, math.inf, False, -math.inf, False]
     for p, c in zip(paces, cases):
         p = float(p)
         for g, (asks, fold) in enumerate(zip(_asking(p, c), (FLOATS.minimum, FLOATS.maximum) * 2)):
             if asks:
-                out[2 * g] = fold(out[2 * g], p) if out[2 * g + 1] else p
-                out[2 * g + 1] = True
+                out[2 * g], out[2 * g + 1] = fold(out[2 * g], p), True
     return float(_combined(*out, FLOATS))
 
 

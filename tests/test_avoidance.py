@@ -187,5 +187,6 @@ def test_floats_take_the_minimum_and_maximum_as_numpy_does():
         for mine, theirs in ((FLOATS.minimum, np.minimum), (FLOATS.maximum, np.maximum)):
             got, want = mine(a, b), float(theirs(a, b))
             wide = theirs(np.full(37, a), np.full(37, b))  # numpy's vectorised loop too
-            assert np.array_equal(np.signbit(wide), np.full(37, np.signbit(want))) and np.array_equal(wide, np.full(37, want), equal_nan=True)
+            assert np.array_equal(np.signbit(wide), np.full(37, np.signbit(want)))
+            assert np.array_equal(wide, np.full(37, want), equal_nan=True)
             assert (got == want and np.signbit(got) == np.signbit(want)) or (got != got and want != want), (a, b)
