@@ -11,6 +11,7 @@ vehicles' own telemetry), not on the plans or on what the agents say.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,6 +144,42 @@ def hold_needs(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, pairs: tuple[np.n
             hit = (d < _pick(obstacle_threshold_m, rows)) & (np.einsum("ij,ij->i", vel[rows], to_ob) > CLOSING_MPS2)
             ob_m[rows[hit]] = d[hit]
     return HoldNeeds(other, dist, rank, ob_m)
+
+
+BROAD_SLACK = 1e-9  # relative: far above the round-off of either side of surely_clear's bound
+
+
+def surely_clear(pos_enu_m: list, vel_enu_mps: list, *, horizon_s: float, threshold_m: float,
+                 obstacle_enu_m=None, obstacle_vel_enu_mps=None, obstacle_threshold_m=()) -> bool:
+    """True only where ``hold_needs`` on the same rows, nobody holding, finds nobody to hold: a
+    broad phase on a few vehicles' floats (lists of 3-tuples) that lets a quiet tick skip the
+    exact test. False says nothing: the caller asks ``hold_needs``.
+
+    The closest approach over the horizon is ``min |dp + dv tau| >= |dp| - |dv| horizon`` (the
+    triangle inequality), so a pair whose bound clears its threshold by more than the round-off
+    of both sides (``BROAD_SLACK``) has a computed closest approach above it, and is not close;
+    the same for each vehicle and the obstacle (``obstacle_threshold_m``: one per vehicle). A
+    non-finite row never clears (its comparisons are false): ``hold_needs`` decides on it."""
+    n = len(pos_enu_m)
+    for i in range(n):
+        px, py, pz = pos_enu_m[i]
+        vx, vy, vz = vel_enu_mps[i]
+        for j in range(i + 1, n):
+            qx, qy, qz = pos_enu_m[j]
+            wx, wy, wz = vel_enu_mps[j]
+            if not _beyond(qx - px, qy - py, qz - pz, wx - vx, wy - vy, wz - vz, horizon_s, threshold_m):
+                return False
+        if obstacle_enu_m is not None:
+            (ox, oy, oz), (ux, uy, uz) = obstacle_enu_m, obstacle_vel_enu_mps
+            if not _beyond(ox - px, oy - py, oz - pz, ux - vx, uy - vy, uz - vz, horizon_s, obstacle_threshold_m[i]):
+                return False
+    return True
+
+
+def _beyond(dx, dy, dz, ux, uy, uz, horizon_s, threshold_m) -> bool:
+    gap_m = math.sqrt(dx * dx + dy * dy + dz * dz)
+    reach_m = math.sqrt(ux * ux + uy * uy + uz * uz) * horizon_s
+    return gap_m - reach_m > threshold_m + BROAD_SLACK * (1.0 + gap_m + reach_m + threshold_m)
 
 
 def _rows_finite(a: np.ndarray):

@@ -31,8 +31,8 @@ from .mission import Mission
 from .mission_pace import PaceDecision, conflict_table, decide_pace, next_pace
 from .obstacle import ObstacleEstimate, estimate_obstacle
 from .progress import gamma_from_position, progress_rate
-from .safety import (SAFE_RELEASE_S, hold_for_uncertain_obstacle, hold_needs, pairs_of, update_holds,
-                     vehicles_to_hold_for_obstacle)
+from .safety import (SAFE_RELEASE_S, hold_for_uncertain_obstacle, hold_needs, pairs_of, surely_clear,
+                     update_holds, vehicles_to_hold_for_obstacle)
 from .sensing import SensorTrust
 from .trajectories import TrajectoryBank
 from .vec import norm
@@ -48,6 +48,12 @@ OBSTACLE_EVERY = 5  # ticks between two publications of the obstacle estimate
 # takes to stop it once nobody drives it (ArduPilot's guided timeout, 3 s, and braking)
 LOST_STOP_S = 3.0
 _NAN3 = (math.nan,) * 3  # the row of a vehicle without fresh telemetry
+BROAD_UP_TO = 8  # vehicles up to which a tick first tries the safe state's broad phase on floats
+
+
+def _xyz(v) -> list:
+    """A 3-vector as Python floats (a float's arithmetic is a tenth of a numpy scalar's cost)."""
+    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
 
 
 @dataclass(frozen=True)
@@ -341,6 +347,31 @@ class StationCore:
         mission, sf, k, t_s, states = self.mission, self.mission.safety, snap.k, snap.t_s, snap.states
         n = len(self.remote)
         seen = [snap.truth.get(vid) for vid in self.remote]
+        threshold = mission.d_safe_m + sf.margin_m
+        meas = self.trust.trusted if self.trust is not None else None
+        if meas is None or t_s - meas.t_s > SENSOR_STALE_S:
+            meas = None
+        else:
+            # the avoidance law keeps d_safe from the obstacle; this only catches what it cannot. A
+            # vehicle off the fleet's schedule flies at the coupling's rate, not the pace, so the
+            # law cannot slow it: it is held with the margin its braking needs, as between
+            # vehicles (at d_safe alone, one held by a spoofer and catching up came 0.4035 m
+            # from the obstacle at d_safe 0.4 m; docs/law.md, safe state)
+            limits = [mission.d_safe_m + (sf.margin_m if vid in self.off_schedule else 0.0) for vid in self.remote]
+        suspect = self.trust is not None and (self.trust.suspect(t_s) or self.unsure_since_restart)
+        if not (suspect or self.hold or self.lost) and n <= BROAD_UP_TO and None not in seen:
+            # most ticks: nobody held and every gap clear by more than the horizon can close
+            # (safety.surely_clear), which is what the exact test below would find
+            ob_xyz = ob_vel_xyz = None
+            if meas is not None:
+                age = t_s - meas.t_s
+                ob_xyz = [p + v * age for p, v in zip(_xyz(meas.pos_enu_m), _xyz(meas.vel_enu_mps))]
+                ob_vel_xyz = _xyz(meas.vel_enu_mps)
+            if surely_clear([_xyz(s.pos_enu_m) for s in seen], [_xyz(s.vel_enu_mps) for s in seen],
+                            horizon_s=sf.horizon_s, threshold_m=threshold, obstacle_enu_m=ob_xyz,
+                            obstacle_vel_enu_mps=ob_vel_xyz, obstacle_threshold_m=limits if meas is not None else ()):
+                self._suspect_holds = None
+                return ()
         pos = np.array([_NAN3 if s is None else s.pos_enu_m for s in seen], dtype=float).reshape(n, 3)
         vel = np.array([_NAN3 if s is None else s.vel_enu_mps for s in seen], dtype=float).reshape(n, 3)
         resume = vel
@@ -351,21 +382,15 @@ class StationCore:
                 if g is not None:
                     resume = vel.copy() if resume is vel else resume
                     resume[i] = mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * mission.bounds.gamma_dot_low
-        threshold = mission.d_safe_m + sf.margin_m
         holding = np.array([vid in self.hold for vid in self.remote])
-        meas = self.trust.trusted if self.trust is not None else None
-        ob_pos = ob_vel = limits = None
-        if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
+        ob_pos = ob_vel = None
+        if meas is not None:
             age = t_s - meas.t_s
             ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age
             ob_vel = np.asarray(meas.vel_enu_mps, dtype=float)
-            # the avoidance law keeps d_safe from the obstacle; this only catches what it cannot. A
-            # vehicle off the fleet's schedule flies at the coupling's rate, not the pace, so the
-            # law cannot slow it: it is held with the margin its braking needs, as between
-            # vehicles (at d_safe alone, one held by a spoofer and catching up came 0.4035 m
-            # from the obstacle at d_safe 0.4 m; docs/law.md, safe state)
-            limits = np.array([mission.d_safe_m + (sf.margin_m if vid in self.off_schedule else 0.0)
-                               for vid in self.remote])
+            limits = np.array(limits)
+        else:
+            limits = None
         # whether the others must stop: on how the vehicles really move, a held one standing still
         # (judged on its resume motion, a held vehicle seemed to be leaving, and one closing on it
         # from behind held too late: 0.396 m at d_safe 0.4 m); a held one goes only if it can
@@ -374,7 +399,7 @@ class StationCore:
                        holding=holding, obstacle_enu_m=ob_pos, obstacle_vel_enu_mps=ob_vel,
                        obstacle_threshold_m=limits, obstacle_horizon_s=sf.horizon_s)
         need = h.pair_reasons(self.remote, sf.horizon_s)
-        if self.trust is not None and (self.trust.suspect(t_s) or self.unsure_since_restart):
+        if suspect:
             # every SUSPECT_EVERY ticks: 20 s of look-ahead against the obstacle's whole reach
             # is a millisecond a vehicle, and a spoofer who makes the sensor suspect must not
             # be able to make the ground station fall behind (2 s behind every 3 s, seen)

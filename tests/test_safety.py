@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from coordination.progress import gamma_from_position
 from coordination.safety import closest_approach_m, vehicles_to_hold
@@ -298,3 +300,55 @@ def test_one_age_gives_the_bits_of_an_array_of_ages():
             one = obstacle_s_bounds(s0, p0, float(age), ddot, top)
             assert one == (low, high) and all(type(x) is float for x in one)
         assert obstacle_s_bounds(s0, p0, 3, ddot, top) == obstacle_s_bounds(s0, p0, 3.0, ddot, top)  # an int age
+
+
+_coord = st.floats(-3.0, 3.0, allow_nan=False)
+_speed = st.floats(-1.5, 1.5, allow_nan=False)
+_row = st.tuples(_coord, _coord, st.floats(-0.3, 0.3))
+_vel = st.tuples(_speed, _speed, st.floats(-0.2, 0.2))
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(2, 6).flatmap(lambda n: st.tuples(
+    st.lists(_row, min_size=n, max_size=n), st.lists(_vel, min_size=n, max_size=n),
+    st.lists(st.floats(0.2, 0.8), min_size=n, max_size=n))),
+    st.one_of(st.none(), st.tuples(_row, _vel)), st.floats(0.2, 0.8), st.booleans())
+def test_a_surely_clear_fleet_is_one_the_exact_rule_holds_nobody_in(fleet, obstacle, threshold_m, a_nan):
+    """The broad phase's promise, on random fleets (some rows non-finite, per-vehicle obstacle
+    thresholds): whenever ``surely_clear`` says clear, ``hold_needs`` with nobody holding finds no
+    pair and no obstacle hold. It also clears the spread-out fleets it is there for."""
+    from coordination.safety import hold_needs, pairs_of, surely_clear
+
+    pos, vel, limits = (list(map(list, fleet[0])), list(map(list, fleet[1])), fleet[2])
+    if a_nan:
+        pos[0][1] = math.nan
+    ob_p, ob_v = (None, None) if obstacle is None else (list(obstacle[0]), list(obstacle[1]))
+    clear = surely_clear(pos, vel, horizon_s=2.0, threshold_m=threshold_m, obstacle_enu_m=ob_p,
+                         obstacle_vel_enu_mps=ob_v, obstacle_threshold_m=limits)
+    if a_nan:
+        assert not clear  # a row without telemetry is the exact rule's to judge
+    if clear:
+        n = len(pos)
+        h = hold_needs(np.array(pos), np.array(vel), pairs_of(n), horizon_s=2.0, threshold_m=threshold_m,
+                       obstacle_enu_m=None if ob_p is None else np.array(ob_p),
+                       obstacle_vel_enu_mps=None if ob_v is None else np.array(ob_v),
+                       obstacle_threshold_m=np.array(limits), obstacle_horizon_s=2.0)
+        assert not h.need.any()
+
+
+def test_surely_clear_clears_a_spread_fleet_and_not_one_pair_inside_its_bound():
+    """Three vehicles 5 m apart at 0.5 m/s (reach 2 m in 2 s each way): clear; bring two within
+    threshold + reach of each other: not clear, however they move (the bound, not the exact rule)."""
+    from coordination.safety import surely_clear
+
+    pos = [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 5.0, 0.0]]
+    vel = [[0.5, 0.0, 0.0], [-0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]
+    assert surely_clear(pos, vel, horizon_s=2.0, threshold_m=0.5)
+    assert surely_clear(pos, vel, horizon_s=2.0, threshold_m=0.5, obstacle_enu_m=[10.0, 10.0, 0.0],
+                        obstacle_vel_enu_mps=[0.0, 0.0, 0.0], obstacle_threshold_m=[0.4, 0.4, 0.5])
+    pos[1] = [2.4, 0.0, 0.0]  # |dv| 1 m/s, 2 s: the bound 2.4 - 2.0 = 0.4 < 0.5
+    assert not surely_clear(pos, vel, horizon_s=2.0, threshold_m=0.5)
+    vel[1] = [0.5, 0.0, 0.0]  # flying together: the exact rule clears it, the bound does not need to
+    assert surely_clear(pos, vel, horizon_s=2.0, threshold_m=0.5)
+    assert not surely_clear(pos, vel, horizon_s=2.0, threshold_m=0.5, obstacle_enu_m=[0.0, 1.0, 0.0],
+                            obstacle_vel_enu_mps=[0.0, 0.0, 0.0], obstacle_threshold_m=[0.4, 0.4, 0.4])

@@ -248,3 +248,39 @@ def test_the_fleet_watch_says_who_left_during_the_mission_not_at_its_end(mission
     said = [(e["event"], e["who"], e["t_s"]) for e in events]
     assert said == [("joined", v, None) for v in ("robot1", "robot2", "robot3")] + [("left", "robot2", 12.0)]
     assert watch.gone("robot1") and watch.gone("robot3")  # gone all the same, for what is decided on it
+
+
+def test_the_safe_states_broad_phase_changes_no_decision(mission, monkeypatch):
+    """The paper-7.2 fleet through 40 s of its mission with the obstacle reported every tick, and
+    now and then a vehicle pushed into a neighbour's or the obstacle's way: the same decisions,
+    tick by tick, with the broad phase (``surely_clear``) and without it (the exact rule only)."""
+    import coordination.station_core as sc
+
+    @dataclass(frozen=True)
+    class Meas:
+        t_s: float
+        pos_enu_m: tuple
+        vel_enu_mps: tuple
+
+    def run(broad_up_to):
+        monkeypatch.setattr(sc, "BROAD_UP_TO", broad_up_to)
+        core, remote = core_for(mission)
+        rng = np.random.default_rng(3)
+        path, out = mission.obstacle.trajectory, []
+        for k in range(1, 2000):
+            t = k * mission.dt_s
+            states, truth = on_plan(mission, remote, t)
+            if k % 97 < 20:  # a vehicle driven at another, or at the obstacle, for 20 ticks
+                me, target = remote[(k // 97) % 3], (path.position_enu_m(t)[0] if k // 97 % 2 else
+                                                   truth[remote[(k // 97 + 1) % 3]].pos_enu_m)
+                towards = target - truth[me].pos_enu_m
+                truth[me] = Seen(target - towards / np.linalg.norm(towards) * rng.uniform(0.3, 1.5),
+                                 towards / np.linalg.norm(towards) * 0.5)
+            rep = Meas(t, tuple(path.position_enu_m(t)[0]), tuple(path.velocity_enu_mps(t)[0]))
+            d = core.step(StationSnapshot(k, t, t, states, truth, reports=((rep, t),)))
+            out.append((d.hold, d.new_holds, d.events, d.command_hold, d.pace))
+        return out, core.safe_engagements
+
+    broad, exact = run(8), run(0)
+    assert broad[1] > 10  # the pushes do make vehicles hold
+    assert broad == exact
