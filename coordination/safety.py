@@ -150,25 +150,38 @@ BROAD_SLACK = 1e-9  # relative: far above the round-off of either side of surely
 
 
 def surely_clear(pos_enu_m: list, vel_enu_mps: list, *, horizon_s: float, threshold_m: float,
-                 obstacle_enu_m=None, obstacle_vel_enu_mps=None, obstacle_threshold_m=()) -> bool:
-    """True only where ``hold_needs`` on the same rows, nobody holding, finds nobody to hold: a
-    broad phase on a few vehicles' floats (lists of 3-tuples) that lets a quiet tick skip the
-    exact test. False says nothing: the caller asks ``hold_needs``.
+                 resume_enu_mps: list | None = None, obstacle_enu_m=None, obstacle_vel_enu_mps=None,
+                 obstacle_threshold_m=()) -> bool:
+    """True only where ``hold_needs`` on the same rows finds nobody to hold: a broad phase on a
+    few vehicles' floats (lists of 3-vectors) that lets a quiet tick skip the exact rule. False
+    says nothing: the caller asks ``hold_needs``.
 
     The closest approach over the horizon is ``min |dp + dv tau| >= |dp| - |dv| horizon`` (the
     triangle inequality), so a pair whose bound clears its threshold by more than the round-off
     of both sides (``BROAD_SLACK``) has a computed closest approach above it, and is not close;
     the same for each vehicle and the obstacle (``obstacle_threshold_m``: one per vehicle). A
+    holding vehicle (``resume_enu_mps[i]`` not None: the motion it would resume with) is judged
+    as ``hold_needs`` judges it, on that motion too, against the others as they move. A
     non-finite row never clears (its comparisons are false): ``hold_needs`` decides on it."""
     n = len(pos_enu_m)
+    resume = resume_enu_mps or (None,) * n
     for i in range(n):
         px, py, pz = pos_enu_m[i]
         vx, vy, vz = vel_enu_mps[i]
         for j in range(i + 1, n):
             qx, qy, qz = pos_enu_m[j]
             wx, wy, wz = vel_enu_mps[j]
-            if not _beyond(qx - px, qy - py, qz - pz, wx - vx, wy - vy, wz - vz, horizon_s, threshold_m):
+            dx, dy, dz = qx - px, qy - py, qz - pz
+            if not _beyond(dx, dy, dz, wx - vx, wy - vy, wz - vz, horizon_s, threshold_m):
                 return False
+            if resume[i] is not None:
+                rx, ry, rz = resume[i]
+                if not _beyond(dx, dy, dz, wx - rx, wy - ry, wz - rz, horizon_s, threshold_m):
+                    return False
+            if resume[j] is not None:
+                rx, ry, rz = resume[j]
+                if not _beyond(dx, dy, dz, rx - vx, ry - vy, rz - vz, horizon_s, threshold_m):
+                    return False
         if obstacle_enu_m is not None:
             (ox, oy, oz), (ux, uy, uz) = obstacle_enu_m, obstacle_vel_enu_mps
             if not _beyond(ox - px, oy - py, oz - pz, ux - vx, uy - vy, uz - vz, horizon_s, obstacle_threshold_m[i]):

@@ -344,80 +344,52 @@ class StationCore:
         """The last resort: vehicles whose measured motion closes on another within the horizon
         hold until resuming is predicted safe (coordination.safety; docs/law.md). Returns the
         vehicles that begin to hold."""
-        mission, sf, k, t_s, states = self.mission, self.mission.safety, snap.k, snap.t_s, snap.states
+        mission, sf, k, t_s = self.mission, self.mission.safety, snap.k, snap.t_s
         n = len(self.remote)
         seen = [snap.truth.get(vid) for vid in self.remote]
         threshold = mission.d_safe_m + sf.margin_m
         meas = self.trust.trusted if self.trust is not None else None
-        if meas is None or t_s - meas.t_s > SENSOR_STALE_S:
+        limits = None
+        if meas is not None and t_s - meas.t_s > SENSOR_STALE_S:
             meas = None
-        else:
+        elif meas is not None:
             # the avoidance law keeps d_safe from the obstacle; this only catches what it cannot. A
             # vehicle off the fleet's schedule flies at the coupling's rate, not the pace, so the
             # law cannot slow it: it is held with the margin its braking needs, as between
             # vehicles (at d_safe alone, one held by a spoofer and catching up came 0.4035 m
             # from the obstacle at d_safe 0.4 m; docs/law.md, safe state)
             limits = [mission.d_safe_m + (sf.margin_m if vid in self.off_schedule else 0.0) for vid in self.remote]
-        suspect = self.trust is not None and (self.trust.suspect(t_s) or self.unsure_since_restart)
-        if not (suspect or self.hold or self.lost) and n <= BROAD_UP_TO and None not in seen:
-            # most ticks: nobody held and every gap clear by more than the horizon can close
-            # (safety.surely_clear), which is what the exact test below would find
-            ob_xyz = ob_vel_xyz = None
-            if meas is not None:
-                age = t_s - meas.t_s
-                ob_xyz = [p + v * age for p, v in zip(_xyz(meas.pos_enu_m), _xyz(meas.vel_enu_mps))]
-                ob_vel_xyz = _xyz(meas.vel_enu_mps)
-            if surely_clear([_xyz(s.pos_enu_m) for s in seen], [_xyz(s.vel_enu_mps) for s in seen],
-                            horizon_s=sf.horizon_s, threshold_m=threshold, obstacle_enu_m=ob_xyz,
-                            obstacle_vel_enu_mps=ob_vel_xyz, obstacle_threshold_m=limits if meas is not None else ()):
-                self._suspect_holds = None
-                return ()
-        pos = np.array([_NAN3 if s is None else s.pos_enu_m for s in seen], dtype=float).reshape(n, 3)
-        vel = np.array([_NAN3 if s is None else s.vel_enu_mps for s in seen], dtype=float).reshape(n, 3)
-        resume = vel
-        for i, vid in enumerate(self.remote):
-            if vid in self.hold and seen[i] is not None:  # whether it may go: judged on the motion it would resume with
-                m = states.get(vid)
-                g = self.proxy_gamma.get(vid, m.gamma if m is not None else None)
-                if g is not None:
-                    resume = vel.copy() if resume is vel else resume
-                    resume[i] = mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * mission.bounds.gamma_dot_low
-        holding = np.array([vid in self.hold for vid in self.remote])
-        ob_pos = ob_vel = None
-        if meas is not None:
-            age = t_s - meas.t_s
-            ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age
-            ob_vel = np.asarray(meas.vel_enu_mps, dtype=float)
-            limits = np.array(limits)
+        # a held vehicle is judged on the motion it would resume with (None: on how it moves)
+        resume = {vid: self._resume_enu_mps(vid, snap.states) for vid in self.hold if snap.truth.get(vid) is not None}
+        if not self.lost and n <= BROAD_UP_TO and None not in seen and self._surely_clear(
+                t_s, seen, [resume.get(vid) for vid in self.remote], meas, threshold, limits):
+            # most ticks: every gap clear by more than the horizon can close, which is what the
+            # exact rule would find (safety.surely_clear)
+            pos = vel = None
+            need, obstacle_need = {}, {}
         else:
-            limits = None
-        # whether the others must stop: on how the vehicles really move, a held one standing still
-        # (judged on its resume motion, a held vehicle seemed to be leaving, and one closing on it
-        # from behind held too late: 0.396 m at d_safe 0.4 m); a held one goes only if it can
-        # resume among the others as they move (a held neighbour stands, and does not resume with it)
-        h = hold_needs(pos, vel, pairs_of(n), horizon_s=sf.horizon_s, threshold_m=threshold, resume_enu_mps=resume,
-                       holding=holding, obstacle_enu_m=ob_pos, obstacle_vel_enu_mps=ob_vel,
-                       obstacle_threshold_m=limits, obstacle_horizon_s=sf.horizon_s)
-        need = h.pair_reasons(self.remote, sf.horizon_s)
-        if suspect:
+            pos, vel, need, obstacle_need = self._hold_needs(seen, resume, threshold, meas, limits, t_s)
+        if self.trust is not None and (self.trust.suspect(t_s) or self.unsure_since_restart):
             # every SUSPECT_EVERY ticks: 20 s of look-ahead against the obstacle's whole reach
             # is a millisecond a vehicle, and a spoofer who makes the sensor suspect must not
             # be able to make the ground station fall behind (2 s behind every 3 s, seen)
             if k % SUSPECT_EVERY == 0 or self._suspect_holds is None:
-                self._suspect_holds = self._cautious_holds(t_s, states)
+                self._suspect_holds = self._cautious_holds(t_s, snap.states)
             for vid, why in self._suspect_holds.items():
                 need.setdefault(vid, why)
         else:
             self._suspect_holds = None
-        for vid, why in h.obstacle_reasons(self.remote, sf.horizon_s).items():
+        for vid, why in obstacle_need.items():
             need.setdefault(vid, why)
-        for lost in self.lost:  # where a lost vehicle may be, for the others
+        for lost in self.lost:  # where a lost vehicle may be, for the others (pos, vel: the exact rule's)
             where, _, _ = self.lost[lost]
             limit = mission.d_safe_m + sf.margin_m + self._lost_radius_m(lost, t_s)
             for vid, why in vehicles_to_hold_for_obstacle(self.remote, pos, vel, where, np.zeros(3),
                                                           horizon_s=sf.horizon_s, threshold_m=limit).items():
                 if vid != lost:
                     need.setdefault(vid, f"{lost} is lost near its path: " + why.replace("the obstacle", "where it may be"))
+        if not (need or self.hold):
+            return ()
         row = {vid: i for i, vid in enumerate(self.remote)}
         last, began, released = update_holds(np.array([self.hold.get(vid, np.nan) for vid in self.remote]),
                                              np.array([vid in need for vid in self.remote]), t_s, SAFE_RELEASE_S)
@@ -432,4 +404,55 @@ class StationCore:
         for vid in self.hold:
             self.held_ticks[vid] += 1
         return tuple(new)
+
+    def _resume_enu_mps(self, vid: str, states: dict) -> np.ndarray | None:
+        """The velocity a held vehicle would resume with: its plan's at its gamma (its agent's, or
+        its proxy's), at the slowest rate the bounds allow; None with neither gamma."""
+        m = states.get(vid)
+        g = self.proxy_gamma.get(vid, m.gamma if m is not None else None)
+        if g is None:
+            return None
+        return self.mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * self.mission.bounds.gamma_dot_low
+
+    def _surely_clear(self, t_s: float, seen: list, resume: list, meas, threshold_m: float,
+                      limits: list | None) -> bool:
+        """The broad phase on floats (safety.surely_clear): nobody is close to anybody or to the
+        obstacle's trusted measurement, projected to now."""
+        ob_xyz = ob_vel_xyz = None
+        if meas is not None:
+            age = t_s - meas.t_s
+            ob_vel_xyz = _xyz(meas.vel_enu_mps)
+            ob_xyz = [p + v * age for p, v in zip(_xyz(meas.pos_enu_m), ob_vel_xyz)]
+        return surely_clear([_xyz(s.pos_enu_m) for s in seen], [_xyz(s.vel_enu_mps) for s in seen],
+                            horizon_s=self.mission.safety.horizon_s, threshold_m=threshold_m,
+                            resume_enu_mps=[None if r is None else _xyz(r) for r in resume], obstacle_enu_m=ob_xyz,
+                            obstacle_vel_enu_mps=ob_vel_xyz, obstacle_threshold_m=limits or ())
+
+    def _hold_needs(self, seen: list, resume: dict, threshold_m: float, meas, limits: list | None,
+                    t_s: float) -> tuple:
+        """The exact rule (safety.hold_needs) on the vehicles' telemetry: (positions, velocities,
+        vehicle -> why it holds for another, vehicle -> why it holds for the obstacle)."""
+        sf, n = self.mission.safety, len(self.remote)
+        pos = np.array([_NAN3 if s is None else s.pos_enu_m for s in seen], dtype=float).reshape(n, 3)
+        vel = np.array([_NAN3 if s is None else s.vel_enu_mps for s in seen], dtype=float).reshape(n, 3)
+        res = vel
+        for i, vid in enumerate(self.remote):
+            if resume.get(vid) is not None and seen[i] is not None:
+                res = vel.copy() if res is vel else res
+                res[i] = resume[vid]
+        holding = np.array([vid in self.hold for vid in self.remote])
+        ob_pos = ob_vel = None
+        if meas is not None:
+            age = t_s - meas.t_s
+            ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age
+            ob_vel = np.asarray(meas.vel_enu_mps, dtype=float)
+        # whether the others must stop: on how the vehicles really move, a held one standing still
+        # (judged on its resume motion, a held vehicle seemed to be leaving, and one closing on it
+        # from behind held too late: 0.396 m at d_safe 0.4 m); a held one goes only if it can
+        # resume among the others as they move (a held neighbour stands, and does not resume with it)
+        h = hold_needs(pos, vel, pairs_of(n), horizon_s=sf.horizon_s, threshold_m=threshold_m, resume_enu_mps=res,
+                       holding=holding, obstacle_enu_m=ob_pos, obstacle_vel_enu_mps=ob_vel,
+                       obstacle_threshold_m=None if limits is None else np.array(limits),
+                       obstacle_horizon_s=sf.horizon_s)
+        return pos, vel, h.pair_reasons(self.remote, sf.horizon_s), h.obstacle_reasons(self.remote, sf.horizon_s)
 

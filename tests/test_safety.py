@@ -311,25 +311,29 @@ _vel = st.tuples(_speed, _speed, st.floats(-0.2, 0.2))
 @settings(max_examples=400, deadline=None)
 @given(st.integers(2, 6).flatmap(lambda n: st.tuples(
     st.lists(_row, min_size=n, max_size=n), st.lists(_vel, min_size=n, max_size=n),
-    st.lists(st.floats(0.2, 0.8), min_size=n, max_size=n))),
+    st.lists(st.floats(0.2, 0.8), min_size=n, max_size=n),
+    st.lists(st.one_of(st.none(), _vel), min_size=n, max_size=n))),
     st.one_of(st.none(), st.tuples(_row, _vel)), st.floats(0.2, 0.8), st.booleans())
 def test_a_surely_clear_fleet_is_one_the_exact_rule_holds_nobody_in(fleet, obstacle, threshold_m, a_nan):
-    """The broad phase's promise, on random fleets (some rows non-finite, per-vehicle obstacle
-    thresholds): whenever ``surely_clear`` says clear, ``hold_needs`` with nobody holding finds no
-    pair and no obstacle hold. It also clears the spread-out fleets it is there for."""
+    """The broad phase's promise, on random fleets (some rows non-finite, some vehicles holding
+    with the motion they would resume with, per-vehicle obstacle thresholds): whenever
+    ``surely_clear`` says clear, ``hold_needs`` finds no pair and no obstacle hold."""
     from coordination.safety import hold_needs, pairs_of, surely_clear
 
     pos, vel, limits = (list(map(list, fleet[0])), list(map(list, fleet[1])), fleet[2])
+    resume = [None if r is None else list(r) for r in fleet[3]]
     if a_nan:
         pos[0][1] = math.nan
     ob_p, ob_v = (None, None) if obstacle is None else (list(obstacle[0]), list(obstacle[1]))
-    clear = surely_clear(pos, vel, horizon_s=2.0, threshold_m=threshold_m, obstacle_enu_m=ob_p,
-                         obstacle_vel_enu_mps=ob_v, obstacle_threshold_m=limits)
+    clear = surely_clear(pos, vel, horizon_s=2.0, threshold_m=threshold_m, resume_enu_mps=resume,
+                         obstacle_enu_m=ob_p, obstacle_vel_enu_mps=ob_v, obstacle_threshold_m=limits)
     if a_nan:
         assert not clear  # a row without telemetry is the exact rule's to judge
     if clear:
         n = len(pos)
         h = hold_needs(np.array(pos), np.array(vel), pairs_of(n), horizon_s=2.0, threshold_m=threshold_m,
+                       holding=np.array([r is not None for r in resume]),
+                       resume_enu_mps=np.array([v if r is None else r for r, v in zip(resume, vel)]),
                        obstacle_enu_m=None if ob_p is None else np.array(ob_p),
                        obstacle_vel_enu_mps=None if ob_v is None else np.array(ob_v),
                        obstacle_threshold_m=np.array(limits), obstacle_horizon_s=2.0)

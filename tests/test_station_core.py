@@ -250,10 +250,12 @@ def test_the_fleet_watch_says_who_left_during_the_mission_not_at_its_end(mission
     assert watch.gone("robot1") and watch.gone("robot3")  # gone all the same, for what is decided on it
 
 
-def test_the_safe_states_broad_phase_changes_no_decision(mission, monkeypatch):
+@pytest.mark.parametrize("spoofed", [False, True])
+def test_the_safe_states_broad_phase_changes_no_decision(mission, monkeypatch, spoofed):
     """The paper-7.2 fleet through 40 s of its mission with the obstacle reported every tick, and
     now and then a vehicle pushed into a neighbour's or the obstacle's way: the same decisions,
-    tick by tick, with the broad phase (``surely_clear``) and without it (the exact rule only)."""
+    tick by tick, with the broad phase (``surely_clear``) and without it (the exact rule only).
+    ``spoofed``: a report 5 m off now and then makes the sensor suspect (its cautious holds too)."""
     import coordination.station_core as sc
 
     @dataclass(frozen=True)
@@ -277,8 +279,11 @@ def test_the_safe_states_broad_phase_changes_no_decision(mission, monkeypatch):
                 truth[me] = Seen(target - towards / np.linalg.norm(towards) * rng.uniform(0.3, 1.5),
                                  towards / np.linalg.norm(towards) * 0.5)
             rep = Meas(t, tuple(path.position_enu_m(t)[0]), tuple(path.velocity_enu_mps(t)[0]))
+            if spoofed and k % 700 == 300:
+                rep = Meas(t, tuple(path.position_enu_m(t)[0] + [5.0, 0.0, 0.0]), rep.vel_enu_mps)
             d = core.step(StationSnapshot(k, t, t, states, truth, reports=((rep, t),)))
             out.append((d.hold, d.new_holds, d.events, d.command_hold, d.pace))
+        assert spoofed == any(kind == "sensor_suspect" for _, _, events, _, _ in out for kind, _, _ in events)
         return out, core.safe_engagements
 
     broad, exact = run(8), run(0)
