@@ -15,8 +15,9 @@ bench/results/ground_station_tick.json. At speed-up 4 and dt 0.02 s a tick has 5
 A shared virtual machine's CPU time still moves with its host's load (the same code took 0.32 ms
 and 0.70 ms a tick an hour apart), so the figures come with the time a fixed pure-Python loop
 took beside them, and --instructions counts the instructions the station executes a tick under
-valgrind (cachegrind; the trusted pass), which no load changes: the count of a longer run minus
-a shorter one's, less the same difference with the station's step a no-op (this harness's own).
+valgrind (cachegrind; every 3-robot pass, the larger fleets' trusted one), which no load
+changes: the count of a longer run minus a shorter one's, less the same difference with the
+station's step a no-op (this harness's own).
 """
 
 from __future__ import annotations
@@ -139,14 +140,17 @@ def reference_loop_ms() -> float:
     return (time.thread_time() - c0) * 1e3
 
 
-def instructions_per_tick(robots: int, short: int, long: int) -> int | None:
-    """The station's instructions a tick under valgrind, or None without valgrind."""
+def instructions_per_tick(robots: int, short: int, long: int, suspect: bool = False,
+                          lag_s: float = 0.0) -> int | None:
+    """The station's instructions a tick under valgrind (the pass ``suspect``, ``lag_s``), or None
+    without valgrind."""
     if shutil.which("valgrind") is None:
         return None
 
     def count(ticks: int, harness: bool) -> int:
         argv = ["valgrind", "--tool=cachegrind", "--cache-sim=no", "--cachegrind-out-file=/dev/null",
-                sys.executable, __file__, "--count-ticks", str(ticks), "--count-robots", str(robots)]
+                sys.executable, __file__, "--count-ticks", str(ticks), "--count-robots", str(robots),
+                "--count-lag", str(lag_s)] + (["--count-suspect"] if suspect else [])
         out = subprocess.run(argv + (["--count-harness"] if harness else []), capture_output=True, text=True,
                              timeout=3600, check=True, env=dict(os.environ, PYTHONHASHSEED="0"))
         return int(re.search(r"I\s+refs:\s+([\d,]+)", out.stderr).group(1).replace(",", ""))
@@ -166,12 +170,14 @@ def main() -> None:
     ap.add_argument("--count-ticks", type=int, help=argparse.SUPPRESS)  # one run for the count, under valgrind
     ap.add_argument("--count-robots", type=int, default=3, help=argparse.SUPPRESS)
     ap.add_argument("--count-harness", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--count-suspect", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--count-lag", type=float, default=0.0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     if args.count_ticks is not None:
         if args.count_harness:
             GroundStation.step = lambda self, k, t_s: None
-        run(args.count_ticks, False, None, robots=args.count_robots)
+        run(args.count_ticks, args.count_suspect, None, args.count_lag, robots=args.count_robots)
         return
     prof = cProfile.Profile() if args.profile else None
     loop_before_ms = reference_loop_ms()
@@ -181,9 +187,10 @@ def main() -> None:
     loop_ms = [loop_before_ms, reference_loop_ms()]
     if args.instructions:  # ticks 100 to 600 of paper 7.2 (the larger fleets: 50 to 250)
         for r in rows:
-            if r["sensor"] == "trusted" and r["lag_s"] == 0.0:
+            if r["robots"] == 3 or (r["sensor"] == "trusted" and r["lag_s"] == 0.0):
                 r["instructions_per_tick"] = instructions_per_tick(r["robots"], *((100, 600) if r["robots"] <= 12
-                                                                                   else (50, 250)))
+                                                                                   else (50, 250)),
+                                                                   suspect=r["sensor"] == "suspect", lag_s=r["lag_s"])
     print(f"{'robots':>6} {'sensor':10} {'robot lag s':>11} {'CPU median ms':>13} {'CPU mean ms':>11} "
           f"{'CPU p99 ms':>10} {'wall median ms':>14}")
     for r in rows:
@@ -192,7 +199,8 @@ def main() -> None:
     print(f"the host: a fixed pure-Python loop took {loop_ms[0]:.1f} ms of CPU before and {loop_ms[1]:.1f} ms after")
     for r in rows:
         if r.get("instructions_per_tick") is not None:
-            print(f"{r['robots']:6d} robots: {r['instructions_per_tick']:,} instructions a tick (valgrind)")
+            print(f"{r['robots']:6d} robots, sensor {r['sensor']}, lag {r['lag_s']:g} s: "
+                  f"{r['instructions_per_tick']:,} instructions a tick (valgrind)")
         elif "instructions_per_tick" in r:
             print("instructions: valgrind is not installed")
     if prof is not None:
