@@ -360,8 +360,15 @@ def flying_on_and_standing_m(path, gamma_s: float, rate: float, obstacle_path, r
     ob = obstacle_path.position_enu_m(s.ravel()).reshape(tau.size, samples, 3)
     mine = path.position_enu_m(gamma_s + rate * tau)  # (tau, 3)
     here = path.position_enu_m(gamma_s)[0]
-    return (float(np.linalg.norm(ob - mine[:, None, :], axis=2).min()),
-            float(np.linalg.norm(ob - here[None, None, :], axis=2).min()))
+    return _closest_m(ob - mine[:, None, :]), _closest_m(ob - here[None, None, :])
+
+
+def _closest_m(d: np.ndarray) -> float:
+    """``np.linalg.norm(d, axis=-1).min()`` to the bit, at a third of its cost: the same squares
+    summed in norm's order, and one square root, of the smallest (sqrt is monotonic and correctly
+    rounded, so it commutes with min). ``d`` is a temporary: squared in place."""
+    d *= d
+    return float(np.sqrt((d[..., 0] + d[..., 1] + d[..., 2]).min()))
 
 
 GS_LOSS_EVERY = 5  # ticks between two looks at the obstacle without the ground station
