@@ -360,15 +360,20 @@ def flying_on_and_standing_m(path, gamma_s: float, rate: float, obstacle_path, r
     ob = obstacle_path.position_enu_m(s.ravel()).reshape(tau.size, samples, 3)
     mine = path.position_enu_m(gamma_s + rate * tau)  # (tau, 3)
     here = path.position_enu_m(gamma_s)[0]
-    return _closest_m(ob - mine[:, None, :]), _closest_m(ob - here[None, None, :])
+    return _closest_m(ob, mine[:, None, :]), _closest_m(ob, here[None, None, :])
 
 
-def _closest_m(d: np.ndarray) -> float:
-    """``np.linalg.norm(d, axis=-1).min()`` to the bit, at a third of its cost: the same squares
-    summed in norm's order, and one square root, of the smallest (sqrt is monotonic and correctly
-    rounded, so it commutes with min). ``d`` is a temporary: squared in place."""
-    d *= d
-    return float(np.sqrt((d[..., 0] + d[..., 1] + d[..., 2]).min()))
+def _closest_m(places: np.ndarray, to: np.ndarray) -> float:
+    """``np.linalg.norm(places - to, axis=-1).min()`` to the bit, at a third of its cost: the
+    same squares summed in norm's order, a component at a time (numpy is slow on a short last
+    axis), and one square root, of the smallest (sqrt is monotonic and correctly rounded, so it
+    commutes with min). ``to`` broadcasts against ``places``; both end in a 3-vector."""
+    acc = None
+    for k in range(3):
+        d = places[..., k] - to[..., k]
+        d *= d
+        acc = d if acc is None else np.add(acc, d, out=acc)
+    return float(np.sqrt(acc.min()))
 
 
 GS_LOSS_EVERY = 5  # ticks between two looks at the obstacle without the ground station

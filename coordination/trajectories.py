@@ -35,6 +35,9 @@ def _gammas(gamma) -> np.ndarray:
     return np.atleast_1d(np.asarray(gamma, dtype=float))
 
 
+_BY_COLUMN = 64  # gammas from which a line is evaluated a column at a time
+
+
 def _vec3(value, name: str) -> np.ndarray:
     arr = np.asarray(value, dtype=float).reshape(-1)
     if arr.shape == (2,):
@@ -171,7 +174,14 @@ class Line(Trajectory):
             g = g if self.end_s is None else min(max(g, 0.0), self.end_s)
             return (self.start_m + g * self.velocity_mps)[None, :]
         g = self._clip(_gammas(gamma))
-        return self.start_m + g[:, None] * self.velocity_mps
+        if g.size < _BY_COLUMN:
+            return self.start_m + g[:, None] * self.velocity_mps
+        out = np.empty((g.size, 3))  # the same sums, a column at a time: numpy's broadcast of a
+        for k in range(3):  # 3-vector is a short inner loop, four times slower on 8,000 gammas
+            col = out[:, k]
+            np.multiply(g, self.velocity_mps[k], out=col)
+            col += self.start_m[k]
+        return out
 
     def velocity_enu_mps(self, gamma) -> np.ndarray:
         if (g := _one(gamma)) is not None:

@@ -365,12 +365,14 @@ _part = st.floats(allow_nan=True, allow_infinity=True, width=64)
 @given(st.integers(1, 12), st.integers(1, 9), st.lists(_part, min_size=3, max_size=3), st.floats(-1e6, 1e6))
 def test_the_closest_distance_is_norms_to_the_bit(rows, cols, odd, scale):
     """``_closest_m`` (the uncertain-obstacle hold's inner loop) returns what
-    ``np.linalg.norm(d, axis=-1).min()`` does, bit for bit, also with one odd entry (NaN,
+    ``np.linalg.norm(places - to, axis=-1).min()`` does, bit for bit, with one odd entry (NaN,
     infinite, subnormal, huge) among them: the hold's verdicts do not move with the speed-up."""
     from coordination.safety import _closest_m
 
-    d = np.random.default_rng(rows * 10 + cols).normal(size=(rows, cols, 3)) * scale
-    d[rows // 2, cols // 2] = odd
+    rng = np.random.default_rng(rows * 10 + cols)
+    places, mine = rng.normal(size=(rows, cols, 3)) * scale, rng.normal(size=(rows, 1, 3))
+    places[rows // 2, cols // 2] = odd
     with np.errstate(all="ignore"):  # a huge entry overflows both alike
-        want, got = float(np.linalg.norm(d, axis=-1).min()), _closest_m(d.copy())
-    assert got == want or (math.isnan(got) and math.isnan(want)), (got, want)
+        for to in (mine, mine[0, 0][None, None, :]):  # each tau's place flying on; where it stands
+            want, got = float(np.linalg.norm(places - to, axis=-1).min()), _closest_m(places, to)
+            assert got == want or (math.isnan(got) and math.isnan(want)), (got, want)

@@ -102,6 +102,21 @@ def test_one_gamma_is_the_array_path_to_the_bit(name):
         assert path.position_enu_m(int(round(g))).tolist() == path.position_enu_m(np.array([round(g)], dtype=float)).tolist()
 
 
+@pytest.mark.parametrize("path", [tr.Line([-14.982, -0.695, 0.0], [0.4499, 0.0076, 0.0]),  # paper 7.2's obstacle
+                                  tr.Line.between([1.3, -2.7, 0.4], [-3.0, 4.0, 1.0], 0.5)])
+@pytest.mark.parametrize("n", [63, 64, 65, 8040])
+def test_a_long_array_of_gammas_is_each_gamma_alone_to_the_bit(path, n):
+    """A line evaluates many gammas a column at a time (the uncertain-obstacle hold asks for
+    8,040 a look), few by broadcasting: both give each gamma's own numbers, signs of zero too."""
+    end = path.nominal_end_s() or 30.0
+    g = np.random.default_rng(n).uniform(-5.0, end + 5.0, n)
+    g[:3] = (-0.0, 0.0, end)
+    arr = path.position_enu_m(g)
+    one = np.vstack([path.position_enu_m(float(x)) for x in g])
+    np.testing.assert_array_equal(arr, one)
+    assert (np.signbit(arr) == np.signbit(one)).all()
+
+
 def test_small_vector_helpers_are_numpys_to_the_bit():
     from coordination import vec
 
