@@ -139,7 +139,7 @@ class StationCore:
         self._table = conflict_table(m, self.conflicts)  # the same conflicts every tick
         self.held_ticks = {v: 0 for v in self.remote}
         self.proxied_ticks = {v: 0 for v in self.remote}
-        n = len(self.remote)  # the protected vehicles' paths, evaluated together (the simulator's bank)
+        n = len(self.remote)  # the agents' vehicles' paths, evaluated together (the simulator's bank)
         self._bank = TrajectoryBank([m.vehicle(v).trajectory for v in self.remote])
         self._bank_gamma, self._bank_pos, self._bank_vel = np.zeros(n), np.empty((n, 3)), np.empty((n, 3))
 
@@ -349,26 +349,32 @@ class StationCore:
         seen = [snap.truth.get(vid) for vid in self.remote]
         threshold = mission.d_safe_m + sf.margin_m
         meas = self.trust.trusted if self.trust is not None else None
-        limits = None
-        if meas is not None and t_s - meas.t_s > SENSOR_STALE_S:
-            meas = None
-        elif meas is not None:
+        limits = ob_xyz = ob_vel_xyz = None
+        if meas is not None and t_s - meas.t_s <= SENSOR_STALE_S:
+            # the obstacle where its trusted measurement puts it now, as floats for both rules
+            age = t_s - meas.t_s
+            ob_vel_xyz = _xyz(meas.vel_enu_mps)
+            ob_xyz = [p + v * age for p, v in zip(_xyz(meas.pos_enu_m), ob_vel_xyz)]
             # the avoidance law keeps d_safe from the obstacle; this only catches what it cannot. A
             # vehicle off the fleet's schedule flies at the coupling's rate, not the pace, so the
             # law cannot slow it: it is held with the margin its braking needs, as between
             # vehicles (at d_safe alone, one held by a spoofer and catching up came 0.4035 m
             # from the obstacle at d_safe 0.4 m; docs/law.md, safe state)
             limits = [mission.d_safe_m + (sf.margin_m if vid in self.off_schedule else 0.0) for vid in self.remote]
-        # a held vehicle is judged on the motion it would resume with (None: on how it moves)
-        resume = {vid: self._resume_enu_mps(vid, snap.states) for vid in self.hold if snap.truth.get(vid) is not None}
-        if not self.lost and n <= BROAD_UP_TO and None not in seen and self._surely_clear(
-                t_s, seen, [resume.get(vid) for vid in self.remote], meas, threshold, limits):
+        # a held vehicle seen and with a gamma is judged on the motion it would resume with too
+        resume = {vid: r for vid in self.hold
+                  if snap.truth.get(vid) is not None and (r := self._resume_enu_mps(vid, snap.states)) is not None}
+        if not self.lost and n <= BROAD_UP_TO and None not in seen and surely_clear(
+                [_xyz(s.pos_enu_m) for s in seen], [_xyz(s.vel_enu_mps) for s in seen], horizon_s=sf.horizon_s,
+                threshold_m=threshold, resume_enu_mps=[_xyz(resume[vid]) if vid in resume else None
+                                                       for vid in self.remote],
+                obstacle_enu_m=ob_xyz, obstacle_vel_enu_mps=ob_vel_xyz, obstacle_threshold_m=limits or ()):
             # most ticks: every gap clear by more than the horizon can close, which is what the
             # exact rule would find (safety.surely_clear)
             pos = vel = None
             need, obstacle_need = {}, {}
         else:
-            pos, vel, need, obstacle_need = self._hold_needs(seen, resume, threshold, meas, limits, t_s)
+            pos, vel, need, obstacle_need = self._hold_needs(seen, resume, threshold, ob_xyz, ob_vel_xyz, limits)
         if self.trust is not None and (self.trust.suspect(t_s) or self.unsure_since_restart):
             # every SUSPECT_EVERY ticks: 20 s of look-ahead against the obstacle's whole reach
             # is a millisecond a vehicle, and a spoofer who makes the sensor suspect must not
@@ -414,45 +420,27 @@ class StationCore:
             return None
         return self.mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0] * self.mission.bounds.gamma_dot_low
 
-    def _surely_clear(self, t_s: float, seen: list, resume: list, meas, threshold_m: float,
-                      limits: list | None) -> bool:
-        """The broad phase on floats (safety.surely_clear): nobody is close to anybody or to the
-        obstacle's trusted measurement, projected to now."""
-        ob_xyz = ob_vel_xyz = None
-        if meas is not None:
-            age = t_s - meas.t_s
-            ob_vel_xyz = _xyz(meas.vel_enu_mps)
-            ob_xyz = [p + v * age for p, v in zip(_xyz(meas.pos_enu_m), ob_vel_xyz)]
-        return surely_clear([_xyz(s.pos_enu_m) for s in seen], [_xyz(s.vel_enu_mps) for s in seen],
-                            horizon_s=self.mission.safety.horizon_s, threshold_m=threshold_m,
-                            resume_enu_mps=[None if r is None else _xyz(r) for r in resume], obstacle_enu_m=ob_xyz,
-                            obstacle_vel_enu_mps=ob_vel_xyz, obstacle_threshold_m=limits or ())
-
-    def _hold_needs(self, seen: list, resume: dict, threshold_m: float, meas, limits: list | None,
-                    t_s: float) -> tuple:
+    def _hold_needs(self, seen: list, resume: dict, threshold_m: float, ob_xyz, ob_vel_xyz,
+                    limits: list | None) -> tuple:
         """The exact rule (safety.hold_needs) on the vehicles' telemetry: (positions, velocities,
-        vehicle -> why it holds for another, vehicle -> why it holds for the obstacle)."""
+        vehicle -> why it holds for another, vehicle -> why it holds for the obstacle). ``ob_xyz``,
+        ``ob_vel_xyz``: the obstacle now, as the broad phase had it (None: not known)."""
         sf, n = self.mission.safety, len(self.remote)
         pos = np.array([_NAN3 if s is None else s.pos_enu_m for s in seen], dtype=float).reshape(n, 3)
         vel = np.array([_NAN3 if s is None else s.vel_enu_mps for s in seen], dtype=float).reshape(n, 3)
         res = vel
         for i, vid in enumerate(self.remote):
-            if resume.get(vid) is not None and seen[i] is not None:
+            if vid in resume:
                 res = vel.copy() if res is vel else res
                 res[i] = resume[vid]
         holding = np.array([vid in self.hold for vid in self.remote])
-        ob_pos = ob_vel = None
-        if meas is not None:
-            age = t_s - meas.t_s
-            ob_pos = np.asarray(meas.pos_enu_m) + np.asarray(meas.vel_enu_mps) * age
-            ob_vel = np.asarray(meas.vel_enu_mps, dtype=float)
         # whether the others must stop: on how the vehicles really move, a held one standing still
         # (judged on its resume motion, a held vehicle seemed to be leaving, and one closing on it
         # from behind held too late: 0.396 m at d_safe 0.4 m); a held one goes only if it can
         # resume among the others as they move (a held neighbour stands, and does not resume with it)
         h = hold_needs(pos, vel, pairs_of(n), horizon_s=sf.horizon_s, threshold_m=threshold_m, resume_enu_mps=res,
-                       holding=holding, obstacle_enu_m=ob_pos, obstacle_vel_enu_mps=ob_vel,
+                       holding=holding, obstacle_enu_m=None if ob_xyz is None else np.array(ob_xyz),
+                       obstacle_vel_enu_mps=None if ob_vel_xyz is None else np.array(ob_vel_xyz),
                        obstacle_threshold_m=None if limits is None else np.array(limits),
                        obstacle_horizon_s=sf.horizon_s)
         return pos, vel, h.pair_reasons(self.remote, sf.horizon_s), h.obstacle_reasons(self.remote, sf.horizon_s)
-

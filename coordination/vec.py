@@ -39,9 +39,9 @@ def clip(a, low, high, out=None):
 
 class FloatOps:
     """``np.where``, ``np.minimum``, ``np.maximum``, ``np.abs``, ``np.isfinite`` and ``np.sign``
-    for Python floats, with numpy's rules (a NaN operand wins a minimum or maximum). A formula written with ``xp.where`` and
-    arithmetic runs on arrays (``xp = np``) and on one entry's floats (``xp = FLOATS``) with the
-    same IEEE operations, so a float gives the array entry's bits (tests/test_avoidance.py), at
+    for Python floats, with numpy's rules (a NaN operand wins a minimum or maximum). A formula
+    written with ``xp.where`` and arithmetic runs on arrays (``xp = np``) and on one entry's
+    floats (``xp = FLOATS``) with the same IEEE operations, so a float gives the array entry's bits (tests/test_avoidance.py), at
     a tenth of the call cost on the one or two numbers a networked tick has. Both branches of a
     ``where`` are evaluated, as numpy's are: a formula keeps its denominators non-zero."""
 
