@@ -237,6 +237,9 @@ class SafetySpec:
     # summary, and the pace it sends is stale at the leaders (their hold-last rule and the
     # ground-station-loss hold then apply). None: max(4 freshness_s, 10 dt), set at load.
     max_lag_s: float | None = None
+    # the vehicles off their schedule as obstacles to the others at all (false: the paper's law
+    # alone, for comparison; the safe state still holds whoever comes too close)
+    vehicle_conflicts: bool = True
 
 
 CLOCK_MODES = ("auto", "lockstep", "realtime")
@@ -712,7 +715,8 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
     safety = SafetySpec(sr.string("policy", "hold", choices=SAFETY_POLICIES), sr.number("horizon_s", 2.0, gt=0),
                         sr.number("margin_m", 0.1, ge=0), sr.number("off_schedule_s", 0.5, gt=0),
                         sr.number("look_ahead_s", 20.0, gt=0),
-                        sr.number("max_lag_s", max(4.0 * network.freshness_s, 10.0 / rate), gt=0))
+                        sr.number("max_lag_s", max(4.0 * network.freshness_s, 10.0 / rate), gt=0),
+                        sr.boolean("vehicle_conflicts", True))
     sr.done()
     lr = r.sub("law", {})
     tr_r = lr.sub("tracking", {})

@@ -157,7 +157,8 @@ class StationCore:
     def pairs_on(self) -> bool:
         """Vehicles off their schedule as obstacles to the others: only with their own telemetry
         and the safe state on."""
-        return self.watching and self.mission.safety.policy == "hold"
+        sf = self.mission.safety
+        return self.watching and sf.policy == "hold" and sf.vehicle_conflicts
 
     def step(self, snap: StationSnapshot) -> StationDecision:
         mission, k, t_s = self.mission, snap.k, snap.t_s
@@ -257,11 +258,11 @@ class StationCore:
         states = snap.states
         guesses = {vid: self.proxy_gamma.get(vid, states[vid].gamma_at(t_s) if vid in states else gamma_leader)
                    for vid in truth}
-        where, off = off_schedule_look(mission, truth, guesses, gamma_leader)
+        where, off, rates = off_schedule_look(mission, truth, guesses, gamma_leader)
         if not off:
             self._pair_limiting.clear()
             return None
-        terms = pair_terms(mission, off, where, mission.safety.look_ahead_s)
+        terms = pair_terms(mission, off, where, mission.safety.look_ahead_s, rates, mission.pace.target(t_s))
         limiting = {(t.vehicle, t.other) for t in terms if t.pace != 1.0}
         for i, j in sorted(limiting - self._pair_limiting):
             events.append(("vehicle_conflict", i, f"{j} is off its schedule where {i} will pass: the pace adapts"))

@@ -501,7 +501,7 @@ class _Batch:
             # off its schedule is an obstacle to the others (the station's rules, coordination/)
             entry_gamma, off_v = self._off_schedule(state) if self.any_safe else (None, None)
             if pairs is not None and k % PAIR_EVERY == 0:
-                pairs.look(state, self.pos, self.vel)
+                pairs.look(t, state, self.pos, self.vel)
             extra = pairs.extra if pairs is not None else None
             if table.run.size or extra is not None:
                 raw_pace, deltas, _ = decide_paces(table, schedule_pace, state.gamma[self.leader], est_s, est_pace_o,
@@ -780,7 +780,8 @@ class _PairLook:
 
     def __init__(self, b: "_Batch"):
         self.b = b
-        self.real = np.flatnonzero(b.safe_v)  # the vehicles looked at: the real ones of those runs
+        # the vehicles looked at: the real ones of the runs with the safe state and the rule on
+        self.real = np.flatnonzero(b.safe_v & np.array([m.safety.vehicle_conflicts for m in b.missions])[b.run_v])
         self.off_s = np.array([m.safety.off_schedule_s for m in b.missions])
         self.extra = None
 
@@ -801,7 +802,7 @@ class _PairLook:
         near[r[margin > 0.5 * self.off_s[r]]] = True
         return np.flatnonzero(near)
 
-    def look(self, state: law.CoordState, pos: np.ndarray, vel: np.ndarray) -> None:
+    def look(self, t_s: float, state: law.CoordState, pos: np.ndarray, vel: np.ndarray) -> None:
         b = self.b
         runs, paces, cases = [], [], []
         for r in self._near(state, pos):
@@ -809,11 +810,11 @@ class _PairLook:
             real = [i for i in range(v0, int(b.voff[r + 1])) if not b.virtual[i]]
             ids = {i: m.ids[i - v0] for i in real}
             gamma_leader = float(state.gamma[b.leader[r]])
-            where, off = off_schedule_look(m, {ids[i]: (pos[i], vel[i]) for i in real},
-                                           {ids[i]: float(state.gamma[i]) for i in real}, gamma_leader)
+            where, off, rates = off_schedule_look(m, {ids[i]: (pos[i], vel[i]) for i in real},
+                                                  {ids[i]: float(state.gamma[i]) for i in real}, gamma_leader)
             if not off:
                 continue
-            for term in pair_terms(m, off, where, m.safety.look_ahead_s):
+            for term in pair_terms(m, off, where, m.safety.look_ahead_s, rates, m.pace.target(t_s)):
                 runs.append(r)
                 paces.append(term.pace)
                 cases.append(term.case)
