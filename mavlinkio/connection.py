@@ -12,6 +12,7 @@ the autopilot is not there yet or goes away.
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import io
 import logging
 import math
@@ -50,6 +51,16 @@ class LinkUrl:
 
     def __str__(self) -> str:
         return f"{self.device},{self.baud}" if self.kind == "serial" else self.device_string
+
+
+def _loopback(host: str | None) -> bool:
+    """Whether ``host`` names this machine's loopback (127.0.0.0/8, ::1 or localhost)."""
+    if host in ("localhost", None):
+        return host == "localhost"
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def parse_link_url(text: str) -> LinkUrl:
@@ -122,6 +133,11 @@ class MavConnection:
                 log.info("MAVLink link %s not open yet: %s", self.addr, exc)
             self.last_send_error = str(exc)
             return False
+        if u.kind == "udpout" and _loopback(u.host):
+            # a vehicle on this machine: the client's socket on loopback too, not on every
+            # interface (an unbound UDP socket takes 0.0.0.0 at its first send)
+            with contextlib.suppress(OSError):
+                conn.port.bind(("127.0.0.1", 0))
         conn.mav = self.mav  # our codec, shared over reopenings: signing timestamps carry on
         conn.first_byte = False  # never let mavutil swap the codec for one of its own
         self.conn = conn

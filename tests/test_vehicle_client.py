@@ -161,3 +161,15 @@ def test_an_ardurover_is_sent_what_it_executes():
         # a still target far off: driven to by velocity (ArduRover stops WP_RADIUS short of a
         # position target), at the approach speed
         assert going.type_mask == vcm.VEL_MASK and (going.vx, going.vy) == pytest.approx((vcm.ROVER_APPROACH_MPS, 0.0))
+
+
+@pytest.mark.mavlink
+def test_a_client_of_a_vehicle_on_this_machine_binds_loopback_only():
+    """A UDP client socket left unbound takes 0.0.0.0 at its first send, reachable on every
+    interface; one aimed at a loopback vehicle is bound to 127.0.0.1 (docs/security.md)."""
+    from mavlinkio.peer import MavPeer
+
+    for host in ("127.0.0.1", "localhost"):
+        with closing(MavPeer(host, 14999)) as peer:
+            peer.send(peer.mav.heartbeat_encode(6, 8, 0, 0, 0))
+            assert peer.conn.port.getsockname()[0] == "127.0.0.1", host
