@@ -51,6 +51,26 @@ def test_a_page_from_a_foreign_site_gets_no_live_data(live):
     assert view.gate.refused == 4
 
 
+def test_the_foxglove_server_behind_the_gate_answers_no_page_that_goes_around_it(live):
+    """Its own loopback port speaks TLS on a certificate only the gate trusts: a page aimed at it
+    directly, with any Origin, fails the handshake as a browser does (plain ws:// or a wss://
+    that checks the certificate), and nothing of the fleet comes back."""
+    import ssl
+
+    from websockets.sync.client import connect
+
+    view = live()
+    upstream = view.server.port
+    assert upstream != view.port
+    for origin in ("https://evil.example", "https://app.foxglove.dev", None):
+        for url, tls in ((f"ws://127.0.0.1:{upstream}", None), (f"wss://127.0.0.1:{upstream}", ssl.create_default_context())):
+            with pytest.raises(Exception) as err:
+                with connect(url, ssl=tls, subprotocols=["foxglove.sdk.v1"], origin=origin, open_timeout=5) as ws:
+                    ws.recv(timeout=5)
+            assert not isinstance(err.value, TimeoutError), err.value
+    assert first_op(view.port, "https://app.foxglove.dev")["op"] == "serverInfo"  # the gate still relays
+
+
 def test_the_foxglove_app_local_pages_and_scripts_get_the_fleet(live):
     view = live()
     for origin in (None, "https://app.foxglove.dev", "http://localhost:8080", "http://127.0.0.1:3000"):

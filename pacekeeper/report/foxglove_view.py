@@ -196,16 +196,19 @@ class LiveView:
 
     def __init__(self, mission: Mission, host: str = "127.0.0.1", port: int = 8765, *,
                  origins: tuple[str, ...] | None = None, token: str | None = None):
-        from .live_gate import DEFAULT_ORIGINS, LiveGate, LiveGateError
+        from .live_gate import DEFAULT_ORIGINS, LiveGate, LiveGateError, upstream_tls
 
         self.context = foxglove.Context()
-        try:  # on loopback only: clients come through the gate, which checks their Origin (live_gate.py)
+        cert, key = upstream_tls()
+        try:  # on loopback only, TLS on a certificate only the gate trusts: every client comes through the
+            # gate, which checks its Origin (live_gate.py)
             self.server = foxglove.start_server(name=f"pacekeeper {mission.name}", host="127.0.0.1", port=0,
-                                                context=self.context)
+                                                context=self.context, tls_cert=cert, tls_key=key)
         except Exception as exc:  # the SDK raises its own error types
             raise LiveViewError(f"live view: cannot start the Foxglove server: {exc}") from exc
         try:
-            self.gate = LiveGate(host, port, self.server.port, origins=origins or DEFAULT_ORIGINS, token=token)
+            self.gate = LiveGate(host, port, self.server.port, origins=origins or DEFAULT_ORIGINS, token=token,
+                                 upstream_cert=cert)
         except LiveGateError as exc:
             self.server.stop()
             raise LiveViewError(str(exc)) from exc

@@ -10,7 +10,10 @@ machine, a secret every client must also give as ``?token=...`` in the URL.
 
 The Foxglove SDK's server has no such check, so it listens on a loopback port of its own and the
 gate relays each admitted connection to it, frame for frame, with the subprotocol the client
-asked for (websockets, the library the tests already spoke Foxglove's protocol with).
+asked for (websockets, the library the tests already spoke Foxglove's protocol with). That port
+speaks only TLS (``wss://``), on a certificate made for this view alone and trusted by the gate
+alone (``upstream_tls``): a page that aims at it directly, past the gate, fails the handshake in
+any browser, whatever its Origin.
 """
 
 from __future__ import annotations
@@ -32,6 +35,32 @@ START_TIMEOUT_S = 10.0
 
 class LiveGateError(RuntimeError):
     """The gate could not listen where it was asked to."""
+
+
+def upstream_tls() -> tuple[bytes, bytes]:
+    """``(certificate, key)``, PEM: a self-signed certificate for 127.0.0.1 made for one view,
+    its key never written anywhere (the cryptography package, as for the fleet's CA)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "pacekeeper live view upstream")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=7))
+            .add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+                           critical=False)
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .sign(key, hashes.SHA256()))
+    return (cert.public_bytes(serialization.Encoding.PEM),
+            key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                              serialization.NoEncryption()))
 
 
 def origin_allowed(origin: str | None, allowed: tuple[str, ...] | list[str]) -> bool:
@@ -57,8 +86,16 @@ class LiveGate:
     relays admitted clients to the Foxglove server on ``127.0.0.1:upstream_port``. Refusals are
     counted (``refused``) and logged."""
 
-    def __init__(self, host: str, port: int, upstream_port: int, *, origins=DEFAULT_ORIGINS, token: str | None = None):
+    def __init__(self, host: str, port: int, upstream_port: int, *, origins=DEFAULT_ORIGINS, token: str | None = None,
+                 upstream_cert: bytes | None = None):
+        """``upstream_cert``: the Foxglove server's certificate (PEM), the only one the relay
+        trusts for it; None: a plain ``ws://`` upstream (tests of the gate alone)."""
         self.host, self.upstream_port = host, upstream_port
+        self._upstream_ssl = None
+        if upstream_cert is not None:
+            import ssl
+
+            self._upstream_ssl = ssl.create_default_context(cadata=upstream_cert.decode())
         self.origins, self.token = tuple(origins), token
         self.refused = 0
         self.port: int | None = None
@@ -112,7 +149,8 @@ class LiveGate:
         from websockets.exceptions import ConnectionClosed
 
         try:
-            async with connect(f"ws://127.0.0.1:{self.upstream_port}",
+            scheme = "ws" if self._upstream_ssl is None else "wss"
+            async with connect(f"{scheme}://127.0.0.1:{self.upstream_port}", ssl=self._upstream_ssl,
                                subprotocols=[client.subprotocol] if client.subprotocol else None,
                                max_size=None) as upstream:
                 async def pump(src, dst):
