@@ -87,6 +87,8 @@ def read_mission_data(path: str | Path) -> dict:
         text = Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise MissionError(source, "", "file not found") from None
+    except UnicodeDecodeError as exc:
+        raise MissionError(source, f"byte {exc.start}", "not a text file (a mission is YAML in UTF-8)") from None
     except OSError as exc:
         raise MissionError(source, "", f"cannot read: {exc.strerror}") from None
     try:

@@ -115,6 +115,19 @@ def test_file_level_errors(tmp_path):
         load_mission(top)
 
 
+@pytest.mark.parametrize("content", [b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe", "name: caf\u00e9\n".encode("latin-1")])
+def test_a_binary_or_non_utf8_file_is_a_bad_input_named_not_a_traceback(tmp_path, capsys, content):
+    from pacekeeper.cli import main
+
+    bad = tmp_path / "picture.yaml"
+    bad.write_bytes(content)
+    with pytest.raises(MissionError, match=r"picture.yaml: byte \d+: not a text file"):
+        load_mission(bad)
+    for command in ("check", "sim"):
+        assert main([command, str(bad)]) == 2  # a bad input, not "the mission has errors" (1)
+        assert "picture.yaml: byte" in capsys.readouterr().err
+
+
 def test_overrides():
     data = minimal_mission()
     apply_overrides(data, ["gains.a=2", "vehicles.1.model.type=ideal", "network.faults.default.loss.p=0.3"])
