@@ -53,11 +53,13 @@ class AgentHost:
 
     def __init__(self, mission: Mission, ids: list[str], transport: Transport, keys: Keys, clock: MissionClock,
                  run_dir: Path | None, *, rejoin: bool = False, incarnation: int = 0, vehicles: dict | None = None,
-                 tokens: list | None = None, clock_sync=None, clock_fault=None, conflicts: dict | None = None):
+                 tokens: list | None = None, clock_sync=None, clock_fault=None, conflicts: dict | None = None,
+                 lie=None):
         self.mission, self.transport, self.keys, self.clock = mission, transport, keys, clock
         # the offset to the ground station's clock (fleetlink/clock.py); None: this process reads
         # the reference clock itself (tests, one host without the exchange)
         self.clock_sync, self.clock_fault = clock_sync, clock_fault
+        self.lie = lie  # agent.lie.StateLie: an insider's lie injected for a test, or None
         self.clock_stale_ticks = 0
         self._clock_stale = False
         self._worst_uncertainty_s = 0.0
@@ -200,7 +202,10 @@ class AgentHost:
                 if vid in self.recorders:
                     self.recorders[vid].add(record_row(rec, vid, core.spec.role))
                 continue
-            key, payload = self.keys.state(vid), encode_state(StateMsg(vid, k, *core.published(t_s), core.spec.role))
+            t_said, gamma, rate = core.published(t_s)
+            if self.lie is not None and self.lie.target == vid:
+                gamma = self.lie.gamma_said_s(gamma, t_s)
+            key, payload = self.keys.state(vid), encode_state(StateMsg(vid, k, t_said, gamma, rate, core.spec.role))
             if not clock_stale:  # a state stamped on a clock nobody can vouch for is not sent
                 self.transport.publish(key, payload)  # for the other processes and the ground station
                 for r in self._local_receivers[vid]:
@@ -471,7 +476,7 @@ def connect_vehicles(mission: Mission, endpoints: dict, signing_keys: dict | Non
 def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Keys, run_dir: Path | None,
                *, rejoin: bool = False, incarnation: int | None = None, vehicle_endpoints: dict | None = None,
                signing_keys: dict | None = None, clock_fault: ClockFault | None = None,
-               clock_timeout_s: float = SYNC_TIMEOUT_S) -> dict:
+               clock_timeout_s: float = SYNC_TIMEOUT_S, lie=None) -> dict:
     # Ready first, then the epoch: the ground station starts the mission once every agent holds
     # its vehicle (armed, in the mode that takes setpoints) and has said so with its token.
     vehicles = connect_vehicles(mission, vehicle_endpoints or {},
@@ -480,6 +485,8 @@ def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Key
     if clock_fault is not None:
         own_clock = clock_fault.apply(own_clock)
         log.warning("%s: clock fault injected: %s", ",".join(ids), clock_fault.spec())
+    if lie is not None:
+        log.warning("%s: an insider's lie injected: %s", ",".join(ids), lie.spec())
     # lockstep: mission time is granted, no clock of this host's is read for it, nothing to exchange
     sync = None if mission.clock.lockstep else ClockSync(transport, keys, ids[0], own_clock)
     # the heavy part of the host (its vehicles' conflicts, about a second for six) before it says
@@ -515,7 +522,7 @@ def run_agents(mission: Mission, ids: list[str], transport: Transport, keys: Key
     host = AgentHost(mission, ids, CountedTransport(transport, clock.sent) if isinstance(clock, LockstepClock)
                      else transport, keys, clock, run_dir, rejoin=rejoin, incarnation=incarnation,
                      vehicles=vehicles, tokens=tokens, clock_sync=sync,
-                     clock_fault=own_clock if clock_fault is not None else None, conflicts=conflicts)
+                     clock_fault=own_clock if clock_fault is not None else None, conflicts=conflicts, lie=lie)
     try:
         host.run(int(round(mission.duration_s / mission.dt_s)))
     finally:

@@ -240,6 +240,12 @@ class SafetySpec:
     # the vehicles off their schedule as obstacles to the others at all (false: the paper's law
     # alone, for comparison; the safe state still holds whoever comes too close)
     vehicle_conflicts: bool = True
+    # An agent whose gamma is more than this (virtual seconds, beyond what the ages of its state
+    # and of its vehicle's telemetry explain) from where its vehicle's own telemetry puts it on its
+    # path, for dispute_after_s (mission seconds), is disputed: the fleet flies on the measured
+    # gamma for it (docs/law.md, disputed states)
+    dispute_s: float = 0.5
+    dispute_after_s: float = 1.0
 
 
 CLOCK_MODES = ("auto", "lockstep", "realtime")
@@ -716,7 +722,8 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
                         sr.number("margin_m", 0.1, ge=0), sr.number("off_schedule_s", 0.5, gt=0),
                         sr.number("look_ahead_s", 20.0, gt=0),
                         sr.number("max_lag_s", max(4.0 * network.freshness_s, 10.0 / rate), gt=0),
-                        sr.boolean("vehicle_conflicts", True))
+                        sr.boolean("vehicle_conflicts", True), sr.number("dispute_s", 0.5, gt=0),
+                        sr.number("dispute_after_s", 1.0, ge=0))
     sr.done()
     lr = r.sub("law", {})
     tr_r = lr.sub("tracking", {})

@@ -21,7 +21,7 @@ One tick decides, in this order (docs/law.md):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -49,11 +49,34 @@ OBSTACLE_EVERY = 5  # ticks between two publications of the obstacle estimate
 LOST_STOP_S = 3.0
 _NAN3 = (math.nan,) * 3  # the row of a vehicle without fresh telemetry
 BROAD_UP_TO = 8  # vehicles up to which a tick first tries the safe state's broad phase on floats
+DISPUTE_EVERY = 10  # ticks between two checks of an undisputed agent's word against its vehicle
+SPEED_MIN_MPS = 0.02  # below this path speed a position says nothing of progress: no check there
 
 
 def _xyz(v) -> list:
     """A 3-vector as Python floats (a float's arithmetic is a tenth of a numpy scalar's cost)."""
     return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
+
+
+@dataclass(frozen=True)
+class MeasuredState:
+    """A vehicle's state as its own telemetry measures it (a disputed agent's stand-in)."""
+
+    gamma: float
+    gamma_dot: float
+    t_s: float
+
+    def gamma_at(self, t_s: float) -> float:
+        return self.gamma + self.gamma_dot * (t_s - self.t_s)
+
+
+@dataclass(frozen=True)
+class Dispute:
+    """An agent whose word is not where its vehicle is."""
+
+    since_s: float  # mission time it was disputed
+    gap_s: float  # its gamma less the measured one, when disputed
+    worst_gap_s: float  # the largest |gap| while disputed (signed)
 
 
 @dataclass(frozen=True)
@@ -91,6 +114,9 @@ class StationDecision:
     # the vehicles the station holds through its own MAVLink link (their agents down): the safe
     # state's new holds, and a real autopilot whose agent is gone, for as long as it is gone
     command_hold: tuple = ()
+    # the disputed agents' vehicles: their proxies (in ``proxies``) stand in for the agents' own
+    # word at every neighbour, fresh or not
+    overrides: tuple = ()
 
 
 @dataclass
@@ -128,6 +154,14 @@ class StationCore:
     _pair_limiting: set = field(default_factory=set)
     _suspect_holds: dict | None = None
     _gone_held: set = field(default_factory=set)
+    disputed: dict = field(default_factory=dict)  # vehicle -> Dispute
+    disputes: list = field(default_factory=list)  # every dispute that ended: (vid, Dispute, until_s)
+    disputed_ticks: dict = field(default_factory=dict)
+    _measured: dict = field(default_factory=dict)  # vehicle -> MeasuredState, its last check
+    _off_since: dict = field(default_factory=dict)  # vehicle -> when its word left the tolerance
+    _back_since: dict = field(default_factory=dict)  # disputed vehicle -> when its word came back
+    _settle_until: dict = field(default_factory=dict)  # vehicle -> no check before (after a hold, a rejoin)
+    _weighed: set = field(default_factory=set)  # vehicles whose word was weighed at least once
 
     def __post_init__(self) -> None:
         m = self.mission
@@ -139,6 +173,13 @@ class StationCore:
         self._table = conflict_table(m, self.conflicts)  # the same conflicts every tick
         self.held_ticks = {v: 0 for v in self.remote}
         self.proxied_ticks = {v: 0 for v in self.remote}
+        self.disputed_ticks = {v: 0 for v in self.remote}
+        self._leader = next(v.id for v in m.vehicles if v.role == "leader")
+        # how long a vehicle back from a hold or a rejoin takes to be on its plan again: the ramp
+        # out of the safe state (0 to eq. 5's floor at eq. 6's rate), its release's wait, and the
+        # coupling's catching up, the horizon of the safe state as its bound
+        self._settle_s = (m.bounds.gamma_dot_low / m.bounds.gamma_ddot_max + SAFE_RELEASE_S
+                          + m.safety.horizon_s)
         n = len(self.remote)  # the agents' vehicles' paths, evaluated together (the simulator's bank)
         self._bank = TrajectoryBank([m.vehicle(v).trajectory for v in self.remote])
         self._bank_gamma, self._bank_pos, self._bank_vel = np.zeros(n), np.empty((n, 3)), np.empty((n, 3))
@@ -163,6 +204,7 @@ class StationCore:
     def step(self, snap: StationSnapshot) -> StationDecision:
         mission, k, t_s = self.mission, snap.k, snap.t_s
         events: list = []
+        snap = self._judge_states(snap, events)  # a disputed agent's word replaced by its vehicle's truth
         gamma_leader = snap.gamma_leader_s
         if self.trust is not None:
             meas, said = self.trust.update(t_s, list(snap.reports))
@@ -200,9 +242,120 @@ class StationCore:
             events.append(("held", vid, "its agent is gone: the ground station holds it through its own link"))
         self._gone_held = set(gone)
         command_hold = tuple(sorted({v for v in new_holds if v in snap.down} | gone))
+        overrides = tuple(sorted(self.disputed))
+        if overrides:  # the fleet takes the measured gamma for them, as for a proxy
+            proxies = proxies + tuple((vid, snap.states[vid].gamma, snap.states[vid].gamma_dot) for vid in overrides)
         return StationDecision(self.pace, decision, self.estimate,
                                self.estimate is not None and k % OBSTACLE_EVERY == 0, proxies,
-                               tuple(sorted(self.hold)), new_holds, tuple(events), command_hold)
+                               tuple(sorted(self.hold)), new_holds, tuple(events), command_hold, overrides)
+
+    # --- the agents' word against their vehicles' truth ---------------------------------------
+
+    def _judge_states(self, snap: StationSnapshot, events: list) -> StationSnapshot:
+        """Each live agent's gamma against where its vehicle's own telemetry puts it on its path
+        (docs/law.md, disputed states): every DISPUTE_EVERY ticks, and every tick while disputed.
+        An agent whose word stays off by more than the tolerance for ``safety.dispute_after_s``
+        is disputed: its vehicle's measured state replaces its word in the whole decision, until
+        its word agrees again for as long. Returns the snapshot to decide on (the same object while
+        nobody is disputed)."""
+        if not self.watching or snap.truth is None:
+            return snap
+        mission, sf, t_s = self.mission, self.mission.safety, snap.t_s
+        fresh_s = mission.network.freshness_s
+        for vid in self.remote:
+            msg, seen = snap.states.get(vid), snap.truth.get(vid)
+            down = msg is None or seen is None or vid in snap.down or t_s - msg.t_s > fresh_s
+            if down or vid in self.hold:
+                # no word to weigh (its agent down, a proxy standing in, or its word stale), or a
+                # vehicle the safe state holds (stopped at its braking point while its gamma stands,
+                # then ramping out at eq. 6's rate): its word and its vehicle part by design until
+                # it has settled back on its plan (a vehicle never weighed yet, at the start or
+                # after this station's restart, has nothing to settle from)
+                if vid in self._weighed or vid in self.hold:
+                    self._settle_until[vid] = t_s + self._settle_s
+                self._off_since.pop(vid, None)
+                self._back_since.pop(vid, None)
+                self._measured.pop(vid, None)
+                if vid in self.disputed:
+                    self._end_dispute(vid, t_s, events, "its agent is down or silent" if down else
+                                      "the safe state holds its vehicle")
+                continue
+            if t_s < self._settle_until.get(vid, -math.inf):
+                continue
+            if vid not in self.disputed and snap.k % DISPUTE_EVERY:
+                continue
+            measured = self._measure(vid, seen, msg, t_s)
+            if measured is None:
+                continue
+            self._measured[vid] = measured
+            self._weighed.add(vid)
+            claimed = msg.gamma_at(t_s)
+            gap = claimed - measured.gamma
+            spec = mission.vehicle(vid)
+            speed = norm(spec.trajectory.velocity_enu_mps(measured.gamma)[0])
+            age_state, age_seen = max(0.0, t_s - msg.t_s), max(0.0, t_s - getattr(seen, "t_s", t_s))
+            # what the ages explain: the state carried on at a constant rate (eq. 6 bends it by at
+            # most gamma_ddot_max), the position carried on at a constant velocity (the vehicle's
+            # acceleration bends it), both over their ages
+            tol = (sf.dispute_s + 0.5 * mission.bounds.gamma_ddot_max * age_state ** 2
+                   + 0.5 * spec.model.max_accel_mps2 * age_seen ** 2 / max(speed, SPEED_MIN_MPS))
+            if abs(gap) > tol:
+                self._back_since.pop(vid, None)
+                since = self._off_since.setdefault(vid, t_s)
+                d = self.disputed.get(vid)
+                if d is not None:
+                    if abs(gap) > abs(d.worst_gap_s):
+                        self.disputed[vid] = replace(d, worst_gap_s=gap)
+                elif t_s - since >= sf.dispute_after_s - 1e-9:
+                    self.disputed[vid] = Dispute(t_s, gap, gap)
+                    events.append(("state_disputed", vid,
+                                   f"its agent says gamma {claimed:.2f} s, its vehicle is at {measured.gamma:.2f} s "
+                                   f"({gap:+.2f} s, over {tol:.2f} s since t = {since:.1f} s): the fleet flies on the "
+                                   "measured gamma"))
+            else:
+                self._off_since.pop(vid, None)
+                if vid in self.disputed:
+                    back = self._back_since.setdefault(vid, t_s)
+                    if t_s - back >= sf.dispute_after_s - 1e-9:
+                        self._end_dispute(vid, t_s, events, f"its word agrees with its vehicle again ({gap:+.2f} s)")
+        if not self.disputed:
+            return snap
+        states = dict(snap.states)
+        for vid in self.disputed:
+            states[vid] = self._measured[vid]
+            self.disputed_ticks[vid] += 1
+        gamma_leader = snap.gamma_leader_s
+        if self._leader in self.disputed:
+            gamma_leader = states[self._leader].gamma_at(t_s)
+        return replace(snap, states=states, gamma_leader_s=gamma_leader)
+
+    def _measure(self, vid: str, seen, msg, t_s: float) -> MeasuredState | None:
+        """Where the vehicle's telemetry, carried on to now at its velocity, puts it on its path,
+        looked for near the last measurement (carried on at its rate) or else near the agent's
+        word; None where the path barely moves (no progress to measure)."""
+        spec = self.mission.vehicle(vid)
+        age = max(0.0, t_s - getattr(seen, "t_s", t_s))
+        pos = [p + v * age for p, v in zip(_xyz(seen.pos_enu_m), _xyz(seen.vel_enu_mps))]
+        last = self._measured.get(vid)
+        guess = last.gamma_at(t_s) if last is not None else msg.gamma_at(t_s)
+        g, _ = gamma_from_position(spec.trajectory, pos, guess, window_s=5.0, gamma_min_s=spec.gamma0_s)
+        if norm(spec.trajectory.velocity_enu_mps(g)[0]) < SPEED_MIN_MPS:
+            return None
+        return MeasuredState(g, progress_rate(spec.trajectory, g, seen.vel_enu_mps, self.mission.bounds.gamma_dot_high),
+                             t_s)
+
+    def _end_dispute(self, vid: str, t_s: float, events: list, why: str) -> None:
+        self.disputes.append((vid, self.disputed.pop(vid), t_s))
+        self._back_since.pop(vid, None)
+        events.append(("state_agreed", vid, why))
+
+    def dispute_summary(self) -> dict:
+        """Every dispute, ended or not: vehicle -> [{from_s, until_s, gap_s, worst_gap_s}]."""
+        out: dict = {}
+        for vid, d, until in self.disputes + [(v, d, None) for v, d in self.disputed.items()]:
+            out.setdefault(vid, []).append({"from_s": d.since_s, "until_s": until, "gap_s": d.gap_s,
+                                            "worst_gap_s": d.worst_gap_s})
+        return out
 
     # --- the pace's inputs --------------------------------------------------------------------
 

@@ -54,7 +54,7 @@ echo "== docker stage: the same mission and seed with the local launcher, for co
 echo "== docker stage: compose, no fault"
 "${COMPOSE[@]}"
 rm -rf runs/ci-compose && cp -r runs/compose runs/ci-compose
-check runs/ci-compose --max-coordination-error 0.1 --like runs/ci-local
+check runs/ci-compose --strict --like runs/ci-local
 echo "== docker stage: compose, agent-robot3 killed at 20 s and started again at 30 s"
 "${COMPOSE[@]}" --fault kill:robot3@20:restart@30
 rm -rf runs/ci-compose-kill && cp -r runs/compose runs/ci-compose-kill
@@ -71,7 +71,7 @@ rm -rf runs/ci-compose-gs && cp -r runs/compose runs/ci-compose-gs
 # the protected vehicles hold by the ground-station-loss rule while it is gone (4.03 s of
 # coordination error, measured with the local launcher and in compose); the restarted container
 # (its command's --incarnation auto) takes the mission up at the restart's exact tick
-check runs/ci-compose-gs --max-coordination-error 5 --max-final-coordination-error 0.01
+check runs/ci-compose-gs --strict --max-coordination-error 5 --max-final-coordination-error 0.01
 python3 - <<'PY'
 import json
 s = json.load(open("runs/ci-compose-gs/summary.json"))
@@ -84,7 +84,7 @@ PY
 echo "== docker stage: compose, LOSS=0.3 DELAY_MS=100 JITTER_MS=20 from the environment"
 LOSS=0.3 DELAY_MS=100 JITTER_MS=20 "${COMPOSE[@]}"
 rm -rf runs/ci-compose-lossy && cp -r runs/compose runs/ci-compose-lossy
-check runs/ci-compose-lossy --max-coordination-error 0.1 --dropped 0.25:0.35
+check runs/ci-compose-lossy --strict --dropped 0.25:0.35
 echo "== docker stage: compose, agents on wrong clocks (robot1 +0.5 s, robot2 -0.3 s, robot3 200 ppm)"
 # each agent container reads a clock off or drifting and must find the ground station's over the
 # link; its own compose file, beside the mission that declares the faults
@@ -114,7 +114,7 @@ elif [ "$code" != 0 ]; then
     exit "$code"
 fi
 rm -rf runs/ci-compose-clock && cp -r runs/ci-clock-src/runs/compose runs/ci-compose-clock
-check runs/ci-compose-clock --max-coordination-error 0.1 --max-clock-error 0.005
+check runs/ci-compose-clock --strict --max-clock-error 0.005
 left="$(leftovers)"
 if [ -n "$left" ]; then
     echo "docker stage: FAILED, left behind: $left"; exit 1

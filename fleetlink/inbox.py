@@ -117,6 +117,7 @@ class Inbox:
         self.proxies = {nb: _Channel(f"{nb}@{GROUND_STATION}", receiver, faults, seed) for nb in neighbours}
         self._subs += [transport.subscribe(keys.proxy(nb), self._state_handler(nb, proxy=True)) for nb in neighbours]
         self.proxied_ticks = 0  # ticks on which a proxy stood in for a neighbour
+        self.overridden_ticks = 0  # ... stood in over a fresh word of the neighbour's own (disputed)
         if pace:
             self._subs.append(transport.subscribe(keys.pace, self._gs_handler(self.pace_channel, keys.pace, decode_pace)))
         # Further ground-station messages this receiver reads (name -> (key, decoder)): the same
@@ -249,11 +250,17 @@ class Inbox:
         with self._lock:
             for nb, ch in self.channels.items():
                 self._release(ch, t_s)
+                px = self.proxies[nb]
+                if px.pending or px.held is not None:
+                    self._release(px, t_s)
+                    if px.held is not None and px.held.overrides and t_s - px.held.t_s <= freshness_s:
+                        out[nb] = px.held  # its agent is disputed: the ground station's word stands
+                        self.overridden_ticks += 1
+                        continue
                 if ch.held is not None and t_s - ch.held.t_s <= freshness_s:
                     out[nb] = ch.held
                     continue
                 ch.counters.stale += 1
-                px = self.proxies[nb]
                 self._release(px, t_s)
                 if px.held is not None and t_s - px.held.t_s <= freshness_s:
                     out[nb] = px.held

@@ -9,6 +9,7 @@ every state subscriber. ``fleetlink.inbox`` rejects such samples.
 from __future__ import annotations
 
 import json
+import re
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -22,6 +23,16 @@ AliveCallback = Callable[[str, bool], None]
 
 class LinkError(RuntimeError):
     """The transport could not be opened or used."""
+
+
+class LinkConfigError(LinkError):
+    """The options or the config file the transport was given are wrong or unsafe: the user's
+    input, not the network (a bad option, exit 2)."""
+
+
+def _zenoh_words(exc: BaseException) -> str:
+    """A zenoh error's own words, without the Rust source location it appends."""
+    return re.sub(r"\s+at\s+\S+\.rs:\d+\.?\s*$", "", str(exc)).rstrip(". ")
 
 
 class Handle(Protocol):
@@ -193,7 +204,7 @@ class ZenohOptions:
         try:
             conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
         except Exception as exc:  # zenoh raises ZError for unreadable or invalid JSON5
-            raise LinkError(f"cannot read zenoh config {self.config_file}: {exc}") from None
+            raise LinkConfigError(f"cannot read zenoh config {self.config_file}: {_zenoh_words(exc)}") from None
         mode = self.mode or ("client" if self.connect and not self.listen else "peer")
         if not self.config_file or self.mode:
             conf.insert_json5("mode", json.dumps(mode))
@@ -211,7 +222,7 @@ class ZenohOptions:
             why = insecurity(conf)
             if why:
                 where = f"zenoh config {self.config_file}" if self.config_file else "the zenoh options"
-                raise LinkError(f"refusing {where}: " + "; ".join(why)
+                raise LinkConfigError(f"refusing {where}: " + "; ".join(why)
                                 + " (give a TLS config, see docs/security.md, or --insecure)")
         return conf
 

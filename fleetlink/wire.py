@@ -150,6 +150,9 @@ class StateMsg:
     gamma: float
     gamma_dot: float
     role: str
+    # on a proxy key only: the ground station's word over the agent's own, fresh or not (the
+    # agent is disputed: its word is not where its vehicle is; docs/law.md)
+    overrides: bool = False
 
     def gamma_at(self, t_s: float) -> float:
         """The sender's gamma carried on to mission time ``t_s`` at its own rate."""
@@ -206,8 +209,10 @@ def _pack(kind: str, fields: dict) -> bytes:
 
 
 def encode_state(m: StateMsg) -> bytes:
-    return _pack("state", {"id": m.id, "seq": m.seq, "t": m.t_s, "gamma": m.gamma, "gamma_dot": m.gamma_dot,
-                           "role": m.role})
+    d = {"id": m.id, "seq": m.seq, "t": m.t_s, "gamma": m.gamma, "gamma_dot": m.gamma_dot, "role": m.role}
+    if m.overrides:  # only then: every other state is the bytes it always was
+        d["over"] = True
+    return _pack("state", d)
 
 
 def encode_pace(m: PaceMsg) -> bytes:
@@ -293,8 +298,11 @@ def decode_state(payload: bytes) -> StateMsg:
     vid, role = d.get("id"), d.get("role")
     if not isinstance(vid, str) or role not in ("leader", "follower"):
         raise WireError("malformed", "id/role")
+    over = d.get("over", False)
+    if not isinstance(over, bool):
+        raise WireError("malformed", "over")
     return StateMsg(vid, _seq(d), _num(d, "t", *TIME_RANGE_S), _num(d, "gamma", *GAMMA_RANGE_S),
-                    _num(d, "gamma_dot", *RATE_RANGE), role)
+                    _num(d, "gamma_dot", *RATE_RANGE), role, over)
 
 
 def encode_safe(m: SafeMsg) -> bytes:

@@ -71,6 +71,8 @@ def incarnation_counters(gs) -> dict:
                        # ticks on which a vehicle off its schedule slowed the pace for another
                        "pace_limited_by_vehicles_ticks": core.pair_limited_ticks},
         "proxied_ticks": core.proxied_ticks,
+        # agents whose word was not where their vehicles were (docs/law.md, disputed states)
+        "disputes": core.dispute_summary(),
         "vehicle_telemetry": ({v: {"received": n, "last_seen_s": vehicles.seen[v].t_s if v in vehicles.seen else None}
                                for v, n in vehicles.received.items()} if vehicles is not None else None),
         "sensor": ({"received": sensor.received, "rejected": dict(sensor.rejected),

@@ -178,7 +178,8 @@ class GroundStation:
             publish(keys.obstacle(mission.obstacle.id), encode_obstacle(ObstacleMsg(k, t_s, d.estimate.s_s,
                                                                                     d.estimate.pace_o)))
         for vid, g, rate in d.proxies:
-            publish(keys.proxy(vid), encode_state(StateMsg(vid, k, t_next, g, rate, mission.vehicle(vid).role)))
+            publish(keys.proxy(vid), encode_state(StateMsg(vid, k, t_next, g, rate, mission.vehicle(vid).role,
+                                                           vid in d.overrides)))
         if self.vehicles is not None:
             self._command_holds(d, snap.down)
         # every tick, also with nobody to hold: its silence is how the agents learn the ground station is gone
@@ -266,11 +267,13 @@ class GroundStation:
         self.epoch.announce(force=True)
         # announce until mission time 0 so every process starts on the same tick; its own links
         # read meanwhile (an autopilot's truth recorded here must not have a hole at t = 0)
-        while self.clock.now_s() < -dt:
+        while (now := self.clock.now_s()) < -dt:
             self.epoch.announce()
             if self.vehicles is not None:
                 self.vehicles.poll()
-            time.sleep(min(0.02, -self.clock.now_s() / self.clock.speedup))
+            # the clock read once: read again, mission time may have passed 0 meanwhile (a sleep
+            # of a negative length crashed the station at the start on a busy host)
+            time.sleep(max(0.0, min(0.02, -now / self.clock.speedup)))
         if self.incarnation:
             self._know_vehicles()
         if ls is not None:  # a restart learns the tick under way here

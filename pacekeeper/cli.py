@@ -250,11 +250,21 @@ def cmd_agent(args) -> int:
             raise MissionError("--clock-fault", args.clock_fault, str(exc)) from None
         if fault.target not in ids:
             raise MissionError("--clock-fault", args.clock_fault, f"{fault.target!r} is not one of --id {args.id}")
+    lie = None
+    if args.lie:
+        from agent.lie import LieError, StateLie
+
+        try:
+            lie = StateLie.parse(args.lie)
+        except LieError as exc:
+            raise MissionError("--lie", args.lie, str(exc)) from None
+        if lie.target not in ids:
+            raise MissionError("--lie", args.lie, f"{lie.target!r} is not one of --id {args.id}")
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         try:
             stats = run_agents(mission, ids, transport, _keys(args, mission), Path(args.run_dir) if args.run_dir else None,
                                rejoin=args.rejoin, incarnation=args.incarnation, vehicle_endpoints=endpoints,
-                               signing_keys=_signing_keys(args, mission), clock_fault=fault,
+                               signing_keys=_signing_keys(args, mission), clock_fault=fault, lie=lie,
                                **({"clock_timeout_s": args.clock_timeout} if args.clock_timeout else {}))
         except KeyboardInterrupt:
             return 130
@@ -508,16 +518,20 @@ def cmd_run(args) -> int:
     from pacekeeper.deploy.launcher import Launch, ProcessFault
 
     mission = load_mission(args.mission, args.set, seed=args.seed, environ=os.environ)
-    from pacekeeper.deploy.launcher import clock_faults_of
+    from pacekeeper.deploy.launcher import clock_faults_of, lies_of
 
     clocks = clock_faults_of(mission, [f for f in args.fault if f.startswith("clock:")])
-    faults = [ProcessFault.parse(f, mission) for f in args.fault if not f.startswith("clock:")]
+    lies = lies_of(mission, [f for f in args.fault if f.startswith("lie:")])
+    faults = [ProcessFault.parse(f, mission) for f in args.fault if not f.startswith(("clock:", "lie:"))]
     faults += [ProcessFault(**f) for f in mission.resolved.get("process_faults") or [] if f.get("action") != "clock"]
     out = Path(args.out or _default_out(mission.name, "run"))
     live_port = _live_port(args)
+    if args.insecure:  # every process's log says it too; the one reading this terminal must see it
+        print("pacekeeper: INSECURE (--insecure): no TLS, no access control, unsigned MAVLink", file=sys.stderr,
+              flush=True)
     if live_port is not None:
         print(f"live view: ws://127.0.0.1:{live_port} (in Foxglove: Open connection, Foxglove WebSocket)", flush=True)
-    launch = Launch(mission, out, speedup=args.speedup, faults=faults, clock_faults=clocks,
+    launch = Launch(mission, out, speedup=args.speedup, faults=faults, clock_faults=clocks, lies=lies,
                     agents_per_process=args.agents_per_process, avoidance=False if args.no_avoidance else None,
                     mavlink=not getattr(args, "no_mavlink", False), insecure=args.insecure,
                     pki_dir=Path(args.pki) if args.pki else None,
@@ -621,7 +635,10 @@ def cmd_compose(args) -> int:
             print(f"error: {' and '.join(map(str, there))} already exist{'s' if len(there) == 1 else ''}: "
                   "--force replaces them (or choose another place with -o)", file=sys.stderr)
             return 2
+        made = [d for d in [out.parent, *out.parent.parents] if not d.exists()]
         out.parent.mkdir(parents=True, exist_ok=True)
+        for d in made:  # whatever the umask (000 made them 0777): written by their owner only
+            os.chmod(d, 0o755)
         out.write_text(text, encoding="utf-8")
         os.chmod(out, 0o644)  # whatever the umask: readable, written by its owner only
         real = sum(not v.virtual for v in mission.vehicles)
@@ -701,7 +718,7 @@ def cmd_keys(args) -> int:
 
 def cmd_verify(args) -> int:
     from coordination.mission import MissionError
-    from pacekeeper.report.verify import EXIT_OK, freeze_note, verdict, verify
+    from pacekeeper.report.verify import STRICT, applied_checks, freeze_note, verdict, verify
 
     dropped = None
     if args.dropped:
@@ -710,35 +727,37 @@ def cmd_verify(args) -> int:
         except ValueError:
             raise MissionError("--dropped", args.dropped, "expected LO:HI, e.g. 0.25:0.35") from None
         dropped = (lo, hi)
-    summary, problems = verify(args.run_dir, like=args.like, max_coordination_error_s=args.max_coordination_error,
-                               rejoined=tuple(args.rejoined), dropped=dropped,
-                               max_tracking_error_m=args.max_tracking_error,
-                               final_coordination_error_s=args.max_final_coordination_error,
-                               max_clock_error_s=args.max_clock_error)
+    given = {"max_coordination_error_s": args.max_coordination_error,
+             "final_coordination_error_s": args.max_final_coordination_error,
+             "max_tracking_error_m": args.max_tracking_error}
+    bounds = {k: v if v is not None else (STRICT[k] if args.strict else None) for k, v in given.items()}
+    checks = applied_checks(**bounds, like=args.like, dropped=dropped, rejoined=tuple(args.rejoined),
+                            max_clock_error_s=args.max_clock_error)
+    summary, problems = verify(args.run_dir, like=args.like, rejoined=tuple(args.rejoined), dropped=dropped,
+                               max_clock_error_s=args.max_clock_error, **bounds)
     # the run's own verdict first, the one run, demo and compose-run exit with: they never disagree
     code, why = verdict(summary)
-    if code != EXIT_OK:
-        print(f"FAIL {args.run_dir}: {why}")
+    print(f"{args.run_dir}: the run's verdict: {why}")
     for p in problems:
         print(f"FAIL {args.run_dir}: {p}")
-    note = freeze_note(summary, args.max_coordination_error)
-    if note:
-        print(f"note {args.run_dir}: {note}")
-    if code != EXIT_OK:
+    if bounds["max_coordination_error_s"] is not None:
+        note = freeze_note(summary, bounds["max_coordination_error_s"])
+        if note:
+            print(f"note {args.run_dir}: {note}")
+    print(f"{args.run_dir}: checks beyond the verdict: " + ("; ".join(checks) if checks else
+          "none asked (--strict: coordination error <= 0.1 s, final <= 0.01 s, each vehicle's max tracking "
+          "error <= 1 m)") + ("" if not checks else (": failed" if problems else ": passed")))
+    if code:
         return code
-    if not problems:
-        what = f", agrees with {args.like}" if args.like else ""
-        coordination = ("final coordination error within bound after the freezes" if note else
-                        f"coordination error {summary['max_coordination_error_s']:.4f} s <= {args.max_coordination_error} s")
-        print(f"ok {args.run_dir}: collision-free on the vehicles' true states, record complete, "
-              f"{coordination}, tracking error <= {args.max_tracking_error} m{what}")
     return 1 if problems else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     from pacekeeper import __version__
 
-    parser = argparse.ArgumentParser(prog="pacekeeper", description=__doc__)
+    parser = argparse.ArgumentParser(prog="pacekeeper", description=(
+        "Time coordination and collision avoidance for fleets of robots and drones: one subcommand per job "
+        "(pacekeeper COMMAND --help for each)."))
     parser.add_argument("--version", action="version", version=f"pacekeeper {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -806,6 +825,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock-fault", metavar="SPEC",
                    help="run this process on a wrong clock, to test the offset estimate: clock:ID+0.5s, "
                         "clock:ID@200ppm or both (ID one of --id)")
+    p.add_argument("--lie", metavar="SPEC",
+                   help="an insider's lie, for tests of the ground station's dispute rule: lie:ID+1.0@20[:until@52] "
+                        "publishes ID's gamma 1 s further along than it is from 20 s (ID one of --id)")
     p.add_argument("--clock-timeout", type=float, default=None, metavar="S",
                    help="real seconds to wait for the ground station's clock before giving up (default 60)")
     p.set_defaults(func=cmd_agent)
@@ -907,7 +929,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="process fault: kill:ID@T[:restart@T2] (ID an agent or ground_station), "
                         "pause:ID@T:resume@T2 (SIGSTOP/SIGCONT), "
                         "stop:ground_station@T (mission seconds), or a clock fault for the whole mission: "
-                        "clock:ID+0.5s, clock:ID-300ms, clock:ID@200ppm (docs/network.md, time)")
+                        "clock:ID+0.5s, clock:ID-300ms, clock:ID@200ppm (docs/network.md, time), or an "
+                        "insider's lie: lie:ID+1.0@20[:until@52] (ID's agent says it is 1 s further along; "
+                        "docs/law.md, disputed states)")
     p.add_argument("--agents-per-process", type=int, default=1, metavar="N",
                    help="host N agents in each agent process (default 1; packing many saves CPU on large fleets)")
     p.add_argument("--vehicle", action="append", default=[], metavar="ID=URL",
@@ -963,19 +987,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="new: replace an existing file")
     p.set_defaults(func=cmd_keys)
 
-    p = sub.add_parser("verify", help="check a run directory's summary (collision-free, coordination bound, agreement)")
+    p = sub.add_parser("verify", help="re-judge a run directory: the run's own verdict, and the stricter checks asked for")
     p.add_argument("run_dir", help="a run directory (with summary.json)")
     p.add_argument("--like", metavar="RUN_DIR", help="another run of the same mission and seed to agree with")
-    p.add_argument("--max-coordination-error", type=float, default=0.1, metavar="S",
-                   help="bound on the max coordination error after the first second (default 0.1 s)")
+    p.add_argument("--strict", action="store_true",
+                   help="the bounds a fault-free paper mission keeps: coordination error 0.1 s (max after 1 s), final "
+                        "0.01 s, each vehicle's max tracking error 1 m (each option below overrides its own)")
+    p.add_argument("--max-coordination-error", type=float, default=None, metavar="S",
+                   help="bound on the max coordination error after the first second (not checked by default)")
     p.add_argument("--rejoined", action="append", default=[], metavar="ID", help="this agent must have rejoined")
     p.add_argument("--max-clock-error", type=float, metavar="S",
                    help="every injected clock fault was estimated within S seconds, and no agent held for an uncertain clock")
     p.add_argument("--dropped", metavar="LO:HI", help="the fraction of messages dropped by the link faults lies in [LO, HI]")
-    p.add_argument("--max-final-coordination-error", type=float, default=0.01, metavar="S",
-                   help="bound on the coordination error at the end (default 0.01 s)")
-    p.add_argument("--max-tracking-error", type=float, default=1.0, metavar="M",
-                   help="bound on each vehicle's distance from its planned p_i(gamma_i), on its true state (default 1 m)")
+    p.add_argument("--max-final-coordination-error", type=float, default=None, metavar="S",
+                   help="bound on the coordination error at the end (not checked by default)")
+    p.add_argument("--max-tracking-error", type=float, default=None, metavar="M",
+                   help="bound on each vehicle's largest distance from its planned p_i(gamma_i), on its true state (not "
+                        "checked by default; the verdict itself is OFF PLAN above a mean of 1 m)")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("sweep", help="Monte Carlo: a grid over mission fields times seeds, in the simulator")
@@ -1016,7 +1044,7 @@ def main(argv: list[str] | None = None) -> int:
     from agent.vehicle_client import VehicleError
     from coordination.mission import MissionError
     from fleetlink.runtime import RuntimeFault
-    from fleetlink.transport import LinkError
+    from fleetlink.transport import LinkConfigError, LinkError
     from pacekeeper.deploy.containers import ContainerError
     from pacekeeper.deploy.launcher import LaunchError
     from pacekeeper.report.verify import EXIT_BAD_INPUT, EXIT_NOT_STARTED, VerifyError
@@ -1025,7 +1053,7 @@ def main(argv: list[str] | None = None) -> int:
     from sim.errors import BatchError
     try:
         return args.func(args)
-    except (MissionError, SweepError, BatchError, VerifyError, RunDirError) as exc:
+    except (MissionError, SweepError, BatchError, VerifyError, RunDirError, LinkConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (LinkError, RuntimeFault, LaunchError, VehicleError, ContainerError) as exc:

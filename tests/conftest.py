@@ -21,6 +21,41 @@ def load_yaml(name: str) -> dict:
     return yaml.safe_load((CONFIGS / name).read_text())
 
 
+@pytest.fixture(autouse=True)
+def every_run_directory_is_judged_alike(request):
+    """Every run directory a test makes in its tmp_path:
+
+    - ``pacekeeper verify`` with no options exits with the run's own verdict (the code ``run``,
+      ``demo``, ``compose-run`` and ``sim`` exit with: one judging function);
+    - an agent is disputed (its word not where its vehicle is, docs/law.md) only in a run with
+      an injected lie, or where a test marked ``disputed`` says why and checks it: a healthy
+      fleet, a restart, a pause, a dead vehicle or a lost ground station never trips the rule."""
+    yield
+    root = getattr(request.node, "funcargs", {}).get("tmp_path")  # the folder outlives its fixture
+    if root is None:
+        return
+    import contextlib
+    import io
+    import json
+
+    from pacekeeper.cli import main
+    from pacekeeper.report.verify import verdict
+
+    for path in root.rglob("summary.json"):
+        try:
+            s = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if not isinstance(s, dict) or "d_safe_m" not in s:
+            continue  # not a run's summary (a test's own file)
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            got = main(["verify", str(path.parent)])
+        if got != verdict(s)[0]:
+            pytest.fail(f"{path.parent}: verify exits {got}, the run's verdict is {verdict(s)}")
+        if s.get("disputes") and not s.get("lies") and request.node.get_closest_marker("disputed") is None:
+            pytest.fail(f"{path.parent}: agents disputed without a lie: {s['disputes']}")
+
+
 @pytest.fixture
 def mission_71_data() -> dict:
     return copy.deepcopy(load_yaml("paper-7.1-time-coordination.yaml"))

@@ -643,9 +643,12 @@ def test_compose_sets_its_modes_whatever_the_umask(tmp_path):
     old = os.umask(0)
     try:
         assert main(["compose", str(DEFAULT), "-o", str(tmp_path / "docker-compose.yml")]) == 0
+        assert main(["compose", str(DEFAULT), "-o", str(tmp_path / "new" / "deeper" / "docker-compose.yml")]) == 0
     finally:
         os.umask(old)
     assert (tmp_path / "docker-compose.yml").stat().st_mode & 0o777 == 0o644
+    for d in (tmp_path / "new", tmp_path / "new" / "deeper"):  # the folders it made (0777 before)
+        assert d.stat().st_mode & 0o777 == 0o755, d
     secrets = tmp_path / "secrets"
     assert secrets.stat().st_mode & 0o777 == 0o700
     paths = list(secrets.rglob("*"))

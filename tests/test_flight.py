@@ -290,4 +290,8 @@ def test_run_flies_an_external_autopilot_over_tcp(tmp_path):
     assert summary["record"]["truth"] == {"a": "vehicle", "b": "agent"}  # b's truth: what its autopilot reported
     assert summary["tracking_error_m"]["b"]["mean"] < 0.3  # it took off and flew its path
     assert not (tmp_path / "run" / "logs" / "vehicle-b.log").exists()  # nothing spawned for b
+    # an insecure run says so where its user reads: the summary, its text, report.html's
+    from pacekeeper.report.output import format_summary
+
+    assert summary["insecure"] is True and "INSECURE (--insecure)" in format_summary(summary)
     assert summary["collision_free"], (summary["record"], summary["min_separation_m"])

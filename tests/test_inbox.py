@@ -171,6 +171,27 @@ def test_stale_neighbours_leave_the_sum():
         inbox.close()
 
 
+def test_a_proxy_stands_in_for_a_stale_neighbour_and_over_a_fresh_one_only_when_it_overrides():
+    """The ground station's proxy of a: used while a's own word is stale; over a's fresh word only
+    when it says so (a is disputed: its word is not where its vehicle is, docs/law.md)."""
+    mission = three_vehicle_mission()
+    bus = MemoryBus()
+    with MemoryTransport(bus) as tb:
+        inbox = Inbox(tb, KEYS, "b", ["a", "c"], mission.ids, FaultSpec(), 0, lambda: 1e4)
+        tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 1, 1.0, 5.0, 1.0, "leader")))
+        tb.publish(KEYS.proxy("a"), wire.encode_state(wire.StateMsg("a", 1, 1.0, 4.0, 1.0, "leader")))
+        assert inbox.neighbours(1.1, 0.5)["a"].gamma == 5.0  # its own fresh word
+        assert inbox.neighbours(1.6, 0.5) == {}  # both 0.6 s old
+        tb.publish(KEYS.proxy("a"), wire.encode_state(wire.StateMsg("a", 2, 1.6, 4.6, 1.0, "leader")))
+        assert inbox.neighbours(1.7, 0.5)["a"].gamma == 4.6 and inbox.proxied_ticks == 1  # stale: the proxy
+        tb.publish(KEYS.state("a"), wire.encode_state(wire.StateMsg("a", 3, 1.8, 5.8, 1.0, "leader")))
+        assert inbox.neighbours(1.8, 0.5)["a"].gamma == 5.8  # fresh again: its own word
+        tb.publish(KEYS.proxy("a"), wire.encode_state(wire.StateMsg("a", 3, 1.8, 4.8, 1.0, "leader", True)))
+        got = inbox.neighbours(1.8, 0.5)["a"]
+        assert (got.gamma, got.overrides, inbox.overridden_ticks) == (4.8, True, 1)  # disputed: over its word
+        inbox.close()
+
+
 def test_memory_liveliness():
     bus = MemoryBus()
     events = []

@@ -114,6 +114,18 @@ def test_configs_that_would_let_outsiders_in_are_refused(tmp_path):
     ZenohOptions(config_file=str(plain), insecure=True).to_config()  # the user's explicit choice
 
 
+def test_a_router_given_unsafe_or_missing_config_is_a_bad_option(tmp_path, capsys):
+    """A bad option is exit 2 (not 7, "did not start"), in the user's words, not zenoh's Rust
+    source path."""
+    from pacekeeper.cli import main
+
+    assert main(["router", "--listen", "tcp/127.0.0.1:17447"]) == 2
+    assert "refusing the zenoh options: listens without TLS" in capsys.readouterr().err
+    assert main(["router", "--zenoh-config", str(tmp_path / "nope.json5")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read zenoh config" in err and "nope.json5" in err and ".rs:" not in err
+
+
 def test_key_material_is_private_and_the_ca_key_is_never_written(tmp_path):
     pki = FleetPki(tmp_path / "pki")
     pki.ensure(["router", "agent-robot1"])
@@ -464,22 +476,20 @@ def _lie(run_dir, stop, report, lie_s: float):
 @pytest.mark.zenoh
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-def test_an_insider_lying_within_the_plausible_band_is_accepted_and_the_run_says_what_it_did(
+@pytest.mark.disputed  # the attack itself: its dispute is checked below
+def test_lockstep_an_insider_lying_with_a_stolen_key_is_disputed_and_the_fleet_keeps_d_safe(
         tmp_path, mission_72_data):
     """Item 9 of the round-two attacks: robot2's stolen key, used to say robot2 is 1 s further on
     its path than it is (its own key, in range, on time: nothing in the message tells it from
-    the truth). Result: **accepted, and not defended**. robot1 and robot3 run ahead to meet a
-    robot2 that is not there; the law's bounds hold (eq. 5, every rate within gamma_dot_max),
-    but the avoidance's premise, a fleet on one schedule, does not: robot3 reached the crossing
-    with the obstacle instead of 1.85 s after it, and its hold stood in the obstacle's path
-    (measured, lockstep: coordination error 6.7 s, robot3 0.325 m from the obstacle at d_safe
-    0.4 m). What holds is that the run says so, judged on the vehicles' own records: a run
-    that came inside d_safe is UNSAFE and never exits 0 (docs/security.md: a defence would
-    check each state against its vehicle's own telemetry)."""
+    the truth). Before the dispute rule this was accepted and not defended: robot1 and robot3
+    ran ahead to meet a robot2 that was not there, and robot3 came 0.325 m from the obstacle at
+    d_safe 0.4 m (UNSAFE, coordination error 6.7 s). Now the ground station checks robot2's word
+    against robot2's own telemetry, disputes it about a second into the lie, and the fleet flies
+    on where robot2 really is (docs/law.md, disputed states): safe, with robot2 named."""
 
     from coordination.mission import mission_from_dict
     from pacekeeper.deploy.launcher import Launch
-    from pacekeeper.report.verify import EXIT_OK, EXIT_UNSAFE, verdict
+    from pacekeeper.report.verify import EXIT_OK, verdict
 
     mission = mission_from_dict(mission_72_data)
     out = tmp_path / "run"
@@ -496,18 +506,19 @@ def test_an_insider_lying_within_the_plausible_band_is_accepted_and_the_run_says
     code, why = verdict(net)
     print(f"lies sent {report.get('lies')}; robot2->robot1 {links['robot2->robot1']}; coordination error max "
           f"{net['max_coordination_error_s']:.3f} s final {net['final_coordination_error_s']:.3f} s; closest "
-          f"{net['min_obstacle_distance_m']}, separation {net['min_separation_m']:.3f} m; verdict {code}: {why}")
+          f"{net['min_obstacle_distance_m']}, separation {net['min_separation_m']:.3f} m; disputes "
+          f"{net['disputes']}; verdict {code}: {why}")
     assert report["lies"] > 1000
-    # accepted: the genuine states lost to the lie's seq (nothing tells them apart but the key)
+    # the lie still gets in (nothing in the message tells it from the truth) ...
     assert links["robot2->robot1"]["rejected_by_reason"].get("old_seq", 0) > 1000
     assert net["failed_processes"] == [] and net["record"]["complete"]
     assert net["bound_violations"] == 0  # the law's bounds hold whatever it is told
-    assert net["max_coordination_error_s"] > 0.5  # the lie, seen in the vehicles' own records
-    # the run says what it did: inside d_safe is UNSAFE, never 0
-    if net["collision_free"]:
-        assert code == EXIT_OK, why
-    else:
-        assert code == EXIT_UNSAFE and "UNSAFE" in why, why
+    # ... but robot2 is disputed within a second or two of the mission's start, for the rest of it
+    (span,) = net["disputes"]["robot2"]
+    assert span["from_s"] <= 3.0 and span["until_s"] is None and span["worst_gap_s"] == pytest.approx(1.0, abs=0.2)
+    assert list(net["disputes"]) == ["robot2"]
+    assert net["collision_free"] and min(net["min_obstacle_distance_m"].values()) > mission.d_safe_m + 0.1
+    assert code == EXIT_OK and "DISPUTED: robot2's agent" in why, why
 
 
 def test_no_single_message_locks_a_sender_out_or_stalls_the_receiver():
@@ -727,12 +738,20 @@ def test_the_agents_client_ignores_forged_vehicle_packets():
                                              0, 0, 0).pack(forger), local)
             unsigned = signed_codec(SYSID, mavlink.MAV_COMP_ID_AUTOPILOT1, None)
             s.sendto(unsigned.local_position_ned_encode(0, 99.0, 99.0, -99.0, 0, 0, 0).pack(unsigned), local)
-        time.sleep(0.3)
-        client.peer.inbox.clear()
-        client.poll()
+        # every message the client's logic takes is looked at, not only the last position (the
+        # real vehicle's next one would hide a forgery taken before it)
+        taken, take = [], client._take
+        client._take = lambda m: (taken.append(m), take(m))[1]
+        bad_before = client.peer.bad_data
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            client.poll()
+            time.sleep(0.02)
         assert client.peer.wait_for("HEARTBEAT", 2.0) is not None  # the real vehicle, still heard
-        client.poll()
-        assert client.pos_enu_m is None or abs(client.pos_enu_m[0]) < 50  # the unsigned position ignored
+        forged = [m for m in taken if m.get_type() == "LOCAL_POSITION_NED" and abs(m.x) > 50]
+        assert forged == []  # the unsigned position never reached the client's logic
+        assert [m for m in taken if m.get_type() == "LOCAL_POSITION_NED"]  # the real ones did
+        assert client.peer.bad_data >= bad_before + 2  # both refused as bad data, and counted
     finally:
         client.close()
         v.stop()

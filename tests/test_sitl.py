@@ -494,6 +494,7 @@ def test_an_agent_restarted_mid_flight_joins_its_flying_copter(tmp_path, copters
 
 
 @pytest.mark.timeout(420)
+@pytest.mark.disputed  # while the pilot has it, the agent's gamma runs on where the copter does not
 def test_a_pilot_on_a_second_mavproxy_link_takes_the_copter_and_gives_it_back(tmp_path, copters):
     """7.1 on two ArduCopter SITLs. At mission time 20 s a pilot on MAVProxy (drone1's serial 0,
     a link of its own) switches drone1 to LOITER, and at 30 s back to GUIDED: the agent yields
@@ -570,3 +571,9 @@ def test_a_pilot_on_a_second_mavproxy_link_takes_the_copter_and_gives_it_back(tm
     assert summary["record"]["truth"] == {"drone1": "autopilot", "drone2": "autopilot"}
     assert summary["collision_free"]
     assert summary["final_coordination_error_s"] < 0.1  # caught up again within the bounds of eq. 5
+    # while the pilot had it the agent's gamma ran on and the copter stood: the ground station
+    # disputed the agent's word a second or two after the pilot took it, until it was back (seen:
+    # 22.4-31.1 s), and the fleet flew on where drone1 really was (docs/law.md, disputed states)
+    (span,) = summary["disputes"]["drone1"]
+    assert 21.0 <= span["from_s"] <= 24.0 and 30.0 <= span["until_s"] <= 34.0, span
+    assert list(summary["disputes"]) == ["drone1"]

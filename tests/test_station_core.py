@@ -289,3 +289,105 @@ def test_the_safe_states_broad_phase_changes_no_decision(mission, monkeypatch, s
     broad, exact = run(8), run(0)
     assert broad[1] > 10  # the pushes do make vehicles hold
     assert broad == exact
+
+
+# --- an agent's word against its vehicle's truth (docs/law.md, disputed states) -------------------
+
+def _lying_fleet(mission, remote, t_s, lie_s, liar="robot2"):
+    """The fleet on its plan at mission time, ``liar``'s agent saying it is ``lie_s`` further along."""
+    states, truth = on_plan(mission, remote, t_s)
+    m = states[liar]
+    states[liar] = StateMsg(liar, m.seq, m.t_s, m.gamma + lie_s, m.gamma_dot, m.role)
+    return states, truth
+
+
+@pytest.mark.parametrize("lie_s", [1.0, -1.0])
+def test_an_agent_whose_word_is_not_where_its_vehicle_is_is_disputed_after_a_second(mission, lie_s):
+    core, remote = core_for(mission)
+    dt, sf = mission.dt_s, mission.safety
+    events, first = [], None
+    for k in range(500, 700):
+        t = k * dt
+        states, truth = _lying_fleet(mission, remote, t, lie_s)
+        d = core.step(StationSnapshot(k, t, t, states, truth))
+        events += [(e[0], e[1]) for e in d.events]
+        if d.overrides and first is None:
+            first = t
+            (vid, g, rate), = d.proxies  # the fleet is told its measured gamma, over its agent's word
+            assert (vid, d.overrides) == ("robot2", ("robot2",))
+            assert g == pytest.approx(t, abs=2e-3) and rate == pytest.approx(1.0, abs=1e-3)
+    # first out of tolerance at the first look (tick 500), disputed at the look a second later
+    assert first == pytest.approx(500 * dt + sf.dispute_after_s, abs=1e-9)
+    assert events == [("state_disputed", "robot2")]
+    (span,) = core.dispute_summary()["robot2"]
+    assert span["gap_s"] == pytest.approx(lie_s, abs=2e-3) and span["until_s"] is None
+
+
+def test_a_disputed_agents_conflicts_are_decided_on_its_measured_gamma(mission):
+    """robot2 says it is 3 s ahead of the fleet: on its word it is off the fleet's schedule;
+    disputed, its own vehicle puts it on the schedule, and nothing is decided on its word."""
+    core, remote = core_for(mission)
+    dt = mission.dt_s
+    for k in range(500, 570):
+        t = k * dt
+        states, truth = _lying_fleet(mission, remote, t, 3.0)
+        core.step(StationSnapshot(k, t, t, states, truth))
+    assert core.disputed and core.off_schedule == set()
+
+
+def test_the_dispute_ends_when_the_word_agrees_again_for_as_long(mission):
+    core, remote = core_for(mission)
+    dt = mission.dt_s
+    events = []
+    for k in range(500, 800):
+        t = k * dt
+        states, truth = _lying_fleet(mission, remote, t, 1.0 if k < 600 else 0.0)
+        events += [(e[0], e[1], round(t, 2)) for e in core.step(StationSnapshot(k, t, t, states, truth)).events]
+    assert events == [("state_disputed", "robot2", 11.0), ("state_agreed", "robot2", 13.0)]
+    (span,) = core.dispute_summary()["robot2"]
+    assert (span["from_s"], span["until_s"]) == (11.0, 13.0)
+
+
+def test_tracking_and_ages_within_the_tolerance_are_no_dispute(mission):
+    """A vehicle 0.4 s of its path behind its agent's word (0.09 m: twice the simulated robots'
+    worst tracking error), its telemetry 0.3 s old and its agent's state 0.4 s old: no dispute."""
+    core, remote = core_for(mission)
+    dt = mission.dt_s
+    for k in range(500, 800):
+        t = k * dt
+        states, _ = on_plan(mission, remote, t - 0.4)  # carried on to now at rate 1
+        _, truth = on_plan(mission, remote, t - 0.3 - 0.4)  # 0.4 s behind, seen 0.3 s ago
+        truth = {v: SeenAt(s.pos_enu_m, s.vel_enu_mps, t - 0.3) for v, s in truth.items()}
+        d = core.step(StationSnapshot(k, t, t, states, truth))
+        assert d.overrides == () and not [e for e in d.events if e[0] == "state_disputed"]
+
+
+def test_an_agent_down_or_silent_is_not_disputed_and_a_dispute_ends_with_it(mission):
+    core, remote = core_for(mission)
+    dt = mission.dt_s
+    for k in range(500, 600):
+        t = k * dt
+        states, truth = _lying_fleet(mission, remote, t, 1.0)
+        core.step(StationSnapshot(k, t, t, states, truth))
+    assert "robot2" in core.disputed
+    states, truth = _lying_fleet(mission, remote, 600 * dt, 1.0)
+    d = core.step(StationSnapshot(600, 600 * dt, 600 * dt, states, truth, down=frozenset({"robot2"})))
+    assert "robot2" not in core.disputed and ("state_agreed", "robot2") in [(e[0], e[1]) for e in d.events]
+
+
+def test_a_vehicle_back_from_a_long_outage_settles_before_its_word_is_weighed(mission):
+    """robot2's agent down for 16 s (a pause), back with its word 0.6 s off its vehicle (a rejoin's
+    transient): no dispute while it settles (docs/law.md, disputed states), a dispute after."""
+    core, remote = core_for(mission)
+    dt = mission.dt_s
+    events = []
+    for k in range(500, 2000):
+        t = k * dt
+        states, truth = _lying_fleet(mission, remote, t, 0.6)
+        down = frozenset({"robot2"}) if 600 <= k < 1300 else frozenset()
+        events += [(e[0], e[1], round(t, 2)) for e in core.step(StationSnapshot(k, t, t, states, truth, down=down)).events]
+    disputed = [e for e in events if e[0] == "state_disputed"]
+    # weighed from 10 s (and disputed at 11 s), down from 12 s to 26 s: settled 10.5 s after its
+    # last down tick (36.48 s), first out of tolerance at the look at 36.6 s, disputed a second later
+    assert disputed == [("state_disputed", "robot2", 11.0), ("state_disputed", "robot2", 37.6)], events
+    assert ("state_agreed", "robot2", 12.0) in events

@@ -139,3 +139,39 @@ def test_the_agents_copy_is_judged_by_the_same_gap_rule_as_a_vehicles_record():
     assert unc[np.argmin(np.abs(grid - 5.0))] == pytest.approx(0.3 * 1.0, abs=0.01)
     assert not np.isfinite(pos[grid > 12.0]).any() and np.isfinite(pos[grid <= 12.0]).all()
     assert np.all(unc[(grid < 4.0)] == 0.0)  # where it was known, exactly as it was
+
+
+def _agent_rows(path, vid, role, gammas, dt_s=0.02):
+    from records.run_dir import AGENT_COLUMNS, CsvRecorder
+
+    rec = CsvRecorder(path, AGENT_COLUMNS)
+    for k, g in enumerate(gammas):
+        rec.add((k, f"{k * dt_s:.6f}", vid, role, g, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 1, 0, 0))
+    rec.close()
+
+
+def test_a_record_is_read_only_as_what_its_writer_may_write(tmp_path, mission_71_data):
+    """A compose run's agent containers each write their own folder. One with drone2's agent
+    puts rows for drone1 in its own record (``agent-drone2-0.csv``) and a whole forged record
+    for drone1 beside it: neither moves drone1's gamma, and the refused rows are counted."""
+    import json
+
+    from coordination.mission import mission_from_dict
+    from pacekeeper.report.merge import merge_run
+
+    mission_71_data["duration_s"] = 2.0
+    mission = mission_from_dict(mission_71_data)
+    K = int(round(mission.duration_s / mission.dt_s)) + 1
+    parts = tmp_path / "parts"
+    _agent_rows(parts / "agent-drone1" / "agent-drone1-0.csv", "drone1", "leader", [0.02 * k for k in range(K)])
+    forged = parts / "agent-drone2" / "agent-drone2-0.csv"
+    _agent_rows(forged, "drone2", "follower", [0.02 * k for k in range(K)])
+    with forged.open("a") as fh:  # the insider's rows, for a vehicle its container does not host
+        fh.writelines(f"{k},{0.02 * k:.6f},drone1,leader,13.0,1.0,0,1,1,0,0,1,0,0,1,1,0,0\n" for k in range(K))
+    _agent_rows(parts / "agent-drone2" / "agent-drone1-0.csv", "drone1", "leader", [13.0] * K)
+    summary = merge_run(tmp_path, mission, plots=False)
+    with (tmp_path / "timeseries.csv").open() as fh:
+        rows = [r for r in csv.DictReader(fh) if r["vehicle"] == "drone1"]
+    assert max(abs(float(r["gamma"]) - float(r["t_s"])) for r in rows) < 1e-6  # its own gamma, 0.02 k
+    assert summary["record"]["refused_rows"] == {"agent-drone2/agent-drone2-0.csv": K}
+    assert json.loads((tmp_path / "summary.json").read_text())["record"]["refused_rows"]

@@ -108,3 +108,43 @@ def test_a_fault_explains_only_what_the_process_it_hit_lost():
     packed = summary([{**GS, "ticks": ticks()}], clock="lockstep", faults=kill2,
                      lockstep={"misses": {"agent-robot1-to-robot2-x2": 5}})
     assert verdict(packed)[0] == EXIT_OK  # the process hosting robot2 is the one killed
+
+
+def test_the_first_line_counts_the_vehicles_and_the_virtual_leader_apart_and_says_insecure():
+    from pacekeeper.report.output import format_summary
+
+    base = {"mission": "m", "runner": "network", "vehicles": 4, "duration_s": 80, "avoidance": True,
+            "max_coordination_error_s": 0.06, "final_coordination_error_s": 1e-4, "pace_tracking_error": 0.003,
+            "final_pace": 1.0, "bound_violations": 0, "collision_free": True,
+            "tracking_error_m": {v: {"max": 0.05, "mean": 0.01} for v in ("r1", "r2", "r3")}}
+    first = format_summary(base).splitlines()[0]
+    assert first == "mission m (network, 3 vehicles and a virtual leader, 80 s, avoidance on)"
+    assert "INSECURE" not in format_summary(base)
+    assert "INSECURE (--insecure)" in format_summary({**base, "insecure": True}).splitlines()[1]
+    alone = {**base, "vehicles": 2, "tracking_error_m": {"a": {"max": 0, "mean": 0}, "b": {"max": 0, "mean": 0}}}
+    assert format_summary(alone).splitlines()[0] == "mission m (network, 2 vehicles, 80 s, avoidance on)"
+
+
+def test_verify_alone_gives_the_runs_own_verdict_and_its_stricter_checks_are_asked_for(tmp_path, capsys):
+    """The README's restart: a safe run whose robot1 lagged 12 s after its restart (2.4 m from its
+    plan at worst, 0.2 m on the mean). ``run`` exits 0; ``verify`` alone exits 0 too and says no
+    stricter check was asked; ``--strict`` fails it, naming each bound with max or mean."""
+    import json
+
+    from pacekeeper.cli import main
+
+    s = summary([{**GS, "ticks": ticks()}, {**AGENT, "ticks": ticks()}],
+                faults=[{"action": "kill", "target": "robot1", "at_s": 20.0, "restart_s": 30.0}])
+    s.update({"max_coordination_error_s": 12.28, "final_coordination_error_s": 0.001, "bound_violations": 0,
+              "tracking_error_m": {"robot1": {"max": 2.383, "mean": 0.2}}})
+    (tmp_path / "summary.json").write_text(json.dumps(s))
+    assert verdict(s)[0] == EXIT_OK
+    assert main(["verify", str(tmp_path)]) == EXIT_OK
+    out = capsys.readouterr().out
+    assert "the run's verdict: ok" in out and "within 1 m of its plan on the mean" in out
+    assert "checks beyond the verdict: none asked" in out
+    assert main(["verify", str(tmp_path), "--strict"]) == 1
+    out = capsys.readouterr().out
+    assert "coordination error (the max after 1 s) <= 0.1 s" in out and "max coordination error 12.28 s" in out
+    assert "tracking error (the max of each vehicle) <= 1 m" in out and "robot1: tracking error 2.383 m" in out
+    assert main(["verify", str(tmp_path), "--max-coordination-error", "25"]) == EXIT_OK

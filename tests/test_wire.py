@@ -16,10 +16,16 @@ ids = st.text(st.characters(min_codepoint=48, max_codepoint=122), min_size=1, ma
 
 @settings(max_examples=200, deadline=None)
 @given(vid=ids, seq=st.integers(0, 2**62), t=st.floats(-100, 1e6), g=st.floats(-1e5, 1e5),
-       gd=st.floats(0, 3), role=st.sampled_from(["leader", "follower"]))
-def test_state_round_trip(vid, seq, t, g, gd, role):
-    m = wire.StateMsg(vid, seq, t, g, gd, role)
+       gd=st.floats(0, 3), role=st.sampled_from(["leader", "follower"]), over=st.booleans())
+def test_state_round_trip(vid, seq, t, g, gd, role, over):
+    m = wire.StateMsg(vid, seq, t, g, gd, role, over)
     assert wire.decode_state(wire.encode_state(m)) == m
+
+
+def test_a_state_that_overrides_nothing_is_the_bytes_it_always_was():
+    m = wire.StateMsg("a", 1, 0.0, 1.0, 1.0, "leader")
+    assert wire.encode_state(m) == _state()
+    assert wire.encode_state(wire.StateMsg("a", 1, 0.0, 1.0, 1.0, "leader", True)) == _state(over=True)
 
 
 @settings(max_examples=100, deadline=None)
@@ -53,6 +59,8 @@ def _state(**over):
     (_state(gamma="1.0"), "malformed"),
     (_state(seq=-1), "malformed"),
     (_state(role="boss"), "malformed"),
+    (_state(over=1), "malformed"),  # a flag is true or false, not a number
+    (_state(over="yes"), "malformed"),
     (_state(type="pace"), "malformed"),
     (_state(id="a" * 300), "oversized"),  # a state is 256 bytes at most: never decoded
     (_state(extra=[1]), "malformed"),  # a state has no arrays: msgpack stops at the header

@@ -59,14 +59,14 @@ class ProcessFault:
             target, at = target_at.split("@", 1)
             fault = cls(action, target, float(at), float(rest[0]) if rest else None)
         except ValueError:
-            raise MissionError("--fault", text, "expected kill:ID@T[:restart@T2], pause:ID@T:resume@T2 or "
-                                                "stop:ground_station@T") from None
+            raise MissionError("--fault", text, "expected kill:ID@T[:restart@T2], pause:ID@T:resume@T2, "
+                                                "stop:ground_station@T, clock:ID+0.5s or lie:ID+1.0@T") from None
         fault.check(mission, "--fault", text)
         return fault
 
     def check(self, mission: Mission, source: str, field_name: str) -> None:
         if self.action not in ("kill", "stop", "pause"):
-            raise MissionError(source, field_name, f"unknown action {self.action!r} (kill, pause or stop)")
+            raise MissionError(source, field_name, f"unknown action {self.action!r} (kill, pause, stop, clock or lie)")
         if self.action == "pause" and self.target == GROUND_STATION:
             raise MissionError(source, field_name, "the ground station can be killed (and restarted) or stopped")
         if self.action in ("kill", "pause") and self.target not in mission.ids and self.target != GROUND_STATION:
@@ -104,6 +104,28 @@ def clock_faults_of(mission: Mission, specs: list[str]) -> list[ClockFault]:
         if f.target in seen:
             raise MissionError("--fault", f.spec(), f"a second clock fault for {f.target!r}")
         seen.add(f.target)
+    return out
+
+
+def lies_of(mission: Mission, specs: list[str]) -> list:
+    """The insiders' lies of ``--fault lie:...`` (agent.lie.StateLie), each on a real vehicle,
+    one per vehicle."""
+    from agent.lie import LieError, StateLie
+
+    out, seen = [], set()
+    for spec in specs:
+        try:
+            lie = StateLie.parse(spec)
+        except LieError as exc:
+            raise MissionError("--fault", spec, str(exc)) from None
+        if lie.target not in mission.ids or mission.vehicle(lie.target).virtual:
+            raise MissionError("--fault", spec, f"unknown or virtual agent {lie.target!r}")
+        if lie.target in seen:
+            raise MissionError("--fault", spec, f"a second lie for {lie.target!r}")
+        if lie.from_s > mission.duration_s:
+            raise MissionError("--fault", spec, f"{lie.from_s:g} s is outside the mission (0 to {mission.duration_s:g} s)")
+        seen.add(lie.target)
+        out.append(lie)
     return out
 
 
@@ -219,6 +241,7 @@ class Launch:
     speedup: float = 4.0
     faults: list = field(default_factory=list)
     clock_faults: list = field(default_factory=list)  # ClockFault: an agent process on a wrong clock
+    lies: list = field(default_factory=list)  # agent.lie.StateLie: an insider's agent lying about its gamma
     agents_per_process: int = 1
     avoidance: bool | None = None
     progress: Callable[[float], None] | None = None
@@ -344,7 +367,8 @@ class Launch:
         agents = [Child("agent-" + process_name(g), py + ["agent", "--id", ",".join(g)] + common
                         + zargs["agent-" + process_name(g)]
                         + [a for vid in g for a in vehicle_args.get(vid, [])]
-                        + [a for vid in g if vid in clocks for a in ("--clock-fault", clocks[vid].spec())],
+                        + [a for vid in g if vid in clocks for a in ("--clock-fault", clocks[vid].spec())]
+                        + [a for lie in self.lies if lie.target in g for a in ("--lie", lie.spec())],
                         logs / f"agent-{process_name(g)}.log") for g in groups]
         holds = []
         if mission.clock.lockstep:
@@ -443,6 +467,8 @@ class Launch:
                if lockstep_stats is not None else {}),
             "speedup": None if mission.clock.lockstep else self.speedup,
             "process_faults": [f.__dict__ for f in self.faults],
+            "lies": [lie.spec() for lie in self.lies],
+            "insecure": bool(self.insecure),
             "failed_processes": failed,
         })
         return summary

@@ -139,9 +139,19 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     agent_pace = np.full(shape, np.nan)
     safe = np.zeros(shape, dtype=bool)  # ticks in the safe state or its ramp: outside eq. 5-6 by design
     ticks_by_vehicle = {v: 0 for v in ids}
+    refused: dict[str, int] = {}  # record -> rows for a vehicle its writer does not host
     for path in Parts(parts).glob("agent-*.csv"):
+        # a record is read only as what its writer may write: the vehicle its name says
+        # (agent-<id>-<incarnation>.csv, the folder it is in already its writer's), and no other
+        own, _, inc = path.stem[len("agent-"):].rpartition("-")
         for row in _read_csv(path):
             k, vid = int(row["k"]), row["vehicle"]
+            if vid != own or not inc.isdigit():
+                name = str(path.relative_to(parts))
+                if name not in refused:
+                    log.warning("%s: a row for %r in %s's record: refused", name, vid, own)
+                refused[name] = refused.get(name, 0) + 1
+                continue
             if not 0 <= k < K or vid not in index:
                 continue
             i = index[vid]
@@ -259,7 +269,8 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         "min_separation_pair": pair,
         "tracking_error_m": tracking,
         "record": {"complete": not missing_ticks, "truth": truth_source, "missing_ticks": missing_ticks,
-                   "worst_truth_gap_s": truth_gap, "max_truth_gap_s": TRUTH_MAX_GAP_S, "silent_from_s": silent_from},
+                   "worst_truth_gap_s": truth_gap, "max_truth_gap_s": TRUTH_MAX_GAP_S, "silent_from_s": silent_from,
+                   "refused_rows": refused},
         "bound_violations": violations,
         "conflicts": conflicts_out,
         "ticks_recorded": ticks_by_vehicle,
@@ -270,6 +281,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         "safe_state": {**(gs_counters.get("safe_state") or {"policy": mission.safety.policy, "engagements": 0}),
                        "ticks_outside_law": {ids[i]: int(np.count_nonzero(safe[:, i])) for i in real}},
         "proxied_ticks": gs_counters.get("proxied_ticks") or {},
+        "disputes": gs_counters.get("disputes") or {},
         "ground_station": {"incarnations": gs_counters.get("incarnations", [])},
     }
     ob_ok = all(d is None or d >= mission.d_safe_m for d in min_ob.values())
@@ -367,6 +379,11 @@ def station_counters(parts: Path) -> dict:
     if "held_ticks" in safe:
         safe["held_ticks"] = held
     out["safe_state"], out["proxied_ticks"] = safe, proxied
+    disputes: dict = {}
+    for d in found:
+        for vid, spans in (d.get("disputes") or {}).items():
+            disputes.setdefault(vid, []).extend(spans)
+    out["disputes"] = disputes
     out["incarnations"] = [{"incarnation": d.get("incarnation") or 0, "ticks": (d.get("ticks") or {}).get("ticks"),
                             "first_tick": d.get("first_tick"), "last_tick": d.get("last_tick"),
                             "engagements": (d.get("safe_state") or {}).get("engagements")} for d in found]

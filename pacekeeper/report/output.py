@@ -12,6 +12,7 @@ from coordination.mission import Mission
 from records.run_dir import clear_run_dir
 
 from pacekeeper.missionfile import dump_mission
+from pacekeeper.report.verify import disputed_reasons
 
 TIMESERIES_COLUMNS = (
     "t_s", "vehicle", "role", "gamma", "gamma_dot", "gamma_ddot", "chi_i", "pace",
@@ -92,9 +93,15 @@ def format_summary(summary: dict) -> str:
         failed = ", ".join(summary.get("failed_processes") or []) or "none"
         return (f"mission {summary['mission']} ({summary['runner']}): no usable record "
                 f"(failed processes: {failed}; see logs/)")
+    real = len(summary.get("tracking_error_m") or {}) or summary["vehicles"]
+    virtual = summary["vehicles"] - real  # the virtual leaders: the ground station's, not vehicles
+    fleet = f"{real} vehicle{'s' * (real != 1)}" + (
+        "" if virtual <= 0 else f" and {'a virtual leader' if virtual == 1 else f'{virtual} virtual leaders'}")
     lines = [
-        f"mission {summary['mission']} ({summary['runner']}, {summary['vehicles']} vehicles, "
+        f"mission {summary['mission']} ({summary['runner']}, {fleet}, "
         f"{summary['duration_s']:g} s, avoidance {'on' if summary['avoidance'] else 'off'})",
+        *(["  INSECURE (--insecure): no TLS, no access control, unsigned MAVLink: any process on the network "
+           "could have spoken for any other"] if summary.get("insecure") else []),
         *([f"  INTERRUPTED at t = {summary.get('t_reached_s', 0.0):.1f} s: what follows is for what was flown"]
           if summary.get("interrupted") else []),
         f"  coordination error: max {summary['max_coordination_error_s']:.4f} s after 1 s, "
@@ -127,6 +134,10 @@ def format_summary(summary: dict) -> str:
         held = {v: n for v, n in (ss.get("held_ticks") or {}).items() if n}
         lines.append(f"  safe state: engaged {ss['engagements']} times (held ticks: "
                      + ", ".join(f"{v} {n}" for v, n in held.items()) + ")")
+    disputed = disputed_reasons(summary)
+    if disputed:
+        lines.append("  DISPUTED (its word not where its vehicle was; the fleet flew on the measured gamma): "
+                     + "; ".join(disputed))
     runs = (summary.get("ground_station") or {}).get("incarnations") or []
     if len(runs) > 1:  # a ground station killed and restarted: when it was down
         gaps = [f"its record stops at tick {a['last_tick']} and resumes at {b['first_tick']}" for a, b in zip(runs, runs[1:])

@@ -140,9 +140,29 @@ def degraded_reasons(summary: dict) -> list[str]:
     return out
 
 
+def disputed_reasons(summary: dict) -> list[str]:
+    """The agents whose word the ground station found not where their vehicles were, and when
+    (docs/law.md, disputed states): the fleet flew on their vehicles' measured gamma then."""
+    out = []
+    for vid, spans in sorted((summary.get("disputes") or {}).items()):
+        when = ", ".join(f"{s['from_s']:.1f}-{s['until_s']:.1f} s" if s.get("until_s") is not None
+                         else f"from {s['from_s']:.1f} s" for s in spans)
+        worst = max((s.get("worst_gap_s") or 0.0 for s in spans), key=abs)
+        out.append(f"{vid}'s agent at {when} (its gamma {worst:+.2f} s from its vehicle's at worst)")
+    return out
+
+
 def verdict(summary: dict) -> tuple[int, str]:
     """The exit code of a run and its one-line reason: a run that failed a process, is unsafe
-    or whose record is incomplete never exits 0."""
+    or whose record is incomplete never exits 0. Disputed agents are named whatever the verdict."""
+    code, why = _verdict(summary)
+    disputed = disputed_reasons(summary)
+    if disputed:
+        why += "; DISPUTED: " + "; ".join(disputed) + ": the fleet flew on the measured gamma"
+    return code, why
+
+
+def _verdict(summary: dict) -> tuple[int, str]:
     d_safe = summary.get("d_safe_m")
     missing = incomplete_reasons(summary)
     unsafe = unsafe_reasons(summary)
@@ -166,14 +186,16 @@ def verdict(summary: dict) -> tuple[int, str]:
     stray = off_plan(summary)
     if stray:
         return EXIT_OFF_PLAN, "OFF PLAN: the vehicles did not fly the mission: " + ", ".join(stray)
-    return EXIT_OK, "ok: collision-free on the vehicles' true states, record complete"
+    return EXIT_OK, (f"ok: collision-free on the vehicles' true states (min distance >= d_safe {d_safe:g} m), "
+                     f"record complete, every vehicle within {OFF_PLAN_MEAN_M:g} m of its plan on the mean")
 
 
-def check_run(summary: dict, *, max_coordination_error_s: float, final_coordination_error_s: float = 0.01,
+def check_run(summary: dict, *, max_coordination_error_s: float | None, final_coordination_error_s: float | None = 0.01,
               rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None,
-              max_tracking_error_m: float = DEFAULT_MAX_TRACKING_ERROR_M) -> list[str]:
+              max_tracking_error_m: float | None = DEFAULT_MAX_TRACKING_ERROR_M) -> list[str]:
     """What is wrong with one run (empty: nothing). ``dropped``: the range the fraction of
-    received messages dropped by the fault model must fall in (the link faults took effect)."""
+    received messages dropped by the fault model must fall in (the link faults took effect).
+    A bound given as None is not checked (``verify`` with no options: the run's verdict alone)."""
     problems = []
     if summary.get("interrupted"):
         problems.append(f"the run was interrupted at t = {summary.get('t_reached_s', 0.0):.1f} s of "
@@ -187,18 +209,19 @@ def check_run(summary: dict, *, max_coordination_error_s: float, final_coordinat
         problems.append(f"not collision-free: obstacle distances {summary.get('min_obstacle_distance_m')}, "
                         f"separation {summary.get('min_separation_m')} m, d_safe {summary.get('d_safe_m')} m")
     err = summary.get("max_coordination_error_s")
-    if err is None or (err > max_coordination_error_s and not freezes(summary)):
+    if max_coordination_error_s is not None and (err is None or (err > max_coordination_error_s and not freezes(summary))):
         problems.append(f"max coordination error {err} s above {max_coordination_error_s} s")
     final = summary.get("final_coordination_error_s")
-    allowed = max(final_coordination_error_s, freeze_residual_s(summary))
-    if final is None or final > allowed:
-        problems.append(f"final coordination error {final} s above {allowed:g} s")
+    if final_coordination_error_s is not None:
+        allowed = max(final_coordination_error_s, freeze_residual_s(summary))
+        if final is None or final > allowed:
+            problems.append(f"final coordination error {final} s above {allowed:g} s")
     if summary.get("bound_violations"):
         problems.append(f"{summary['bound_violations']} feasibility-bound violations")
     missing = incomplete_reasons(summary)
     if missing:
         problems.append("record incomplete: misses " + "; ".join(missing))
-    for vid, te in (summary.get("tracking_error_m") or {}).items():
+    for vid, te in (summary.get("tracking_error_m") or {}).items() if max_tracking_error_m is not None else ():
         if te is None or te["max"] > max_tracking_error_m:
             problems.append(f"{vid}: tracking error {te and round(te['max'], 3)} m above {max_tracking_error_m} m "
                             "(the vehicle did not follow its plan)")
@@ -287,10 +310,38 @@ def clock_problems(summary: dict, max_clock_error_s: float) -> list[str]:
     return out
 
 
-def verify(run_dir: str | Path, *, like: str | Path | None = None, max_coordination_error_s: float = 0.1,
+# ``verify --strict``: the bounds a fault-free run of the paper missions keeps
+STRICT = {"max_coordination_error_s": 0.1, "final_coordination_error_s": 0.01,
+          "max_tracking_error_m": DEFAULT_MAX_TRACKING_ERROR_M}
+
+
+def applied_checks(*, max_coordination_error_s=None, final_coordination_error_s=None, max_tracking_error_m=None,
+                   like=None, dropped=None, rejoined=(), max_clock_error_s=None) -> list[str]:
+    """The stricter checks ``verify`` applies beyond the run's own verdict, each with whether it
+    judges the max or the mean, in words."""
+    out = []
+    if max_coordination_error_s is not None:
+        out.append(f"coordination error (the max after 1 s) <= {max_coordination_error_s:g} s")
+    if final_coordination_error_s is not None:
+        out.append(f"final coordination error <= {final_coordination_error_s:g} s")
+    if max_tracking_error_m is not None:
+        out.append(f"tracking error (the max of each vehicle) <= {max_tracking_error_m:g} m")
+    if dropped is not None:
+        out.append(f"dropped fraction in [{dropped[0]:g}, {dropped[1]:g}]")
+    out += [f"{vid} rejoined" for vid in rejoined]
+    if max_clock_error_s is not None:
+        out.append(f"clock offsets within {1e3 * max_clock_error_s:g} ms")
+    if like is not None:
+        out.append(f"agrees with {like}")
+    return out
+
+
+def verify(run_dir: str | Path, *, like: str | Path | None = None, max_coordination_error_s: float | None = None,
            rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None,
-           max_tracking_error_m: float = DEFAULT_MAX_TRACKING_ERROR_M,
-           final_coordination_error_s: float = 0.01, max_clock_error_s: float | None = None) -> tuple[dict, list[str]]:
+           max_tracking_error_m: float | None = None,
+           final_coordination_error_s: float | None = None, max_clock_error_s: float | None = None) -> tuple[dict, list[str]]:
+    """The run's summary and what its stricter checks find; every bound None by default (the
+    run's own verdict alone), ``STRICT`` the usual ones."""
     summary = read_summary(run_dir)
     messages = Path(run_dir) / "messages.json"
     if rejoined and messages.exists():
