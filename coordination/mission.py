@@ -245,7 +245,7 @@ class SafetySpec:
     # path, for dispute_after_s (mission seconds), is disputed: the fleet flies on the measured
     # gamma for it (docs/law.md, disputed states)
     dispute_s: float = 0.5
-    dispute_after_s: float = 1.0
+    dispute_after_s: float = 2.0
 
 
 CLOCK_MODES = ("auto", "lockstep", "realtime")
@@ -723,7 +723,7 @@ def mission_from_dict(data, source: str = "<mission>") -> Mission:
                         sr.number("look_ahead_s", 20.0, gt=0),
                         sr.number("max_lag_s", max(4.0 * network.freshness_s, 10.0 / rate), gt=0),
                         sr.boolean("vehicle_conflicts", True), sr.number("dispute_s", 0.5, gt=0),
-                        sr.number("dispute_after_s", 1.0, ge=0))
+                        sr.number("dispute_after_s", 2.0, ge=0))
     sr.done()
     lr = r.sub("law", {})
     tr_r = lr.sub("tracking", {})

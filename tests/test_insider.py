@@ -37,11 +37,12 @@ def test_lockstep_an_insiders_lie_is_disputed_and_the_fleet_keeps_d_safe(tmp_pat
     assert s["collision_free"], s["min_obstacle_distance_m"]
     assert min(s["min_obstacle_distance_m"].values()) > mission.d_safe_m + 0.1
     (span,) = s["disputes"]["robot2"]
-    # disputed a second (dispute_after_s) after the first look that saw the lie, by its size
-    assert start_s + 1.0 <= span["from_s"] <= start_s + 1.0 + 0.25, span
+    # disputed dispute_after_s after the first look that saw the lie, by its size
+    after = mission.safety.dispute_after_s
+    assert start_s + after <= span["from_s"] <= start_s + after + 0.25, span
     assert span["worst_gap_s"] == pytest.approx(lie.offset_s, abs=0.15)
-    if lie.until_s < mission.duration_s:  # it ended a second after the lie did
-        assert lie.until_s + 1.0 <= span["until_s"] <= lie.until_s + 1.0 + 0.25, span
+    if lie.until_s < mission.duration_s:  # it ended dispute_after_s after the lie did
+        assert lie.until_s + after <= span["until_s"] <= lie.until_s + after + 0.25, span
     assert list(s["disputes"]) == ["robot2"] and s["lies"] == [spec.replace("1.0", "1")]
     code, why = verdict(s)
     assert code == EXIT_OK and "DISPUTED: robot2's agent" in why, why

@@ -328,7 +328,7 @@ def test_a_disputed_agents_conflicts_are_decided_on_its_measured_gamma(mission):
     disputed, its own vehicle puts it on the schedule, and nothing is decided on its word."""
     core, remote = core_for(mission)
     dt = mission.dt_s
-    for k in range(500, 570):
+    for k in range(500, 620):
         t = k * dt
         states, truth = _lying_fleet(mission, remote, t, 3.0)
         core.step(StationSnapshot(k, t, t, states, truth))
@@ -339,13 +339,14 @@ def test_the_dispute_ends_when_the_word_agrees_again_for_as_long(mission):
     core, remote = core_for(mission)
     dt = mission.dt_s
     events = []
-    for k in range(500, 800):
+    for k in range(500, 900):
         t = k * dt
-        states, truth = _lying_fleet(mission, remote, t, 1.0 if k < 600 else 0.0)
+        states, truth = _lying_fleet(mission, remote, t, 1.0 if k < 700 else 0.0)
         events += [(e[0], e[1], round(t, 2)) for e in core.step(StationSnapshot(k, t, t, states, truth)).events]
-    assert events == [("state_disputed", "robot2", 11.0), ("state_agreed", "robot2", 13.0)]
+    # off from 10 s, disputed at 12 s (dispute_after_s 2 s); agrees from 14 s, for 2 s
+    assert events == [("state_disputed", "robot2", 12.0), ("state_agreed", "robot2", 16.0)]
     (span,) = core.dispute_summary()["robot2"]
-    assert (span["from_s"], span["until_s"]) == (11.0, 13.0)
+    assert (span["from_s"], span["until_s"]) == (12.0, 16.0)
 
 
 def test_tracking_and_ages_within_the_tolerance_are_no_dispute(mission):
@@ -365,13 +366,13 @@ def test_tracking_and_ages_within_the_tolerance_are_no_dispute(mission):
 def test_an_agent_down_or_silent_is_not_disputed_and_a_dispute_ends_with_it(mission):
     core, remote = core_for(mission)
     dt = mission.dt_s
-    for k in range(500, 600):
+    for k in range(500, 650):
         t = k * dt
         states, truth = _lying_fleet(mission, remote, t, 1.0)
         core.step(StationSnapshot(k, t, t, states, truth))
     assert "robot2" in core.disputed
-    states, truth = _lying_fleet(mission, remote, 600 * dt, 1.0)
-    d = core.step(StationSnapshot(600, 600 * dt, 600 * dt, states, truth, down=frozenset({"robot2"})))
+    states, truth = _lying_fleet(mission, remote, 650 * dt, 1.0)
+    d = core.step(StationSnapshot(650, 650 * dt, 650 * dt, states, truth, down=frozenset({"robot2"})))
     assert "robot2" not in core.disputed and ("state_agreed", "robot2") in [(e[0], e[1]) for e in d.events]
 
 
@@ -384,10 +385,10 @@ def test_a_vehicle_back_from_a_long_outage_settles_before_its_word_is_weighed(mi
     for k in range(500, 2000):
         t = k * dt
         states, truth = _lying_fleet(mission, remote, t, 0.6)
-        down = frozenset({"robot2"}) if 600 <= k < 1300 else frozenset()
+        down = frozenset({"robot2"}) if 650 <= k < 1300 else frozenset()
         events += [(e[0], e[1], round(t, 2)) for e in core.step(StationSnapshot(k, t, t, states, truth, down=down)).events]
     disputed = [e for e in events if e[0] == "state_disputed"]
-    # weighed from 10 s (and disputed at 11 s), down from 12 s to 26 s: settled 10.5 s after its
-    # last down tick (36.48 s), first out of tolerance at the look at 36.6 s, disputed a second later
-    assert disputed == [("state_disputed", "robot2", 11.0), ("state_disputed", "robot2", 37.6)], events
-    assert ("state_agreed", "robot2", 12.0) in events
+    # weighed from 10 s (and disputed at 12 s), down from 13 s to 26 s: settled 10.5 s after its
+    # last down tick (36.48 s), first out of tolerance at the look at 36.6 s, disputed 2 s later
+    assert disputed == [("state_disputed", "robot2", 12.0), ("state_disputed", "robot2", 38.6)], events
+    assert ("state_agreed", "robot2", 13.0) in events
