@@ -389,8 +389,12 @@ class AgentHost:
                                   "refusals": vc.flight.refusals, "events": vc.flight.events}
                               for v, vc in self.vehicles.items()},
                    "clock": self.clock_report()}
-            (Path(self.run_dir) / "parts" / f"counters-agent-{process_name(list(self.cores))}-{self.incarnation}.json").write_text(
-                json.dumps(out, indent=1))
+            # written whole (a temporary file renamed): a merge never reads half of one, whenever
+            # this process is stopped
+            path = Path(self.run_dir) / "parts" / f"counters-agent-{process_name(list(self.cores))}-{self.incarnation}.json"
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(out, indent=1))
+            tmp.replace(path)
 
 
 def vehicle_at_end(mission: Mission, vid: str) -> str:

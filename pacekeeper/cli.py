@@ -33,20 +33,40 @@ def _live_address(text: str) -> tuple[str, int]:
 
 
 class Progress:
-    """A one-line progress bar on stderr, redrawn at most every 0.2 s."""
+    """A one-line progress bar on stderr, redrawn at most every 0.2 s. With ``duration_s`` (a
+    networked run's mission length) it says how fast mission time moves and about how long is
+    left, so a slow host is told from a hung run."""
 
-    def __init__(self, label: str, stream=None):
+    def __init__(self, label: str, stream=None, *, duration_s: float | None = None):
         self.label, self.stream = label, stream or sys.stderr
+        self.duration_s = duration_s
         self._last = 0.0
         self._start = time.monotonic()
+        self._first: tuple[float, float] | None = None  # (wall time, fraction) of the first progress
+
+    def speed(self, fraction: float, now: float) -> str:
+        """`` x2.6 mission s/s, ~25 s left`` once mission time has moved, else ``""``."""
+        if self.duration_s is None:
+            return ""
+        if self._first is None:
+            if fraction > 0.0:
+                self._first = (now, fraction)
+            return ""
+        t0, f0 = self._first
+        if now - t0 < 0.5 or fraction <= f0 or fraction >= 1.0:
+            return ""
+        rate = (fraction - f0) * self.duration_s / (now - t0)
+        left = (1.0 - fraction) * self.duration_s / rate
+        return f", x{rate:.2g} mission s/s, ~{left:.0f} s left"
 
     def __call__(self, fraction: float) -> None:
         now = time.monotonic()
+        speed = self.speed(fraction, now)
         if not self.stream.isatty():  # a log file gets a line every 10 %, not a redraw
             step = int(fraction * 10)
             if step > getattr(self, "_step", -1):
                 self._step = step
-                self.stream.write(f"{self.label}: {100 * fraction:3.0f}% ({now - self._start:.1f} s)\n")
+                self.stream.write(f"{self.label}: {100 * fraction:3.0f}% ({now - self._start:.1f} s{speed})\n")
                 self.stream.flush()
             return
         if fraction < 1.0 and now - self._last < 0.2 and fraction > 0.0:
@@ -56,7 +76,7 @@ class Progress:
         filled = int(round(width * fraction))
         end = "\n" if fraction >= 1.0 else ""
         self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {100 * fraction:5.1f}% "
-                          f"{now - self._start:5.1f} s{end}")
+                          f"{now - self._start:5.1f} s{speed}\033[K{end}")
         self._drawn = fraction < 1.0
         self.stream.flush()
 
@@ -119,11 +139,17 @@ def cmd_check(args) -> int:
 
 def cmd_sweep(args) -> int:
     """A grid over mission fields times seeds, in the simulator (pacekeeper/sweep.py)."""
-    from pacekeeper.sweep import Axis, SweepProgress, format_table, load_sweep_data, run_sweep, write_sweep
+    from pacekeeper.sweep import (Axis, SweepProgress, format_table, grid_points, load_sweep_data, run_sweep,
+                                  seedless_points, write_sweep)
 
     data = load_sweep_data(args.mission)
     axes = [Axis.parse(g) for g in args.grid]
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
+    same = seedless_points(data, axes) if len(seeds) > 1 else []
+    if same:  # a seed draws only link faults and a random graph: identical rows otherwise
+        print(f"note: at {len(same)} of {len(grid_points(axes))} grid points the mission has nothing random "
+              "(no link faults, no random topology): their "
+              f"{len(seeds)} seeds give the same run", file=sys.stderr)
     name = str(data.get("name", "mission"))
     out = Path(args.out or _default_out(name, "sweep"))
     progress = None if args.quiet else SweepProgress(sys.stderr)
@@ -540,7 +566,8 @@ def cmd_run(args) -> int:
                     external_keys=_external_keys(args, mission, external))
     mode = launch.clock_mode()  # the launcher's own choice, so the label never says another
     if not args.quiet:
-        launch.progress = Progress(f"run {mission.name} " + ("lockstep" if mode == "lockstep" else f"x{args.speedup:g}"))
+        launch.progress = Progress(f"run {mission.name} " + ("lockstep" if mode == "lockstep" else f"x{args.speedup:g}"),
+                                   duration_s=mission.duration_s)
     summary = launch.run()
     print(format_summary(summary))
     print(f"run directory: {out}  (report.html: open it; summary.json, messages.json, timeseries.csv, run.mcap, "

@@ -237,12 +237,28 @@ def plot_sweep(out: Path, result: dict, axes: list[Axis]) -> Path:
     return path
 
 
+def seedless_points(data: dict, axes: list[Axis]) -> list[dict]:
+    """The grid points whose mission has nothing a seed draws (no link fault, no random graph):
+    all their seeds give the same run."""
+    out = []
+    for point in grid_points(axes):
+        net = run_mission(data, point, 1).network
+        if not net.faults.any and net.topology != "random":
+            out.append(point)
+    return out
+
+
+def _down(x: float) -> str:
+    """A distance to 3 decimals, rounded down: 0.39999 at d_safe 0.4 prints 0.399, never 0.400."""
+    return f"{math.floor(x * 1000.0) / 1000.0:.3f}"
+
+
 def format_table(result: dict, axes: list[Axis]) -> str:
     fields = [a.field for a in axes]
     head = [*fields, "runs", "violations", "P(violation)", "Wilson 95 %", "min obstacle [m]"]
     rows = [[*[str(s[f]) for f in fields], str(s["runs"]), str(s["violations"]), f"{s['violation_probability']:.3f}",
              f"[{s['wilson95_low']:.3f}, {s['wilson95_high']:.3f}]",
-             "n/a" if s["min_obstacle_distance_m"] is None else f"{s['min_obstacle_distance_m']:.3f}"]
+             "n/a" if s["min_obstacle_distance_m"] is None else _down(s["min_obstacle_distance_m"])]
             for s in result["stats"]]
     width = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
     line = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, width))  # noqa: E731

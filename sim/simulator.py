@@ -115,6 +115,8 @@ def simulate(mission: Mission, options: Options | None = None) -> SimResult:
     if with_baseline:
         result.baseline = results[1]
         result.summary["without_avoidance"] = {
+            "source": "the same mission, avoidance off and the safe state off",
+            "options": {"avoidance": False, "safe_state": False},
             "min_obstacle_distance_m": result.baseline.summary["min_obstacle_distance_m"],
             "collision_free": result.baseline.summary["collision_free"],
         }

@@ -451,9 +451,11 @@ def test_the_summary_says_whether_avoidance_was_on_in_the_run(tmp_path, mission_
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_ctrl_c_leaves_a_partial_verdict(tmp_path, mission_72_data):
-    """Issue 23: Ctrl-C left no summary and no figures for what was flown. SIGINT to ``run`` (by
-    its PID) once the mission is under way: exit 130, a summary saying ``interrupted`` and the
-    mission time reached, the figures and the report, and ``verify`` refusing it as partial."""
+    """Issue 23: Ctrl-C left no summary and no figures for what was flown. SIGINT to ``run``'s
+    process group, as a terminal's Ctrl-C sends it (every child gets it too), once the mission
+    is under way: exit 130, a summary saying ``interrupted`` and the mission time it stopped at
+    (before: the clock ran on to the end as its members left, and the run said 80 s of 80), the
+    record, the figures and the report up to then, and ``verify`` refusing it as partial."""
     import signal
     import subprocess
     import sys
@@ -467,7 +469,8 @@ def test_ctrl_c_leaves_a_partial_verdict(tmp_path, mission_72_data):
     path.write_text(yaml.safe_dump(mission_72_data))
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "pacekeeper.cli", "run", str(path), "--out", str(out),
-                             "--no-mavlink", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--no-mavlink", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # a group of its own: the Ctrl-C below reaches it alone
     try:
         note = out / "parts" / "lockstep.json"
         deadline = time.monotonic() + 200
@@ -479,7 +482,8 @@ def test_ctrl_c_leaves_a_partial_verdict(tmp_path, mission_72_data):
                 pass
             time.sleep(0.2)
         assert proc.poll() is None, proc.communicate()
-        proc.send_signal(signal.SIGINT)
+        at_k = json.loads(note.read_text())["k"]
+        os.killpg(proc.pid, signal.SIGINT)  # our own child's group, by its PID
         stdout, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
@@ -487,7 +491,13 @@ def test_ctrl_c_leaves_a_partial_verdict(tmp_path, mission_72_data):
             proc.wait()
     assert proc.returncode == 130, (stdout, stderr[-2000:])
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["interrupted"] is True and 8.0 <= summary["t_reached_s"] < 60.0
-    assert "INTERRUPTED at t = " in stdout and "pacekeeper: INTERRUPTED" in stderr
+    assert summary["interrupted"] is True and 7.9 <= summary["t_reached_s"] < 60.0
+    # where it stopped: within a few ticks of the clock's tick when the signal went
+    t_stop = summary["t_reached_s"]
+    assert (at_k - 1) * 0.02 - 1e-9 <= t_stop <= at_k * 0.02 + 2.0, (at_k, t_stop)
+    assert summary["interrupted_at_s"] == t_stop and summary["lockstep"]["ticks"] == round(t_stop / 0.02) + 1
+    assert summary["record"]["complete"] and summary["collision_free"], (t_stop, summary["record"])  # all recorded
+    assert f"INTERRUPTED at t = {t_stop:.1f} s" in stdout and "pacekeeper: INTERRUPTED" in stderr
+    assert "collision free up to then: yes" in stdout and "nobody came inside d_safe" in stderr
     assert (out / "report.html").exists() and (out / "obstacle_distance.png").exists()
     assert main(["verify", str(out)]) != 0

@@ -204,6 +204,15 @@ def test_the_simulator_holds_as_the_ground_station_does():
 
     line = baseline_for(m, None).summary
     assert line["safe_state"]["engagements"] == 0 and line["min_obstacle_distance_m"]["robot1"] < 0.05
+    # "without avoidance" means one thing: the line, the simulator's comparison, and the command
+    # the README gives for it (sim --no-avoidance --set safety.policy=none, cmd_sim's options) agree
+    assert line["min_obstacle_distance_m"] == bare["min_obstacle_distance_m"]
+    assert with_avoidance.summary["without_avoidance"]["min_obstacle_distance_m"] == bare["min_obstacle_distance_m"]
+    assert with_avoidance.summary["without_avoidance"]["options"] == {"avoidance": False, "safe_state": False}
+    none = load_mission(Path(__file__).resolve().parent.parent / "configs" / "paper-7.2-collision-avoidance.yaml",
+                        ["safety.policy=none"])
+    assert simulate(none, Options(avoidance=False, baseline=False)).summary["min_obstacle_distance_m"] == \
+        bare["min_obstacle_distance_m"]
 
 
 def test_an_agent_cut_from_the_ground_station_holds_in_the_simulator_as_in_the_fleet(mission_72_data):

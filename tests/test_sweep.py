@@ -116,3 +116,24 @@ def test_the_sweep_progress_says_no_eta_before_it_knows_one():
     t[0] = 4.0
     p(2, 10)
     assert out.getvalue().rstrip().endswith("2/10 runs, 4 s, ETA 16 s")
+
+
+def test_a_sweep_says_when_its_seeds_cannot_differ_and_never_rounds_a_violation_up(tmp_path, capsys):
+    from pacekeeper.cli import main
+    from pacekeeper.sweep import Axis, _down, grid_points, seedless_points
+
+    from .conftest import minimal_mission
+
+    data = minimal_mission(duration_s=1)  # no link faults, a fixed graph: a seed draws nothing
+    lossy = [Axis.parse("network.faults.default.loss.p=0,0.3")]
+    assert seedless_points(data, []) == grid_points([])
+    assert seedless_points(data, lossy) == [{"network.faults.default.loss.p": 0}]
+    path = tmp_path / "m.yaml"
+    import yaml
+
+    path.write_text(yaml.safe_dump(data))
+    assert main(["sweep", str(path), "--seeds", "3", "--quiet", "--out", str(tmp_path / "s")]) == 0
+    assert "at 1 of 1 grid points the mission has nothing random" in capsys.readouterr().err
+    assert main(["sweep", str(path), "--seeds", "1", "--quiet", "--out", str(tmp_path / "t")]) == 0
+    assert "nothing random" not in capsys.readouterr().err
+    assert _down(0.39999) == "0.399" and _down(0.4) == "0.400" and _down(1.2346) == "1.234"

@@ -148,3 +148,34 @@ def test_verify_alone_gives_the_runs_own_verdict_and_its_stricter_checks_are_ask
     assert "coordination error (the max after 1 s) <= 0.1 s" in out and "max coordination error 12.28 s" in out
     assert "tracking error (the max of each vehicle) <= 1 m" in out and "robot1: tracking error 2.383 m" in out
     assert main(["verify", str(tmp_path), "--max-coordination-error", "25"]) == EXIT_OK
+
+
+def test_verify_says_distances_as_a_person_reads_them(tmp_path, capsys):
+    import json
+
+    from pacekeeper.cli import main
+
+    s = summary([{**GS, "ticks": ticks()}], closest=0.3034666370752767)
+    s.update({"max_coordination_error_s": 0.05, "final_coordination_error_s": 0.001, "bound_violations": 0})
+    (tmp_path / "summary.json").write_text(json.dumps(s))
+    assert main(["verify", str(tmp_path), "--strict"]) == EXIT_UNSAFE
+    out = capsys.readouterr().out
+    assert "closest to the obstacle robot1 0.303 m; separation 2.400 m (d_safe 0.4 m)" in out
+    assert "0.3034666" not in out and "{" not in out
+
+
+def test_a_runs_progress_says_how_fast_mission_time_moves_and_what_is_left(monkeypatch):
+    import io
+
+    import pacekeeper.cli as cli
+
+    out = io.StringIO()  # not a terminal: a line every 10 %
+    clock = iter([100.0, 100.0, 110.0, 130.0])  # start-up to 110 s, then 50 % of the mission in 20 s
+    monkeypatch.setattr(cli.time, "monotonic", lambda: next(clock))
+    p = cli.Progress("run m lockstep", out, duration_s=80.0)
+    p(0.0)
+    p(0.10)
+    p(0.60)
+    lines = out.getvalue().splitlines()
+    # 50 % of 80 s in 20 s of wall time: 2 mission s a second; 32 s of mission left: 16 s
+    assert lines[-1] == "run m lockstep:  60% (30.0 s, x2 mission s/s, ~16 s left)", lines

@@ -29,7 +29,7 @@ from fleetlink.clock import ClockError, ClockFault
 from pacekeeper.missionfile import dump_mission, with_clock
 from fleetlink.lockstep import release_held_tick
 from fleetlink.runtime import PARENT_ENV
-from records.run_dir import clear_run_dir
+from records.run_dir import Parts, clear_run_dir, last_rows
 from fleetlink.security import (FleetPki, client_config, fleet_grants, router_acl, router_config, write_config,
                                 write_secret)
 from mavlinkio.signing import mission_signing_keys, new_key
@@ -382,7 +382,7 @@ class Launch:
             if holds:
                 router.argv += ["--hold-at", ",".join(str(k) for k in holds)]
         children = [router]
-        epoch = interrupted_at = None
+        epoch = interrupted_at = reached_k = None
         n_procs = 2 + (mission.obstacle is not None) + len(vehicles) + len(groups)
         self._note(f"starting {n_procs} processes: router, ground station, "
                    + ("obstacle, " if mission.obstacle is not None else "")
@@ -434,8 +434,11 @@ class Launch:
             else:
                 self._supervise(children, faulted, epoch)
         except KeyboardInterrupt:
-            # Ctrl-C: what was flown is still judged, and said to be partial
+            # Ctrl-C: what was flown is still judged, and said to be partial; the lockstep clock's
+            # tick read now, before its members stop (the barrier emptied as they left, and the
+            # clock ran on to the end: a run stopped at 27 s said 80 s)
             interrupted_at = time.monotonic()
+            reached_k = self._lockstep_tick(out)
             for c in children:
                 c.signal(signal.SIGINT)
         finally:
@@ -451,15 +454,18 @@ class Launch:
                 lockstep_stats = {"done": False}
         partial = {}
         if interrupted_at is not None:
-            partial = {"interrupted": True, "t_reached_s": self._t_reached_s(out, epoch, interrupted_at)}
-            self._note(f"interrupted at t = {partial['t_reached_s']:.1f} s: judging what was flown")
+            t_reached = self._t_reached_s(out, epoch, interrupted_at, reached_k)
+            partial = {"interrupted": True, "t_reached_s": t_reached, "interrupted_at_s": t_reached}
+            if lockstep_stats is not None:  # the ticks it flew, not those its clock ran on
+                lockstep_stats = {**lockstep_stats, "ticks": int(round(t_reached / mission.dt_s)) + 1, "done": False}
+            self._note(f"interrupted at t = {t_reached:.1f} s: judging what was flown")
         else:
             self._note("the same mission without avoidance, in the simulator (the figures' comparison)"
                        if self.report and wants_baseline(mission, self.avoidance) else "")
         baseline = baseline_for(mission, self.avoidance) if self.report and not partial else None
         self._note("merging the records" + (", drawing the figures and the report" if self.report else ""))
         summary = merge_run(out, mission, runner="network", plots=self.report,
-                            baseline=baseline, extra={**partial,
+                            until_s=partial.get("t_reached_s"), baseline=baseline, extra={**partial,
             "clock": mission.clock.mode,
             # what the run did, not what the mission file says (run --no-avoidance)
             "avoidance": mission.avoidance.enabled if self.avoidance is None else bool(self.avoidance),
@@ -479,16 +485,42 @@ class Launch:
         if text and note is not None:
             note(text)
 
-    def _t_reached_s(self, out: Path, epoch: float | None, at_monotonic_s: float) -> float:
-        """Mission time reached when the run was interrupted: the lockstep clock's last tick, or
-        the real clock's time since the epoch (0 before the mission started)."""
+    def _last_recorded_tick(self, out: Path) -> int | None:
+        """The last tick every real vehicle's agent recorded (its newest incarnation's record)."""
+        last: dict[str, int] = {}
+        for path in Parts(out / "parts").glob("agent-*-*.csv"):
+            vid = path.stem[len("agent-"):].rpartition("-")[0]
+            rows = last_rows(path, ("k",))
+            if rows and vid in self.mission.ids and not self.mission.vehicle(vid).virtual:
+                last[vid] = max(last.get(vid, -1), int(rows[-1][0]))
+        return min(last.values()) if last else None
+
+    def _lockstep_tick(self, out: Path) -> int | None:
+        """The lockstep clock's last granted tick as its note says now (None: no note, or realtime)."""
+        if not self.mission.clock.lockstep:
+            return None
+        try:
+            return int(json.loads((out / "parts" / "lockstep.json").read_text())["k"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def _t_reached_s(self, out: Path, epoch: float | None, at_monotonic_s: float, reached_k: int | None = None) -> float:
+        """Mission time reached when the run was interrupted: in lockstep the tick before the one
+        the clock had granted when it was (``reached_k``, read then): that grant says every
+        participant did that tick, and recorded it; in realtime the real clock's time since the
+        epoch (0 before the mission started)."""
         if epoch is None:
             return 0.0
         if self.mission.clock.lockstep:
-            try:
-                return max(0.0, int(json.loads((out / "parts" / "lockstep.json").read_text())["k"]) * self.mission.dt_s)
-            except (OSError, ValueError, KeyError):
+            k = reached_k if reached_k is not None else self._lockstep_tick(out)
+            if k is None:
                 return 0.0
+            # a Ctrl-C reaches every process at once: one that left is no longer waited for, and
+            # the clock may grant a few ticks more than it recorded; the run stopped at the last
+            # tick every agent recorded
+            recorded = self._last_recorded_tick(out)
+            k = min(k - 1, recorded) if recorded is not None else k - 1
+            return min(self.mission.duration_s, max(0.0, k * self.mission.dt_s))
         return max(0.0, min(self.mission.duration_s, (at_monotonic_s - epoch) * self.speedup))
 
     def _wait_for_start(self, out: Path, children: list, gs: "Child", by_id: dict) -> float:

@@ -121,9 +121,10 @@ def worst_truth_gap_s(t: np.ndarray, end_s: float) -> float:
 
 
 def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network", plots: bool = True,
-              extra: dict | None = None, baseline=None) -> dict:
+              extra: dict | None = None, baseline=None, until_s: float | None = None) -> dict:
     """``baseline``: a simulator result of the same mission without avoidance, for the paper's
-    light-blue line (the networked fleet itself is only flown once)."""
+    light-blue line (the networked fleet itself is only flown once). ``until_s``: an
+    interrupted run's mission time reached: the record, the summary and the figures stop there."""
     from sim.simulator import Record, SimResult
 
     out = Path(run_dir)
@@ -132,7 +133,8 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     index = {v: i for i, v in enumerate(ids)}
     n = len(ids)
     dt = mission.dt_s
-    K = int(round(mission.duration_s / dt)) + 1
+    end_s = mission.duration_s if until_s is None else min(mission.duration_s, until_s)  # what was flown
+    K = int(round(end_s / dt)) + 1
     shape = (K, n)
     gamma, gdot, gddot, chi = (np.full(shape, np.nan) for _ in range(4))
     pos, target = np.full((K, n, 3), np.nan), np.full((K, n, 3), np.nan)
@@ -210,7 +212,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
             truth = (t_grid[np.all(np.isfinite(pos[:, i]), axis=1)],)  # its samples' times, for the gap
             pos[:, i], uncertainty[:, i] = agent_truth_on_grid(t_grid, pos[:, i],
                                                                vmax if math.isfinite(vmax) else DEFAULT_MAX_SPEED_MPS)
-        truth_gap[vid] = worst_truth_gap_s(truth[0], mission.duration_s)
+        truth_gap[vid] = worst_truth_gap_s(truth[0], end_s)
     # A ground vehicle is judged in its plane: an autopilot's EKF height wanders (ArduRover SITL
     # reports itself 0.2 m below the ground), which would add to every distance it is judged by
     # (0.447 m for 0.4 m) and to its tracking error.
@@ -240,7 +242,7 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
         warnings.simplefilter("ignore", RuntimeWarning)
         spread = np.nanmax(gamma, axis=1) - np.nanmin(gamma, axis=1) if n > 1 else np.zeros(K)
         after1 = t >= 1.0 - tol
-        last10 = t >= mission.duration_s - 10.0 - tol
+        last10 = t >= end_s - 10.0 - tol
         pace_err = np.abs(gdot - pace[:, None])[last10]
         outside = (np.abs(gdot - 1.0) > b.gamma_dot_max + tol) | (np.abs(gddot) > b.gamma_ddot_max + tol)
         violations = int(np.nansum(outside & ~safe))
@@ -291,7 +293,9 @@ def merge_run(run_dir: str | Path, mission: Mission, *, runner: str = "network",
     summary.update(extra or {})
     if baseline is not None:
         summary["without_avoidance"] = {
-            "source": "single-process simulator, same mission, avoidance off",
+            "source": "single-process simulator, same mission, avoidance off and the safe state off",
+            # what reproduces it: pacekeeper sim MISSION --no-avoidance --set safety.policy=none
+            "options": {"avoidance": False, "safe_state": False},
             "min_obstacle_distance_m": baseline.summary["min_obstacle_distance_m"],
             "collision_free": baseline.summary["collision_free"],
         }
@@ -394,7 +398,11 @@ def _messages(parts: Path, ids: list[str], ticks: dict) -> dict:
     links: dict[str, dict] = {}
     processes = []
     for path in Parts(parts).glob("counters-*.json"):
-        data = json.loads(path.read_text())
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:  # a process killed mid-write leaves no counters, not a crash
+            log.warning("%s: unreadable counters (%s): left out of messages.json", path.name, exc)
+            continue
         processes.append({k: data.get(k) for k in ("process", "ids", "incarnation", "ticks", "rejoined_at_s", "clock")})
         for name, c in (data.get("links") or {}).items():
             acc = links.setdefault(name, {"sent": 0, "received": 0, "delivered": 0, "dropped": 0, "rejected": 0,

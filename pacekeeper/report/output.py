@@ -116,7 +116,7 @@ def format_summary(summary: dict) -> str:
     wo = summary.get("without_avoidance")
     if wo:
         wo_min = min(wo["min_obstacle_distance_m"].values())
-        lines.append(f"  without avoidance it would have been {wo_min:.3f} m")
+        lines.append(f"  without avoidance (nor the safe state) it would have been {wo_min:.3f} m")
     if summary.get("min_separation_m") is not None:
         lines.append(f"  min separation between vehicles: {summary['min_separation_m']:.3f} m")
     te = {v: x for v, x in (summary.get("tracking_error_m") or {}).items() if x is not None}
@@ -184,5 +184,6 @@ def format_summary(summary: dict) -> str:
         lines.append("  clock offsets to the ground station: " + "; ".join(clock_lines[:4])
                      + (" ..." if len(clock_lines) > 4 else ""))
     lines.append(f"  bound violations: {summary['bound_violations']}; "
-                 f"collision free: {'yes' if summary['collision_free'] else 'NO'}")
+                 f"collision free{' up to then' if summary.get('interrupted') else ''}: "
+                 f"{'yes' if summary['collision_free'] else 'NO'}")
     return "\n".join(lines)

@@ -190,6 +190,19 @@ def _verdict(summary: dict) -> tuple[int, str]:
                      f"record complete, every vehicle within {OFF_PLAN_MEAN_M:g} m of its plan on the mean")
 
 
+def _m(x) -> str:
+    return "n/a" if x is None else f"{x:.3f} m"
+
+
+def _distances(summary: dict) -> str:
+    """The closest distances, as a person reads them: ``robot1 0.303 m, robot2 1.8 m; separation
+    2.598 m (d_safe 0.4 m)``."""
+    ob = summary.get("min_obstacle_distance_m") or {}
+    to_obstacle = ", ".join(f"{vid} {_m(d)}" for vid, d in ob.items())
+    return ((f"closest to the obstacle {to_obstacle}; " if ob else "")
+            + f"separation {_m(summary.get('min_separation_m'))} (d_safe {summary.get('d_safe_m')} m)")
+
+
 def check_run(summary: dict, *, max_coordination_error_s: float | None, final_coordination_error_s: float | None = 0.01,
               rejoined: tuple[str, ...] = (), dropped: tuple[float, float] | None = None,
               max_tracking_error_m: float | None = DEFAULT_MAX_TRACKING_ERROR_M) -> list[str]:
@@ -206,8 +219,7 @@ def check_run(summary: dict, *, max_coordination_error_s: float | None, final_co
         if fraction is None or not dropped[0] <= fraction <= dropped[1]:
             problems.append(f"fraction of messages dropped by the link faults {fraction} outside {list(dropped)}")
     if not summary.get("collision_free"):
-        problems.append(f"not collision-free: obstacle distances {summary.get('min_obstacle_distance_m')}, "
-                        f"separation {summary.get('min_separation_m')} m, d_safe {summary.get('d_safe_m')} m")
+        problems.append("not collision-free: " + _distances(summary))
     err = summary.get("max_coordination_error_s")
     if max_coordination_error_s is not None and (err is None or (err > max_coordination_error_s and not freezes(summary))):
         problems.append(f"max coordination error {err} s above {max_coordination_error_s} s")
