@@ -266,26 +266,23 @@ def cmd_agent(args) -> int:
     from pacekeeper.missionfile import mission_connections
 
     endpoints = {**mission_connections(mission, ids), **_endpoints(args.vehicle, ids, "--vehicle")}
+    from agent.lie import LieError, StateLie
     from fleetlink.clock import ClockError, ClockFault
 
-    fault = None
-    if args.clock_fault:
+    def one_of_ours(option: str, text: str | None, parse, error):
+        """An injected fault for one of this process's vehicles (``--clock-fault``, ``--lie``)."""
+        if not text:
+            return None
         try:
-            fault = ClockFault.parse(args.clock_fault)
-        except ClockError as exc:
-            raise MissionError("--clock-fault", args.clock_fault, str(exc)) from None
+            fault = parse(text)
+        except error as exc:
+            raise MissionError(option, text, str(exc)) from None
         if fault.target not in ids:
-            raise MissionError("--clock-fault", args.clock_fault, f"{fault.target!r} is not one of --id {args.id}")
-    lie = None
-    if args.lie:
-        from agent.lie import LieError, StateLie
+            raise MissionError(option, text, f"{fault.target!r} is not one of --id {args.id}")
+        return fault
 
-        try:
-            lie = StateLie.parse(args.lie)
-        except LieError as exc:
-            raise MissionError("--lie", args.lie, str(exc)) from None
-        if lie.target not in ids:
-            raise MissionError("--lie", args.lie, f"{lie.target!r} is not one of --id {args.id}")
+    fault = one_of_ours("--clock-fault", args.clock_fault, ClockFault.parse, ClockError)
+    lie = one_of_ours("--lie", args.lie, StateLie.parse, LieError)
     with ZenohTransport(zenoh_options_from_args(args)) as transport:
         try:
             stats = run_agents(mission, ids, transport, _keys(args, mission), Path(args.run_dir) if args.run_dir else None,
