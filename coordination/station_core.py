@@ -156,7 +156,6 @@ class StationCore:
     _gone_held: set = field(default_factory=set)
     disputed: dict = field(default_factory=dict)  # vehicle -> Dispute
     disputes: list = field(default_factory=list)  # every dispute that ended: (vid, Dispute, until_s)
-    disputed_ticks: dict = field(default_factory=dict)
     _measured: dict = field(default_factory=dict)  # vehicle -> MeasuredState, its last check
     _off_since: dict = field(default_factory=dict)  # vehicle -> when its word left the tolerance
     _back_since: dict = field(default_factory=dict)  # disputed vehicle -> when its word came back
@@ -173,7 +172,6 @@ class StationCore:
         self._table = conflict_table(m, self.conflicts)  # the same conflicts every tick
         self.held_ticks = {v: 0 for v in self.remote}
         self.proxied_ticks = {v: 0 for v in self.remote}
-        self.disputed_ticks = {v: 0 for v in self.remote}
         self._leader = next(v.id for v in m.vehicles if v.role == "leader")
         # how long a vehicle back from a hold or a rejoin takes to be on its plan again: the ramp
         # out of the safe state (0 to eq. 5's floor at eq. 6's rate), its release's wait, and the
@@ -284,7 +282,8 @@ class StationCore:
                 continue
             if vid not in self.disputed and snap.k % DISPUTE_EVERY:
                 continue
-            measured = self._measure(vid, seen, msg, t_s)
+            age_state, age_seen = max(0.0, t_s - msg.t_s), max(0.0, t_s - getattr(seen, "t_s", t_s))
+            measured = self._measure(vid, seen, age_seen, msg, t_s)
             if measured is None:
                 continue
             self._measured[vid] = measured
@@ -293,7 +292,6 @@ class StationCore:
             gap = claimed - measured.gamma
             spec = mission.vehicle(vid)
             speed = norm(spec.trajectory.velocity_enu_mps(measured.gamma)[0])
-            age_state, age_seen = max(0.0, t_s - msg.t_s), max(0.0, t_s - getattr(seen, "t_s", t_s))
             # what the ages explain: the state carried on at a constant rate (eq. 6 bends it by at
             # most gamma_ddot_max), the position carried on at a constant velocity (the vehicle's
             # acceleration bends it), both over their ages
@@ -323,26 +321,29 @@ class StationCore:
         states = dict(snap.states)
         for vid in self.disputed:
             states[vid] = self._measured[vid]
-            self.disputed_ticks[vid] += 1
         gamma_leader = snap.gamma_leader_s
         if self._leader in self.disputed:
             gamma_leader = states[self._leader].gamma_at(t_s)
         return replace(snap, states=states, gamma_leader_s=gamma_leader)
 
-    def _measure(self, vid: str, seen, msg, t_s: float) -> MeasuredState | None:
-        """Where the vehicle's telemetry, carried on to now at its velocity, puts it on its path,
-        looked for near the last measurement (carried on at its rate) or else near the agent's
-        word; None where the path barely moves (no progress to measure)."""
-        spec = self.mission.vehicle(vid)
-        age = max(0.0, t_s - getattr(seen, "t_s", t_s))
-        pos = [p + v * age for p, v in zip(_xyz(seen.pos_enu_m), _xyz(seen.vel_enu_mps))]
+    def _measure(self, vid: str, seen, age_s: float, msg, t_s: float) -> MeasuredState | None:
+        """Where the vehicle's telemetry, carried on to now at its velocity (``age_s`` old), puts
+        it on its path, looked for near the last measurement (carried on at its rate) or else near
+        the agent's word; None where the path barely moves (no progress to measure)."""
+        pos = [p + v * age_s for p, v in zip(_xyz(seen.pos_enu_m), _xyz(seen.vel_enu_mps))]
         last = self._measured.get(vid)
-        guess = last.gamma_at(t_s) if last is not None else msg.gamma_at(t_s)
-        g, _ = gamma_from_position(spec.trajectory, pos, guess, window_s=5.0, gamma_min_s=spec.gamma0_s)
-        if norm(spec.trajectory.velocity_enu_mps(g)[0]) < SPEED_MIN_MPS:
+        g, rate = self._place(vid, pos, seen.vel_enu_mps, last.gamma_at(t_s) if last is not None else msg.gamma_at(t_s))
+        if norm(self.mission.vehicle(vid).trajectory.velocity_enu_mps(g)[0]) < SPEED_MIN_MPS:
             return None
-        return MeasuredState(g, progress_rate(spec.trajectory, g, seen.vel_enu_mps, self.mission.bounds.gamma_dot_high),
-                             t_s)
+        return MeasuredState(g, rate, t_s)
+
+    def _place(self, vid: str, pos_enu_m, vel_enu_mps, guess_s: float, window_s: float = 5.0) -> tuple[float, float]:
+        """``(gamma_hat, rate)``: where a vehicle's own telemetry puts it on its path, looked for
+        near ``guess_s``, and how fast it progresses along it (a proxy's state, a dispute's
+        measurement)."""
+        spec = self.mission.vehicle(vid)
+        g, _ = gamma_from_position(spec.trajectory, pos_enu_m, guess_s, window_s=window_s, gamma_min_s=spec.gamma0_s)
+        return g, progress_rate(spec.trajectory, g, vel_enu_mps, self.mission.bounds.gamma_dot_high)
 
     def _end_dispute(self, vid: str, t_s: float, events: list, why: str) -> None:
         self.disputes.append((vid, self.disputed.pop(vid), t_s))
@@ -451,7 +452,7 @@ class StationCore:
         """While an agent is down, frozen or stale, its vehicle is still in the fleet: a state for
         it from its own telemetry (``gamma_hat``: where it is on its path; its rate: its speed
         along the path), so its neighbours coordinate with where it really is."""
-        mission, dt, t_s = self.mission, self.mission.dt_s, snap.t_s
+        dt, t_s = self.mission.dt_s, snap.t_s
         out = []
         for vid in self.remote:
             if vid not in snap.down:
@@ -460,15 +461,12 @@ class StationCore:
             seen = snap.truth.get(vid)
             if seen is None:
                 continue
-            spec = mission.vehicle(vid)
             last = snap.states.get(vid)
             guess = self.proxy_gamma.get(vid)
             if guess is None:
                 guess = last.gamma if last is not None else (snap.gamma_leader_s if math.isfinite(snap.gamma_leader_s)
                                                              else t_s)
-            g, _ = gamma_from_position(spec.trajectory, seen.pos_enu_m, guess, window_s=5.0 + 10 * dt,
-                                       gamma_min_s=spec.gamma0_s)
-            rate = progress_rate(spec.trajectory, g, seen.vel_enu_mps, mission.bounds.gamma_dot_high)
+            g, rate = self._place(vid, seen.pos_enu_m, seen.vel_enu_mps, guess, window_s=5.0 + 10 * dt)
             self.proxy_gamma[vid] = g
             self.proxied_ticks[vid] += 1
             out.append((vid, g, rate))

@@ -251,17 +251,15 @@ class Inbox:
             for nb, ch in self.channels.items():
                 self._release(ch, t_s)
                 px = self.proxies[nb]
-                if px.pending or px.held is not None:
-                    self._release(px, t_s)
-                    if px.held is not None and px.held.overrides and t_s - px.held.t_s <= freshness_s:
-                        out[nb] = px.held  # its agent is disputed: the ground station's word stands
-                        self.overridden_ticks += 1
-                        continue
+                self._release(px, t_s)  # nothing to do while no proxy comes (a healthy fleet)
+                if px.held is not None and px.held.overrides and t_s - px.held.t_s <= freshness_s:
+                    out[nb] = px.held  # its agent is disputed: the ground station's word stands
+                    self.overridden_ticks += 1
+                    continue
                 if ch.held is not None and t_s - ch.held.t_s <= freshness_s:
                     out[nb] = ch.held
                     continue
                 ch.counters.stale += 1
-                self._release(px, t_s)
                 if px.held is not None and t_s - px.held.t_s <= freshness_s:
                     out[nb] = px.held
                     self.proxied_ticks += 1

@@ -37,11 +37,11 @@ class Progress:
     networked run's mission length) it says how fast mission time moves and about how long is
     left, so a slow host is told from a hung run."""
 
-    def __init__(self, label: str, stream=None, *, duration_s: float | None = None):
+    def __init__(self, label: str, stream=None, *, duration_s: float | None = None, monotonic=time.monotonic):
         self.label, self.stream = label, stream or sys.stderr
-        self.duration_s = duration_s
+        self.duration_s, self.monotonic = duration_s, monotonic
         self._last = 0.0
-        self._start = time.monotonic()
+        self._start = monotonic()
         self._first: tuple[float, float] | None = None  # (wall time, fraction) of the first progress
 
     def speed(self, fraction: float, now: float) -> str:
@@ -60,7 +60,7 @@ class Progress:
         return f", x{rate:.2g} mission s/s, ~{left:.0f} s left"
 
     def __call__(self, fraction: float) -> None:
-        now = time.monotonic()
+        now = self.monotonic()
         speed = self.speed(fraction, now)
         if not self.stream.isatty():  # a log file gets a line every 10 %, not a redraw
             step = int(fraction * 10)
@@ -83,7 +83,7 @@ class Progress:
 
     def note(self, text: str) -> None:
         """A named step (start-up, merge, figures) on its own line, with the time so far."""
-        now = time.monotonic()
+        now = self.monotonic()
         lead = "\n" if self.stream.isatty() and getattr(self, "_drawn", False) else ""
         self.stream.write(f"{lead}{self.label}: {text} ({now - self._start:.1f} s)\n")
         self.stream.flush()

@@ -743,10 +743,11 @@ def test_the_agents_client_ignores_forged_vehicle_packets():
         taken, take = [], client._take
         client._take = lambda m: (taken.append(m), take(m))[1]
         bad_before = client.peer.bad_data
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
+        real = lambda: [m for m in taken if m.get_type() == "LOCAL_POSITION_NED" and abs(m.x) <= 50]  # noqa: E731
+        deadline = time.monotonic() + 10.0  # a bound, not a wait: it ends once both came
+        while time.monotonic() < deadline and (client.peer.bad_data < bad_before + 2 or len(real()) < 3):
             client.poll()
-            time.sleep(0.02)
+            time.sleep(0.01)
         assert client.peer.wait_for("HEARTBEAT", 2.0) is not None  # the real vehicle, still heard
         forged = [m for m in taken if m.get_type() == "LOCAL_POSITION_NED" and abs(m.x) > 50]
         assert forged == []  # the unsigned position never reached the client's logic

@@ -301,8 +301,20 @@ def _lying_fleet(mission, remote, t_s, lie_s, liar="robot2"):
     return states, truth
 
 
+def _fly(core, mission, remote, ticks, lie_s, down=lambda k: frozenset()) -> list:
+    """The core stepped over ``ticks`` with robot2 lying ``lie_s(k)`` (a number: always that),
+    robot2 down where ``down(k)`` says: its events as ``(kind, who, t_s)``."""
+    events = []
+    for k in ticks:
+        t = k * mission.dt_s
+        states, truth = _lying_fleet(mission, remote, t, lie_s(k) if callable(lie_s) else lie_s)
+        events += [(e[0], e[1], round(t, 2)) for e in core.step(StationSnapshot(k, t, t, states, truth,
+                                                                                down=down(k))).events]
+    return events
+
+
 @pytest.mark.parametrize("lie_s", [1.0, -1.0])
-def test_an_agent_whose_word_is_not_where_its_vehicle_is_is_disputed_after_a_second(mission, lie_s):
+def test_an_agent_whose_word_is_not_where_its_vehicle_is_is_disputed_after_dispute_after_s(mission, lie_s):
     core, remote = core_for(mission)
     dt, sf = mission.dt_s, mission.safety
     events, first = [], None
@@ -316,7 +328,7 @@ def test_an_agent_whose_word_is_not_where_its_vehicle_is_is_disputed_after_a_sec
             (vid, g, rate), = d.proxies  # the fleet is told its measured gamma, over its agent's word
             assert (vid, d.overrides) == ("robot2", ("robot2",))
             assert g == pytest.approx(t, abs=2e-3) and rate == pytest.approx(1.0, abs=1e-3)
-    # first out of tolerance at the first look (tick 500), disputed at the look a second later
+    # first out of tolerance at the first look (tick 500), disputed dispute_after_s later
     assert first == pytest.approx(500 * dt + sf.dispute_after_s, abs=1e-9)
     assert events == [("state_disputed", "robot2")]
     (span,) = core.dispute_summary()["robot2"]
@@ -327,22 +339,13 @@ def test_a_disputed_agents_conflicts_are_decided_on_its_measured_gamma(mission):
     """robot2 says it is 3 s ahead of the fleet: on its word it is off the fleet's schedule;
     disputed, its own vehicle puts it on the schedule, and nothing is decided on its word."""
     core, remote = core_for(mission)
-    dt = mission.dt_s
-    for k in range(500, 620):
-        t = k * dt
-        states, truth = _lying_fleet(mission, remote, t, 3.0)
-        core.step(StationSnapshot(k, t, t, states, truth))
+    _fly(core, mission, remote, range(500, 620), 3.0)
     assert core.disputed and core.off_schedule == set()
 
 
 def test_the_dispute_ends_when_the_word_agrees_again_for_as_long(mission):
     core, remote = core_for(mission)
-    dt = mission.dt_s
-    events = []
-    for k in range(500, 900):
-        t = k * dt
-        states, truth = _lying_fleet(mission, remote, t, 1.0 if k < 700 else 0.0)
-        events += [(e[0], e[1], round(t, 2)) for e in core.step(StationSnapshot(k, t, t, states, truth)).events]
+    events = _fly(core, mission, remote, range(500, 900), lambda k: 1.0 if k < 700 else 0.0)
     # off from 10 s, disputed at 12 s (dispute_after_s 2 s); agrees from 14 s, for 2 s
     assert events == [("state_disputed", "robot2", 12.0), ("state_agreed", "robot2", 16.0)]
     (span,) = core.dispute_summary()["robot2"]
@@ -365,28 +368,18 @@ def test_tracking_and_ages_within_the_tolerance_are_no_dispute(mission):
 
 def test_an_agent_down_or_silent_is_not_disputed_and_a_dispute_ends_with_it(mission):
     core, remote = core_for(mission)
-    dt = mission.dt_s
-    for k in range(500, 650):
-        t = k * dt
-        states, truth = _lying_fleet(mission, remote, t, 1.0)
-        core.step(StationSnapshot(k, t, t, states, truth))
+    _fly(core, mission, remote, range(500, 650), 1.0)
     assert "robot2" in core.disputed
-    states, truth = _lying_fleet(mission, remote, 650 * dt, 1.0)
-    d = core.step(StationSnapshot(650, 650 * dt, 650 * dt, states, truth, down=frozenset({"robot2"})))
-    assert "robot2" not in core.disputed and ("state_agreed", "robot2") in [(e[0], e[1]) for e in d.events]
+    events = _fly(core, mission, remote, [650], 1.0, down=lambda k: frozenset({"robot2"}))
+    assert "robot2" not in core.disputed and ("state_agreed", "robot2", 13.0) in events
 
 
 def test_a_vehicle_back_from_a_long_outage_settles_before_its_word_is_weighed(mission):
     """robot2's agent down for 16 s (a pause), back with its word 0.6 s off its vehicle (a rejoin's
     transient): no dispute while it settles (docs/law.md, disputed states), a dispute after."""
     core, remote = core_for(mission)
-    dt = mission.dt_s
-    events = []
-    for k in range(500, 2000):
-        t = k * dt
-        states, truth = _lying_fleet(mission, remote, t, 0.6)
-        down = frozenset({"robot2"}) if 650 <= k < 1300 else frozenset()
-        events += [(e[0], e[1], round(t, 2)) for e in core.step(StationSnapshot(k, t, t, states, truth, down=down)).events]
+    events = _fly(core, mission, remote, range(500, 2000), 0.6,
+                  down=lambda k: frozenset({"robot2"}) if 650 <= k < 1300 else frozenset())
     disputed = [e for e in events if e[0] == "state_disputed"]
     # weighed from 10 s (and disputed at 12 s), down from 13 s to 26 s: settled 10.5 s after its
     # last down tick (36.48 s), first out of tolerance at the look at 36.6 s, disputed 2 s later

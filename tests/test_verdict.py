@@ -164,15 +164,14 @@ def test_verify_says_distances_as_a_person_reads_them(tmp_path, capsys):
     assert "0.3034666" not in out and "{" not in out
 
 
-def test_a_runs_progress_says_how_fast_mission_time_moves_and_what_is_left(monkeypatch):
+def test_a_runs_progress_says_how_fast_mission_time_moves_and_what_is_left():
     import io
 
-    import pacekeeper.cli as cli
+    from pacekeeper.cli import Progress
 
     out = io.StringIO()  # not a terminal: a line every 10 %
     clock = iter([100.0, 100.0, 110.0, 130.0])  # start-up to 110 s, then 50 % of the mission in 20 s
-    monkeypatch.setattr(cli.time, "monotonic", lambda: next(clock))
-    p = cli.Progress("run m lockstep", out, duration_s=80.0)
+    p = Progress("run m lockstep", out, duration_s=80.0, monotonic=lambda: next(clock))
     p(0.0)
     p(0.10)
     p(0.60)
